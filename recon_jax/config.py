@@ -1,0 +1,97 @@
+"""Frozen configuration dataclasses shared across the project.
+
+Static fields fix array shapes (image size, width, latent size) and trigger recompilation when
+changed; everything else is a plain hyperparameter. Configs serialise to/from JSON (never pickle).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from recon_jax.errors import UserError
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Latent goal model (paper appendix, Table "Architectural Details").
+
+    image_width, image_height: model input resolution; the paper uses 160x120 RGB.
+    width: MobileNet width multiplier (1.0 -> 1024-d features, as in the paper).
+    latent_dim: size of z (64 in the paper).
+    bottleneck: False gives the "Vanilla Sampling" ablation (deterministic z, no KL term).
+    """
+
+    image_width: int = 160
+    image_height: int = 120
+    width: float = 1.0
+    latent_dim: int = 64
+    bottleneck: bool = True
+    # Distances are predicted in steps; the decoder predicts d / distance_scale so the three
+    # outputs have similar magnitude. Labels and predictions are converted at the boundary.
+    distance_scale: float = 10.0
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """(H, W, 3): the NHWC per-frame shape the model consumes."""
+        return (self.image_height, self.image_width, 3)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Pretraining (paper Sec. 4.1: Adam, lr 1e-4, batch 128, beta 1)."""
+
+    batch_size: int = 128
+    learning_rate: float = 1e-4
+    beta: float = 1.0
+    steps: int = 10_000
+    max_horizon: int = 20  # relabelling: goal at most this many steps ahead
+    val_fraction: float = 0.1  # fraction of recording sessions held out for validation
+    val_every: int = 500
+    val_batches: int = 4
+    checkpoint_every: int = 500
+    log_every: int = 50
+    bf16: bool = False
+    seed: int = 0
+    num_workers: int = 0  # grain worker processes; 0 = in-process
+
+
+def _from_dict(cls, data: dict[str, Any], source: str):
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise UserError(f"{source}: unknown {cls.__name__} keys {unknown}")
+    return cls(**data)
+
+
+def to_json(obj) -> str:
+    return json.dumps(dataclasses.asdict(obj), indent=2, sort_keys=True)
+
+
+def load_json_config(cls, path: str | Path):
+    """Reads a dataclass config from a JSON file with a clear error on bad input."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path}: config file not found") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}: not a readable JSON config ({e})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: config must be a JSON object")
+    return _from_dict(cls, data, str(path))
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+    """'160x120' -> (160, 120) (width, height)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--image-size {text!r}: expected WxH, e.g. 160x120") from None
+    if w < 32 or h < 32 or w % 32 or h % 8:
+        raise UserError(
+            f"--image-size {text!r}: width must be a multiple of 32 and height of 8, both >= 32"
+        )
+    return w, h

@@ -1,0 +1,60 @@
+"""RECON's objective (paper Eq. 2) as a loss to minimise, with named terms.
+
+    loss = E_batch[ -log q_theta(a, d | z, o_t) + beta * KL(p_phi(z | o_t, o_g) || N(0, I)) ]
+
+with z drawn by the reparameterisation trick. Labels y = (linear, angular, d / distance_scale).
+Without the bottleneck (Vanilla Sampling ablation) z is deterministic and the KL term is dropped.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+
+from recon_jax.config import ModelConfig
+from recon_jax.models.goal_model import sample_latent
+
+
+def gaussian_nll(y, mean, log_std):
+    """-log N(y | mean, diag(exp(log_std))^2) summed over the last axis. [..., K] -> [...]."""
+    z = (y - mean) * jnp.exp(-log_std)
+    return jnp.sum(0.5 * z * z + log_std + 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def kl_to_standard_normal(mean, log_std):
+    """KL(N(mean, exp(log_std)^2) || N(0, I)) summed over the last axis. [..., L] -> [...]."""
+    var = jnp.exp(2 * log_std)
+    return 0.5 * jnp.sum(mean * mean + var - 1.0 - 2 * log_std, axis=-1)
+
+
+def labels(cfg: ModelConfig, action, distance):
+    """action: [B, 2], distance: [B] steps -> y: [B, 3]."""
+    return jnp.concatenate([action, (distance / cfg.distance_scale)[:, None]], axis=-1)
+
+
+def recon_loss(model, batch, key, beta):
+    """Eq. 2 on a batch {"obs", "goal": [B,H,W,3] uint8, "action": [B,2], "distance": [B]}.
+
+    Returns (scalar loss, metrics dict of scalars). beta may be a traced array (sweepable).
+    """
+    cfg = model.cfg
+    enc_mean, enc_log_std = model.encode(batch["obs"], batch["goal"])
+    if cfg.bottleneck:
+        z = sample_latent(key, enc_mean, enc_log_std)
+        kl = kl_to_standard_normal(enc_mean, enc_log_std)
+    else:
+        z = enc_mean
+        kl = jnp.zeros(enc_mean.shape[:1], jnp.float32)
+    dec_mean, dec_log_std = model.decode(z, batch["obs"])
+    y = labels(cfg, batch["action"], batch["distance"])
+    nll = gaussian_nll(y, dec_mean, dec_log_std)
+    loss = jnp.mean(nll + beta * kl)
+    metrics = {
+        "loss": loss,
+        "nll": jnp.mean(nll),
+        "kl": jnp.mean(kl),
+        "distance_mae_steps": jnp.mean(jnp.abs(dec_mean[:, 2] - y[:, 2])) * cfg.distance_scale,
+        "action_mae": jnp.mean(jnp.abs(dec_mean[:, :2] - y[:, :2])),
+    }
+    return loss, metrics

@@ -1,0 +1,98 @@
+"""The latent goal model of RECON (paper Sec. 4.1 and appendix Table "Architectural Details").
+
+Encoder p_phi(z | o_t, o_g): both frames stacked on channels -> MobileNet -> dense -> mean and
+log-std of a diagonal Gaussian over z (64-d). Decoder q_theta(a, d | z, o_t): its own MobileNet on
+o_t -> features, concatenated with z -> dense -> mean and log-std of a 3-d Gaussian over
+(linear velocity, angular velocity, distance / distance_scale). Prior r(z) = N(0, I).
+
+Images enter as uint8 [B, H, W, 3] (or float in [0, 1]); the model scales them to [-1, 1].
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from recon_jax.config import ModelConfig
+from recon_jax.models.mobilenet import MobileNetV1
+
+# Bounds on predicted log-std: exp() of an unbounded output is the paper's choice but makes early
+# training spike; the bounds are wide enough never to bind on a trained model.
+LOG_STD_MIN, LOG_STD_MAX = -7.0, 3.0
+
+
+def to_unit_float(images, dtype=jnp.float32):
+    """uint8 [0, 255] (or float [0, 1]) -> float in [-1, 1]."""
+    if images.dtype == jnp.uint8:
+        images = images.astype(dtype) / 255.0
+    return images.astype(dtype) * 2.0 - 1.0
+
+
+class LatentGoalModel(nnx.Module):
+    """Encoder + decoder of RECON. All outputs are float32 whatever the compute dtype."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs, dtype=jnp.float32):
+        self.cfg = cfg
+        self.dtype = dtype
+        self.encoder_net = MobileNetV1(6, cfg.width, rngs=rngs, dtype=dtype)
+        out = 2 * cfg.latent_dim if cfg.bottleneck else cfg.latent_dim
+        self.encoder_head = nnx.Linear(self.encoder_net.features, out, dtype=dtype, rngs=rngs)
+        self.decoder_net = MobileNetV1(3, cfg.width, rngs=rngs, dtype=dtype)
+        self.decoder_head = nnx.Linear(
+            self.decoder_net.features + cfg.latent_dim, 6, dtype=dtype, rngs=rngs
+        )
+
+    def encode(self, obs, goal):
+        """p_phi(z | o_t, o_g). obs, goal: [B, H, W, 3] -> (mean, log_std): [B, latent_dim] each.
+
+        Without the bottleneck log_std is -inf-like (a constant LOG_STD_MIN) and z = mean.
+        """
+        x = jnp.concatenate([to_unit_float(obs, self.dtype), to_unit_float(goal, self.dtype)], -1)
+        h = self.encoder_head(self.encoder_net(x)).astype(jnp.float32)
+        if not self.cfg.bottleneck:
+            return h, jnp.full_like(h, LOG_STD_MIN)
+        mean, log_std = jnp.split(h, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+    def obs_features(self, obs):
+        """The decoder's MobileNet on o_t: [B, H, W, 3] -> [B, F]. Reusable across goals."""
+        return self.decoder_net(to_unit_float(obs, self.dtype))
+
+    def decode_features(self, z, features):
+        """q_theta given precomputed o_t features. z: [B, L] -> (mean, log_std): [B, 3] each.
+
+        Output order: (linear velocity, angular velocity, distance / distance_scale).
+        """
+        h = jnp.concatenate([features, z.astype(features.dtype)], axis=-1)
+        out = self.decoder_head(h).astype(jnp.float32)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+    def decode(self, z, obs):
+        """q_theta(a, d | z, o_t). z: [B, L], obs: [B, H, W, 3] -> (mean, log_std): [B, 3]."""
+        return self.decode_features(z, self.obs_features(obs))
+
+
+def distance_steps(cfg: ModelConfig, decoder_mean):
+    """Predicted distance in steps from the decoder mean [..., 3]."""
+    return decoder_mean[..., 2] * cfg.distance_scale
+
+
+def prior_logpdf(z):
+    """log r(z) under N(0, I). z: [..., L] -> [...]."""
+    dim = z.shape[-1]
+    return -0.5 * (jnp.sum(z * z, axis=-1) + dim * math.log(2 * math.pi))
+
+
+def sample_latent(key, mean, log_std):
+    """Reparameterised sample z = mean + exp(log_std) * noise."""
+    return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+
+
+def count_params(model: nnx.Module) -> int:
+    """Number of trainable parameters (nnx.Param leaves)."""
+    params = nnx.state(model, nnx.Param)
+    return int(sum(x.size for x in jax.tree.leaves(params)))

@@ -1,0 +1,60 @@
+import jax
+import jax.numpy as jnp
+import pytest
+from flax import nnx
+
+from recon_jax.config import ModelConfig
+from recon_jax.models import mobilenet
+from recon_jax.models.goal_model import (
+    LatentGoalModel,
+    count_params,
+    prior_logpdf,
+)
+
+
+def _mobilenet_v1_params(in_ch, width=1.0):
+    """Hand count: conv weights (no bias) + 2 BN params (scale, bias) per conv."""
+    c = mobilenet.scaled(32, width)
+    n = 3 * 3 * in_ch * c + 2 * c
+    for cout_full, _ in mobilenet.MOBILENET_V1_BLOCKS:
+        cout = mobilenet.scaled(cout_full, width)
+        n += 3 * 3 * c + 2 * c  # depthwise
+        n += c * cout + 2 * cout  # pointwise
+        c = cout
+    return n
+
+
+def test_paper_config_shapes_and_param_count():
+    cfg = ModelConfig()  # 160x120, width 1.0, 64-d latent
+    model = nnx.eval_shape(lambda: LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
+    assert model.encoder_net.features == 1024 and model.decoder_net.features == 1024
+    expected = (
+        _mobilenet_v1_params(6)
+        + (1024 * 128 + 128)  # encoder head -> mean, log-std of 64-d z
+        + _mobilenet_v1_params(3)
+        + (1088 * 6 + 6)  # decoder head on [E_t (1024) ++ z (64)] -> mean, log-std of 3-d
+    )
+    assert count_params(model) == expected == 6_552_550
+
+
+@pytest.fixture(scope="module")
+def small_model():
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.25)
+    return LatentGoalModel(cfg, rngs=nnx.Rngs(0))
+
+
+def test_forward_shapes(small_model):
+    obs = jnp.zeros((2, 48, 64, 3), jnp.uint8)
+    mean, log_std = small_model.encode(obs, obs)
+    assert mean.shape == log_std.shape == (2, 64)
+    dmean, dlog_std = small_model.decode(mean, obs)
+    assert dmean.shape == dlog_std.shape == (2, 3)
+    assert bool(jnp.all(jnp.isfinite(dmean)))
+
+
+def test_prior_logpdf_matches_scipy():
+    from scipy.stats import multivariate_normal
+
+    z = jax.random.normal(jax.random.key(1), (5, 64))
+    ref = multivariate_normal(mean=jnp.zeros(64), cov=jnp.eye(64)).logpdf(z)
+    assert jnp.allclose(prior_logpdf(z), ref, atol=1e-3)
