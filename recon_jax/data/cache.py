@@ -1,0 +1,106 @@
+"""Optional pre-decoded frame cache: one uint8 [T, H, W, 3] .npy per data file and resolution.
+
+Layout: `<data_dir>/.recon_cache/<W>x<H>/<relative path, '/' -> '__'>.npy`. The pipeline memory-maps
+these (no JPEG decode, no h5py in the hot path) when one exists for the model resolution, has the
+file's T steps, and is newer than the source file; otherwise it decodes the JPEGs. The dot folder
+keeps the cache out of `list_files`. Files are written to a temporary name and renamed, so an
+interrupted `recon data cache` never leaves a truncated cache that looks valid.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from recon_jax.data import recon_h5
+
+log = logging.getLogger("recon_jax.data")
+CACHE_DIRNAME = ".recon_cache"
+
+
+def cache_path(data_dir: str | Path, file: str | Path, image_hw: tuple[int, int]) -> Path:
+    """Where the cache of `file` (inside data_dir) at image_hw=(H, W) lives."""
+    data_dir, file = Path(data_dir).resolve(), Path(file).resolve()
+    try:
+        rel = file.relative_to(data_dir)
+    except ValueError:
+        rel = Path(file.name)
+    h, w = image_hw
+    return data_dir / CACHE_DIRNAME / f"{w}x{h}" / ("__".join(rel.parts) + ".npy")
+
+
+def open_cache(
+    data_dir: str | Path, file: str | Path, num_steps: int, image_hw: tuple[int, int]
+) -> np.ndarray | None:
+    """Read-only memmap [T, H, W, 3] of the file's cache, or None if absent, stale or mismatched."""
+    path = cache_path(data_dir, file, image_hw)
+    if not path.exists():
+        return None
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as e:
+        log.warning("%s: ignoring unreadable cache (%s)", path, e)
+        return None
+    want = (num_steps, *image_hw, 3)
+    if arr.dtype != np.uint8 or arr.shape != want:
+        log.warning("%s: ignoring cache of shape %s, expected %s", path, arr.shape, want)
+        return None
+    if path.stat().st_mtime_ns < Path(file).stat().st_mtime_ns:
+        log.warning("%s: ignoring cache older than its source file", path)
+        return None
+    return arr
+
+
+def write_file_cache(
+    data_dir: str | Path,
+    file: str | Path,
+    image_hw: tuple[int, int],
+    segments: tuple[tuple[int, int], ...] | None = None,
+) -> Path:
+    """Decodes every frame of one file into its cache; raises recon_h5.BadFileError.
+
+    A frame outside `segments` (collision steps, never read) that fails to decode is stored as
+    zeros instead of failing the file, matching what index_file checks.
+    """
+    import h5py
+
+    out = cache_path(data_dir, file, image_hw)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+    try:
+        with h5py.File(file, "r", locking=False) as f:
+            images = f[recon_h5.IMAGE_KEY]
+            arr = np.lib.format.open_memmap(
+                tmp, mode="w+", dtype=np.uint8, shape=(len(images), *image_hw, 3)
+            )
+            for t in range(len(images)):
+                try:
+                    arr[t] = recon_h5.decode_frame(images[t], image_hw)
+                except recon_h5.BadFileError as e:
+                    if segments is None or any(a <= t < b for a, b in segments):
+                        raise recon_h5.BadFileError(f"frame {t}: {e}") from None
+                    arr[t] = 0
+            arr.flush()
+            del arr
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def write_cache(data_dir: str | Path, image_hw: tuple[int, int]) -> tuple[int, list]:
+    """Caches every good file under data_dir; returns (files written, [(file, reason)] skipped)."""
+    written, skipped = 0, []
+    for file in recon_h5.list_files(data_dir):
+        try:
+            index = recon_h5.index_file(file, check_images=False)
+            if open_cache(data_dir, file, index.num_steps, image_hw) is None:
+                write_file_cache(data_dir, file, image_hw, index.segments)
+            written += 1
+        except recon_h5.BadFileError as e:
+            log.warning("%s: skipped: %s", file, e)
+            skipped.append((str(file), str(e)))
+    return written, skipped

@@ -1,0 +1,318 @@
+"""Grain input pipeline: RECON-layout files -> (obs, goal, action, distance) batches.
+
+    scan (validate every file, cut trajectories, split sessions)
+      -> ReconSource: random access over flat example ids (relabel.py index math)
+      -> MapDataset.range(N).seed(seed).shuffle().repeat()      one global permutation per epoch
+      -> map_with_index(_Relabel)                               goal drawn from the stream index
+      -> [process_index::process_count]                         host shard after the global shuffle
+      -> batch(B, drop_remainder=True) -> to_iter_dataset -> mp_prefetch (num_workers > 0)
+
+Batches are numpy dicts: obs, goal uint8 [B, H, W, 3] at the model resolution, action float32
+[B, 2] (linear, angular command at t), distance float32 [B] (g - t in steps). The iterator is a
+grain DatasetIterator: `grain.checkpoint.CheckpointSave/Restore` (or get_state/set_state) resume
+at exactly the next batch. Validation cycles one fixed permutation with fixed goals forever, so
+every fresh val iterator yields the same batches.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from recon_jax.config import ModelConfig, TrainConfig
+from recon_jax.data import cache, recon_h5, relabel
+from recon_jax.data.split import split_sessions
+from recon_jax.errors import UserError
+
+log = logging.getLogger("recon_jax.data")
+MAX_OPEN_FILES = 64  # LRU of h5py handles: the release has ~11k files, ulimit -n is often 1024
+
+
+@dataclasses.dataclass
+class DatasetSummary:
+    """What a scan found. skipped: (file, reason) for each file not used."""
+
+    files_ok: int = 0
+    frames: int = 0  # steps in the files read OK (collision steps included)
+    trajectories: int = 0  # segments after collision cuts
+    sessions: int = 0
+    skipped: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    notes: list[str] = dataclasses.field(default_factory=list)
+    examples: int = 0  # relabelling start steps t (sum of L - 1)
+    train_sessions: int = 0
+    val_sessions: int = 0
+    train_examples: int = 0
+    val_examples: int = 0
+
+    def to_json_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["skipped"] = [{"file": f, "reason": r} for f, r in self.skipped]
+        return d
+
+    def format(self) -> str:
+        lines = [
+            f"files ok {self.files_ok}, skipped {len(self.skipped)}; frames {self.frames}; "
+            f"trajectories {self.trajectories}; sessions {self.sessions} "
+            f"(train {self.train_sessions}, val {self.val_sessions}); examples {self.examples} "
+            f"(train {self.train_examples}, val {self.val_examples})"
+        ]
+        lines += [f"  note: {n}" for n in self.notes]
+        lines += [f"  skipped {f}: {r}" for f, r in self.skipped]
+        return "\n".join(lines)
+
+
+_SCAN_MEMO: dict = {}
+
+
+def _scan(
+    data_dir, *, val_fraction: float, image_hw, check_images: bool
+) -> tuple[DatasetSummary, list[recon_h5.FileIndex], set[str]]:
+    """Validates all files once per process (memoised on names, sizes and mtimes)."""
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise UserError(f"{data_dir}: no such data directory")
+    files = recon_h5.list_files(root)
+    if not files:
+        raise UserError(f"{data_dir}: no .hdf5/.h5 files found")
+    stamp = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files)
+    key = (str(root.resolve()), stamp, val_fraction, image_hw, check_images)
+    if key in _SCAN_MEMO:
+        return _SCAN_MEMO[key]
+    summary, good = DatasetSummary(), []
+    for p in files:
+        try:
+            idx = recon_h5.index_file(p, check_images=False)
+            # A valid cache was decoded in full when written: no need to look at the JPEGs.
+            if check_images and (
+                image_hw is None or cache.open_cache(root, p, idx.num_steps, image_hw) is None
+            ):
+                recon_h5.verify_frames(p, idx.segments)
+            good.append(idx)
+        except recon_h5.BadFileError as e:
+            log.warning("%s: skipped: %s", p, e)
+            summary.skipped.append((str(p), str(e)))
+    unnamed = [Path(f.path).name for f in good if not f.session_from_name]
+    if unnamed:
+        summary.notes.append(
+            f"{len(unnamed)} file(s) not named jackal_<YYYY-MM-DD-HH-MM-SS>_<k>_r<NN>.hdf5: "
+            f"each is its own session (e.g. {unnamed[0]})"
+        )
+    train, val = split_sessions([f.session for f in good], val_fraction)
+    n_ex = {
+        f.path: int(relabel.examples_per_segment([b - a for a, b in f.segments]).sum())
+        for f in good
+    }
+    summary.files_ok = len(good)
+    summary.frames = sum(f.num_steps for f in good)
+    summary.trajectories = sum(len(f.segments) for f in good)
+    summary.sessions = len(train) + len(val)
+    summary.train_sessions, summary.val_sessions = len(train), len(val)
+    summary.examples = sum(n_ex.values())
+    summary.val_examples = sum(n_ex[f.path] for f in good if f.session in set(val))
+    summary.train_examples = summary.examples - summary.val_examples
+    result = (summary, good, set(val))
+    _SCAN_MEMO[key] = result
+    return result
+
+
+def scan_dataset(
+    data_dir,
+    *,
+    val_fraction: float = TrainConfig.val_fraction,
+    image_hw: tuple[int, int] | None = None,
+    check_images: bool = True,
+) -> DatasetSummary:
+    """Reads and validates every file under data_dir; bad files are skipped and listed, not raised.
+
+    image_hw: the model resolution (H, W); files with a valid cache at it skip the JPEG check.
+    Raises UserError only when data_dir is missing or holds no HDF5 file at all.
+    """
+    return _scan(data_dir, val_fraction=val_fraction, image_hw=image_hw, check_images=check_images)[
+        0
+    ]
+
+
+class ReconSource:
+    """Grain random-access source: flat example id -> {obs, goal, action, distance}.
+
+    Picklable for grain's spawn workers: h5py handles and cache memmaps are opened lazily per
+    process and dropped by __getstate__ (ecosystem.md 1). The lock covers only the h5py read of the
+    raw JPEG bytes (h5py serialises anyway); decoding happens outside it so reader threads overlap.
+    """
+
+    def __init__(self, data_dir, files, image_hw, max_horizon: int, seed: int, use_cache=True):
+        self.data_dir = str(data_dir)
+        self.paths = [f.path for f in files]
+        self.num_steps = np.array([f.num_steps for f in files], np.int64)
+        self.commands = [f.commands for f in files]
+        segs = [(i, a, b) for i, f in enumerate(files) for a, b in f.segments]
+        self.seg_file = np.array([s[0] for s in segs], np.int64)
+        self.seg_start = np.array([s[1] for s in segs], np.int64)
+        self.seg_len = np.array([s[2] - s[1] for s in segs], np.int64)
+        self.cum = relabel.example_offsets(self.seg_len)
+        self.image_hw = tuple(image_hw)
+        self.max_horizon = int(max_horizon)
+        self.seed = int(seed)
+        self.use_cache = use_cache
+        self._init_runtime()
+
+    def _init_runtime(self):
+        self._lock = threading.Lock()
+        self._handles: collections.OrderedDict = collections.OrderedDict()
+        self._caches: dict[int, np.ndarray | None] = {}
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        for k in ("_lock", "_handles", "_caches"):
+            d.pop(k)
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._init_runtime()
+
+    def __repr__(self):
+        return (
+            f"ReconSource({self.data_dir!r}, files={len(self.paths)}, examples={len(self)}, "
+            f"hw={self.image_hw}, H={self.max_horizon}, seed={self.seed})"
+        )
+
+    def __len__(self) -> int:
+        return int(self.cum[-1])
+
+    def __getitem__(self, index: int) -> dict:
+        return self.example(int(index), int(index))
+
+    def _frames(self, file_id: int, steps: tuple[int, int]) -> list[np.ndarray]:
+        if file_id not in self._caches:
+            arr = None
+            if self.use_cache:
+                arr = cache.open_cache(
+                    self.data_dir, self.paths[file_id], int(self.num_steps[file_id]), self.image_hw
+                )
+            self._caches[file_id] = arr
+        arr = self._caches[file_id]
+        if arr is not None:
+            return [np.array(arr[s]) for s in steps]
+        import h5py
+
+        with self._lock:
+            f = self._handles.pop(file_id, None)
+            if f is None:
+                f = h5py.File(self.paths[file_id], "r", locking=False)
+            self._handles[file_id] = f  # most recently used last
+            while len(self._handles) > MAX_OPEN_FILES:
+                self._handles.popitem(last=False)[1].close()
+            raw = [f[recon_h5.IMAGE_KEY][s] for s in steps]
+        try:
+            return [recon_h5.decode_frame(r, self.image_hw) for r in raw]
+        except recon_h5.BadFileError as e:
+            # index_file decoded this frame at scan time; failing now means the file changed.
+            raise UserError(f"{self.paths[file_id]}: frame changed since scan: {e}") from None
+
+    def example(self, example_id: int, draw: int) -> dict:
+        """Example `example_id` with its goal drawn by hash(seed, draw)."""
+        seg, t, g = relabel.relabel([example_id], [draw], self.seg_len, self.max_horizon, self.seed)
+        seg, t, g = int(seg[0]), int(t[0]), int(g[0])
+        file_id, start = int(self.seg_file[seg]), int(self.seg_start[seg])
+        obs, goal = self._frames(file_id, (start + t, start + g))
+        return {
+            "obs": obs,
+            "goal": goal,
+            "action": self.commands[file_id][start + t].astype(np.float32),
+            "distance": np.float32(g - t),
+        }
+
+
+class _Relabel:
+    """map_with_index fn: (stream index, example id) -> example; picklable (module-level class)."""
+
+    def __init__(self, source: ReconSource, fixed_goals: bool):
+        self.source, self.fixed_goals = source, fixed_goals
+
+    def __call__(self, index: int, example_id: int) -> dict:
+        draw = example_id if self.fixed_goals else index
+        return self.source.example(int(example_id), int(draw))
+
+
+def build_source(
+    data_dir,
+    model_cfg: ModelConfig,
+    train_cfg: TrainConfig,
+    *,
+    split="train",
+    seed=0,
+    use_cache=True,
+) -> tuple[ReconSource, DatasetSummary]:
+    """The random-access source of one split and the scan summary."""
+    if split not in ("train", "val"):
+        raise UserError(f"split {split!r}: expected 'train' or 'val'")
+    hw = (model_cfg.image_height, model_cfg.image_width)
+    summary, good, val = _scan(
+        data_dir, val_fraction=train_cfg.val_fraction, image_hw=hw, check_images=True
+    )
+    if not good:
+        raise UserError(f"{data_dir}: no usable files ({len(summary.skipped)} skipped)")
+    files = [f for f in good if (f.session in val) == (split == "val")]
+    if not files:
+        raise UserError(
+            f"{data_dir}: no {split} files ({summary.sessions} session(s); validation needs >= 2)"
+        )
+    return ReconSource(data_dir, files, hw, train_cfg.max_horizon, seed, use_cache), summary
+
+
+def build_iterator(
+    data_dir,
+    model_cfg: ModelConfig,
+    train_cfg: TrainConfig,
+    *,
+    split: str = "train",
+    seed: int = 0,
+    process_index: int = 0,
+    process_count: int = 1,
+    num_workers: int = 0,
+    use_cache: bool = True,
+    read_threads: int = 2,
+):
+    """grain DatasetIterator of batches of B = batch_size // process_count (see module doc)."""
+    import grain
+
+    if process_count < 1 or not 0 <= process_index < process_count:
+        raise UserError(f"process_index {process_index} / process_count {process_count}: invalid")
+    if train_cfg.batch_size % process_count:
+        raise UserError(
+            f"batch_size {train_cfg.batch_size} is not divisible by {process_count} processes"
+        )
+    batch = train_cfg.batch_size // process_count
+    source, _ = build_source(
+        data_dir, model_cfg, train_cfg, split=split, seed=seed, use_cache=use_cache
+    )
+    n = len(source)
+    ds = grain.MapDataset.range(n).seed(seed).shuffle()
+    if split == "train":
+        ds = ds.repeat().map_with_index(_Relabel(source, fixed_goals=False))
+    else:
+        ds = ds.repeat(reseed_each_epoch=False).map_with_index(_Relabel(source, fixed_goals=True))
+    ds = ds[process_index::process_count].batch(batch, drop_remainder=True)
+    it_ds = ds.to_iter_dataset(
+        grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=max(2, read_threads))
+    )
+    if num_workers > 0:
+        _absl_flags_parsed()
+        it_ds = it_ds.mp_prefetch(
+            grain.MultiprocessingOptions(num_workers=num_workers, per_worker_buffer_size=2)
+        )
+    return iter(it_ds)
+
+
+def _absl_flags_parsed():
+    """grain workers read an absl flag; under jax 0.10 that raises unless flags are parsed."""
+    from absl import flags
+
+    if not flags.FLAGS.is_parsed():
+        flags.FLAGS.mark_as_parsed()

@@ -1,0 +1,77 @@
+"""Hindsight relabelling of trajectories into (o_t, o_g, a_t, d) examples: pure index math.
+
+An example is a step t of a trajectory (segment) of length L with at least one later frame:
+t in [0, L - 2], so a segment contributes L - 1 examples. Its goal g is drawn uniformly from
+t + 1 .. t + min(H, L - 1 - t) (H = TrainConfig.max_horizon), d = g - t in steps and a_t is the
+command executed at t. Draws are a hash of (seed, draw index), so an example's goal is a pure
+function of its index: deterministic, order-free, identical in every worker process.
+
+Example ids are flat: segment s owns ids cum[s] .. cum[s + 1] - 1, with cum the running sum of
+examples per segment (cum[0] = 0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def examples_per_segment(lengths) -> np.ndarray:
+    """int64 [S]: examples of each segment, max(L - 1, 0)."""
+    return np.maximum(np.asarray(lengths, np.int64) - 1, 0)
+
+
+def example_offsets(lengths) -> np.ndarray:
+    """int64 [S + 1]: cum, the first flat example id of each segment (cum[-1] = total)."""
+    return np.concatenate([[0], np.cumsum(examples_per_segment(lengths))]).astype(np.int64)
+
+
+def locate(example_ids, cum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat ids [N] -> (segment [N], t within segment [N]); ids must lie in [0, cum[-1])."""
+    ids = np.asarray(example_ids, np.int64)
+    if np.any(ids < 0) or np.any(ids >= cum[-1]):
+        raise IndexError(f"example id out of range [0, {cum[-1]})")
+    seg = np.searchsorted(cum, ids, side="right") - 1
+    return seg, ids - cum[seg]
+
+
+def goal_count(length, t, max_horizon: int) -> np.ndarray:
+    """Number of admissible goals for step t of a segment of `length`: min(H, L - 1 - t)."""
+    return np.minimum(np.int64(max_horizon), np.asarray(length, np.int64) - 1 - np.asarray(t))
+
+
+def splitmix64(x) -> np.ndarray:
+    """The splitmix64 finaliser on uint64 arrays: a cheap, well-mixed integer hash."""
+    z = np.asarray(x, np.uint64)
+    with np.errstate(over="ignore"):
+        z = (z + np.uint64(0x9E3779B97F4A7C15)) & _MASK64
+        z = ((z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)) & _MASK64
+        z = ((z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)) & _MASK64
+        return z ^ (z >> np.uint64(31))
+
+
+def goal_offset(seed: int, draw, count) -> np.ndarray:
+    """Uniform offset in 1..count (per element) from hash(seed, draw); count >= 1.
+
+    The modulo bias is count / 2**64: negligible for horizons of tens of steps.
+    """
+    count = np.asarray(count, np.int64)
+    if np.any(count < 1):
+        raise ValueError("goal_offset needs count >= 1")
+    key = splitmix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF)) ^ np.asarray(draw, np.uint64)
+    h = splitmix64(key)
+    return (h % count.astype(np.uint64)).astype(np.int64) + 1
+
+
+def relabel(example_ids, draws, lengths, max_horizon: int, seed: int):
+    """Flat example ids [N] -> (segment [N], t [N], g [N]) with 1 <= g - t <= max_horizon.
+
+    draws [N]: the per-example random stream position (the example id itself for a fixed goal,
+    or the position in the shuffled, repeated stream so each epoch sees new goals).
+    """
+    lengths = np.asarray(lengths, np.int64)
+    cum = example_offsets(lengths)
+    seg, t = locate(example_ids, cum)
+    g = t + goal_offset(seed, draws, goal_count(lengths[seg], t, max_horizon))
+    return seg, t, g
