@@ -1,0 +1,128 @@
+"""Episode metrics: success, exploration / navigation time, SCT and area covered (host side).
+
+Definitions (paper Sec. 5 and reference/recon-family.md section 4):
+- Times are simulated seconds: steps * control period. Exploration time runs until the agent
+  believes it is at the goal (or the time limit); navigation time likewise for Alg. 2.
+- Success is judged from ground truth, never from the agent's belief: the robot's final position
+  lies within `SUCCESS_RADIUS_M` of the goal position. 1.5 m: RECON stops when the predicted
+  distance drops below delta1 = 4 steps, i.e. ~1 m at 0.25 m per step (reference section 1.1);
+  the extra half metre absorbs the model's distance error without counting a robot that stopped
+  short of the goal as a success.
+- SCT_i = S_i * T*_i / max(C_i, T*_i), with T* from planner.plan_time on the true map, C_i the
+  completion time (capped at the time limit on failure; a failure scores 0 anyway). In [0, 1].
+- Area covered: the area of grid cells whose centre lies within `radius` of the trajectory
+  polyline (the segments between recorded poses, not only the poses themselves).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+
+from recon_jax import planner
+
+SUCCESS_RADIUS_M = 1.5
+
+
+def is_success(final_xy, goal_xy, radius=SUCCESS_RADIUS_M) -> bool:
+    """Ground-truth success: |final - goal| < radius (metres)."""
+    d = math.hypot(float(final_xy[0]) - float(goal_xy[0]), float(final_xy[1]) - float(goal_xy[1]))
+    return d < radius
+
+
+def first_reach_step(positions, goal_xy, radius=SUCCESS_RADIUS_M):
+    """Index of the first pose within `radius` of the goal, or -1. positions: [T, >=2]."""
+    p = np.asarray(positions, np.float64)[:, :2]
+    hit = np.hypot(p[:, 0] - goal_xy[0], p[:, 1] - goal_xy[1]) < radius
+    return int(np.argmax(hit)) if hit.any() else -1
+
+
+def sct(success, completion_time, t_star) -> float:
+    """Success weighted by completion time: S * T* / max(C, T*). 0 on failure or infinite T*."""
+    if not success or not math.isfinite(t_star):
+        return 0.0
+    c, t = float(completion_time), float(t_star)
+    if t <= 0.0:
+        return 1.0  # started at the goal: any successful stop is optimal
+    return t / max(c, t)
+
+
+def t_star(
+    occupancy,
+    origin,
+    resolution,
+    start_pose,
+    goal_xy,
+    *,
+    v_max,
+    w_max,
+    goal_radius=SUCCESS_RADIUS_M,
+    robot_radius=0.0,
+):
+    """T* for SCT: the planner's fastest time into the success region around the goal.
+
+    The success region is used as the planner's goal set so that T* is the fastest time to a
+    pose that counts as success, matching how the agent is judged.
+    """
+    return planner.plan_time(
+        occupancy,
+        origin,
+        resolution,
+        start_pose,
+        goal_xy,
+        v_max=v_max,
+        w_max=w_max,
+        goal_radius=goal_radius,
+        robot_radius=robot_radius,
+    )
+
+
+def area_covered(positions, grid_shape, origin, resolution, radius) -> float:
+    """m^2 of cells (grid convention of planner.py) within `radius` of the trajectory polyline.
+
+    positions: [T, >=2] metres. The polyline is resampled at resolution / 2 so that fast
+    segments do not leave gaps; cells are marked, then dilated exactly by a Euclidean distance
+    transform.
+    """
+    p = np.asarray(positions, np.float64)[:, :2]
+    gy, gx = int(grid_shape[0]), int(grid_shape[1])
+    if len(p) == 0:
+        return 0.0
+    pts = [p[:1]]
+    for a, b in zip(p[:-1], p[1:], strict=True):
+        n = max(1, math.ceil(np.hypot(*(b - a)) / (resolution / 2)))
+        pts.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
+    pts = np.concatenate(pts)
+    ix = np.floor((pts[:, 0] - origin[0]) / resolution).astype(int)
+    iy = np.floor((pts[:, 1] - origin[1]) / resolution).astype(int)
+    inside = (ix >= 0) & (ix < gx) & (iy >= 0) & (iy < gy)
+    # Distances are measured between cell centres, so points are rounded to their cell: the
+    # result is exact to within half a cell of `radius`.
+    marked = np.zeros((gy, gx), bool)
+    marked[iy[inside], ix[inside]] = True
+    if not marked.any():
+        return 0.0
+    near = ndimage.distance_transform_edt(~marked) * resolution <= radius
+    return float(near.sum()) * resolution * resolution
+
+
+def episode_metrics(
+    *,
+    positions,
+    goal_xy,
+    steps,
+    dt,
+    time_limit_steps,
+    t_star_s,
+    success_radius=SUCCESS_RADIUS_M,
+):
+    """Success, completion time and SCT of one run from its ground-truth trajectory.
+
+    positions: [T, >=2] poses of the run (T >= 1, the last one is where it stopped);
+    steps: control steps the run took; dt: control period in seconds.
+    """
+    ok = is_success(np.asarray(positions)[-1], goal_xy, success_radius)
+    c = min(int(steps), int(time_limit_steps)) * float(dt)
+    return {"success": ok, "time_s": c, "sct": sct(ok, c, t_star_s)}

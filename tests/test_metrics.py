@@ -1,0 +1,129 @@
+"""Metrics and the T* planner against hand-computed values."""
+
+import math
+
+import numpy as np
+import pytest
+
+from recon_jax import metrics, planner
+
+RES = 0.1
+
+
+def _corridor(length_cells=60, width_cells=10):
+    occ = np.zeros((width_cells, length_cells), bool)  # [G_y, G_x]
+    return occ
+
+
+def test_straight_corridor_is_length_over_vmax():
+    occ = _corridor()
+    # Start and goal at cell centres 40 cells apart along +x: 4.0 m at 1 m/s = 4.0 s.
+    t = planner.plan_time(
+        occ, (0.0, 0.0), RES, (0.55, 0.55, 0.0), (4.55, 0.55), v_max=1.0, w_max=2.0
+    )
+    assert t == pytest.approx(4.0, abs=1e-9)
+    # At 0.5 m/s twice as long.
+    t = planner.plan_time(
+        occ, (0.0, 0.0), RES, (0.55, 0.55, 0.0), (4.55, 0.55), v_max=0.5, w_max=2.0
+    )
+    assert t == pytest.approx(8.0, abs=1e-9)
+
+
+def test_facing_away_adds_the_turn():
+    occ = _corridor()
+    # Yaw pi: a half turn at 2 rad/s (pi / 2 s) before driving 4 m at 1 m/s.
+    t = planner.plan_time(
+        occ, (0.0, 0.0), RES, (0.55, 0.55, math.pi), (4.55, 0.55), v_max=1.0, w_max=2.0
+    )
+    assert t == pytest.approx(4.0 + math.pi / 2.0, abs=1e-9)
+    # A quarter turn (facing +y) costs pi / 4 s.
+    t = planner.plan_time(
+        occ, (0.0, 0.0), RES, (0.55, 0.55, math.pi / 2), (4.55, 0.55), v_max=1.0, w_max=2.0
+    )
+    assert t == pytest.approx(4.0 + math.pi / 4.0, abs=1e-9)
+
+
+def test_goal_radius_shortens_by_the_radius():
+    occ = _corridor()
+    # Goal region: cell centres within 1.0 m of the goal; the nearest along the corridor is 1.0 m
+    # short of it: 3.0 m of driving.
+    t = planner.plan_time(
+        occ, (0.0, 0.0), RES, (0.55, 0.55, 0.0), (4.55, 0.55), v_max=1.0, w_max=2.0, goal_radius=1.0
+    )
+    assert t == pytest.approx(3.0, abs=1e-9)
+
+
+def _room_with_wall():
+    # 5 m x 5 m room; a wall at x in [2.4, 2.6) from y = 0 up to y = 4.0, gap above it.
+    occ = np.zeros((50, 50), bool)
+    occ[:40, 24:26] = True
+    return occ
+
+
+def test_wall_makes_detour_longer_than_straight_line():
+    occ = _room_with_wall()
+    start, goal = (1.05, 1.05, math.pi / 2), (4.05, 1.05)
+    t = planner.plan_time(occ, (0.0, 0.0), RES, start, goal, v_max=1.0, w_max=2.0)
+    straight = 3.0  # metres, blocked by the wall
+    # Geodesic: up to the wall's top corner region (x ~ 2.4-2.6, y = 4.0) and down again:
+    # at least 2 * hypot(1.35, 2.95) (the corners of the wall are 0.1 m either side of x = 2.5).
+    geodesic = 2 * math.hypot(1.35, 2.95)
+    assert t > straight + 3.0
+    assert t >= geodesic - 1e-9
+    # Lattice detour costs at most a few percent of length plus ~2 pi of turning at 2 rad/s.
+    assert t <= 1.06 * 2 * math.hypot(1.55, 3.05) + 2 * math.pi / 2.0
+
+
+def test_unreachable_goal_is_inf_and_scores_zero():
+    occ = np.zeros((20, 40), bool)
+    occ[:, 20] = True  # full wall
+    t = planner.plan_time(occ, (0.0, 0.0), RES, (0.5, 0.5, 0.0), (3.5, 0.5), v_max=1.0, w_max=1.0)
+    assert math.isinf(t)
+    assert metrics.sct(True, 10.0, t) == 0.0
+
+
+def test_robot_radius_inflation_closes_narrow_gap():
+    occ = np.zeros((30, 30), bool)
+    occ[:, 15] = True
+    occ[14:16, 15] = False  # 0.2 m gap
+    args = ((0.0, 0.0), RES, (0.55, 1.45, 0.0), (2.55, 1.45))
+    assert math.isfinite(planner.plan_time(occ, *args, v_max=1.0, w_max=1.0))
+    assert math.isinf(planner.plan_time(occ, *args, v_max=1.0, w_max=1.0, robot_radius=0.2))
+
+
+def test_sct_bounds_and_cases():
+    assert metrics.sct(True, 10.0, 5.0) == pytest.approx(0.5)
+    assert metrics.sct(True, 4.0, 5.0) == 1.0  # faster than the planner still caps at 1
+    assert metrics.sct(False, 5.0, 5.0) == 0.0
+    assert metrics.sct(True, 3.0, 0.0) == 1.0
+    rng = np.random.default_rng(0)
+    for c, t in rng.uniform(0.1, 100, (50, 2)):
+        assert 0.0 <= metrics.sct(True, c, t) <= 1.0
+
+
+def test_episode_metrics_success_and_failure():
+    pos = np.array([[0.0, 0.0], [3.0, 0.0], [4.0, 0.0]])
+    ok = metrics.episode_metrics(
+        positions=pos, goal_xy=(5.0, 0.0), steps=20, dt=0.25, time_limit_steps=100, t_star_s=4.0
+    )
+    assert ok == {"success": True, "time_s": 5.0, "sct": pytest.approx(0.8)}
+    fail = metrics.episode_metrics(
+        positions=pos, goal_xy=(9.0, 0.0), steps=500, dt=0.25, time_limit_steps=100, t_star_s=4.0
+    )
+    assert fail == {"success": False, "time_s": 25.0, "sct": 0.0}
+    assert metrics.first_reach_step(pos, (3.5, 0.0), radius=0.6) == 1
+    assert metrics.first_reach_step(pos, (9.0, 0.0)) == -1
+
+
+def test_area_covered_disc_and_stripe():
+    shape, origin = (100, 100), (0.0, 0.0)
+    # One point at a cell centre, radius 5 cells: lattice points with i^2 + j^2 <= 25 -> 81 cells.
+    a = metrics.area_covered([[5.05, 5.05]], shape, origin, RES, 0.5)
+    assert a == pytest.approx(81 * RES * RES)
+    # A 6 m segment along row 50, columns 20..80 (61 cells): 11 rows each (|dy| <= 5) = 671;
+    # each end cap adds, for dx = 1..5, 2 * floor(sqrt(25 - dx^2)) + 1 = 9, 9, 9, 7, 1 -> 35.
+    # 671 + 70 = 741 cells (continuous estimate 2 r L + pi r^2 = 6.79 m^2, same ballpark).
+    a = metrics.area_covered([[2.05, 5.05], [8.05, 5.05]], shape, origin, RES, 0.5)
+    assert a == pytest.approx(741 * RES * RES)
+    # Points outside the grid count nothing.
+    assert metrics.area_covered([[-5.0, -5.0]], shape, origin, RES, 0.5) == 0.0
