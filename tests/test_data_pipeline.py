@@ -1,0 +1,167 @@
+"""Grain pipeline: labels against the files, determinism, resume, host sharding, cache, workers."""
+
+import h5py
+import numpy as np
+import pytest
+
+from recon_jax.config import ModelConfig, TrainConfig
+from recon_jax.data import cache, pipeline, recon_h5, synthetic
+
+MC = ModelConfig(image_width=64, image_height=48, width=0.25)
+TC = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3)
+HW = (MC.image_height, MC.image_width)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("recon")
+    # Stored at 96x128 so the pipeline really resizes to the model's 64x48.
+    synthetic.write_synthetic_dataset(
+        d, sessions=4, files_per_session=2, num_steps=14, image_hw=(96, 128)
+    )
+    return d
+
+
+@pytest.fixture(scope="module")
+def reference(data_dir):
+    """Brute-force view of the data: command (linear, angular) -> (file, step, frames, segment)."""
+    ref = {}
+    for path in recon_h5.list_files(data_dir):
+        idx = recon_h5.index_file(path)
+        with h5py.File(path) as f:
+            frames = recon_h5.read_frames(f, range(idx.num_steps), HW)
+        for a, b in idx.segments:
+            for t in range(a, b):
+                ref[tuple(idx.commands[t].tolist())] = (str(path), t, frames, (a, b), idx.session)
+    return ref
+
+
+def take(it, n):
+    return [next(it) for _ in range(n)]
+
+
+def check_batch(batch, reference, horizon):
+    """Every example equals the brute-force relabelling of its file; returns (file, t) keys."""
+    b = TC.batch_size
+    assert batch["obs"].shape == (b, *HW, 3) and batch["obs"].dtype == np.uint8
+    assert batch["goal"].shape == (b, *HW, 3) and batch["goal"].dtype == np.uint8
+    assert batch["action"].shape == (b, 2) and batch["action"].dtype == np.float32
+    assert batch["distance"].shape == (b,) and batch["distance"].dtype == np.float32
+    keys = []
+    for i in range(b):
+        path, t, frames, (a, e), session = reference[tuple(batch["action"][i].tolist())]
+        d = int(batch["distance"][i])
+        assert d == batch["distance"][i] and 1 <= d <= horizon and t + d < e
+        np.testing.assert_array_equal(batch["obs"][i], frames[t])
+        np.testing.assert_array_equal(batch["goal"][i], frames[t + d])
+        keys.append((path, t, session))
+    return keys
+
+
+def test_train_batches_match_brute_force_relabelling(data_dir, reference):
+    it = pipeline.build_iterator(data_dir, MC, TC, split="train", seed=1)
+    summary = pipeline.scan_dataset(data_dir, val_fraction=TC.val_fraction)
+    per_epoch = summary.train_examples // TC.batch_size
+    keys = [k for batch in take(it, per_epoch) for k in check_batch(batch, reference, 4)]
+    # one epoch of a shuffled permutation: no example twice, only train sessions
+    assert len(set(keys)) == len(keys) == per_epoch * TC.batch_size
+    val_keys = [
+        k
+        for batch in take(pipeline.build_iterator(data_dir, MC, TC, split="val"), 3)
+        for k in check_batch(batch, reference, 4)
+    ]
+    assert {s for _, _, s in keys}.isdisjoint({s for _, _, s in val_keys})
+
+
+def test_seed_changes_order_and_goals_change_across_epochs(data_dir):
+    a = next(pipeline.build_iterator(data_dir, MC, TC, seed=0))
+    b = next(pipeline.build_iterator(data_dir, MC, TC, seed=1))
+    assert not np.array_equal(a["action"], b["action"])
+    src, _ = pipeline.build_source(data_dir, MC, TC)
+    n = len(src)
+    relabel_fn = pipeline._Relabel(src, fixed_goals=False)
+    goals = {int(relabel_fn(epoch * n + 3, 3)["distance"]) for epoch in range(20)}
+    assert len(goals) > 1  # train goals are redrawn each epoch
+
+
+def test_val_is_a_fixed_repeating_sequence(data_dir):
+    a = take(pipeline.build_iterator(data_dir, MC, TC, split="val", seed=0), 4)
+    b = take(pipeline.build_iterator(data_dir, MC, TC, split="val", seed=0), 4)
+    for x, y in zip(a, b, strict=True):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    n_val = pipeline.scan_dataset(data_dir, val_fraction=TC.val_fraction).val_examples
+    stream = np.concatenate([x["action"] for x in a])
+    assert 0 < n_val < len(stream)
+    period = stream[:n_val]
+    np.testing.assert_array_equal(stream[n_val : 2 * n_val], period[: len(stream) - n_val])
+
+
+def test_state_restores_to_exactly_the_next_batch(data_dir, tmp_path):
+    import grain
+    import orbax.checkpoint as ocp
+
+    it = pipeline.build_iterator(data_dir, MC, TC, seed=5)
+    take(it, 3)
+    mngr = ocp.CheckpointManager(tmp_path / "ckpt")
+    mngr.save(3, args=ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it)))
+    mngr.wait_until_finished()
+    expected = take(it, 2)
+    fresh = pipeline.build_iterator(data_dir, MC, TC, seed=5)
+    mngr.restore(3, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(fresh)))
+    mngr.close()
+    for x, y in zip(expected, take(fresh, 2), strict=True):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+
+
+def test_host_shards_partition_the_global_batch(data_dir):
+    big = TrainConfig(batch_size=16, max_horizon=4, val_fraction=0.3)
+    glob = take(pipeline.build_iterator(data_dir, MC, big, seed=2), 3)
+    hosts = [
+        take(
+            pipeline.build_iterator(data_dir, MC, big, seed=2, process_index=i, process_count=2), 3
+        )
+        for i in range(2)
+    ]
+    for step in range(3):
+        assert hosts[0][step]["obs"].shape[0] == 8
+        want = np.column_stack([glob[step]["action"], glob[step]["distance"]])
+        got = np.column_stack(
+            [
+                np.concatenate([h[step]["action"] for h in hosts]),
+                np.concatenate([h[step]["distance"] for h in hosts]),
+            ]
+        )
+        assert sorted(map(tuple, want)) == sorted(map(tuple, got))
+
+
+def test_cache_gives_identical_batches(data_dir, tmp_path):
+    import shutil
+
+    d = tmp_path / "copy"
+    shutil.copytree(data_dir, d)
+    plain = take(pipeline.build_iterator(d, MC, TC, seed=4), 2)
+    written, skipped = cache.write_cache(d, HW)
+    assert written == 8 and skipped == []
+    src, _ = pipeline.build_source(d, MC, TC)
+    assert cache.open_cache(d, src.paths[0], int(src.num_steps[0]), HW).shape == (14, *HW, 3)
+    assert cache.open_cache(d, src.paths[0], int(src.num_steps[0]), (24, 32)) is None
+    cached = take(pipeline.build_iterator(d, MC, TC, seed=4), 2)
+    assert src._frames(0, (0,)) and src._caches[0] is not None  # the memmap is really used
+    for x, y in zip(plain, cached, strict=True):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+
+
+def test_worker_process_gives_the_same_batches(data_dir):
+    inproc = take(pipeline.build_iterator(data_dir, MC, TC, seed=7), 2)
+    it = pipeline.build_iterator(data_dir, MC, TC, seed=7, num_workers=1)
+    try:
+        workers = take(it, 2)
+    finally:
+        if hasattr(it, "close"):
+            it.close()
+    for x, y in zip(inproc, workers, strict=True):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])

@@ -1,0 +1,109 @@
+"""Relabelling index math, collision cuts and the session split, against brute force."""
+
+import collections
+
+import numpy as np
+import pytest
+
+from recon_jax.data import recon_h5, relabel
+from recon_jax.data.split import session_unit, split_sessions
+
+
+def brute_examples(lengths):
+    """[(segment, t)] in flat-id order: every step with a later step in its segment."""
+    return [(s, t) for s, n in enumerate(lengths) for t in range(n - 1)]
+
+
+def brute_pairs(lengths, horizon):
+    return {
+        (s, t, g)
+        for s, n in enumerate(lengths)
+        for t in range(n)
+        for g in range(t + 1, n)
+        if g - t <= horizon
+    }
+
+
+@pytest.mark.parametrize("lengths", [[2], [5, 1, 3, 0, 7], [30, 2, 2, 11]])
+def test_locate_matches_enumeration(lengths):
+    cum = relabel.example_offsets(lengths)
+    expected = brute_examples(lengths)
+    assert cum[-1] == len(expected)
+    seg, t = relabel.locate(np.arange(cum[-1]), cum)
+    assert list(zip(seg.tolist(), t.tolist(), strict=True)) == expected
+    with pytest.raises(IndexError):
+        relabel.locate([cum[-1]], cum)
+
+
+def test_goal_count_hand_values():
+    # L = 10, H = 3: t = 0..6 have 3 goals, t = 7 has 2, t = 8 has 1.
+    assert relabel.goal_count(10, np.arange(9), 3).tolist() == [3] * 7 + [2, 1]
+
+
+def test_relabel_covers_exactly_the_admissible_pairs():
+    lengths, horizon = [6, 2, 9], 4
+    cum = relabel.example_offsets(lengths)
+    ids = np.tile(np.arange(cum[-1]), 400)
+    draws = np.arange(len(ids))  # stream positions: fresh goals each pass
+    seg, t, g = relabel.relabel(ids, draws, lengths, horizon, seed=3)
+    got = set(zip(seg.tolist(), t.tolist(), g.tolist(), strict=True))
+    assert got == brute_pairs(lengths, horizon)
+
+
+def test_goal_offset_uniform_and_deterministic():
+    n = 7
+    off = relabel.goal_offset(11, np.arange(70_000), np.full(70_000, n))
+    counts = collections.Counter(off.tolist())
+    assert set(counts) == set(range(1, n + 1))
+    # 10k expected per value; binomial sd ~ 93, allow 5 sd.
+    assert all(abs(c - 10_000) < 470 for c in counts.values())
+    again = relabel.goal_offset(11, np.arange(70_000), np.full(70_000, n))
+    assert np.array_equal(off, again)
+    other = relabel.goal_offset(12, np.arange(70_000), np.full(70_000, n))
+    assert np.mean(off == other) < 0.25  # a different seed gives an unrelated draw (1/7 agree)
+
+
+def test_fixed_draw_gives_fixed_goal():
+    lengths = [12]
+    _, _, g1 = relabel.relabel([4, 4, 4], [9, 9, 9], lengths, 5, seed=0)
+    assert len(set(g1.tolist())) == 1
+
+
+def test_collision_segments_hand_computed():
+    c = np.array([0, 0, 0, 1, 1, 0, 0, 0, 0, 1, 0, 0], bool)
+    lin = np.array([1, 1, 1, -1, -1, -0.3, -0.2, 1, 1, -1, 1, 1], float)
+    # steps 5, 6 back up after the collision at 3-4: dropped; the run restarts at 7.
+    assert recon_h5.collision_segments(c, lin) == [(0, 3), (7, 9), (10, 12)]
+    # without the back-up rule: plain runs of non-collision steps.
+    assert recon_h5.collision_segments(c) == [(0, 3), (5, 9), (10, 12)]
+    # single steps are dropped.
+    assert recon_h5.collision_segments(np.array([0, 1, 0, 0, 1, 0], bool)) == [(2, 4)]
+    assert recon_h5.collision_segments(np.ones(4, bool)) == []
+
+
+def test_session_names():
+    assert recon_h5.session_of("/x/jackal_2019-08-27-16-42-55_9_r00.hdf5") == (
+        "2019-08-27-16-42-55",
+        True,
+    )
+    assert recon_h5.session_of("a/b/my_robot_log.hdf5") == ("my_robot_log", False)
+
+
+def test_split_by_session_invariants():
+    sessions = [f"2019-09-{d:02d}-10-00-{s:02d}" for d in range(1, 29) for s in range(40)]
+    train, val = split_sessions(sessions, 0.1)
+    assert set(train).isdisjoint(val) and set(train) | set(val) == set(sessions)
+    assert 0.07 < len(val) / len(sessions) < 0.13
+    assert set(val) == {s for s in sessions if session_unit(s) < 0.1}
+    # deterministic and stable: order does not matter; a new session moves no other one.
+    assert split_sessions(reversed(sessions), 0.1) == (train, val)
+    train2, val2 = split_sessions([*sessions, "new-session"], 0.1)
+    assert set(val2) - {"new-session"} == set(val)
+
+
+def test_split_small_cases():
+    assert split_sessions(["only"], 0.5) == (["only"], [])
+    for pair in (["a", "b"], ["x", "y"], ["s1", "s2"]):
+        for frac in (0.0, 0.01, 0.99):
+            train, val = split_sessions(pair, frac)
+            assert len(train) == 1 and len(val) == 1
