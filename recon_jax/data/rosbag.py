@@ -91,10 +91,10 @@ def image_to_array(msg, msgtype: str, topic: str) -> np.ndarray:
     return img[..., ::-1].copy() if enc.startswith("bgr") else img.copy()
 
 
-def _check_topics(reader, bag, wanted: dict[str, tuple[str, ...]]):
+def _check_topics(reader, bag, wanted: list[tuple[str, tuple[str, ...]]]):
     present = {c.topic: c.msgtype for c in reader.connections}
     listing = ", ".join(f"{t} ({m})" for t, m in sorted(present.items())) or "none"
-    for topic, types in wanted.items():
+    for topic, types in wanted:
         if topic not in present:
             raise UserError(f"{bag}: topic {topic} not in bag; topics present: {listing}")
         if present[topic] not in types:
@@ -131,14 +131,19 @@ def import_rosbag(
         reader.open()
     except (AnyReaderError, OSError, ValueError) as e:
         raise UserError(f"{bag}: not a readable rosbag ({e})") from None
-    with reader:
+    try:
         _check_topics(
-            reader, bag, {image_topic: IMAGE_TYPES, cmd_topic: CMD_TYPES, odom_topic: ODOM_TYPES}
+            reader,
+            bag,
+            [(image_topic, IMAGE_TYPES), (cmd_topic, CMD_TYPES), (odom_topic, ODOM_TYPES)],
         )
-        conns = {c.topic: c for c in reader.connections}
+        # A ROS1 bag may hold several connections (publishers) of one topic.
+        conns: dict[str, list] = {}
+        for c in reader.connections:
+            conns.setdefault(c.topic, []).append(c)
         # Pass 1: timestamps of all images, and the small messages in full.
         img_times, cmd, odom = [], [], []
-        for conn, t, raw in reader.messages(connections=[conns[cmd_topic], conns[odom_topic]]):
+        for conn, t, raw in reader.messages(connections=conns[cmd_topic] + conns[odom_topic]):
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic == cmd_topic:
                 tw = msg.twist if conn.msgtype.endswith("TwistStamped") else msg
@@ -156,7 +161,7 @@ def import_rosbag(
                         tw.angular.z,
                     )
                 )
-        img_times = [t for _, t, _ in reader.messages(connections=[conns[image_topic]])]
+        img_times = [t for _, t, _ in reader.messages(connections=conns[image_topic])]
         for name, rows in (("images", img_times), ("cmd_vel", cmd), ("odometry", odom)):
             if not rows:
                 raise UserError(f"{bag}: no {name} messages")
@@ -169,8 +174,7 @@ def import_rosbag(
         # Pass 2: decode only the kept images.
         jpegs: list[bytes | None] = [None] * len(keep_set)
         frame_times = np.zeros(len(keep_set), np.int64)
-        conn = conns[image_topic]
-        for k, (_, t, raw) in enumerate(reader.messages(connections=[conn])):
+        for k, (conn, t, raw) in enumerate(reader.messages(connections=conns[image_topic])):
             if k not in keep_set:
                 continue
             j = keep_set[k]
@@ -186,6 +190,8 @@ def import_rosbag(
 
                 img = np.asarray(Image.fromarray(img).resize(image_size, Image.BILINEAR))
             jpegs[j] = encode_jpeg(img)
+    finally:
+        reader.close()
     cmd_a = np.asarray(sorted(cmd), np.float64)
     odom_a = np.asarray(sorted(odom), np.float64)
     ci, cdt = nearest(cmd_a[:, 0].astype(np.int64), frame_times)
