@@ -223,3 +223,28 @@ def test_resample_and_nearest_hand_values():
     idx, dt = rosbag.nearest(np.array([0, 100, 200]) * ms, np.array([40, 60, 1000]) * ms)
     assert idx.tolist() == [0, 1, 2] and np.allclose(dt, [0.04, 0.04, 0.8])
     assert np.isclose(rosbag.yaw_from_quaternion(0, 0, np.sin(0.4), np.cos(0.4)), 0.8)
+
+
+def test_raw_image_encodings_and_row_padding():
+    from types import SimpleNamespace
+
+    rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+
+    def msg(enc, pixels, channels, pad=2):
+        rows = pixels.reshape(2, 3 * channels)
+        padded = np.concatenate([rows, np.full((2, pad), 255, np.uint8)], axis=1)
+        return SimpleNamespace(
+            encoding=enc, height=2, width=3, step=3 * channels + pad, data=padded.reshape(-1)
+        )
+
+    topic, typ = "/cam", "sensor_msgs/msg/Image"
+    np.testing.assert_array_equal(rosbag.image_to_array(msg("rgb8", rgb, 3), typ, topic), rgb)
+    bgr = rgb[..., ::-1]
+    np.testing.assert_array_equal(rosbag.image_to_array(msg("bgr8", bgr, 3), typ, topic), rgb)
+    rgba = np.concatenate([rgb, np.zeros((2, 3, 1), np.uint8)], axis=-1)
+    np.testing.assert_array_equal(rosbag.image_to_array(msg("rgba8", rgba, 4), typ, topic), rgb)
+    grey = rgb[..., 0]
+    out = rosbag.image_to_array(msg("mono8", grey, 1), typ, topic)
+    np.testing.assert_array_equal(out, np.repeat(grey[..., None], 3, axis=-1))
+    with pytest.raises(UserError, match="/cam: image encoding '16UC1' not supported"):
+        rosbag.image_to_array(msg("16UC1", rgb, 3), typ, topic)
