@@ -1,0 +1,188 @@
+"""ONNX export: parity with JAX (batch 1 and > 1), graph structure, metadata, weights, errors."""
+
+import hashlib
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from flax import nnx
+from safetensors.numpy import load_file
+
+from recon_jax import export, onnx_builder
+from recon_jax.cli import main as cli_main
+from recon_jax.config import ModelConfig
+from recon_jax.errors import UserError
+from recon_jax.models.goal_model import LatentGoalModel
+from recon_jax.models.mobilenet import STEM_CHANNELS, scaled
+
+CFG = ModelConfig(image_width=64, image_height=48, width=0.25, distance_scale=7.0)
+
+
+def randomize_batchnorm(model, seed=0):
+    """Non-trivial running stats (a fresh model has mean 0, var 1) so BN folding is exercised and
+    activations stay O(1) through 27 layers (positive shifts keep ReLU6 units alive)."""
+    rng = np.random.default_rng(seed)
+    for net in (model.encoder_net, model.decoder_net):
+        for layer in net.layers:
+            bn, c = layer.bn, layer.bn.num_features
+            bn.mean.set_value(jnp.asarray(rng.normal(0, 0.05, c), jnp.float32))
+            bn.var.set_value(jnp.asarray(rng.uniform(0.5, 2.0, c), jnp.float32))
+            bn.scale.set_value(jnp.asarray(rng.uniform(0.5, 1.0, c), jnp.float32))
+            bn.bias.set_value(jnp.asarray(rng.uniform(0.0, 0.3, c), jnp.float32))
+    return model
+
+
+def smooth_frames(n, cfg, seed=1):
+    """Real-looking frames: smooth colour gradients with a horizon, not uniform noise."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0 : cfg.image_height, 0 : cfg.image_width] / max(cfg.image_shape[:2])
+    out = []
+    for _ in range(n):
+        a = rng.uniform(0, 1, (3, 3))
+        img = a[:, 0] * 200 * x[..., None] + a[:, 1] * 150 * y[..., None] + a[:, 2] * 50
+        img[y > rng.uniform(0.3, 0.7)] *= 0.5  # ground darker than sky
+        out.append(np.clip(img, 0, 255).astype(np.uint8))
+    return np.stack(out)
+
+
+@pytest.fixture(scope="module")
+def model():
+    m = randomize_batchnorm(LatentGoalModel(CFG, rngs=nnx.Rngs(0)))
+    m.eval()
+    return m
+
+
+@pytest.fixture(scope="module")
+def exported(model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export")
+    meta = export.export_model(
+        model,
+        CFG,
+        out,
+        exploration={"delta1": 3.0},
+        parity_frames=smooth_frames(2, CFG),
+        extra_metadata={"note": "test"},
+    )
+    return out, meta
+
+
+def ort_session(path):
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def test_same_pads_match_xla_same():
+    # out = ceil(n / s); total = (out - 1) * s + k - n; the odd pixel goes at the end.
+    assert onnx_builder.same_pads(48, 3, 2) == (0, 1)  # out 24: 23*2 + 3 - 48 = 1
+    assert onnx_builder.same_pads(47, 3, 2) == (1, 1)  # out 24: 46 + 3 - 47 = 2
+    assert onnx_builder.same_pads(5, 3, 1) == (1, 1)
+    assert onnx_builder.same_pads(6, 1, 1) == (0, 0)
+
+
+def test_parity_dynamic_batch(model, exported):
+    out, _ = exported
+    rng = np.random.default_rng(5)
+    obs = rng.integers(0, 256, (5, *CFG.image_shape), dtype=np.uint8)
+    goal = smooth_frames(5, CFG, seed=7)
+    z = rng.standard_normal((5, CFG.latent_dim)).astype(np.float32)
+    enc = ort_session(out / "encoder.onnx").run(None, {"obs": obs, "goal": goal})
+    want_enc = model.encode(jnp.asarray(obs), jnp.asarray(goal))
+    dec = ort_session(out / "decoder.onnx").run(None, {"z": z, "obs": obs})
+    want_dec = model.decode(jnp.asarray(z), jnp.asarray(obs))
+    feats = ort_session(out / "decoder_features.onnx").run(None, {"obs": obs})[0]
+    want_feats = np.asarray(model.obs_features(jnp.asarray(obs)))
+    head = ort_session(out / "decoder_head.onnx").run(None, {"z": z, "features": feats})
+    pairs = [(enc, want_enc), (dec, want_dec), ([feats], [want_feats]), (head, want_dec)]
+    for got, want in ((g, w) for gs, ws in pairs for g, w in zip(gs, ws, strict=True)):
+        assert got.shape == np.shape(want)
+        np.testing.assert_allclose(got, np.asarray(want), atol=1e-4, rtol=0)
+    # Outputs are O(1) (so a 1e-4 tolerance means something) and vary across the batch.
+    assert np.abs(enc[0]).max() > 0.1 and np.abs(dec[0]).max() > 0.1
+    assert np.ptp(dec[0][:, 2]) > 1e-3
+    # Batch 1 and batch 5 agree row-wise (no cross-batch leakage through the dynamic dim).
+    one = ort_session(out / "encoder.onnx").run(None, {"obs": obs[2:3], "goal": goal[2:3]})
+    np.testing.assert_allclose(one[0][0], enc[0][2], atol=1e-5)
+
+
+def test_graph_structure(exported):
+    out, _ = exported
+    g = onnx.load(out / "encoder.onnx")
+    assert g.opset_import[0].version == 17
+    dims = g.graph.input[0].type.tensor_type.shape.dim
+    assert dims[0].dim_param == "batch" and [d.dim_value for d in dims[1:]] == [48, 64, 3]
+    assert g.graph.input[0].type.tensor_type.elem_type == onnx.TensorProto.UINT8
+    ops = onnx_builder.count_ops(g)
+    # 1 stem + 13 * (depthwise + pointwise) convs, BN folded away, ReLU6 as Clip.
+    assert ops["Conv"] == 27 and ops["Clip"] == 27 + 1 and "BatchNormalization" not in ops
+    assert ops["Transpose"] == 1
+    dw = [n for n in g.graph.node if n.op_type == "Conv"][1]
+    # The first depthwise conv has one group per stem channel: scaled(32, 0.25) = 8.
+    assert {a.name: a for a in dw.attribute}["group"].i == scaled(STEM_CHANNELS, CFG.width) == 8
+
+
+def test_metadata(exported, model):
+    out, meta = exported
+    on_disk = json.loads((out / "metadata.json").read_text())
+    assert on_disk == meta
+    assert (meta["image_width"], meta["image_height"], meta["latent_dim"]) == (64, 48, 64)
+    assert meta["distance_scale"] == 7.0 and meta["opset"] == 17
+    assert meta["feature_dim"] == model.decoder_net.features
+    assert meta["exploration"]["delta1"] == 3.0  # override
+    assert meta["exploration"]["delta2"] == 15.0 and meta["exploration"]["eps"] == 1e-2
+    assert meta["exploration"]["horizon_s"] == 5.0 and meta["exploration"]["rate_hz"] == 4.0
+    assert meta["decoder_outputs"] == ["linear", "angular", "distance_over_scale"]
+    assert meta["note"] == "test" and meta["checkpoint"] is None
+    assert meta["versions"]["onnxruntime"] == ort.__version__
+    assert max(meta["parity"]["max_abs_diff"].values()) <= 1e-4
+    for name in export.GRAPH_NAMES:
+        path = out / meta["files"][name]["path"]
+        assert meta["files"][name]["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_weights_safetensors(exported, model):
+    out, _ = exported
+    weights = load_file(str(out / "weights.safetensors"))
+    flat = dict(nnx.to_flat_state(nnx.state(model)))
+    assert len(weights) == len(flat)
+    key = "encoder_net.layers.1.conv.kernel"
+    np.testing.assert_array_equal(
+        weights[key], np.asarray(flat[("encoder_net", "layers", 1, "conv", "kernel")].get_value())
+    )
+    assert "decoder_net.layers.0.bn.mean" in weights
+
+
+def test_checkpoint_sha256(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x.bin").write_bytes(b"abc")
+    (tmp_path / "b.json").write_text("{}")
+    want = hashlib.sha256(b"a/x.bin\0abc\0b.json\0{}\0").hexdigest()  # sorted relative paths
+    assert export.checkpoint_sha256(tmp_path) == want
+    (tmp_path / "b.json").write_text("{ }")
+    assert export.checkpoint_sha256(tmp_path) != want
+
+
+def test_parity_failure_is_a_user_error(model, exported, monkeypatch):
+    out, _ = exported
+    sessions = {n: ort_session(out / f"{n}.onnx") for n in export.GRAPH_NAMES}
+    real_run = sessions["decoder"].run
+
+    class Broken:  # a graph that is off by 1e-3 must be refused
+        def run(self, names, feed):
+            return [x + 1e-3 for x in real_run(names, feed)]
+
+    sessions["decoder"] = Broken()
+    with pytest.raises(UserError, match="parity check failed.*decoder"):
+        export.parity_check(model, sessions, None)
+
+
+def test_bad_inputs(model, tmp_path, capsys):
+    with pytest.raises(UserError, match="unknown exploration"):
+        export.export_model(model, CFG, tmp_path / "x", exploration={"delta3": 1})
+    with pytest.raises(UserError, match="opset"):
+        export.export_model(model, CFG, tmp_path / "x", opset=9)
+    assert not (tmp_path / "x").exists()
+    rc = cli_main(["export", "--checkpoint", str(tmp_path / "missing"), "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "checkpoint directory not found" in err and len(err.splitlines()) == 1
