@@ -179,3 +179,47 @@ def test_unnamed_files_get_a_note(tmp_path):
     summary = scan_dataset(tmp_path)
     assert summary.sessions == 2 and summary.files_ok == 2
     assert len(summary.notes) == 1 and "own session" in summary.notes[0]
+
+
+def _without_quant_table(jpeg: bytes) -> bytes:
+    """Markers and frame header intact, the DQT segment removed: the header parses, only a
+    real decode fails (libjpeg: quantization table not defined)."""
+    k = jpeg.index(b"\xff\xdb")
+    return jpeg[:k] + jpeg[k + 2 + int.from_bytes(jpeg[k + 2 : k + 4], "big") :]
+
+
+def test_full_check_catches_what_quick_check_cannot(tmp_path):
+    path = _good(tmp_path, "no_dqt.hdf5")
+    with h5py.File(path, "a") as f:
+        imgs = [bytes(b) for b in f["images/rgb_left"][()]]
+        imgs[2] = _without_quant_table(imgs[2])
+        del f["images/rgb_left"]
+        f["images/rgb_left"] = synthetic.jpeg_dataset_array(imgs)
+    recon_h5.quick_check_frame(imgs[2])  # passes: structure is fine
+    with pytest.raises(recon_h5.BadFileError, match="frame 2: undecodable image"):
+        recon_h5.index_file(path, check_images="full")
+    assert scan_dataset(tmp_path, check_images="full").skipped[0][1].startswith("frame 2")
+
+
+def test_run_time_decode_failure_substitutes_the_next_example(tmp_path, monkeypatch, caplog):
+    for i in range(2):
+        _good(tmp_path, f"jackal_2019-10-0{i + 1}-12-00-00_0_r00.hdf5", seed=i)
+    mc = ModelConfig(image_width=64, image_height=48, width=0.25)
+    tc = TrainConfig(batch_size=4, max_horizon=3, val_fraction=0.3)
+    src, _ = build_source(tmp_path, mc, tc, split="train")
+    with h5py.File(src.paths[0]) as f:
+        poisoned = bytes(f["images/rgb_left"][0])
+    real = recon_h5.decode_frame
+
+    def flaky(raw, hw):
+        if bytes(raw) == poisoned:
+            raise recon_h5.BadFileError("undecodable image (simulated)")
+        return real(raw, hw)
+
+    monkeypatch.setattr(recon_h5, "decode_frame", flaky)
+    with caplog.at_level(logging.WARNING, logger="recon_jax.data"):
+        ex = src.example(0, 0)  # example 0 is t = 0 of the first file: poisoned obs
+    expected = src._example(1, 0)
+    for k in ex:
+        np.testing.assert_array_equal(ex[k], expected[k])
+    assert any(src.paths[0] in m and "simulated" in m for m in caplog.messages)

@@ -13,7 +13,12 @@ def add_parser(subparsers) -> None:
     s.add_argument("dir", help="folder of RECON-layout .hdf5 files (searched recursively)")
     s.add_argument("--json", action="store_true", help="print exactly one JSON object")
     s.add_argument("--val-fraction", type=float, default=0.1)
-    s.add_argument("--no-image-check", action="store_true", help="skip decoding every JPEG")
+    s.add_argument(
+        "--image-check",
+        choices=("none", "quick", "full"),
+        default="quick",
+        help="quick: JPEG markers and headers (default); full: decode every frame (slow)",
+    )
     s.set_defaults(func=run, data_func=_stats)
 
     c = sub.add_parser("cache", help="pre-decode frames at the model resolution (.npy per file)")
@@ -65,9 +70,7 @@ def _stats(args) -> int:
 
     from recon_jax.data.pipeline import scan_dataset
 
-    summary = scan_dataset(
-        args.dir, val_fraction=args.val_fraction, check_images=not args.no_image_check
-    )
+    summary = scan_dataset(args.dir, val_fraction=args.val_fraction, check_images=args.image_check)
     if args.json:
         d = summary.to_json_dict()
         keys = ("files_ok", "frames", "trajectories", "sessions", "skipped")

@@ -30,6 +30,7 @@ from recon_jax.data.split import split_sessions
 from recon_jax.errors import UserError
 
 log = logging.getLogger("recon_jax.data")
+MAX_SUBSTITUTIONS = 64  # consecutive undecodable examples before giving up
 MAX_OPEN_FILES = 64  # LRU of h5py handles: the release has ~11k files, ulimit -n is often 1024
 
 
@@ -70,7 +71,7 @@ _SCAN_MEMO: dict = {}
 
 
 def _scan(
-    data_dir, *, val_fraction: float, image_hw, check_images: bool
+    data_dir, *, val_fraction: float, image_hw, check_images
 ) -> tuple[DatasetSummary, list[recon_h5.FileIndex], set[str]]:
     """Validates all files once per process (memoised on names, sizes and mtimes)."""
     root = Path(data_dir)
@@ -80,7 +81,8 @@ def _scan(
     if not files:
         raise UserError(f"{data_dir}: no .hdf5/.h5 files found")
     stamp = tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files)
-    key = (str(root.resolve()), stamp, val_fraction, image_hw, check_images)
+    level = recon_h5.check_level(check_images)
+    key = (str(root.resolve()), stamp, val_fraction, image_hw, level)
     if key in _SCAN_MEMO:
         return _SCAN_MEMO[key]
     summary, good = DatasetSummary(), []
@@ -88,10 +90,10 @@ def _scan(
         try:
             idx = recon_h5.index_file(p, check_images=False)
             # A valid cache was decoded in full when written: no need to look at the JPEGs.
-            if check_images and (
+            if level != "none" and (
                 image_hw is None or cache.open_cache(root, p, idx.num_steps, image_hw) is None
             ):
-                recon_h5.verify_frames(p, idx.segments)
+                recon_h5.verify_frames(p, idx.segments, level)
             good.append(idx)
         except recon_h5.BadFileError as e:
             log.warning("%s: skipped: %s", p, e)
@@ -125,9 +127,12 @@ def scan_dataset(
     *,
     val_fraction: float = TrainConfig.val_fraction,
     image_hw: tuple[int, int] | None = None,
-    check_images: bool = True,
+    check_images: bool | str = "quick",
 ) -> DatasetSummary:
     """Reads and validates every file under data_dir; bad files are skipped and listed, not raised.
+
+    check_images: 'quick' (default: JPEG markers and headers, ~20 us a frame), 'full' (decode every
+    frame, ~1 ms a 640x480 frame: 10 min for the 610k-frame release on one core) or 'none'.
 
     image_hw: the model resolution (H, W); files with a valid cache at it skip the JPEG check.
     Raises UserError only when data_dir is missing or holds no HDF5 file at all.
@@ -165,10 +170,11 @@ class ReconSource:
         self._lock = threading.Lock()
         self._handles: collections.OrderedDict = collections.OrderedDict()
         self._caches: dict[int, np.ndarray | None] = {}
+        self._bad_files: set[int] = set()
 
     def __getstate__(self):
         d = dict(self.__dict__)
-        for k in ("_lock", "_handles", "_caches"):
+        for k in ("_lock", "_handles", "_caches", "_bad_files"):
             d.pop(k)
         return d
 
@@ -188,7 +194,8 @@ class ReconSource:
     def __getitem__(self, index: int) -> dict:
         return self.example(int(index), int(index))
 
-    def _frames(self, file_id: int, steps: tuple[int, int]) -> list[np.ndarray]:
+    def _frames(self, file_id: int, steps: tuple[int, int]) -> list[np.ndarray] | tuple:
+        """Decoded frames, or (file_id, steps, reason) when one does not decode."""
         if file_id not in self._caches:
             arr = None
             if self.use_cache:
@@ -212,15 +219,36 @@ class ReconSource:
         try:
             return [recon_h5.decode_frame(r, self.image_hw) for r in raw]
         except recon_h5.BadFileError as e:
-            # index_file decoded this frame at scan time; failing now means the file changed.
-            raise UserError(f"{self.paths[file_id]}: frame changed since scan: {e}") from None
+            return (file_id, steps, str(e))  # the caller substitutes another example
 
     def example(self, example_id: int, draw: int) -> dict:
-        """Example `example_id` with its goal drawn by hash(seed, draw)."""
+        """Example `example_id` with its goal drawn by hash(seed, draw).
+
+        A frame that passed the scan's quick check but fails to decode (corrupt entropy data) is
+        never used: it is logged once per file and the example is replaced, deterministically, by
+        the next example id, so the run neither crashes nor changes batch shapes.
+        """
+        n = len(self)
+        for attempt in range(MAX_SUBSTITUTIONS):
+            out = self._example(int((example_id + attempt) % n), draw)
+            if isinstance(out, dict):
+                return out
+            file_id, steps, reason = out
+            if file_id not in self._bad_files:
+                self._bad_files.add(file_id)
+                log.warning(
+                    "%s: frames %s skipped at run time: %s", self.paths[file_id], steps, reason
+                )
+        raise UserError(f"{self.data_dir}: {MAX_SUBSTITUTIONS} undecodable examples in a row")
+
+    def _example(self, example_id: int, draw: int):
         seg, t, g = relabel.relabel([example_id], [draw], self.seg_len, self.max_horizon, self.seed)
         seg, t, g = int(seg[0]), int(t[0]), int(g[0])
         file_id, start = int(self.seg_file[seg]), int(self.seg_start[seg])
-        obs, goal = self._frames(file_id, (start + t, start + g))
+        frames = self._frames(file_id, (start + t, start + g))
+        if isinstance(frames, tuple):
+            return frames
+        obs, goal = frames
         return {
             "obs": obs,
             "goal": goal,
@@ -248,13 +276,14 @@ def build_source(
     split="train",
     seed=0,
     use_cache=True,
+    check_images="quick",
 ) -> tuple[ReconSource, DatasetSummary]:
     """The random-access source of one split and the scan summary."""
     if split not in ("train", "val"):
         raise UserError(f"split {split!r}: expected 'train' or 'val'")
     hw = (model_cfg.image_height, model_cfg.image_width)
     summary, good, val = _scan(
-        data_dir, val_fraction=train_cfg.val_fraction, image_hw=hw, check_images=True
+        data_dir, val_fraction=train_cfg.val_fraction, image_hw=hw, check_images=check_images
     )
     if not good:
         raise UserError(f"{data_dir}: no usable files ({len(summary.skipped)} skipped)")
@@ -278,6 +307,7 @@ def build_iterator(
     num_workers: int = 0,
     use_cache: bool = True,
     read_threads: int = 2,
+    check_images: str = "quick",
 ):
     """grain DatasetIterator of batches of B = batch_size // process_count (see module doc)."""
     import grain
@@ -290,7 +320,13 @@ def build_iterator(
         )
     batch = train_cfg.batch_size // process_count
     source, _ = build_source(
-        data_dir, model_cfg, train_cfg, split=split, seed=seed, use_cache=use_cache
+        data_dir,
+        model_cfg,
+        train_cfg,
+        split=split,
+        seed=seed,
+        use_cache=use_cache,
+        check_images=check_images,
     )
     n = len(source)
     ds = grain.MapDataset.range(n).seed(seed).shuffle()

@@ -157,11 +157,12 @@ def _read_1d(f, key: str) -> np.ndarray:
         raise BadFileError(f"cannot read {key} ({type(e).__name__}: {e})") from None
 
 
-def index_file(path: str | Path, *, check_images: bool = True) -> FileIndex:
+def index_file(path: str | Path, *, check_images: bool | str = True) -> FileIndex:
     """Validates one file and returns its trajectory index; raises BadFileError with the reason.
 
-    check_images: decode every frame (at 1/8 scale, cheap) so a corrupt JPEG is found now rather
-    than mid-training. Pass False when a valid pre-decoded cache exists for the file.
+    check_images: 'full' (or True) decodes every used frame at 1/8 scale (~1 ms a 640x480 frame)
+    so a corrupt JPEG is found now rather than mid-training; 'quick' checks markers and headers
+    only (~20 us); 'none' (or False) skips the images.
     """
     import h5py
 
@@ -200,32 +201,64 @@ def index_file(path: str | Path, *, check_images: bool = True) -> FileIndex:
                 f"no trajectory of >= 2 non-collision steps ({num_steps} steps, "
                 f"{int(collision.sum())} in collision): too short to make one example"
             )
-        if check_images:
-            _verify_frames(f, segments)
+        _verify_frames(f, segments, check_level(check_images))
     session, matched = session_of(path)
     commands = np.stack([linear, angular], axis=-1).astype(np.float32)
     return FileIndex(str(path), session, int(num_steps), tuple(segments), matched, commands)
 
 
-def _verify_frames(f, segments) -> None:
+CHECK_LEVELS = ("none", "quick", "full")
+
+
+def check_level(check_images) -> str:
+    """True -> 'full', False -> 'none', or one of CHECK_LEVELS."""
+    level = {True: "full", False: "none"}.get(check_images, check_images)
+    if level not in CHECK_LEVELS:
+        raise ValueError(f"check_images must be one of {CHECK_LEVELS} or a bool, got {level!r}")
+    return level
+
+
+def quick_check_frame(raw) -> None:
+    """Structure-only check (~20 us): JPEG SOI/EOI markers (or a PNG signature) and a parseable
+    header. Catches garbage and truncated frames, not corrupt entropy data."""
+    from PIL import Image, UnidentifiedImageError
+
+    data = jpeg_bytes(raw).rstrip(b"\x00")
+    is_png = data.startswith(b"\x89PNG")
+    if not is_png and not (data.startswith(b"\xff\xd8") and data.endswith(b"\xff\xd9")):
+        raise BadFileError("undecodable image (no JPEG start/end marker: garbage or truncated)")
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            img.size  # noqa: B018 - parsing the header is the check
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise BadFileError(f"undecodable image ({type(e).__name__}: {e})") from None
+
+
+def _verify_frames(f, segments, level: str = "full") -> None:
+    if level == "none":
+        return
     images = f[IMAGE_KEY]
     for a, b in segments:
         for t in range(a, b):
             try:
-                decode_frame(images[t], (8, 8))  # draft mode: a 1/8-scale decode
+                if level == "quick":
+                    quick_check_frame(images[t])
+                else:
+                    decode_frame(images[t], (8, 8))  # draft mode: a 1/8-scale decode
             except BadFileError as e:
                 raise BadFileError(f"frame {t}: {e}") from None
             except Exception as e:
                 raise BadFileError(f"frame {t}: cannot read ({type(e).__name__})") from None
 
 
-def verify_frames(path: str | Path, segments) -> None:
-    """Decodes every frame inside `segments`; raises BadFileError naming the first bad frame."""
+def verify_frames(path: str | Path, segments, check_images="full") -> None:
+    """Checks every frame inside `segments` ('quick': markers and header, 'full': decode);
+    raises BadFileError naming the first bad frame."""
     import h5py
 
     try:
         with h5py.File(path, "r", locking=False) as f:
-            _verify_frames(f, segments)
+            _verify_frames(f, segments, check_level(check_images))
     except OSError as e:
         raise BadFileError(f"unreadable or truncated HDF5 ({type(e).__name__}: {e})") from None
 
