@@ -237,7 +237,8 @@ def quick_check_frame(raw) -> None:
 def _verify_frames(f, segments, level: str = "full") -> None:
     if level == "none":
         return
-    images = f[IMAGE_KEY]
+    # One read of the whole column: per-element h5py reads cost more than the check itself.
+    images = f[IMAGE_KEY][()]
     for a, b in segments:
         for t in range(a, b):
             try:
