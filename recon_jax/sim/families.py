@@ -1,0 +1,453 @@
+"""Procedural layouts of the scene families, composed from box / cylinder / sphere primitives.
+
+Each family is modelled on one of the paper's environments (appendix "Environments": junkyard,
+fire station, warehouse, cafeteria, parking lots, forest cabin, farmlands, residential; Sec. 5:
+parking lots, suburban housing, sidewalks, cafeterias). A family fixes the look (ground colour
+and texture, sky colour, light) and the obstacle kinds and layout statistics; a seeded numpy
+Generator fills one world. Objects go into a fixed pool of primitive slots (`PoolSpec`); an
+object that does not fit is counted in `Builder.overflow`, never dropped silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+BOX, CYL, SPH = 0, 1, 2
+PRIM_NAMES = ("box", "cylinder", "sphere")
+
+# Obstacle kinds (for maps, occupancy and plots). Index = kind id stored per slot.
+KINDS = (
+    "tree",
+    "canopy",
+    "rock",
+    "building",
+    "wall",
+    "fence",
+    "car",
+    "dumpster",
+    "bin",
+    "bench",
+    "cone",
+    "pole",
+    "hay_bale",
+    "crate",
+    "table",
+    "truck",
+    "landmark",
+)
+KIND = {k: i for i, k in enumerate(KINDS)}
+
+# Material ids used by obstacle slots and the floor (see mjcf.py; order matters).
+MAT_PLAIN, MAT_CHECKER, MAT_NOISE, MAT_LINES = 0, 1, 2, 3
+
+
+@dataclasses.dataclass(frozen=True)
+class PoolSpec:
+    """Fixed pool of obstacle slots per world: boxes first, then cylinders, then spheres.
+
+    The last `reserved_*` slots of each primitive are never used by the layouts: they hold the
+    unseen obstacles that `conditions.apply_condition` adds to an existing world.
+    """
+
+    n_box: int = 72
+    n_cyl: int = 48
+    n_sph: int = 40
+    reserved_box: int = 4
+    reserved_cyl: int = 6
+
+    @property
+    def n_slots(self) -> int:
+        return self.n_box + self.n_cyl + self.n_sph
+
+    @property
+    def slot_type(self) -> np.ndarray:
+        """int8 [S]: primitive of each slot (BOX, CYL, SPH)."""
+        return np.array([BOX] * self.n_box + [CYL] * self.n_cyl + [SPH] * self.n_sph, np.int8)
+
+    def slots(self, prim: int, reserved: bool = False) -> range:
+        """Slot indices of one primitive: the layout part, or the reserved tail."""
+        start = {BOX: 0, CYL: self.n_box, SPH: self.n_box + self.n_cyl}[prim]
+        n = {BOX: self.n_box, CYL: self.n_cyl, SPH: self.n_sph}[prim]
+        res = {BOX: self.reserved_box, CYL: self.reserved_cyl, SPH: 0}[prim]
+        return range(start + n - res, start + n) if reserved else range(start, start + n - res)
+
+
+def _yaw_quat(yaw: float, lying: bool = False) -> np.ndarray:
+    """(w, x, y, z) for a rotation about z by yaw; lying=True first turns a cylinder's axis
+    from z onto the body x axis (90 degrees about y), so it rolls along its yaw direction."""
+    qz = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    if not lying:
+        return qz
+    qy = np.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])
+    w1, x1, y1, z1 = qz
+    w2, x2, y2, z2 = qy
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+class Builder:
+    """Fills one world's slot arrays. Positions are world metres, origin at the map centre."""
+
+    def __init__(self, pool: PoolSpec, rng: np.random.Generator, size_m: float):
+        s = pool.n_slots
+        self.pool, self.rng, self.size_m = pool, rng, size_m
+        self.active = np.zeros(s, bool)
+        self.kind = np.full(s, -1, np.int8)
+        self.pos = np.zeros((s, 3), np.float32)
+        self.quat = np.tile(np.array([1, 0, 0, 0], np.float32), (s, 1))
+        self.yaw = np.zeros(s, np.float32)
+        self.lying = np.zeros(s, bool)
+        self.size = np.full((s, 3), 0.01, np.float32)
+        self.rgba = np.tile(np.array([0.5, 0.5, 0.5, 1], np.float32), (s, 1))
+        self.mat = np.zeros(s, np.int8)
+        self.overflow = 0
+        self._free = {p: list(pool.slots(p)) for p in (BOX, CYL, SPH)}
+
+    def _take(self, prim: int) -> int | None:
+        if not self._free[prim]:
+            self.overflow += 1
+            return None
+        return self._free[prim].pop(0)
+
+    def _set(self, i, kind, pos, size, yaw, rgba, mat=MAT_PLAIN, lying=False):
+        self.active[i], self.kind[i] = True, KIND[kind]
+        self.pos[i], self.size[i], self.yaw[i], self.lying[i] = pos, size, yaw, lying
+        self.quat[i] = _yaw_quat(yaw, lying)
+        self.rgba[i] = (*np.clip(rgba[:3], 0, 1), 1.0)
+        self.mat[i] = mat
+
+    def release(self, slots) -> None:
+        """Undo placements: deactivate slots and return them to the free lists."""
+        for i in slots:
+            self.active[i], self.kind[i] = False, -1
+            self._free[int(self.pool.slot_type[i])].insert(0, int(i))
+
+    def free_count(self, prim: int) -> int:
+        return len(self._free[prim])
+
+    def jitter(self, rgba, amount=0.06) -> np.ndarray:
+        return np.clip(np.asarray(rgba[:3]) + self.rng.normal(0, amount, 3), 0, 1)
+
+    # -- primitives -------------------------------------------------------------------------
+    def box(self, kind, x, y, hx, hy, hz, yaw, rgba, z0=0.0, mat=MAT_PLAIN) -> bool:
+        i = self._take(BOX)
+        if i is not None:
+            self._set(i, kind, (x, y, z0 + hz), (hx, hy, hz), yaw, rgba, mat)
+        return i is not None
+
+    def cyl(self, kind, x, y, r, hh, rgba, z0=0.0, yaw=0.0, lying=False) -> bool:
+        i = self._take(CYL)
+        if i is not None:
+            z = z0 + (r if lying else hh)
+            self._set(i, kind, (x, y, z), (r, hh, 0.0), yaw, rgba, lying=lying)
+        return i is not None
+
+    def sph(self, kind, x, y, z, r, rgba) -> bool:
+        i = self._take(SPH)
+        if i is not None:
+            self._set(i, kind, (x, y, z), (r, 0.0, 0.0), 0.0, rgba)
+        return i is not None
+
+    # -- composite objects ------------------------------------------------------------------
+    def tree(self, x, y, scale=1.0, leaf=(0.16, 0.42, 0.14)):
+        r = self.rng.uniform(0.15, 0.3) * scale
+        h = self.rng.uniform(2.0, 3.5) * scale
+        self.cyl("tree", x, y, r, h / 2, self.jitter((0.36, 0.24, 0.14)))
+        self.sph(
+            "canopy", x, y, h + 0.6 * scale, self.rng.uniform(1.2, 2.0) * scale, self.jitter(leaf)
+        )
+
+    def car(self, x, y, yaw, rgba=None):
+        rgba = self.jitter(rgba if rgba is not None else self.rng.uniform(0.1, 0.9, 3), 0.03)
+        c, s = np.cos(yaw), np.sin(yaw)
+        self.box("car", x, y, 2.2, 0.9, 0.4, yaw, rgba, z0=0.15)
+        self.box("car", x - 0.3 * c, y - 0.3 * s, 1.2, 0.8, 0.3, yaw, rgba * 0.7, z0=0.95)
+
+    def building(self, x, y, hx, hy, h, yaw, rgba):
+        self.box("building", x, y, hx, hy, h / 2, yaw, self.jitter(rgba, 0.04))
+
+    def line(self, kind, x0, y0, x1, y1, half_w, h, rgba):
+        """A straight wall or fence between two points (one thin box)."""
+        length = np.hypot(x1 - x0, y1 - y0)
+        yaw = np.arctan2(y1 - y0, x1 - x0)
+        self.box(kind, (x0 + x1) / 2, (y0 + y1) / 2, length / 2, half_w, h / 2, yaw, rgba)
+
+    def cone(self, x, y):
+        self.cyl("cone", x, y, 0.18, 0.35, (1.0, 0.45, 0.05))
+
+    def bin(self, x, y, rgba=(0.15, 0.35, 0.2)):
+        self.cyl("bin", x, y, 0.3, 0.5, self.jitter(rgba))
+
+    def dumpster(self, x, y, yaw):
+        self.box("dumpster", x, y, 1.0, 0.7, 0.65, yaw, self.jitter((0.1, 0.3, 0.55)))
+
+    def bench(self, x, y, yaw):
+        self.box("bench", x, y, 0.9, 0.25, 0.25, yaw, self.jitter((0.45, 0.3, 0.18)))
+
+    def rock(self, x, y, scale=1.0):
+        r = self.rng.uniform(0.4, 1.0) * scale
+        self.sph("rock", x, y, r * 0.4, r, self.jitter((0.45, 0.43, 0.4)))
+
+    def pole(self, x, y, h=4.0):
+        self.cyl("pole", x, y, 0.1, h / 2, (0.55, 0.55, 0.6))
+
+    def landmark(self, x, y, rgba):
+        """A unique, brightly coloured checkerboard pillar with a ball on top: the paper's
+        goals are recognisable objects (e.g. a checkerboard); these make goal photos distinct."""
+        yaw = self.rng.uniform(0, np.pi)
+        self.box("landmark", x, y, 0.5, 0.5, 1.0, yaw, rgba, mat=MAT_CHECKER)
+        self.sph("landmark", x, y, 2.5, 0.5, 1.0 - np.asarray(rgba[:3]) * 0.8)
+
+    def uniform_xy(self, margin=2.0) -> tuple[float, float]:
+        h = self.size_m / 2 - margin
+        return float(self.rng.uniform(-h, h)), float(self.rng.uniform(-h, h))
+
+
+# ---------------------------------------------------------------------------------------------
+# Family layouts. Each takes a Builder and fills it; statistics are in metres for size_m=100 and
+# scale with the map side through `k` (counts scale with area, capped by the pool).
+# ---------------------------------------------------------------------------------------------
+
+
+def _parking_lot(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    rows = np.arange(-half + 12, half - 10, rng.uniform(14, 18))
+    for ry in rows:  # rows of parking spots, cars parked nose-in with random gaps
+        for cx in np.arange(-half + 8, half - 8, 2.8):
+            if rng.random() < 0.35 and b.free_count(BOX) > 12:
+                b.car(cx, ry + rng.choice([-2.6, 2.6]), np.pi / 2 + rng.normal(0, 0.05))
+        if rng.random() < 0.7:
+            b.pole(rng.uniform(-half + 8, half - 8), ry)
+    for _ in range(int(rng.integers(4, 9))):
+        b.cone(*b.uniform_xy())
+    b.building(0, half - 4, half * 0.6, 3, rng.uniform(6, 10), 0, (0.7, 0.68, 0.62))
+
+
+def _suburban(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    for sy in (-1, 1):  # houses on both sides of a central street, fenced back yards
+        for hx in np.arange(-half + 10, half - 8, rng.uniform(16, 20)):
+            y = sy * rng.uniform(14, 20)
+            b.building(
+                hx,
+                y,
+                rng.uniform(4, 6),
+                rng.uniform(4, 5),
+                rng.uniform(4, 7),
+                0,
+                rng.choice([(0.85, 0.8, 0.7), (0.6, 0.7, 0.8), (0.8, 0.6, 0.5), (0.9, 0.9, 0.85)]),
+            )
+            b.line("fence", hx - 7, y + sy * 8, hx + 7, y + sy * 8, 0.08, 1.2, (0.9, 0.9, 0.9))
+            b.tree(hx + rng.uniform(-6, 6), sy * rng.uniform(6, 10))
+            if rng.random() < 0.6:
+                b.bin(hx + 5, sy * 5.5)
+            if rng.random() < 0.5:
+                b.car(hx - 5, sy * 6.5, 0.0)
+    for _ in range(int(rng.integers(4, 10))):
+        b.tree(*b.uniform_xy())
+
+
+def _sidewalk(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    for sy in (-1, 1):  # a long street canyon: building facades, trees and poles along the kerb
+        x = -half + 2
+        while x < half - 6:
+            w = rng.uniform(4, 9)
+            b.building(
+                x + w,
+                sy * rng.uniform(9, 12),
+                w,
+                3,
+                rng.uniform(8, 18),
+                0,
+                b.jitter((0.65, 0.6, 0.58), 0.12),
+            )
+            x += 2 * w + rng.uniform(0.5, 4)
+        for tx in np.arange(-half + 5, half - 5, rng.uniform(8, 12)):
+            if rng.random() < 0.6:
+                b.tree(tx, sy * 4.5, 0.8)
+            else:
+                b.pole(tx, sy * 4.5)
+        for _ in range(3):
+            b.bench(rng.uniform(-half + 5, half - 5), sy * 6.0, 0.0)
+            b.bin(rng.uniform(-half + 5, half - 5), sy * 5.5, (0.3, 0.3, 0.3))
+    for _ in range(int(rng.integers(3, 8))):
+        b.rock(*b.uniform_xy(), scale=0.5)
+
+
+def _cafeteria(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    b.building(0, half * 0.55, half * 0.5, 6, 8, 0, (0.8, 0.75, 0.65))
+    for _ in range(int(rng.integers(14, 22))):  # tables with benches on both sides
+        x, y = rng.uniform(-half * 0.6, half * 0.6), rng.uniform(-half * 0.4, half * 0.3)
+        yaw = rng.choice([0.0, np.pi / 2])
+        b.box("table", x, y, 1.0, 0.5, 0.4, yaw, b.jitter((0.6, 0.45, 0.3)))
+        off = np.array([-np.sin(yaw), np.cos(yaw)]) * 1.1
+        b.bench(x + off[0], y + off[1], yaw)
+        b.bench(x - off[0], y - off[1], yaw)
+    for _ in range(int(rng.integers(6, 12))):
+        b.bin(*b.uniform_xy(), rgba=(0.2, 0.2, 0.6))
+    for _ in range(int(rng.integers(5, 10))):
+        b.tree(*b.uniform_xy(), scale=0.9)
+
+
+def _junkyard(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    e = half - 1  # perimeter fence
+    for x0, y0, x1, y1 in ((-e, -e, e, -e), (e, -e, e, e), (e, e, -e, e), (-e, e, -e, -e)):
+        b.line("fence", x0, y0, x1, y1, 0.1, 2.0, (0.5, 0.5, 0.5))
+    for _ in range(int(rng.integers(10, 16))):  # wrecked cars at random angles
+        b.car(*b.uniform_xy(4), rng.uniform(0, 2 * np.pi), rgba=rng.uniform(0.2, 0.6, 3))
+    for _ in range(int(rng.integers(4, 8))):
+        b.dumpster(*b.uniform_xy(4), rng.uniform(0, np.pi))
+    for _ in range(int(rng.integers(8, 16))):  # scrap piles and tyres
+        x, y = b.uniform_xy(4)
+        b.sph("rock", x, y, 0.0, rng.uniform(1.0, 2.5), b.jitter((0.4, 0.33, 0.25)))
+    for _ in range(int(rng.integers(6, 12))):
+        b.cyl("bin", *b.uniform_xy(4), 0.4, 0.15, (0.1, 0.1, 0.1), lying=False)
+
+
+def _forest_cabin(b: Builder):
+    rng = b.rng
+    b.building(
+        rng.uniform(-10, 10),
+        rng.uniform(-10, 10),
+        4,
+        3,
+        4,
+        rng.uniform(0, np.pi),
+        (0.45, 0.3, 0.18),
+    )
+    n_trees = min(int(rng.integers(24, 34)), b.free_count(CYL) - 6)
+    for _ in range(n_trees):
+        b.tree(*b.uniform_xy(), scale=rng.uniform(0.9, 1.5), leaf=(0.1, 0.3, 0.12))
+    for _ in range(int(rng.integers(4, 8))):
+        b.rock(*b.uniform_xy())
+    for _ in range(int(rng.integers(2, 5))):  # fallen logs
+        b.cyl(
+            "tree",
+            *b.uniform_xy(),
+            0.25,
+            rng.uniform(1.5, 3),
+            (0.35, 0.25, 0.15),
+            yaw=rng.uniform(0, np.pi),
+            lying=True,
+        )
+
+
+def _farmland(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    b.building(-half * 0.5, half * 0.5, 6, 9, 8, 0.2, (0.6, 0.12, 0.1))  # the red barn
+    for fy in np.arange(-half + 10, half - 10, rng.uniform(18, 26)):  # long field fences
+        gap = rng.uniform(-half * 0.5, half * 0.5)
+        b.line("fence", -half + 3, fy, gap - 3, fy, 0.08, 1.1, (0.6, 0.5, 0.35))
+        b.line("fence", gap + 3, fy, half - 3, fy, 0.08, 1.1, (0.6, 0.5, 0.35))
+    for _ in range(int(rng.integers(10, 18))):  # round hay bales lying in the fields
+        b.cyl(
+            "hay_bale",
+            *b.uniform_xy(),
+            0.7,
+            0.6,
+            (0.85, 0.72, 0.35),
+            yaw=rng.uniform(0, np.pi),
+            lying=True,
+        )
+    for _ in range(int(rng.integers(4, 8))):
+        b.tree(*b.uniform_xy(), scale=1.3)
+
+
+def _warehouse(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    for wx in (-half * 0.5, half * 0.5):
+        b.building(wx, half * 0.55, half * 0.35, 8, 12, 0, (0.55, 0.58, 0.62))
+    for _ in range(int(rng.integers(8, 14))):  # stacks of crates / pallets
+        x, y = b.uniform_xy(5)
+        s = rng.uniform(0.6, 1.2)
+        b.box(
+            "crate",
+            x,
+            y,
+            s,
+            s,
+            rng.uniform(0.5, 1.5),
+            rng.uniform(0, np.pi),
+            b.jitter((0.6, 0.45, 0.25)),
+        )
+    for _ in range(int(rng.integers(3, 6))):
+        b.dumpster(*b.uniform_xy(5), rng.uniform(0, np.pi))
+    for _ in range(int(rng.integers(2, 5))):  # trucks at the loading docks
+        b.box(
+            "truck",
+            rng.uniform(-half * 0.7, half * 0.7),
+            half * 0.3,
+            1.3,
+            4.5,
+            1.6,
+            0,
+            b.jitter((0.9, 0.9, 0.9)),
+            z0=0.2,
+        )
+    for _ in range(int(rng.integers(6, 12))):
+        b.cone(*b.uniform_xy())
+
+
+def _fire_station(b: Builder):
+    rng, half = b.rng, b.size_m / 2
+    b.building(0, half * 0.5, 14, 8, 9, 0, (0.75, 0.35, 0.25))
+    for k in range(int(rng.integers(2, 4))):  # fire engines on the apron
+        b.box(
+            "truck",
+            -8 + 8 * k,
+            half * 0.5 - 14,
+            1.3,
+            4.0,
+            1.5,
+            np.pi / 2,
+            (0.85, 0.08, 0.06),
+            z0=0.2,
+        )
+    for _ in range(int(rng.integers(8, 14))):
+        b.cone(*b.uniform_xy())
+    for _ in range(int(rng.integers(4, 8))):
+        b.car(*b.uniform_xy(5), rng.choice([0.0, np.pi / 2]))
+    for _ in range(int(rng.integers(4, 8))):
+        b.pole(*b.uniform_xy())
+    for _ in range(int(rng.integers(4, 8))):
+        b.tree(*b.uniform_xy())
+
+
+@dataclasses.dataclass(frozen=True)
+class FamilySpec:
+    """Look and layout of one family. Colours are RGB in [0, 1]; the floor material is one of
+    MAT_CHECKER (paving), MAT_NOISE (grass/dirt speckle), MAT_LINES (painted grid)."""
+
+    name: str
+    layout: Callable[[Builder], None]
+    ground: tuple[float, float, float]
+    ground_mat: int
+    sky: tuple[float, float, float]
+    heldout_only: bool = False
+
+
+FAMILY_SPECS = (
+    FamilySpec("parking_lot", _parking_lot, (0.32, 0.32, 0.34), MAT_LINES, (0.55, 0.7, 0.9)),
+    FamilySpec("suburban", _suburban, (0.3, 0.5, 0.22), MAT_NOISE, (0.6, 0.75, 0.95)),
+    FamilySpec("sidewalk", _sidewalk, (0.6, 0.58, 0.55), MAT_CHECKER, (0.7, 0.75, 0.85)),
+    FamilySpec("junkyard", _junkyard, (0.45, 0.38, 0.28), MAT_NOISE, (0.75, 0.72, 0.65)),
+    FamilySpec("forest_cabin", _forest_cabin, (0.25, 0.3, 0.15), MAT_NOISE, (0.6, 0.72, 0.8)),
+    FamilySpec("farmland", _farmland, (0.55, 0.5, 0.25), MAT_NOISE, (0.5, 0.7, 1.0)),
+    FamilySpec("warehouse", _warehouse, (0.5, 0.5, 0.5), MAT_CHECKER, (0.8, 0.82, 0.85)),
+    # Reserved for the held-out split (never seen in training), like the paper's unseen
+    # test environments.
+    FamilySpec("cafeteria", _cafeteria, (0.55, 0.45, 0.38), MAT_CHECKER, (0.65, 0.8, 0.95), True),
+    FamilySpec("fire_station", _fire_station, (0.4, 0.4, 0.42), MAT_LINES, (0.7, 0.8, 0.92), True),
+)

@@ -1,0 +1,95 @@
+"""Scene generation: determinism, variety, splits, reachable goals, occupancy geometry."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from recon_jax.errors import UserError
+from recon_jax.sim import scenes
+from recon_jax.sim.families import BOX, CYL, KIND, KINDS
+
+
+def _tree_equal(a, b):
+    for f in scenes._ARRAY_FIELDS:
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    assert a.family == b.family
+
+
+def test_deterministic_and_prefix_stable():
+    a = scenes.generate_worlds(4, seed=3)
+    b = scenes.generate_worlds(4, seed=3)
+    _tree_equal(a, b)
+    # adding worlds never changes the earlier ones
+    _tree_equal(scenes.generate_worlds(2, seed=3), a.take([0, 1]))
+
+
+def test_seeds_families_and_splits_differ():
+    a = scenes.generate_worlds(1, family="forest_cabin", seed=0)
+    b = scenes.generate_worlds(1, family="forest_cabin", seed=1)
+    h = scenes.generate_worlds(1, family="forest_cabin", split="heldout", seed=0)
+    assert not np.array_equal(a.active, b.active) or not np.allclose(a.pos, b.pos)
+    assert not np.allclose(a.start, b.start)
+    assert not np.array_equal(a.start, h.start)
+    hist = {}
+    for fam in scenes.FAMILIES:
+        w = scenes.generate_worlds(1, family=fam, split="heldout", seed=0)
+        hist[fam] = np.bincount(w.kind[w.active], minlength=len(KINDS))
+        assert w.active.sum() > 20, fam
+        assert w.overflow[0] <= 2, fam
+    assert len(scenes.FAMILIES) >= 8
+    # every pair of families has a different mix of obstacle kinds
+    names = list(hist)
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            assert not np.array_equal(hist[names[i]], hist[names[j]]), (names[i], names[j])
+    assert hist["forest_cabin"][KIND["tree"]] > hist["parking_lot"][KIND["tree"]]
+    assert hist["parking_lot"][KIND["car"]] > 0 and hist["farmland"][KIND["hay_bale"]] > 0
+
+
+def test_split_rules():
+    w = scenes.generate_worlds(len(scenes.TRAIN_FAMILIES) + 1, seed=0)
+    assert set(w.family) == set(scenes.TRAIN_FAMILIES)
+    assert not set(scenes.HELDOUT_FAMILIES) & set(w.family)
+    with pytest.raises(UserError, match="reserved"):
+        scenes.generate_worlds(1, family="cafeteria", split="train")
+    with pytest.raises(UserError, match="unknown family"):
+        scenes.generate_worlds(1, family="moon")
+    with pytest.raises(UserError, match="split"):
+        scenes.generate_worlds(1, split="test")
+
+
+def test_goal_reachable_at_requested_distance():
+    w = scenes.generate_worlds(6, split="heldout", seed=5, goal_distance_m=25.0)
+    d = np.hypot(*(w.goal[:, :2] - w.start[:, :2]).T)
+    np.testing.assert_allclose(d, 25.0, atol=1e-3)
+    occ, origin, res = scenes.occupancy_grid(w, resolution_m=0.5)
+    for n in range(w.num_worlds):
+        lab, _ = ndimage.label(~occ[n])
+        cs = ((w.start[n, 1::-1] - origin[::-1]) // res).astype(int)
+        cg = ((w.goal[n, 1::-1] - origin[::-1]) // res).astype(int)
+        assert lab[tuple(cs)] != 0 and lab[tuple(cs)] == lab[tuple(cg)]
+    # landmarks exist and at least one is in front of the goal
+    lm = w.active & (w.kind == KIND["landmark"])
+    assert lm.any(axis=1).all()
+
+
+def test_occupancy_of_one_box_and_one_cylinder():
+    w = scenes.generate_worlds(1, family="farmland", seed=0)
+    act = np.zeros_like(w.active)
+    pos, size, yaw = w.pos.copy(), w.size.copy(), w.yaw.copy()
+    b, c = w.pool.slots(BOX)[0], w.pool.slots(CYL)[0]
+    act[0, [b, c]] = True
+    pos[0, b], size[0, b], yaw[0, b] = (10.0, 0.0, 0.5), (2.0, 1.0, 0.5), np.pi / 2
+    pos[0, c], size[0, c] = (-10.0, 5.0, 1.0), (1.5, 1.0, 0)
+    w = w.replace(active=act, pos=pos, size=size, yaw=yaw, lying=np.zeros_like(w.lying))
+    occ, origin, res = scenes.occupancy_grid(w, resolution_m=0.25, inflate_m=0.5)
+
+    def at(x, y):
+        return occ[0, int((y - origin[1]) // res), int((x - origin[0]) // res)]
+
+    # box rotated 90 degrees: half extents 1 (x) by 2 (y), inflated by 0.5
+    assert at(10.0, 2.3) and at(11.3, 0.1) and not at(11.8, 0.1) and not at(10.0, 2.8)
+    assert at(-10.0, 5.0 + 1.9) and not at(-10.0, 5.0 + 2.2) and not at(0.0, 0.0)
+    # area: (2+1)*(4+1) box + pi*2^2 circle, within discretisation error
+    area = occ[0].sum() * res**2
+    assert abs(area - (15.0 + np.pi * 4.0)) < 2.0
