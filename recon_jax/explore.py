@@ -1,0 +1,360 @@
+"""RECON exploration (paper Alg. 1) over N worlds in parallel.
+
+One jitted `cycle` advances every world by one iteration of Alg. 1's while loop:
+  LeastExploredNeighbor -> encode the goal -> feasibility test -> choose the subgoal latent
+  (goal / prior sample at the frontier / go to the frontier) -> SubgoalNavigate for H steps with a
+  FIXED latent (lax.scan over time of the batched env step) -> AssociateToVertex of the endpoint,
+  count += 1 -> ExpandGraph -> store the segment for fine-tuning.
+The Python driver `run_exploration` only repeats cycles, checks termination and fine-tunes.
+
+Choices where the paper is vague (all documented in ExploreConfig):
+- The graph starts with the start observation as node 0 (the paper starts empty; then the first
+  LeastExploredNeighbor has no vertex to return).
+- Feasibility: prior tail probability of the sampled goal latent > eps (am.prior_tail_prob).
+- Termination: the agent believes it is at the goal when d bar to the goal < delta1 and the goal
+  is feasible. The paper checks once per cycle; with `stop_every_step` we also check at every
+  control step so a world stops on arrival instead of driving on for the rest of the horizon.
+- Edges: predicted distances below `edge_threshold` (graph.edge_weights), plus a temporal edge
+  from the cycle's start vertex to the new node weighted by the steps actually driven.
+- Segments are cut at the first collision (like the offline data) and at the stop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from recon_jax import agent_model as am
+from recon_jax import graph as G
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreConfig:
+    """Exploration / navigation settings. Shape-setting fields are static (recompile on change);
+    those returned by `params()` are traced and may be swept with vmap without recompiling.
+
+    Paper hyperparameters (appendix table): delta1 = 4, delta2 = 15, eps = 1e-2, beta = 1,
+    gamma = 10 epochs, H = 5 s.
+    """
+
+    # static
+    capacity: int = 256  # graph slots; one node per cycle -> 256 cycles = 21 min at H = 5 s
+    control_hz: float = 4.0  # RECON data: ~4 Hz (reference/recon-family.md 1.1)
+    horizon_s: float = 5.0  # H
+    time_limit_s: float = 1200.0  # exploration time limit (a failure when hit)
+    nav_time_limit_s: float = 300.0
+    buffer_segments: int = 64  # per world, ring buffer of H-step segments (oldest overwritten)
+    path_max_len: int = 64
+    stop_every_step: bool = True
+    temporal_edges: bool = True
+    # traced
+    delta1: float = 4.0
+    delta2: float = 15.0
+    eps: float = 1e-2
+    edge_threshold: float = 20.0  # = TrainConfig.max_horizon: longer predictions extrapolate
+    max_linear: float = 1.0  # m/s, robot limits used to clip the decoder's action
+    max_angular: float = 1.0  # rad/s
+    beta: float = 1.0
+    # fine-tuning (Eq. 2 on the collected data, weights shared across worlds)
+    finetune: bool = True
+    finetune_epochs: int = 10  # gamma
+    finetune_every: int = 1  # cycles between fine-tuning rounds
+    finetune_batch: int = 64
+    finetune_chunk: int = 10  # steps per jitted call
+    finetune_max_steps: int = (
+        100  # cap per round: gamma epochs of a growing buffer grow without bound
+    )
+    learning_rate: float = 1e-4
+
+    @property
+    def horizon(self) -> int:
+        return max(1, round(self.horizon_s * self.control_hz))
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.control_hz
+
+    @property
+    def max_cycles(self) -> int:
+        return math.ceil(self.time_limit_s * self.control_hz / self.horizon)
+
+    def params(self) -> ExploreParams:
+        f = lambda v: jnp.asarray(v, jnp.float32)
+        return ExploreParams(
+            delta1=f(self.delta1),
+            delta2=f(self.delta2),
+            eps=f(self.eps),
+            edge_threshold=f(self.edge_threshold),
+            max_linear=f(self.max_linear),
+            max_angular=f(self.max_angular),
+        )
+
+
+@struct.dataclass
+class ExploreParams:
+    """Traced hyperparameters (float32 scalars, or [N] to give each world its own value)."""
+
+    delta1: jax.Array
+    delta2: jax.Array
+    eps: jax.Array
+    edge_threshold: jax.Array
+    max_linear: jax.Array
+    max_angular: jax.Array
+
+
+@struct.dataclass
+class SegmentBuffer:
+    """Fixed-capacity ring buffer of subgoal-navigation segments, per world.
+
+    frames: uint8 [N, S, H + 1, h, w, 3]  o_0 .. o_H of each segment.
+    actions: float32 [N, S, H, 2]          executed (v, w).
+    length: int32 [N, S]                  valid steps (0 = empty); the label endpoint is
+                                          frames[length] (cut at collision / stop).
+    cursor: int32 [N]                     next slot to write; total: int32 [N] segments written.
+    """
+
+    frames: jax.Array
+    actions: jax.Array
+    length: jax.Array
+    cursor: jax.Array
+    total: jax.Array
+
+
+@struct.dataclass
+class ExploreState:
+    """State of exploration in N worlds.
+
+    env: the env's state; obs, goal: uint8 [N, h, w, 3]; pose: float32 [N, 3] ground truth
+    (metrics only); graph: GraphState [N, ...]; buffer: SegmentBuffer; done: bool [N] (the agent
+    believes it reached the goal); steps: int32 [N] control steps driven before stopping;
+    key: PRNG key.
+    """
+
+    env: Any
+    obs: jax.Array
+    goal: jax.Array
+    pose: jax.Array
+    graph: G.GraphState
+    buffer: SegmentBuffer
+    done: jax.Array
+    steps: jax.Array
+    key: jax.Array
+
+
+def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreState:
+    """Graph with the start observation as node 0, empty buffer."""
+    n, h, w, _ = obs.shape
+    g = jax.vmap(lambda _: G.init_graph(cfg.capacity, (h, w, 3)))(jnp.arange(n))
+    far = jnp.full((n, cfg.capacity), jnp.inf)
+    g, _ = jax.vmap(G.add_node, in_axes=(0, 0, 0, 0, 0, None))(g, obs, pose, far, far, 0.0)
+    hz, s = cfg.horizon, cfg.buffer_segments
+    buf = SegmentBuffer(
+        frames=jnp.zeros((n, s, hz + 1, h, w, 3), jnp.uint8),
+        actions=jnp.zeros((n, s, hz, 2), jnp.float32),
+        length=jnp.zeros((n, s), jnp.int32),
+        cursor=jnp.zeros((n,), jnp.int32),
+        total=jnp.zeros((n,), jnp.int32),
+    )
+    zeros = jnp.zeros((n,), jnp.int32)
+    return ExploreState(env_state, obs, goal, pose, g, buf, jnp.zeros(n, bool), zeros, key)
+
+
+def goal_check(m, obs, goal, feats, key, p: ExploreParams):
+    """(d bar to goal [N], sampled goal latent [N, L], feasible [N], believed at goal [N])."""
+    mean, log_std, d_goal = am.encode_distance(m, obs, goal, feats)
+    z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    feasible = am.prior_tail_prob(z) > p.eps
+    return d_goal, z, feasible, feasible & (d_goal < p.delta1)
+
+
+def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key):
+    """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
+
+    active [N]: worlds still exploring; they stop (zero action) when they believe they are at
+    the goal (cfg.stop_every_step). Returns (env_state, obs, alive [N], seg_len [N], frames
+    [N, H + 1, ...] (o_0 .. o_H), actions [N, H, 2], poses [N, H, 3], moving [N, H]).
+    """
+
+    def step(carry, k):
+        env_state, obs, alive, seg_ok, seg_len = carry
+        feats = m.obs_features(obs)
+        if cfg.stop_every_step:
+            _, _, _, arrived = goal_check(m, obs, goal, feats, k, p)
+            alive = alive & ~arrived
+        action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
+        action = jnp.where(alive[:, None], action, 0.0)
+        env_state, new_obs, info = env.step(env_state, action)
+        seg_ok = seg_ok & alive & ~info["collision"]
+        seg_len = seg_len + seg_ok.astype(jnp.int32)
+        out = (obs, action, info["pose"].astype(jnp.float32), alive)
+        return (env_state, new_obs, alive, seg_ok, seg_len), out
+
+    n = obs.shape[0]
+    init = (env_state, obs, active, active, jnp.zeros((n,), jnp.int32))
+    keys = jax.random.split(key, cfg.horizon)
+    (env_state, obs_h, alive, _, seg_len), (frames, actions, poses, moving) = jax.lax.scan(
+        step, init, keys
+    )
+    tm = lambda x: jnp.moveaxis(x, 0, 1)  # [H, N, ...] -> [N, H, ...]
+    frames = jnp.concatenate([tm(frames), obs_h[:, None]], axis=1)
+    return env_state, obs_h, alive, seg_len, frames, tm(actions), tm(poses), tm(moving)
+
+
+def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: ExploreState):
+    """One iteration of Alg. 1 in every world. Returns (state, per-cycle outputs)."""
+    m = agent.acting()
+    key, k_goal, k_prior, k_front, k_nav = jax.random.split(s.key, 5)
+    feats = m.obs_features(s.obs)
+    # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.
+    n_mean, n_log_std, d_nodes = am.obs_to_nodes(m, s.obs, feats, s.graph.node_obs)
+    v, _ = jax.vmap(G.associate)(d_nodes, s.graph)
+    nb = jax.vmap(G.least_explored_neighbor, in_axes=(0, 0, None))(s.graph, v, p.delta2)
+    take = lambda x: jnp.take_along_axis(x, nb[:, None, None], axis=1)[:, 0]
+    d_nb = jnp.take_along_axis(d_nodes, nb[:, None], axis=1)[:, 0]
+    # Encode the relative goal; the while-loop test "not reached goal".
+    d_goal, z_goal, feasible, arrived = goal_check(m, s.obs, s.goal, feats, k_goal, p)
+    active = ~s.done & ~arrived
+    # Choose the subgoal latent.
+    z_prior = jax.random.normal(k_prior, z_goal.shape)
+    nb_mean, nb_log_std = take(n_mean), take(n_log_std)
+    z_front = nb_mean + jnp.exp(nb_log_std) * jax.random.normal(k_front, nb_mean.shape)
+    at_frontier = d_nb < p.delta1
+    mode = jnp.where(feasible, 0, jnp.where(at_frontier, 1, 2)).astype(jnp.int32)
+    z_w = jnp.where((mode == 0)[:, None], z_goal, jnp.where((mode == 1)[:, None], z_prior, z_front))
+    # SubgoalNavigate.
+    env_state, obs_h, alive, seg_len, frames, actions, poses, moving = subgoal_navigate(
+        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav
+    )
+    steps_taken = jnp.sum(moving, axis=1).astype(jnp.int32)
+    pose_h = jnp.where((steps_taken > 0)[:, None], poses[:, -1], s.pose)
+    # AssociateToVertex(o_H), count += 1; ExpandGraph(o_H) in worlds that drove this cycle.
+    feats_h = m.obs_features(obs_h)
+    _, _, d_h_nodes = am.obs_to_nodes(m, obs_h, feats_h, s.graph.node_obs)
+    d_nodes_h = am.nodes_to_obs(m, s.graph.node_obs, obs_h)
+    v_h, _ = jax.vmap(G.associate)(d_h_nodes, s.graph)
+    g = jax.vmap(G.increment_count)(s.graph, v_h)
+    g, new = jax.vmap(G.add_node, in_axes=(0, 0, 0, 0, 0, None))(
+        g, obs_h, pose_h, d_h_nodes, d_nodes_h, p.edge_threshold
+    )
+    if cfg.temporal_edges:
+        cur = jax.vmap(lambda gg, a, b: gg.dist[jnp.maximum(a, 0), jnp.maximum(b, 0)])(g, v, new)
+        w = jnp.minimum(cur, steps_taken.astype(jnp.float32))
+        g = jax.vmap(G.set_edge)(g, v, new, w)
+    drove = steps_taken > 0
+    g = jax.tree.map(lambda a, b: jnp.where(_bcast(drove, a), a, b), g, s.graph)
+    buffer = _store(s.buffer, frames, actions, seg_len, drove & (seg_len > 0))
+    new_state = ExploreState(
+        env=env_state,
+        obs=obs_h,
+        goal=s.goal,
+        pose=pose_h,
+        graph=g,
+        buffer=buffer,
+        done=s.done | arrived | (active & ~alive),
+        steps=s.steps + steps_taken,
+        key=key,
+    )
+    out = {"poses": poses, "moving": moving, "mode": mode, "d_goal": d_goal, "feasible": feasible}
+    return new_state, out
+
+
+def _bcast(mask, x):
+    return mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
+
+
+def _store(buf: SegmentBuffer, frames, actions, seg_len, keep):
+    """Writes each world's segment at its cursor when keep[i] (ring buffer: oldest overwritten)."""
+    n = frames.shape[0]
+    i = jnp.arange(n)
+    c = buf.cursor
+    put = lambda dst, src: dst.at[i, c].set(jnp.where(_bcast(keep, src), src, dst[i, c]))
+    s = buf.length.shape[1]
+    return SegmentBuffer(
+        frames=put(buf.frames, frames),
+        actions=put(buf.actions, actions),
+        length=put(buf.length, seg_len),
+        cursor=jnp.where(keep, (c + 1) % s, c),
+        total=buf.total + keep.astype(jnp.int32),
+    )
+
+
+@dataclasses.dataclass
+class ExploreRun:
+    """Host-side result of `run_exploration` (numpy arrays, one entry per world)."""
+
+    state: ExploreState
+    agent: am.AgentModel
+    trajectories: list  # [T_i + 1, 3] ground-truth poses from the start
+    steps: np.ndarray  # [N] control steps until the agent stopped (or the time limit)
+    stopped: np.ndarray  # [N] bool: the agent believed it reached the goal
+    cycles: int
+    finetune_losses: list
+
+
+def run_exploration(
+    env,
+    agent: am.AgentModel,
+    cfg: ExploreConfig,
+    key,
+    start_poses,
+    goal_poses,
+    params: ExploreParams | None = None,
+    log=None,
+) -> ExploreRun:
+    """Alg. 1 in all worlds until every agent believes it is at its goal or the time limit.
+
+    env: BatchedEnv-like (reset, step, observe, goal_images); agent: am.split_model(model);
+    start_poses, goal_poses: [N, 3]. Fine-tuning (if cfg.finetune) updates one shared model.
+    """
+    p = cfg.params() if params is None else params
+    k_reset, k_run, k_ft = jax.random.split(key, 3)
+    start_poses = jnp.asarray(start_poses, jnp.float32)
+    env_state = env.reset(k_reset, start_poses)
+    obs = env.observe(env_state)
+    goal = env.goal_images(env_state, jnp.asarray(goal_poses, jnp.float32))
+    s = init_state(cfg, env_state, obs, goal, start_poses, k_run)
+    step_fn = jax.jit(lambda agent, p, s: cycle(env, cfg, agent, p, s))
+    if cfg.finetune:
+        optimizer = optax.adam(cfg.learning_rate)
+        opt_state = optimizer.init(agent.params)
+        ft = am.make_finetune(optimizer, batch_size=cfg.finetune_batch, chunk=cfg.finetune_chunk)
+    pieces = [[np.asarray(start_poses[i])[None]] for i in range(obs.shape[0])]
+    losses, c = [], 0
+    for c in range(1, cfg.max_cycles + 1):
+        s, out = step_fn(agent, p, s)
+        poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
+        for i in range(len(pieces)):
+            pieces[i].append(poses[i][moving[i]])
+        if log is not None:
+            log(c, s, out)
+        if bool(jnp.all(s.done)):
+            break
+        if cfg.finetune and c % cfg.finetune_every == 0:
+            n_samples = int(jnp.sum(s.buffer.length))
+            rounds = (
+                min(
+                    cfg.finetune_max_steps,
+                    math.ceil(cfg.finetune_epochs * n_samples / cfg.finetune_batch),
+                )
+                // cfg.finetune_chunk
+            )
+            for _ in range(max(1, rounds) if n_samples else 0):
+                k_ft, k = jax.random.split(k_ft)
+                agent, opt_state, loss = ft(agent, opt_state, s.buffer, k, jnp.float32(cfg.beta))
+                losses.append(float(loss))
+    return ExploreRun(
+        state=s,
+        agent=agent,
+        trajectories=[np.concatenate(pc) for pc in pieces],
+        steps=np.asarray(s.steps),
+        stopped=np.asarray(s.done),
+        cycles=c,
+        finetune_losses=losses,
+    )

@@ -1,0 +1,288 @@
+"""RECON goal navigation with the explored graph (paper Alg. 2), and per-world results.
+
+A jitted `nav_cycle` advances all N worlds by one horizon H:
+- AssociateToVertex(o_t); if the vertex lies on the rest of the current path, skip ahead to it,
+  otherwise replan: ShortestPath(v_t, v_g) over predicted-distance edges (graph.shortest_path).
+- Then up to H control steps. The subgoal is the next node on the path (the goal image itself
+  once the path is used up, or when the goal vertex is unreachable). Its latent is the encoder
+  MEAN for p(z | o_t, v.o) (the paper samples; the mean is the less noisy controller) taken when
+  the subgoal is adopted and held fixed. The robot moves on to the next node when d bar to the
+  subgoal < delta1 or after H steps on it, and stops for good when d bar to the goal image <
+  delta1 and the goal is feasible (as in exploration). A time limit ends failures.
+`run_episodes` chains exploration and navigation and scores both against the true maps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from recon_jax import agent_model as am
+from recon_jax import explore as E
+from recon_jax import graph as G
+from recon_jax import metrics
+
+
+@struct.dataclass
+class NavState:
+    """Navigation in N worlds. path: int32 [N, P] node indices (-1 pad); path_len, pos: int32 [N]
+    (pos = index in path of the vertex the robot is at; the subgoal is path[pos + 1]);
+    z: [N, L] latent of the current subgoal; sub_steps: int32 [N]; v_goal: int32 [N];
+    done: bool [N]; steps: int32 [N]; other fields as in explore.ExploreState."""
+
+    env: Any
+    obs: jax.Array
+    goal: jax.Array
+    pose: jax.Array
+    graph: G.GraphState
+    path: jax.Array
+    path_len: jax.Array
+    pos: jax.Array
+    z: jax.Array
+    sub_steps: jax.Array
+    v_goal: jax.Array
+    done: jax.Array
+    steps: jax.Array
+    key: jax.Array
+
+
+def _target(s_path, path_len, pos):
+    """Node index of the subgoal, or -1 when the goal image itself is the subgoal."""
+    nxt = pos + 1
+    node = jnp.take_along_axis(s_path, jnp.clip(nxt, 0, s_path.shape[1] - 1)[:, None], 1)[:, 0]
+    return jnp.where(nxt < path_len, node, -1)
+
+
+def _image(graph, goal, tgt):
+    imgs = jnp.take_along_axis(graph.node_obs, jnp.maximum(tgt, 0)[:, None, None, None, None], 1)
+    return jnp.where((tgt >= 0)[:, None, None, None], imgs[:, 0], goal)
+
+
+def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key) -> NavState:
+    """AssociateToVertex(o_g) once; the first nav_cycle associates o_t and plans."""
+    m = agent.acting()
+    _, _, d = am.obs_to_nodes(m, goal, m.obs_features(goal), graph.node_obs)
+    v_goal, _ = jax.vmap(G.associate)(d, graph)
+    n = obs.shape[0]
+    zeros = jnp.zeros((n,), jnp.int32)
+    return NavState(
+        env=env_state,
+        obs=obs,
+        goal=goal,
+        pose=pose,
+        graph=graph,
+        path=jnp.full((n, cfg.path_max_len), -1, jnp.int32),
+        path_len=zeros,
+        pos=zeros,
+        z=jnp.zeros((n, m.cfg.latent_dim), jnp.float32),
+        sub_steps=zeros,
+        v_goal=v_goal,
+        done=jnp.zeros((n,), bool),
+        steps=zeros,
+        key=key,
+    )
+
+
+def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState):
+    """Associate, replan if off the path, then H control steps. Returns (state, outputs)."""
+    m = agent.acting()
+    g = s.graph
+    key, k_run = jax.random.split(s.key)
+    feats = m.obs_features(s.obs)
+    _, _, d_nodes = am.obs_to_nodes(m, s.obs, feats, g.node_obs)
+    v, _ = jax.vmap(G.associate)(d_nodes, g)
+    idx = jnp.arange(cfg.path_max_len)[None]
+    on_path = (s.path == v[:, None]) & (idx >= s.pos[:, None]) & (idx < s.path_len[:, None])
+    skip_to = jnp.argmax(on_path, axis=1).astype(jnp.int32)
+    replan = ~jnp.any(on_path, axis=1)
+    new_path, new_len, _ = jax.vmap(lambda gg, a, b: G.shortest_path(gg, a, b, cfg.path_max_len))(
+        g, v, s.v_goal
+    )
+    path = jnp.where(replan[:, None], new_path, s.path)
+    path_len = jnp.minimum(jnp.where(replan, new_len, s.path_len), cfg.path_max_len)
+    pos = jnp.where(replan, 0, skip_to)
+
+    def step(carry, k):
+        env_state, obs, alive, pos, z, sub_steps, fresh, steps = carry
+        feats = m.obs_features(obs)
+        _, _, _, arrived = E.goal_check(m, obs, s.goal, feats, k, p)
+        alive = alive & ~arrived
+        tgt = _target(path, path_len, pos)
+        _, _, d_sub = am.encode_distance(m, obs, _image(g, s.goal, tgt), feats)
+        switch = (tgt >= 0) & ((d_sub < p.delta1) | (sub_steps >= cfg.horizon))
+        pos = pos + switch.astype(jnp.int32)
+        mean2, _, _ = am.encode_distance(
+            m, obs, _image(g, s.goal, _target(path, path_len, pos)), feats
+        )
+        z = jnp.where((fresh | switch)[:, None], mean2, z)
+        sub_steps = jnp.where(switch | fresh, 0, sub_steps)
+        action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
+        action = jnp.where(alive[:, None], action, 0.0)
+        env_state, obs, info = env.step(env_state, action)
+        carry = (
+            env_state,
+            obs,
+            alive,
+            pos,
+            z,
+            sub_steps + 1,
+            jnp.zeros_like(fresh),
+            steps + alive.astype(jnp.int32),
+        )
+        return carry, (info["pose"].astype(jnp.float32), alive)
+
+    n = s.obs.shape[0]
+    init = (s.env, s.obs, ~s.done, pos, s.z, s.sub_steps, jnp.ones((n,), bool), s.steps)
+    (env_state, obs, alive, pos, z, sub_steps, _, steps), (poses, moving) = jax.lax.scan(
+        step, init, jax.random.split(k_run, cfg.horizon)
+    )
+    poses, moving = jnp.moveaxis(poses, 0, 1), jnp.moveaxis(moving, 0, 1)
+    drove = jnp.any(moving, axis=1)
+    new = s.replace(
+        env=env_state,
+        obs=obs,
+        pose=jnp.where(drove[:, None], poses[:, -1], s.pose),
+        path=path,
+        path_len=path_len,
+        pos=pos,
+        z=z,
+        sub_steps=sub_steps,
+        done=~alive,
+        steps=steps,
+        key=key,
+    )
+    return new, {"poses": poses, "moving": moving, "replanned": replan, "vertex": v}
+
+
+@dataclasses.dataclass
+class NavRun:
+    state: NavState
+    trajectories: list  # [T_i + 1, 3]
+    steps: np.ndarray
+    stopped: np.ndarray
+    replans: np.ndarray  # [N] number of replans
+
+
+def run_navigation(
+    env,
+    agent,
+    graph,
+    cfg: E.ExploreConfig,
+    key,
+    start_poses,
+    goal_poses,
+    params: E.ExploreParams | None = None,
+) -> NavRun:
+    """Alg. 2 from start_poses [N, 3] to the goal images of goal_poses with graphs [N, ...]."""
+    p = cfg.params() if params is None else params
+    k_reset, k_run = jax.random.split(key)
+    start = jnp.asarray(start_poses, jnp.float32)
+    env_state = env.reset(k_reset, start)
+    obs = env.observe(env_state)
+    goal = env.goal_images(env_state, jnp.asarray(goal_poses, jnp.float32))
+    s = jax.jit(lambda a, gr, es, o, gl, ps, k: init_nav(cfg, a, gr, es, o, gl, ps, k))(
+        agent, graph, env_state, obs, goal, start, k_run
+    )
+    step_fn = jax.jit(lambda a, p, s: nav_cycle(env, cfg, a, p, s))
+    pieces = [[np.asarray(start[i])[None]] for i in range(obs.shape[0])]
+    replans = np.zeros(obs.shape[0], int)
+    max_cycles = math.ceil(cfg.nav_time_limit_s * cfg.control_hz / cfg.horizon)
+    for _ in range(max_cycles):
+        s, out = step_fn(agent, p, s)
+        poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
+        replans += np.asarray(out["replanned"]) & np.asarray(moving.any(axis=1))
+        for i in range(len(pieces)):
+            pieces[i].append(poses[i][moving[i]])
+        if bool(jnp.all(s.done)):
+            break
+    return NavRun(
+        s, [np.concatenate(pc) for pc in pieces], np.asarray(s.steps), np.asarray(s.done), replans
+    )
+
+
+def run_episodes(
+    env,
+    agent,
+    cfg: E.ExploreConfig,
+    key,
+    start_poses,
+    goal_poses,
+    maps,
+    worlds=None,
+    families=None,
+    coverage_radius=1.0,
+):
+    """Explore (Alg. 1) then navigate back to the goal from the start (Alg. 2) in N worlds.
+
+    maps: per world (occupancy bool [G_y, G_x], origin (x, y), resolution) of the TRUE map
+    (planner.py convention), for T* and coverage. Returns (results: list of dicts, explore run,
+    nav run). Times are simulated seconds; success is judged from ground truth.
+    """
+    k_exp, k_nav = jax.random.split(key)
+    start_poses, goal_poses = (
+        np.asarray(start_poses, np.float32),
+        np.asarray(goal_poses, np.float32),
+    )
+    ex = E.run_exploration(env, agent, cfg, k_exp, start_poses, goal_poses)
+    nav = run_navigation(env, ex.agent, ex.state.graph, cfg, k_nav, start_poses, goal_poses)
+    results = []
+    limit_ex = cfg.max_cycles * cfg.horizon
+    limit_nav = math.ceil(cfg.nav_time_limit_s * cfg.control_hz / cfg.horizon) * cfg.horizon
+    for i in range(len(start_poses)):
+        occ, origin, res = maps[i]
+        occ = np.asarray(occ)
+        t_star = metrics.t_star(
+            occ,
+            origin,
+            res,
+            start_poses[i],
+            goal_poses[i, :2],
+            v_max=cfg.max_linear,
+            w_max=cfg.max_angular,
+        )
+        me = metrics.episode_metrics(
+            positions=ex.trajectories[i],
+            goal_xy=goal_poses[i, :2],
+            steps=ex.steps[i],
+            dt=cfg.dt,
+            time_limit_steps=limit_ex,
+            t_star_s=t_star,
+        )
+        mn = metrics.episode_metrics(
+            positions=nav.trajectories[i],
+            goal_xy=goal_poses[i, :2],
+            steps=nav.steps[i],
+            dt=cfg.dt,
+            time_limit_steps=limit_nav,
+            t_star_s=t_star,
+        )
+        g_i = jax.tree.map(lambda x, i=i: np.asarray(x[i]), ex.state.graph)
+        results.append(
+            {
+                "world": int(worlds[i]) if worlds is not None else i,
+                "family": families[i] if families is not None else "",
+                "goal_distance_m": float(np.hypot(*(goal_poses[i, :2] - start_poses[i, :2]))),
+                "t_star_s": t_star,
+                "success": bool(mn["success"]),
+                "explore_success": bool(me["success"]),
+                "exploration_time_s": me["time_s"],
+                "navigation_time_s": mn["time_s"],
+                "sct": mn["sct"],
+                "explore_sct": me["sct"],
+                "graph_nodes": int(g_i.num_nodes),
+                "overflow": bool(g_i.overflow),
+                "area_covered_m2": metrics.area_covered(
+                    ex.trajectories[i], occ.shape, origin, res, coverage_radius
+                ),
+                "trajectory": ex.trajectories[i],
+                "nav_trajectory": nav.trajectories[i],
+                "graph": g_i,
+            }
+        )
+    return results, ex, nav

@@ -1,0 +1,159 @@
+"""Alg. 1 (exploration) and Alg. 2 (navigation) over batched stand-in worlds (tests/toy_world.py).
+
+Two models: a hand-built oracle (reads poses from the images) where the right answer is known,
+and the tiny untrained LatentGoalModel for "runs end to end, with fine-tuning, and stays sane".
+"""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from scipy.stats import chi2
+from toy_world import OracleModel, ToyEnv
+
+from recon_jax import agent_model as am
+from recon_jax import explore as E
+from recon_jax import graph as G
+from recon_jax import navigate as N
+from recon_jax.config import ModelConfig
+from recon_jax.models.goal_model import LatentGoalModel
+
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+# Small and fast: 1 s horizon (4 steps at 4 Hz), tiny graph, no fine-tuning by default.
+CFG = E.ExploreConfig(
+    capacity=8, horizon_s=1.0, time_limit_s=6.0, nav_time_limit_s=6.0, buffer_segments=8,
+    path_max_len=8, finetune=False,
+)  # fmt: skip
+
+
+def test_prior_tail_prob_matches_chi2():
+    z = (
+        jax.random.normal(jax.random.key(0), (6, 64))
+        * jnp.array([0.2, 0.8, 1.0, 1.2, 1.5, 2.0])[:, None]
+    )
+    ref = chi2(64).sf(np.sum(np.asarray(z, np.float64) ** 2, axis=-1))
+    np.testing.assert_allclose(np.asarray(am.prior_tail_prob(z)), ref, rtol=1e-4, atol=1e-7)
+    # The typical set passes eps = 1e-2, a latent 2 sigma out in every dimension fails.
+    assert float(am.prior_tail_prob(jnp.ones(64))) > 0.4
+    assert float(am.prior_tail_prob(2 * jnp.ones(64))) < 1e-2
+
+
+def test_sample_batch_relabels_segment_endpoints():
+    # Two worlds x two segments, horizon 4; frame value = 10 * segment id + time index.
+    h = 4
+    frames = np.zeros((2, 2, h + 1, 2, 2, 3), np.uint8)
+    for w in range(2):
+        for s in range(2):
+            for t in range(h + 1):
+                frames[w, s, t] = 10 * (2 * w + s) + t
+    actions = np.arange(2 * 2 * h * 2, dtype=np.float32).reshape(2, 2, h, 2)
+    length = np.array([[4, 0], [2, 3]], np.int32)  # segment (0, 1) empty
+    buf = E.SegmentBuffer(
+        jnp.asarray(frames), jnp.asarray(actions), jnp.asarray(length), jnp.zeros(2), jnp.zeros(2)
+    )
+    b = jax.jit(am.sample_batch, static_argnums=2)(buf, jax.random.key(3), 512)
+    obs = np.asarray(b["obs"])[:, 0, 0, 0].astype(int)
+    goal = np.asarray(b["goal"])[:, 0, 0, 0].astype(int)
+    seg, t = obs // 10, obs % 10
+    assert set(seg.tolist()) <= {0, 2, 3}  # never the empty segment
+    seg_len = length.reshape(-1)[seg]
+    np.testing.assert_array_equal(goal, 10 * seg + seg_len)  # the goal is frames[length]
+    np.testing.assert_array_equal(np.asarray(b["distance"]), seg_len - t)  # H - t
+    assert (t < seg_len).all()
+    np.testing.assert_array_equal(np.asarray(b["action"]), actions.reshape(4, h, 2)[seg, t])
+    # Sampling is proportional to length: 4 : 2 : 3 of 9 steps.
+    freq = np.bincount(seg, minlength=4)[[0, 2, 3]] / len(seg)
+    np.testing.assert_allclose(freq, [4 / 9, 2 / 9, 3 / 9], atol=0.07)
+
+
+@pytest.fixture(scope="module")
+def oracle_setup():
+    env = ToyEnv(2)
+    return env, am.split_model(OracleModel(MCFG))
+
+
+def test_goal_in_view_is_solved_quickly(oracle_setup):
+    env, agent = oracle_setup
+    starts = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, math.pi / 2]], np.float32)
+    goals = np.array([[3.0, 0.0, 0.0], [1.0, 4.0, math.pi / 2]], np.float32)  # 3 m straight ahead
+    occ = env.occupancy()
+    results, ex, nav = N.run_episodes(env, agent, CFG, jax.random.key(0), starts, goals, [occ] * 2)
+    for r in results:
+        # Stops on belief d < delta1 = 4 steps (1 m at 1 m/s, 4 Hz): 2 m of driving, 8 steps.
+        assert r["success"] and r["explore_success"]
+        assert r["exploration_time_s"] == pytest.approx(2.25, abs=0.51)
+        assert r["navigation_time_s"] <= r["exploration_time_s"] + 0.5
+        # T* to the 1.5 m success region is 1.5 s; the agent stops 1 m out, so SCT ~ 1.5 / 2.25.
+        assert r["t_star_s"] == pytest.approx(1.5, abs=0.11)
+        assert 0.5 < r["sct"] <= 1.0 and 0.5 < r["explore_sct"] <= 1.0
+        assert not r["overflow"] and r["graph_nodes"] >= 2
+        assert G.check_graph(r["graph"]) == []
+        final = r["trajectory"][-1]
+        assert np.hypot(*(final[:2] - goals[r["world"], :2])) < 1.05
+        assert r["area_covered_m2"] > 2.0 * 2.0  # 2 m x 2 r (r = 1 m) stripe at least
+    # Straight ahead: the trajectory stays on the start-goal line.
+    tr = results[0]["trajectory"]
+    assert np.abs(tr[:, 1]).max() < 1e-3 and np.abs(tr[:, 2]).max() < 1e-3
+    assert ex.stopped.all() and nav.stopped.all()
+
+
+def test_infeasible_goal_explores_from_frontier_and_overflow_is_flagged(oracle_setup):
+    env, agent = oracle_setup
+    # eps = 1 (traced: same compiled cycle): the goal is never feasible, so the agent never
+    # stops; in cycle 1 the only node is the start (nearest = least explored, d = 0 < delta1):
+    # "explore at frontier" with a prior sample. Capacity 3 overflows after 2 cycles.
+    cfg = dataclasses.replace(CFG, capacity=3, eps=1.0)
+    starts = np.zeros((2, 3), np.float32)
+    modes = []
+    run = E.run_exploration(
+        env, agent, cfg, jax.random.key(1), starts, starts + 2.0,
+        log=lambda c, s, out: modes.append(np.asarray(out["mode"])),
+    )  # fmt: skip
+    assert (modes[0] == 1).all() and all((m > 0).all() for m in modes)
+    assert not run.stopped.any()
+    assert run.cycles == cfg.max_cycles and (run.steps == cfg.max_cycles * cfg.horizon).all()
+    g = run.state.graph
+    assert np.asarray(g.overflow).all() and (np.asarray(g.num_nodes) == 3).all()
+    for i in range(2):
+        assert G.check_graph(jax.tree.map(lambda x, i=i: x[i], g)) == []
+
+
+def test_untrained_model_with_finetuning_is_sane():
+    env = ToyEnv(2)
+    model = LatentGoalModel(MCFG, rngs=nnx.Rngs(0))
+    agent = am.split_model(model)
+    # An untrained decoder predicts d ~ 0 everywhere, so it would "arrive" at once; eps = 1
+    # makes every goal infeasible so the agent explores until the time limit.
+    cfg = dataclasses.replace(
+        CFG, time_limit_s=3.0, nav_time_limit_s=2.0, eps=1.0, finetune=True, finetune_batch=8,
+        finetune_chunk=2, finetune_max_steps=2,
+    )  # fmt: skip
+    starts = np.array([[0.0, 0.0, 0.0], [-2.0, 1.0, 1.0]], np.float32)
+    goals = np.array([[4.0, 4.0, 0.0], [2.0, -3.0, 0.0]], np.float32)
+    occ = env.occupancy()
+    results, ex, nav = N.run_episodes(env, agent, cfg, jax.random.key(2), starts, goals, [occ] * 2)
+    assert ex.finetune_losses and all(np.isfinite(ex.finetune_losses))
+    # Fine-tuning changed the shared weights.
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), ex.agent.params, agent.params)
+    assert max(jax.tree.leaves(moved)) > 0
+    buf = ex.state.buffer
+    assert (np.asarray(buf.length) <= cfg.horizon).all() and int(np.asarray(buf.total).sum()) > 0
+    limit_s = cfg.max_cycles * cfg.horizon * cfg.dt
+    assert not ex.stopped.any() and ex.cycles == cfg.max_cycles == 3
+    for r in results:
+        for k in ("exploration_time_s", "navigation_time_s", "area_covered_m2", "t_star_s"):
+            assert np.isfinite(r[k]) and r[k] >= 0
+        assert r["exploration_time_s"] == pytest.approx(limit_s)
+        assert r["graph_nodes"] == 1 + cfg.max_cycles  # start node + one per cycle
+        assert 0.0 <= r["sct"] <= 1.0 and 0.0 <= r["explore_sct"] <= 1.0
+        assert 1 <= r["graph_nodes"] <= cfg.capacity and not r["overflow"]
+        assert G.check_graph(r["graph"]) == []
+        assert len(r["trajectory"]) == 1 + round(r["exploration_time_s"] / cfg.dt)
+        assert np.isfinite(r["trajectory"]).all() and np.isfinite(r["nav_trajectory"]).all()
+        # Success is judged from ground truth only.
+        final = r["nav_trajectory"][-1]
+        assert r["success"] == (np.hypot(*(final[:2] - goals[r["world"], :2])) < 1.5)
