@@ -279,16 +279,17 @@ def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, **kwargs)
     if not checkpoint_dir.is_dir():
         raise UserError(f"{checkpoint_dir}: checkpoint directory not found")
     try:
-        from recon_jax.checkpoint import load_model
+        from recon_jax.checkpoint import load_model, resolve_step_dir
     except ModuleNotFoundError as e:
         if e.name == "recon_jax.checkpoint":
             raise UserError("export: this build has no recon_jax.checkpoint module") from None
         raise
     try:
-        model, cfg = load_model(checkpoint_dir)
+        step_dir = resolve_step_dir(checkpoint_dir)  # the files the sha256 covers
+        model, cfg = load_model(step_dir)
     except UserError:
         raise
     except Exception as e:  # orbax/JSON failures on a partial checkpoint: one line, no traceback
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"{checkpoint_dir}: incomplete or unreadable checkpoint ({msg})") from None
-    return export_model(model, cfg, out_dir, checkpoint_dir=checkpoint_dir, **kwargs)
+    return export_model(model, cfg, out_dir, checkpoint_dir=step_dir, **kwargs)

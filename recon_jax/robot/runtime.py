@@ -1,0 +1,133 @@
+"""Loads an export directory (recon_jax.export) and runs its ONNX graphs with onnxruntime.
+
+Images go in as uint8 RGB [H, W, 3] of any size (or PIL RGB images); they are resized with Pillow
+(bilinear) to the export resolution. Normalisation to [-1, 1] happens inside the graphs.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from PIL import Image
+
+GRAPHS = ("encoder", "decoder", "decoder_features", "decoder_head")
+FORMAT = "recon_jax-export"
+FORMAT_VERSION = 1
+
+
+def prepare_image(image, width: int, height: int) -> np.ndarray:
+    """uint8 RGB array [h, w, 3] or PIL RGB image -> uint8 [height, width, 3].
+
+    Raises ValueError (one line) for anything else: wrong rank, not 3 channels, not uint8,
+    a PIL image whose mode is not RGB.
+    """
+    if isinstance(image, Image.Image):
+        if image.mode != "RGB":
+            raise ValueError(f"image: PIL mode {image.mode!r} is not RGB (convert('RGB') it first)")
+        pil = image
+    else:
+        arr = np.asarray(image)
+        if arr.ndim != 3 or arr.shape[-1] != 3:
+            raise ValueError(f"image: expected an RGB array [H, W, 3], got shape {list(arr.shape)}")
+        if arr.dtype != np.uint8:
+            raise ValueError(f"image: expected dtype uint8 (0..255), got {arr.dtype}")
+        if arr.shape[0] < 1 or arr.shape[1] < 1:
+            raise ValueError(f"image: empty image of shape {list(arr.shape)}")
+        if arr.shape[:2] == (height, width):
+            return np.ascontiguousarray(arr)
+        pil = Image.fromarray(np.ascontiguousarray(arr), mode="RGB")
+    if pil.size != (width, height):
+        pil = pil.resize((width, height), Image.BILINEAR)
+    return np.asarray(pil, dtype=np.uint8)
+
+
+def read_metadata(export_dir: str | Path) -> dict:
+    export_dir = Path(export_dir)
+    path = export_dir / "metadata.json"
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: not found (is {export_dir} a recon export?)") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: unreadable metadata ({e})") from None
+    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: not a {FORMAT} v{FORMAT_VERSION} export")
+    return meta
+
+
+class ExportedModel:
+    """The latent goal model through onnxruntime. All arrays are numpy; batches lead.
+
+    threads: intra-op threads per session (None = onnxruntime's default, all cores).
+    max_batch: association batches are split into chunks of this many pairs (bounds memory).
+    """
+
+    def __init__(self, export_dir: str | Path, *, threads: int | None = None, max_batch=64):
+        self.export_dir = Path(export_dir)
+        self.meta = read_metadata(self.export_dir)
+        self.width = int(self.meta["image_width"])
+        self.height = int(self.meta["image_height"])
+        self.latent_dim = int(self.meta["latent_dim"])
+        self.feature_dim = int(self.meta["feature_dim"])
+        self.distance_scale = float(self.meta["distance_scale"])
+        self.hparams = dict(self.meta["exploration"])
+        self.max_batch = int(max_batch)
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3
+        if threads is not None:
+            opts.intra_op_num_threads = int(threads)
+            opts.inter_op_num_threads = 1
+        self.sessions = {}
+        for name in GRAPHS:
+            path = self.export_dir / f"{name}.onnx"
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: missing from the export")
+            self.sessions[name] = ort.InferenceSession(
+                str(path), opts, providers=["CPUExecutionProvider"]
+            )
+
+    def prepare(self, image) -> np.ndarray:
+        """Any-size RGB image -> uint8 [H, W, 3] at the export resolution."""
+        return prepare_image(image, self.width, self.height)
+
+    def _chunked(self, name: str, feed: dict) -> list[np.ndarray]:
+        n = len(next(iter(feed.values())))
+        parts = []
+        for s in range(0, max(n, 1), self.max_batch):
+            chunk = {k: np.ascontiguousarray(v[s : s + self.max_batch]) for k, v in feed.items()}
+            parts.append(self.sessions[name].run(None, chunk))
+        return [np.concatenate(p, axis=0) for p in zip(*parts, strict=True)]
+
+    def encode(self, obs: np.ndarray, goal: np.ndarray):
+        """p_phi(z | o_t, o_g): uint8 [B, H, W, 3] x2 -> (mean, log_std) [B, L]."""
+        return self._chunked("encoder", {"obs": obs, "goal": goal})
+
+    def features(self, obs: np.ndarray) -> np.ndarray:
+        """Decoder MobileNet on o_t: uint8 [B, H, W, 3] -> [B, F]."""
+        return self._chunked("decoder_features", {"obs": obs})[0]
+
+    def head(self, z: np.ndarray, features: np.ndarray):
+        """q_theta from features: z [B, L], features [B, F] -> (mean, log_std) [B, 3]."""
+        z = np.ascontiguousarray(z, np.float32)
+        return self._chunked("decoder_head", {"z": z, "features": features.astype(np.float32)})
+
+    def decode(self, z: np.ndarray, obs: np.ndarray):
+        """q_theta(a, d | z, o_t): z [B, L], uint8 obs [B, H, W, 3] -> (mean, log_std) [B, 3]."""
+        return self._chunked("decoder", {"z": np.ascontiguousarray(z, np.float32), "obs": obs})
+
+    def distances(self, obs: np.ndarray, obs_features: np.ndarray, targets: np.ndarray):
+        """Predicted steps from one frame to each target (AssociateToVertex's d-bar).
+
+        obs: uint8 [H, W, 3]; obs_features: [F] or [1, F]; targets: uint8 [N, H, W, 3].
+        Returns (distance [N] in steps, posterior mean z [N, L]).
+        """
+        n = len(targets)
+        if n == 0:
+            return np.zeros(0, np.float32), np.zeros((0, self.latent_dim), np.float32)
+        mean, _ = self.encode(np.broadcast_to(obs, targets.shape), targets)
+        feats = np.broadcast_to(obs_features.reshape(1, -1), (n, self.feature_dim))
+        dec, _ = self.head(mean, feats)
+        return dec[:, 2] * self.distance_scale, mean

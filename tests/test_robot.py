@@ -1,0 +1,324 @@
+"""The on-robot shim: isolation from JAX, prior maths, images, watchdog, limits, map, Alg. 1/2."""
+
+import importlib.util
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax.numpy as jnp
+import networkx as nx
+import numpy as np
+import pytest
+from flax import nnx
+from PIL import Image
+from scipy import stats
+
+from recon_jax import export
+from recon_jax.config import ModelConfig
+from recon_jax.models.goal_model import LatentGoalModel
+from recon_jax.robot import ExportedModel, Navigator, TopoMap, prepare_image, prior
+from recon_jax.robot import predict as robot_predict
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+BLOCKED = ("jax", "jaxlib", "flax", "mujoco", "mujoco_warp", "warp", "optax", "orbax", "h5py",
+           "grain", "scipy", "safetensors", "onnx")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def export_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("robot_export")
+    model = LatentGoalModel(CFG, rngs=nnx.Rngs(1))
+    # A fresh model predicts ~0 for everything (every goal "reached" at once); give it running
+    # stats that keep activations O(1) and a distance bias of ~10 steps.
+    rng = np.random.default_rng(0)
+    for net in (model.encoder_net, model.decoder_net):
+        for layer in net.layers:
+            c = layer.bn.num_features
+            layer.bn.var.set_value(jnp.asarray(rng.uniform(0.5, 2.0, c), jnp.float32))
+            layer.bn.bias.set_value(jnp.asarray(rng.uniform(0.0, 0.3, c), jnp.float32))
+    bias = model.decoder_head.bias
+    bias.set_value(bias.get_value().at[2].set(1.0))
+    export.export_model(model, CFG, out, exploration={"map_capacity": 8})
+    return out
+
+
+# ---- a fake model with hand-computable outputs --------------------------------------------
+class FakeModel:
+    """Frames are solid colours; a frame's id is its red value, its "position" on a line.
+
+    encode(o, g): z = ((id_g - id_o) / 10, 0, 0, 0), log_std = log(1e-6) (near-deterministic).
+    head(z, f): (linear, angular, distance) = (z0, -z0, 10 |z0|), distance_scale 1, so the
+    predicted distance between two frames is |id_g - id_o| steps.
+    """
+
+    width, height, latent_dim, feature_dim, distance_scale = 8, 6, 4, 1, 1.0
+    hparams = {"delta1": 4.0, "delta2": 15.0, "eps": 1e-2, "horizon_s": 0.25, "rate_hz": 4.0,
+               "max_linear": 1.0, "max_angular": 0.5, "map_capacity": 16}  # fmt: skip
+    distances = ExportedModel.distances
+
+    def prepare(self, image):
+        return prepare_image(image, self.width, self.height)
+
+    @staticmethod
+    def ids(frames):
+        return frames[:, 0, 0, 0].astype(np.float32)
+
+    def features(self, obs):
+        return self.ids(obs)[:, None]
+
+    def encode(self, obs, goal):
+        z = np.zeros((len(obs), 4), np.float32)
+        z[:, 0] = (self.ids(goal) - self.ids(obs)) / 10
+        return z, np.full_like(z, math.log(1e-6))
+
+    def head(self, z, features):
+        mean = np.stack([z[:, 0], -z[:, 0], 10 * np.abs(z[:, 0])], axis=1)
+        return mean, np.zeros_like(mean)
+
+
+def frame(i, w=8, h=6):
+    return np.full((h, w, 3), i, np.uint8)
+
+
+# ---- isolation ----------------------------------------------------------------------------
+def test_shim_runs_without_jax(export_dir, tmp_path):
+    """Only numpy, onnxruntime and Pillow on sys.path (python -S), heavy packages blocked."""
+    site = tmp_path / "site"
+    site.mkdir()
+    for pkg in ("numpy", "onnxruntime", "PIL"):
+        root = Path(importlib.util.find_spec(pkg).origin).parent
+        (site / pkg).symlink_to(root)
+        libs = root.parent / f"{'pillow' if pkg == 'PIL' else pkg}.libs"
+        if libs.exists():
+            (site / libs.name).symlink_to(libs)
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path[:0] = [{str(site)!r}, {str(REPO)!r}]
+        for name in {BLOCKED!r}:
+            sys.modules[name] = None  # import raises ImportError
+        import numpy as np
+        from recon_jax.robot import Navigator
+        from recon_jax.robot import predict
+        rng = np.random.default_rng(0)
+        frames = rng.integers(0, 256, (6, 90, 120, 3), dtype=np.uint8)  # camera size != export
+        nav = Navigator({str(export_dir)!r}, mode="explore", seed=0)
+        nav.set_goal(frames[0])
+        cmds = [nav.step(f, now=0.25 * i) for i, f in enumerate(frames[1:])]
+        nav.map.save({str(tmp_path / "map")!r})
+        nav2 = Navigator({str(export_dir)!r}, mode="navigate",
+                         topomap=type(nav.map).load({str(tmp_path / "map")!r}))
+        nav2.set_goal(frames[3])
+        cmds += [nav2.step(f, now=0.25 * i) for i, f in enumerate(frames[:2])]
+        mods = sorted(m for m in sys.modules if sys.modules[m] is not None)
+        heavy = [m for m in mods if m.split(".")[0] in {BLOCKED!r}]
+        ours = [m for m in mods if m.startswith("recon_jax") and m != "recon_jax"
+                and not m.startswith("recon_jax.robot")]
+        print(repr((cmds, nav.map.size, heavy, ours)))
+    """)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
+    res = subprocess.run([sys.executable, "-S", "-c", script], capture_output=True, text=True,
+                         env=env, timeout=120)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    cmds, size, heavy, ours = eval(res.stdout.strip().splitlines()[-1])  # our own repr output
+    assert heavy == [] and ours == []
+    assert len(cmds) == 7 and size >= 1
+    assert all(abs(lin) <= 1.0 and abs(ang) <= 1.0 for lin, ang in cmds)
+
+
+# ---- prior --------------------------------------------------------------------------------
+def test_chi2_survival_matches_scipy_and_closed_form():
+    x = np.array([0.0, 0.5, 3.0, 40.0, 63.0, 64.0, 90.0, 130.0, 400.0])
+    for dof in (1, 3, 17, 64, 65):
+        np.testing.assert_allclose(prior.chi2_sf(x, dof), stats.chi2.sf(x, dof), rtol=1e-10)
+    # Even dof closed form: P(chi2_4 >= x) = exp(-x/2) (1 + x/2).
+    assert prior.chi2_sf(6.0, 4) == pytest.approx(math.exp(-3.0) * 4.0, rel=1e-12)
+    assert prior.chi2_sf(0.0, 64) == 1.0
+
+
+def test_feasibility_and_logpdf():
+    # 64-d: the median of chi2_64 is ~63.3; P(chi2_64 >= 95) ~ 0.0072 < 1e-2 <= P(>= 90) ~ 0.0178.
+    z = np.zeros((3, 64))
+    z[1, 0] = math.sqrt(90.0)
+    z[2, 0] = math.sqrt(95.0)
+    assert prior.feasible(z, 1e-2).tolist() == [True, True, False]
+    assert prior.prior_logpdf(np.zeros(64)) == pytest.approx(-32 * math.log(2 * math.pi))
+    assert prior.prior_logpdf(np.ones(2)) == pytest.approx(-1.0 - math.log(2 * math.pi))
+
+
+# ---- images -------------------------------------------------------------------------------
+def test_prepare_image_resizes_and_rejects():
+    img = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    out = prepare_image(img, 64, 48)
+    assert out.shape == (48, 64, 3) and out.dtype == np.uint8
+    np.testing.assert_array_equal(
+        out, np.asarray(Image.fromarray(img).resize((64, 48), Image.BILINEAR))
+    )  # as data/
+    assert prepare_image(Image.fromarray(img), 160, 120).shape == (120, 160, 3)
+    bad = [np.zeros((48, 64), np.uint8), np.zeros((48, 64, 4), np.uint8),
+           np.zeros((48, 64, 3), np.float32), Image.new("L", (64, 48)),
+           Image.new("RGBA", (64, 48))]  # fmt: skip
+    for b in bad:
+        with pytest.raises(ValueError) as e:
+            prepare_image(b, 64, 48)
+        assert "\n" not in str(e.value) and str(e.value).startswith("image:")
+
+
+# ---- watchdog and limits ------------------------------------------------------------------
+def test_watchdog_with_fake_clock():
+    t = [0.0]
+    nav = Navigator(FakeModel(), watchdog_s=1.0, clock=lambda: t[0])
+    assert nav.command() == (0.0, 0.0)  # nothing yet
+    nav.set_goal(frame(100))
+    cmd = nav.step(frame(0))
+    assert cmd != (0.0, 0.0)
+    t[0] = 0.9
+    assert nav.command() == cmd
+    t[0] = 1.01  # frames stopped for more than watchdog_s
+    assert nav.command() == (0.0, 0.0)
+    assert nav.command(now=0.5) == cmd  # an explicit time overrides the clock
+    t[0] = 1.2
+    cmd2 = nav.step(frame(1))
+    assert nav.command(now=2.19) == cmd2 and nav.command(now=2.21) == (0.0, 0.0)
+
+
+def test_speed_limits(export_dir):
+    nav = Navigator(FakeModel(), seed=0)
+    nav.set_goal(frame(70))
+    nav.step(frame(40))  # goal feasible: z0 = 3 -> (linear, angular) = (3, -3), clipped
+    assert nav.subgoal_kind == "goal" and nav.command(now=nav._last_step) == (1.0, -0.5)
+    real = Navigator(export_dir, max_linear=1e-3, max_angular=2e-3, seed=1)
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        lin, ang = real.step(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8), now=i)
+        assert abs(lin) <= 1e-3 and abs(ang) <= 2e-3
+
+
+# ---- map ----------------------------------------------------------------------------------
+def test_topomap_save_load_round_trip_and_overflow(tmp_path):
+    m = TopoMap(3, (6, 8, 3))
+    for i in range(3):
+        assert m.add_node(frame(10 * i), count=i + 1) == i
+    m.set_edges(0, np.array([1, 2]), np.array([3.5, -1.0]))  # negative predictions clip to 0
+    assert m.add_node(frame(99)) == -1 and m.overflow and m.size == 3
+    m.save(tmp_path / "map")
+    with np.load(tmp_path / "map" / "topomap.npz", allow_pickle=False) as data:
+        assert sorted(data.files) == ["counts", "dist", "images", "mask"]
+    back = TopoMap.load(tmp_path / "map")
+    for k in ("images", "counts", "mask", "dist"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(m, k))
+    assert back.overflow and back.dist[0, 2] == 0.0 and back.dist[0, 1] == 3.5
+    with pytest.raises(FileNotFoundError, match="topomap"):
+        TopoMap.load(tmp_path / "nowhere")
+    info = json.loads((tmp_path / "map" / "topomap.json").read_text())
+    info["capacity"] = 4
+    (tmp_path / "map" / "topomap.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="expected"):
+        TopoMap.load(tmp_path / "map")
+
+
+def test_shortest_path_matches_networkx():
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        n = 12
+        m = TopoMap(16, (6, 8, 3))
+        for i in range(n):
+            m.add_node(frame(i))
+        d = rng.uniform(1, 25, (n, n)) * (rng.uniform(size=(n, n)) < 0.4)
+        g = nx.DiGraph()
+        g.add_nodes_from(range(n))
+        for i in range(n):
+            js = np.flatnonzero(d[i])
+            m.set_edges(i, js, d[i, js])
+            g.add_weighted_edges_from((i, int(j), float(np.float32(d[i, j])))
+                                      for j in js if np.float32(d[i, j]) < 15)  # fmt: skip
+        src, dst = int(rng.integers(n)), int(rng.integers(n))
+        path = m.shortest_path(src, dst, max_edge=15)
+        if nx.has_path(g, src, dst):
+            want = nx.shortest_path_length(g, src, dst, weight="weight")
+            assert path[0] == src and path[-1] == dst, trial
+            assert m.path_length(path) == pytest.approx(want, rel=1e-6)
+        else:
+            assert path is None
+
+
+# ---- Alg. 2 and Alg. 1 with the fake model -------------------------------------------------
+def hand_map():
+    """Nodes at ids 0, 10, ..., 60; edges chosen so the shortest path 0 -> 6 is not the chain."""
+    m = TopoMap(8, (6, 8, 3))
+    for i in range(7):
+        m.add_node(frame(10 * i))
+    edges = {(0, 1): 10, (1, 2): 10, (2, 3): 10, (3, 6): 14, (0, 4): 14, (4, 5): 3, (5, 6): 2,
+             (2, 6): 30, (1, 5): 12, (5, 3): 1}  # fmt: skip
+    for (a, b), w in edges.items():
+        m.set_edges(a, np.array([b]), np.array([w]))
+        m.set_edges(b, np.array([a]), np.array([w]))
+    g = nx.Graph()
+    g.add_weighted_edges_from((a, b, w) for (a, b), w in edges.items() if w < 15)
+    return m, g
+
+
+def test_navigate_follows_shortest_path_and_replans():
+    m, g = hand_map()
+    nav = Navigator(FakeModel(), mode="navigate", topomap=m)
+    nav.set_goal(frame(60))
+    assert nav.goal_node == 6
+    nav.step(frame(1))  # associates to node 0
+    want = nx.shortest_path(g, 0, 6, weight="weight")
+    assert nav.path == want == [0, 4, 5, 6] and nav.subgoal_node == 4 and nav.replans == 1
+    nav.step(frame(41))  # node 4: on the path, no replan
+    assert nav.path == [4, 5, 6] and nav.subgoal_node == 5 and nav.replans == 1
+    nav.step(frame(19))  # node 2: off the path -> replan from 2 (2-3-5-6: 10 + 1 + 2)
+    assert nav.replans == 2 and nav.path == nx.shortest_path(g, 2, 6, weight="weight")
+    assert nav.path == [2, 3, 5, 6] and nav.subgoal_node == 3
+    nav.step(frame(52))  # node 5 is on the new path: no replan, next subgoal is the goal node
+    assert nav.replans == 2 and nav.path == [5, 6] and nav.subgoal_node == 6
+    nav.step(frame(61))  # the goal node itself... but d(o_t, o_g) = 1 < delta1: reached first
+    assert nav.status == "reached"
+    nav.status, nav._steps_left = "running", 0
+    nav.goal = frame(66)  # o_g a little past node 6: at node 6 the subgoal is o_g itself
+    nav.step(frame(59))
+    assert nav.path == [6] and nav.subgoal_kind == "goal"
+    assert nav.step(frame(64)) == (0.0, 0.0) and nav.status == "reached"  # d(o_t, o_g) = 2 < 4
+
+
+def test_explore_branches_and_graph_growth():
+    nav = Navigator(FakeModel(), mode="explore", seed=0)
+    nav.set_goal(frame(100))  # far: ||z_g||^2 = 100 -> infeasible until close
+    nav.step(frame(0))  # empty map: o_t becomes node 0, its own frontier -> explore
+    assert nav.map.size == 1 and nav.subgoal_kind == "explore"
+    nav.step(frame(2))  # within delta1 of node 0: count 2, still the only node -> explore
+    assert nav.map.size == 1 and nav.map.counts[0] == 2 and nav.subgoal_kind == "explore"
+    nav.step(frame(8))  # 8 steps from node 0 >= delta1: new node 1, edges both ways
+    assert nav.map.size == 2 and nav.map.dist[1, 0] == 8 and nav.map.dist[0, 1] == 8
+    assert nav.subgoal_kind == "explore" and nav.subgoal_node == 1
+    nav.step(frame(3))  # node 0 (count 3); least-explored neighbour is node 1, 5 steps away
+    assert nav.map.counts[0] == 3 and nav.subgoal_node == 1 and nav.subgoal_kind == "frontier"
+    np.testing.assert_allclose(nav._z[0], 0.5, atol=1e-4)  # towards node 1: (8 - 3) / 10
+    nav.step(frame(70))  # z_g = 3: P(chi2_4 >= 9) = 0.061 > eps -> go to the goal
+    assert nav.subgoal_kind == "goal" and nav.map.size == 3
+    assert nav.step(frame(98)) == (0.0, 0.0) and nav.status == "reached"
+
+
+def test_predict_cli(export_dir, tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    obs, goal = (rng.integers(0, 256, (50, 70, 3), dtype=np.uint8) for _ in range(2))
+    Image.fromarray(obs).save(tmp_path / "obs.png")
+    Image.fromarray(goal).convert("RGBA").save(tmp_path / "goal.png")  # alpha is dropped
+    rc = robot_predict.main(["--export", str(export_dir), "--obs", str(tmp_path / "obs.png"),
+                             "--goal", str(tmp_path / "goal.png"), "--json"])  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and sorted(out) == ["angular", "distance", "linear", "prior_logpdf"]
+    model = ExportedModel(export_dir)
+    o, g = model.prepare(obs)[None], model.prepare(goal)[None]
+    z, _ = model.encode(o, g)
+    dec, _ = model.decode(z, o)
+    assert out["distance"] == pytest.approx(dec[0, 2] * model.distance_scale, rel=1e-5)
+    assert out["prior_logpdf"] == pytest.approx(-0.5 * (z @ z.T)[0, 0] - 32 * math.log(2 * math.pi))
+    rc = robot_predict.main(["--export", str(tmp_path), "--obs", "x.png", "--goal", "y.png"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "metadata.json" in err and len(err.splitlines()) == 1
