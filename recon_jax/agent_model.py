@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import nnx, struct
 
@@ -56,6 +57,30 @@ def encode_distance(m, obs, goal, feats):
     return mean, log_std, distance_steps(m.cfg, dec)
 
 
+def encode_distance_many(m, pairs):
+    """encode_distance on several (obs, goal, feats) batches in ONE encoder / decoder-head call.
+
+    One big batch instead of several small ones: fewer MobileNet instances to compile (each call
+    site is compiled separately) and better device utilisation. Returns a list of results.
+    """
+    sizes = [o.shape[0] for o, _, _ in pairs]
+    cat = lambda i: jnp.concatenate([pr[i] for pr in pairs], axis=0)
+    mean, log_std, d = encode_distance(m, cat(0), cat(1), cat(2))
+    cuts = list(np.cumsum(sizes)[:-1])
+    return list(
+        zip(jnp.split(mean, cuts), jnp.split(log_std, cuts), jnp.split(d, cuts), strict=True)
+    )
+
+
+def obs_node_pairs(obs, feats, node_obs):
+    """(obs repeated, node_obs, feats repeated) flattened to [N * M, ...]: obs -> every node."""
+    n, mm = node_obs.shape[:2]
+    rep = lambda x: jnp.broadcast_to(x[:, None], (n, mm, *x.shape[1:])).reshape(
+        n * mm, *x.shape[1:]
+    )
+    return rep(obs), node_obs.reshape(n * mm, *obs.shape[1:]), rep(feats)
+
+
 def obs_to_nodes(m, obs, feats, node_obs):
     """From each world's observation to each of its nodes.
 
@@ -64,22 +89,8 @@ def obs_to_nodes(m, obs, feats, node_obs):
     N * M pairs at once; invalid slots are computed too and masked by the graph ops.
     """
     n, mm = node_obs.shape[:2]
-    rep = lambda x: jnp.broadcast_to(x[:, None], (n, mm, *x.shape[1:])).reshape(
-        n * mm, *x.shape[1:]
-    )
-    mean, log_std, d = encode_distance(
-        m, rep(obs), node_obs.reshape(n * mm, *obs.shape[1:]), rep(feats)
-    )
+    mean, log_std, d = encode_distance(m, *obs_node_pairs(obs, feats, node_obs))
     return mean.reshape(n, mm, -1), log_std.reshape(n, mm, -1), d.reshape(n, mm)
-
-
-def nodes_to_obs(m, node_obs, obs):
-    """d bar [N, M] from each node (as o_t) to the world's observation (as goal)."""
-    n, mm = node_obs.shape[:2]
-    flat = node_obs.reshape(n * mm, *obs.shape[1:])
-    goal = jnp.broadcast_to(obs[:, None], node_obs.shape).reshape(flat.shape)
-    _, _, d = encode_distance(m, flat, goal, m.obs_features(flat))
-    return d.reshape(n, mm)
 
 
 def prior_tail_prob(z):

@@ -85,6 +85,16 @@ class ExploreConfig:
     def max_cycles(self) -> int:
         return math.ceil(self.time_limit_s * self.control_hz / self.horizon)
 
+    @classmethod
+    def from_env(cls, env_cfg, **overrides) -> ExploreConfig:
+        """Takes control_hz and the action limits from a sim EnvConfig (recon_jax.sim.env)."""
+        base = {
+            "control_hz": float(env_cfg.control_hz),
+            "max_linear": float(env_cfg.max_linear),
+            "max_angular": float(env_cfg.max_angular),
+        }
+        return cls(**{**base, **overrides})
+
     def params(self) -> ExploreParams:
         f = lambda v: jnp.asarray(v, jnp.float32)
         return ExploreParams(
@@ -166,12 +176,21 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
     return ExploreState(env_state, obs, goal, pose, g, buf, jnp.zeros(n, bool), zeros, key)
 
 
+def goal_test(mean, log_std, d_goal, key, p: ExploreParams):
+    """From p(z | o_t, o_g) and d bar: (sampled goal latent [N, L], feasible [N], arrived [N]).
+
+    Feasible: prior tail probability of the SAMPLED latent > eps (the paper tests z ~ p).
+    Arrived (the agent believes it is at the goal): feasible and d bar < delta1.
+    """
+    z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    feasible = am.prior_tail_prob(z) > p.eps
+    return z, feasible, feasible & (d_goal < p.delta1)
+
+
 def goal_check(m, obs, goal, feats, key, p: ExploreParams):
     """(d bar to goal [N], sampled goal latent [N, L], feasible [N], believed at goal [N])."""
     mean, log_std, d_goal = am.encode_distance(m, obs, goal, feats)
-    z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-    feasible = am.prior_tail_prob(z) > p.eps
-    return d_goal, z, feasible, feasible & (d_goal < p.delta1)
+    return (d_goal, *goal_test(mean, log_std, d_goal, key, p))
 
 
 def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key):
@@ -191,7 +210,9 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key):
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
         action = jnp.where(alive[:, None], action, 0.0)
         env_state, new_obs, info = env.step(env_state, action)
-        seg_ok = seg_ok & alive & ~info["collision"]
+        # Cut at the first collision (or stuck) like the offline data, and at the stop.
+        bad = info["collision"].astype(bool) | info.get("stuck", False)
+        seg_ok = seg_ok & alive & ~bad
         seg_len = seg_len + seg_ok.astype(jnp.int32)
         out = (obs, action, info["pose"].astype(jnp.float32), alive)
         return (env_state, new_obs, alive, seg_ok, seg_len), out
@@ -212,14 +233,20 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     m = agent.acting()
     key, k_goal, k_prior, k_front, k_nav = jax.random.split(s.key, 5)
     feats = m.obs_features(s.obs)
+    n, mm = s.graph.node_obs.shape[:2]
+    # One encoder call for o_t -> every node (association, LeastExploredNeighbor) and o_t -> o_g.
+    (n_mean, n_log_std, d_nodes), (g_mean, g_log_std, d_goal) = am.encode_distance_many(
+        m, [am.obs_node_pairs(s.obs, feats, s.graph.node_obs), (s.obs, s.goal, feats)]
+    )
+    n_mean, n_log_std = n_mean.reshape(n, mm, -1), n_log_std.reshape(n, mm, -1)
+    d_nodes = d_nodes.reshape(n, mm)
     # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.
-    n_mean, n_log_std, d_nodes = am.obs_to_nodes(m, s.obs, feats, s.graph.node_obs)
     v, _ = jax.vmap(G.associate)(d_nodes, s.graph)
     nb = jax.vmap(G.least_explored_neighbor, in_axes=(0, 0, None))(s.graph, v, p.delta2)
     take = lambda x: jnp.take_along_axis(x, nb[:, None, None], axis=1)[:, 0]
     d_nb = jnp.take_along_axis(d_nodes, nb[:, None], axis=1)[:, 0]
     # Encode the relative goal; the while-loop test "not reached goal".
-    d_goal, z_goal, feasible, arrived = goal_check(m, s.obs, s.goal, feats, k_goal, p)
+    z_goal, feasible, arrived = goal_test(g_mean, g_log_std, d_goal, k_goal, p)
     active = ~s.done & ~arrived
     # Choose the subgoal latent.
     z_prior = jax.random.normal(k_prior, z_goal.shape)
@@ -235,9 +262,12 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     steps_taken = jnp.sum(moving, axis=1).astype(jnp.int32)
     pose_h = jnp.where((steps_taken > 0)[:, None], poses[:, -1], s.pose)
     # AssociateToVertex(o_H), count += 1; ExpandGraph(o_H) in worlds that drove this cycle.
-    feats_h = m.obs_features(obs_h)
-    _, _, d_h_nodes = am.obs_to_nodes(m, obs_h, feats_h, s.graph.node_obs)
-    d_nodes_h = am.nodes_to_obs(m, s.graph.node_obs, obs_h)
+    flat_nodes = s.graph.node_obs.reshape(n * mm, *obs_h.shape[1:])
+    feats_h, feats_nodes = jnp.split(m.obs_features(jnp.concatenate([obs_h, flat_nodes])), [n])
+    pairs_to = am.obs_node_pairs(obs_h, feats_h, s.graph.node_obs)  # o_H -> node j
+    pairs_from = (flat_nodes, pairs_to[0], feats_nodes)  # node j -> o_H
+    (_, _, d_h_nodes), (_, _, d_nodes_h) = am.encode_distance_many(m, [pairs_to, pairs_from])
+    d_h_nodes, d_nodes_h = d_h_nodes.reshape(n, mm), d_nodes_h.reshape(n, mm)
     v_h, _ = jax.vmap(G.associate)(d_h_nodes, s.graph)
     g = jax.vmap(G.increment_count)(s.graph, v_h)
     g, new = jax.vmap(G.add_node, in_axes=(0, 0, 0, 0, 0, None))(

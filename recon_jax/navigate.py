@@ -111,15 +111,19 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     def step(carry, k):
         env_state, obs, alive, pos, z, sub_steps, fresh, steps = carry
         feats = m.obs_features(obs)
-        _, _, _, arrived = E.goal_check(m, obs, s.goal, feats, k, p)
-        alive = alive & ~arrived
         tgt = _target(path, path_len, pos)
-        _, _, d_sub = am.encode_distance(m, obs, _image(g, s.goal, tgt), feats)
+        nxt = _target(path, path_len, pos + 1)
+        # One encoder call: o_t -> goal, current subgoal, next subgoal (adopted on a switch).
+        (gm, gls, d_goal), (m_cur, _, d_sub), (m_nxt, _, _) = am.encode_distance_many(
+            m,
+            [(obs, s.goal, feats), (obs, _image(g, s.goal, tgt), feats),
+             (obs, _image(g, s.goal, nxt), feats)],
+        )  # fmt: skip
+        _, _, arrived = E.goal_test(gm, gls, d_goal, k, p)
+        alive = alive & ~arrived
         switch = (tgt >= 0) & ((d_sub < p.delta1) | (sub_steps >= cfg.horizon))
         pos = pos + switch.astype(jnp.int32)
-        mean2, _, _ = am.encode_distance(
-            m, obs, _image(g, s.goal, _target(path, path_len, pos)), feats
-        )
+        mean2 = jnp.where(switch[:, None], m_nxt, m_cur)
         z = jnp.where((fresh | switch)[:, None], mean2, z)
         sub_steps = jnp.where(switch | fresh, 0, sub_steps)
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)

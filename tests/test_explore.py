@@ -122,6 +122,7 @@ def test_infeasible_goal_explores_from_frontier_and_overflow_is_flagged(oracle_s
         assert G.check_graph(jax.tree.map(lambda x, i=i: x[i], g)) == []
 
 
+@pytest.mark.slow  # ~40-50 s CPU: compiles the MobileNet cycle, navigation and fine-tuning
 def test_untrained_model_with_finetuning_is_sane():
     env = ToyEnv(2)
     model = LatentGoalModel(MCFG, rngs=nnx.Rngs(0))
