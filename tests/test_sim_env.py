@@ -56,7 +56,9 @@ def rollout(env):
             done2 = hit & ~active
             action = action.at[2].set(jnp.where(done2[2], 0.0, action[2]))
             state, obs, info = env.step(state, action)
-            bs_next = robot.backup_trigger(bs_next, info["collision"], key, bcfg)
+            bs_next = robot.backup_trigger(
+                bs_next, info["collision"], jax.random.split(key, N), bcfg
+            )
             hit = hit | info["collision"]
             return (state, bs_next, hit), (obs, info, active)
 

@@ -44,11 +44,12 @@ def backup_init(num_worlds: int) -> BackupState:
 
 
 def backup_trigger(
-    bs: BackupState, trigger, key, cfg: BackupConfig = BackupConfig()
+    bs: BackupState, trigger, keys, cfg: BackupConfig = BackupConfig()
 ) -> BackupState:
-    """Start the manoeuvre where trigger [N] is True and none is running yet."""
+    """Start the manoeuvre where trigger [N] is True and none is running yet; keys [N] (one
+    PRNG key per world, so a world's turn direction never depends on the batch) pick the turn."""
     start = trigger & (bs.remaining == 0)
-    sign = jnp.where(jax.random.bernoulli(key, 0.5, trigger.shape), 1.0, -1.0)
+    sign = jnp.where(jax.vmap(lambda k: jax.random.bernoulli(k, 0.5))(keys), 1.0, -1.0)
     return BackupState(
         remaining=jnp.where(start, cfg.total_steps, bs.remaining),
         turn_sign=jnp.where(start, sign, bs.turn_sign),

@@ -1,0 +1,181 @@
+"""Random-walk collection: policy statistics, RECON layout, reader round trip, kill + resume."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import h5py
+import jax
+import numpy as np
+import pytest
+
+from recon_jax import cli
+from recon_jax.sim import collect, scenes
+
+ARGS = [
+    "--worlds",
+    "2",
+    "--steps",
+    "36",
+    "--chunk-steps",
+    "12",
+    "--image-size",
+    "64x48",
+    "--seed",
+    "3",
+    "--no-progress",
+]
+N_FILES = 6
+
+
+def _cli(out: Path, cache: Path) -> subprocess.Popen:
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS="",
+        JAX_COMPILATION_CACHE_DIR=str(cache),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    )
+    return subprocess.Popen(
+        [sys.executable, "-m", "recon_jax.cli", "collect", "--out", str(out), *ARGS],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+
+
+def _kill_after_first_file(proc: subprocess.Popen, out: Path, seen: list) -> None:
+    while proc.poll() is None:
+        files = sorted(p.name for p in out.glob("jackal_*.hdf5"))
+        if files:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.02)
+    proc.wait()
+    seen.extend(sorted(p.name for p in out.glob("jackal_*.hdf5")))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """An uninterrupted run (in this process) and, meanwhile, a CLI run SIGKILLed after its
+    first file, then restarted to completion."""
+    full, resumed = tmp_path_factory.mktemp("full"), tmp_path_factory.mktemp("resumed")
+    cache = tmp_path_factory.mktemp("jax_cache")
+    b = _cli(resumed, cache)
+    at_kill: list = []
+    watcher = threading.Thread(target=_kill_after_first_file, args=(b, resumed, at_kill))
+    watcher.start()
+    worlds = scenes.generate_worlds(2, seed=3)
+    collect.collect(
+        full, worlds, steps=36, chunk_steps=12, seed=3, image_size=(64, 48), progress=False
+    )
+    watcher.join()
+    c = _cli(resumed, cache)
+    assert c.wait() == 0, c.stdout.read().decode()[-2000:]
+    return full, resumed, at_kill
+
+
+def test_kill_and_resume_gives_identical_files(runs):
+    full, resumed, at_kill = runs
+    assert 1 <= len(at_kill) < N_FILES  # really interrupted mid-collection
+    names = sorted(p.name for p in full.glob("jackal_*.hdf5"))
+    assert len(names) == N_FILES
+    assert sorted(p.name for p in resumed.glob("jackal_*.hdf5")) == names
+    assert not list(resumed.glob(".*.tmp"))
+    for n in names:
+        assert (full / n).read_bytes() == (resumed / n).read_bytes(), n
+
+
+def test_layout_and_labels(runs):
+    full, _, _ = runs
+    from PIL import Image
+
+    sessions = set()
+    for p in sorted(full.glob("jackal_*.hdf5")):
+        stem = p.stem.split("_")
+        assert len(stem) == 4 and stem[3] == "r00" and len(stem[1]) == 19
+        sessions.add(stem[1])
+        with h5py.File(p) as f:
+            t = f["collision/any"].shape[0]
+            assert t == 12
+            for k in (
+                "commands/linear_velocity",
+                "commands/angular_velocity",
+                "jackal/yaw",
+                "jackal/linear_velocity",
+                "jackal/angular_velocity",
+                "collision/physical",
+                "collision/stuck",
+            ):
+                assert f[k].shape == (t,), k
+            assert f["jackal/position"].shape == (t, 3)
+            img = Image.open(__import__("io").BytesIO(f["images/rgb_left"][0].tobytes()))
+            assert img.size == (64, 48)
+            anyc = f["collision/any"][:]
+            np.testing.assert_array_equal(
+                anyc, f["collision/physical"][:] | f["collision/stuck"][:]
+            )
+            v = f["commands/linear_velocity"][:]
+            assert np.all(np.abs(v) <= 1.5 + 1e-6)
+            # odometry agrees with the measured speed (0.25 s steps)
+            pos = f["jackal/position"][:, :2]
+            step = np.linalg.norm(np.diff(pos, axis=0), axis=1) * 4.0
+            meas = np.abs(f["jackal/linear_velocity"][1:])
+            assert np.all(np.abs(step - meas) < 0.35)
+    assert len(sessions) == 2  # one session per world
+
+
+def test_reader_reads_collected_files(runs):
+    full, _, _ = runs
+    from recon_jax.data import recon_h5
+
+    files = recon_h5.list_files(full)
+    assert len(files) == N_FILES
+    for p in files:
+        idx = recon_h5.index_file(p, check_images="full")
+        assert idx.num_steps == 12 and idx.segments
+        with h5py.File(p) as f:
+            col = f["collision/any"][:]
+        for a, b in idx.segments:
+            assert not col[a:b].any()
+
+
+def test_walk_is_time_correlated_and_batch_independent():
+    keys = jax.random.split(jax.random.key(0), 8)
+    ws = collect.walk_init(keys, 1.5, 2.0)
+    step = jax.jit(lambda ws, k: collect.walk_step(ws, k, 1.5, 2.0))
+    cmds = []
+    fold = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
+    for t in range(300):
+        a, ws = step(ws, fold(keys, t))
+        cmds.append(np.asarray(a))
+    c = np.stack(cmds)  # [T, N, 2]
+    assert c[..., 0].min() >= 0 and c[..., 0].max() <= 1.5 and np.abs(c[..., 1]).max() <= 2.0
+    w = c[..., 1] - c[..., 1].mean(0)
+    lag1 = (w[1:] * w[:-1]).mean() / (w * w).mean()
+    assert lag1 > 0.7  # commands persist (a uniform random policy has lag1 ~ 0)
+    assert np.abs(c[..., 1]).mean() > 0.3  # and it turns rather than driving straight
+    # world 0's commands do not depend on the batch size
+    ws2 = collect.walk_init(keys[:2], 1.5, 2.0)
+    a2, _ = collect.walk_step(ws2, jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys[:2]), 1.5, 2.0)
+    np.testing.assert_allclose(np.asarray(a2[0]), c[0, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["--steps", "1"], "--steps"),
+        (["--steps", "10", "--worlds", "0"], "--worlds"),
+        (["--steps", "10", "--image-size", "64by48"], "--image-size"),
+        (["--steps", "10", "--split", "test"], "--split"),
+        (["--steps", "10", "--family", "moon"], "--family"),
+    ],
+)
+def test_bad_flags_one_line(argv, msg, tmp_path, capsys):
+    rc = cli.main(["collect", "--out", str(tmp_path), *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and msg in err and err.count("\n") == 1
