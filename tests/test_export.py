@@ -186,3 +186,20 @@ def test_bad_inputs(model, tmp_path, capsys):
     rc = cli_main(["export", "--checkpoint", str(tmp_path / "missing"), "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert rc == 2 and "checkpoint directory not found" in err and len(err.splitlines()) == 1
+
+
+def test_cli_exports_a_checkpoint(model, tmp_path, capsys):
+    from recon_jax.checkpoint import save_model_only
+
+    ckpt = save_model_only(model, CFG, tmp_path / "ckpt")
+    out = tmp_path / "out"
+    rc = cli_main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--opset", "17",
+                   "--exploration", '{"eps": 0.05}'])  # fmt: skip
+    assert rc == 0 and "parity max abs diff" in capsys.readouterr().out
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["checkpoint"]["sha256"] == export.checkpoint_sha256(ckpt)
+    assert meta["exploration"]["eps"] == 0.05
+    (ckpt / "config").rename(tmp_path / "moved")  # an incomplete checkpoint: one-line error
+    rc = cli_main(["export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "out2")])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.splitlines()) == 1 and not (tmp_path / "out2").exists()

@@ -322,3 +322,17 @@ def test_predict_cli(export_dir, tmp_path, capsys):
     rc = robot_predict.main(["--export", str(tmp_path), "--obs", "x.png", "--goal", "y.png"])
     err = capsys.readouterr().err
     assert rc == 2 and "metadata.json" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_closed_loop_through_simulator(tmp_path):
+    """MJX frames -> shim -> commands -> MJX, 2 worlds x 10 steps (~30 s: the warp compile)."""
+    sys.path.insert(0, str(REPO / "experiments"))
+    import shim_closed_loop
+
+    export_dir = shim_closed_loop.random_export(tmp_path / "e", (64, 48), {"horizon_s": 0.5})
+    res = shim_closed_loop.run(export_dir, worlds=2, size=(64, 48), steps=10)
+    assert res["steps"] == 10  # the random model never "reaches" the 6 m goal
+    assert all(n >= 1 for n in res["map_nodes"])  # decisions every 2 steps fed the maps
+    # The biased random decoder drives forward at 0.5 m/s (within the env's limits): ~2 m moved.
+    assert all(0.5 < m < 3.0 for m in res["moved_m"])
