@@ -54,6 +54,17 @@ class ExploreConfig:
     path_max_len: int = 64
     stop_every_step: bool = True
     temporal_edges: bool = True
+    # Baseline / ablation hooks (recon_jax/baselines); the defaults are RECON.
+    # "random_actions": at the frontier execute a random action sequence (the data-collection
+    # random walk, scaled to the action limits) instead of a rollout to a prior-sampled latent
+    # (Alg. 1 line 7): the ECR / "Random Actions" ablation and ViNG.
+    subgoal_strategy: str = "recon"
+    # "random_neighbor": pick a uniformly random neighbour within delta2 instead of the least
+    # visited one (ViNG: no visitation counts).
+    frontier: str = "least_explored"
+    # False: no memory ("Reactive"): every cycle either rolls out to the goal latent (feasible)
+    # or explores from where the robot is; no nodes are added.
+    use_graph: bool = True
     # traced
     delta1: float = 4.0
     delta2: float = 15.0
@@ -104,6 +115,8 @@ class ExploreConfig:
             edge_threshold=f(self.edge_threshold),
             max_linear=f(self.max_linear),
             max_angular=f(self.max_angular),
+            prior_mean=f(0.0),
+            prior_std=f(1.0),
         )
 
 
@@ -117,6 +130,11 @@ class ExploreParams:
     edge_threshold: jax.Array
     max_linear: jax.Array
     max_angular: jax.Array
+    # The exploration prior, [] / [L] / [N, L]: N(0, I) for RECON; the "Vanilla Sampling"
+    # ablation passes a Gaussian fitted to its encoder's outputs (baselines.vanilla). Prior
+    # samples and the feasibility test both use it.
+    prior_mean: jax.Array
+    prior_std: jax.Array
 
 
 @struct.dataclass
@@ -183,7 +201,7 @@ def goal_test(mean, log_std, d_goal, key, p: ExploreParams):
     Arrived (the agent believes it is at the goal): feasible and d bar < delta1.
     """
     z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-    feasible = am.prior_tail_prob(z) > p.eps
+    feasible = am.prior_tail_prob((z - p.prior_mean) / p.prior_std) > p.eps
     return z, feasible, feasible & (d_goal < p.delta1)
 
 
@@ -193,21 +211,26 @@ def goal_check(m, obs, goal, feats, key, p: ExploreParams):
     return (d_goal, *goal_test(mean, log_std, d_goal, key, p))
 
 
-def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key):
+def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None):
     """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
 
     active [N]: worlds still exploring; they stop (zero action) when they believe they are at
-    the goal (cfg.stop_every_step). Returns (env_state, obs, alive [N], seg_len [N], frames
+    the goal (cfg.stop_every_step). ext: optional (actions [N, H, 2], use [N]): worlds with use
+    execute these open-loop actions instead of the policy (random action sequences).
+    Returns (env_state, obs, alive [N], seg_len [N], frames
     [N, H + 1, ...] (o_0 .. o_H), actions [N, H, 2], poses [N, H, 3], moving [N, H]).
     """
 
-    def step(carry, k):
+    def step(carry, xs):
+        k, ext_t = xs
         env_state, obs, alive, seg_ok, seg_len = carry
         feats = m.obs_features(obs)
         if cfg.stop_every_step:
             _, _, _, arrived = goal_check(m, obs, goal, feats, k, p)
             alive = alive & ~arrived
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
+        if ext is not None:
+            action = jnp.where(ext[1][:, None], ext_t, action)
         action = jnp.where(alive[:, None], action, 0.0)
         env_state, new_obs, info = env.step(env_state, action)
         # Cut at the first collision (or stuck) like the offline data, and at the stop.
@@ -220,8 +243,9 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key):
     n = obs.shape[0]
     init = (env_state, obs, active, active, jnp.zeros((n,), jnp.int32))
     keys = jax.random.split(key, cfg.horizon)
+    ext_seq = None if ext is None else jnp.moveaxis(ext[0], 1, 0)  # [H, N, 2]
     (env_state, obs_h, alive, _, seg_len), (frames, actions, poses, moving) = jax.lax.scan(
-        step, init, keys
+        step, init, (keys, ext_seq)
     )
     tm = lambda x: jnp.moveaxis(x, 0, 1)  # [H, N, ...] -> [N, H, ...]
     frames = jnp.concatenate([tm(frames), obs_h[:, None]], axis=1)
@@ -242,7 +266,12 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     d_nodes = d_nodes.reshape(n, mm)
     # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.
     v, _ = jax.vmap(G.associate)(d_nodes, s.graph)
-    nb = jax.vmap(G.least_explored_neighbor, in_axes=(0, 0, None))(s.graph, v, p.delta2)
+    delta2 = jnp.broadcast_to(p.delta2, (n,))  # scalar or per-world [N]
+    if cfg.frontier == "random_neighbor":
+        k_nb = jax.random.split(jax.random.fold_in(k_front, 1), n)
+        nb = jax.vmap(_random_neighbor)(s.graph, v, delta2, k_nb)
+    else:
+        nb = jax.vmap(G.least_explored_neighbor)(s.graph, v, delta2)
     take = lambda x: jnp.take_along_axis(x, nb[:, None, None], axis=1)[:, 0]
     d_nb = jnp.take_along_axis(d_nodes, nb[:, None], axis=1)[:, 0]
     # Encode the relative goal; the while-loop test "not reached goal".
@@ -252,12 +281,16 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     z_prior = jax.random.normal(k_prior, z_goal.shape)
     nb_mean, nb_log_std = take(n_mean), take(n_log_std)
     z_front = nb_mean + jnp.exp(nb_log_std) * jax.random.normal(k_front, nb_mean.shape)
-    at_frontier = d_nb < p.delta1
+    z_prior = p.prior_mean + p.prior_std * z_prior
+    at_frontier = (d_nb < p.delta1) | (not cfg.use_graph)
     mode = jnp.where(feasible, 0, jnp.where(at_frontier, 1, 2)).astype(jnp.int32)
     z_w = jnp.where((mode == 0)[:, None], z_goal, jnp.where((mode == 1)[:, None], z_prior, z_front))
+    ext = None
+    if cfg.subgoal_strategy == "random_actions":
+        ext = (_random_actions(jax.random.fold_in(k_prior, 1), n, cfg.horizon, p), mode == 1)
     # SubgoalNavigate.
     env_state, obs_h, alive, seg_len, frames, actions, poses, moving = subgoal_navigate(
-        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav
+        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext
     )
     steps_taken = jnp.sum(moving, axis=1).astype(jnp.int32)
     pose_h = jnp.where((steps_taken > 0)[:, None], poses[:, -1], s.pose)
@@ -270,14 +303,16 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     d_h_nodes, d_nodes_h = d_h_nodes.reshape(n, mm), d_nodes_h.reshape(n, mm)
     v_h, _ = jax.vmap(G.associate)(d_h_nodes, s.graph)
     g = jax.vmap(G.increment_count)(s.graph, v_h)
-    g, new = jax.vmap(G.add_node, in_axes=(0, 0, 0, 0, 0, None))(
-        g, obs_h, pose_h, d_h_nodes, d_nodes_h, p.edge_threshold
+    g, new = jax.vmap(G.add_node)(
+        g, obs_h, pose_h, d_h_nodes, d_nodes_h, jnp.broadcast_to(p.edge_threshold, (n,))
     )
     if cfg.temporal_edges:
         cur = jax.vmap(lambda gg, a, b: gg.dist[jnp.maximum(a, 0), jnp.maximum(b, 0)])(g, v, new)
         w = jnp.minimum(cur, steps_taken.astype(jnp.float32))
         g = jax.vmap(G.set_edge)(g, v, new, w)
     drove = steps_taken > 0
+    if not cfg.use_graph:
+        drove = jnp.zeros_like(drove)  # Reactive: the graph stays the start node
     g = jax.tree.map(lambda a, b: jnp.where(_bcast(drove, a), a, b), g, s.graph)
     buffer = _store(s.buffer, frames, actions, seg_len, drove & (seg_len > 0))
     new_state = ExploreState(
@@ -293,6 +328,32 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     )
     out = {"poses": poses, "moving": moving, "mode": mode, "d_goal": d_goal, "feasible": feasible}
     return new_state, out
+
+
+def _random_neighbor(g: G.GraphState, v, delta2, key):
+    """ViNG's frontier: a uniformly random node v' != v with E(v, v') < delta2 (v itself when
+    there is none), ignoring visitation counts."""
+    row = g.dist[jnp.maximum(v, 0)]
+    is_nb = g.valid & (row < delta2) & (jnp.arange(g.capacity) != v)
+    pick = jax.random.categorical(key, jnp.where(is_nb, 0.0, -jnp.inf))
+    return jnp.where(jnp.any(is_nb) & (v >= 0), pick, v).astype(jnp.int32)
+
+
+def _random_actions(key, n, horizon, p: ExploreParams):
+    """[N, H, 2] random action sequences: the time-correlated random walk of the offline data
+    collection (sim/collect.py), drawn at unit limits and scaled (the walk is linear in them)."""
+    from recon_jax.sim.collect import walk_init, walk_step  # no mujoco import
+
+    k0, k1 = jax.random.split(key)
+    ws = walk_init(jax.random.split(k0, n), 1.0, 1.0)
+
+    def body(ws, k):
+        a, ws = walk_step(ws, jax.random.split(k, n), 1.0, 1.0)
+        return ws, a
+
+    _, acts = jax.lax.scan(body, ws, jax.random.split(k1, horizon))
+    lim = jnp.stack(jnp.broadcast_arrays(p.max_linear, p.max_angular), -1).reshape(-1, 1, 2)
+    return jnp.moveaxis(acts, 0, 1) * lim
 
 
 def _bcast(mask, x):
