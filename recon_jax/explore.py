@@ -33,6 +33,7 @@ from flax import struct
 
 from recon_jax import agent_model as am
 from recon_jax import graph as G
+from recon_jax.errors import UserError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +95,13 @@ class ExploreConfig:
 
     @property
     def max_cycles(self) -> int:
-        return math.ceil(self.time_limit_s * self.control_hz / self.horizon)
+        """Exploration cycles within the time limit (whole cycles, never past the limit; >= 1)."""
+        return _whole_cycles(self.time_limit_s, self.control_hz, self.horizon)
+
+    @property
+    def nav_max_cycles(self) -> int:
+        """Navigation cycles within nav_time_limit_s (same rule as max_cycles)."""
+        return _whole_cycles(self.nav_time_limit_s, self.control_hz, self.horizon)
 
     @classmethod
     def from_env(cls, env_cfg, **overrides) -> ExploreConfig:
@@ -118,6 +125,11 @@ class ExploreConfig:
             prior_mean=f(0.0),
             prior_std=f(1.0),
         )
+
+
+def _whole_cycles(limit_s: float, hz: float, horizon: int) -> int:
+    # floor (with a little slack for float error): a run never drives past its time limit.
+    return max(1, math.floor(limit_s * hz / horizon + 1e-6))
 
 
 @struct.dataclass
@@ -376,6 +388,46 @@ def _store(buf: SegmentBuffer, frames, actions, seg_len, keep):
     )
 
 
+def env_jit(env, name, make):
+    """The jitted function `name` of this env, built by make() on first use.
+
+    Kept on the env object itself (so it lives and dies with the env): repeated runs on one env
+    (exploration then navigation, several sweeps, benchmarks) trace and compile once. `name`
+    must include every static setting the function closes over (e.g. the ExploreConfig).
+    """
+    cache = env.__dict__.setdefault("_recon_jit_cache", {})
+    if name not in cache:
+        cache[name] = make()
+    return cache[name]
+
+
+def start_episode(env, key, start_poses, goal_poses):
+    """(env_state, obs [N, h, w, 3], goal images [N, h, w, 3]) with the robots at start_poses
+    [N, 3] and the goal photos taken at goal_poses [N, 3]: one jitted call (compiled once per
+    env; an eager MJX-Warp reset + render costs seconds of op-by-op dispatch)."""
+
+    def make():
+        def start(k, s, g):
+            st = env.reset(k, s)
+            return st, env.observe(st), env.goal_images(st, g)
+
+        return jax.jit(start)
+
+    fn = env_jit(env, "start_episode", make)
+    return fn(key, jnp.asarray(start_poses, jnp.float32), jnp.asarray(goal_poses, jnp.float32))
+
+
+def check_resolution(obs, agent: am.AgentModel) -> None:
+    """The camera must render at the model's input size (no silent resizing)."""
+    want = tuple(agent.acting().cfg.image_shape)
+    got = tuple(obs.shape[1:])
+    if got != want:
+        raise UserError(
+            f"camera renders {got[1]}x{got[0]} but the model expects {want[1]}x{want[0]} "
+            "(build the env with the model's image size)"
+        )
+
+
 @dataclasses.dataclass
 class ExploreRun:
     """Host-side result of `run_exploration` (numpy arrays, one entry per world)."""
@@ -407,11 +459,12 @@ def run_exploration(
     p = cfg.params() if params is None else params
     k_reset, k_run, k_ft = jax.random.split(key, 3)
     start_poses = jnp.asarray(start_poses, jnp.float32)
-    env_state = env.reset(k_reset, start_poses)
-    obs = env.observe(env_state)
-    goal = env.goal_images(env_state, jnp.asarray(goal_poses, jnp.float32))
+    env_state, obs, goal = start_episode(env, k_reset, start_poses, goal_poses)
+    check_resolution(obs, agent)
     s = init_state(cfg, env_state, obs, goal, start_poses, k_run)
-    step_fn = jax.jit(lambda agent, p, s: cycle(env, cfg, agent, p, s))
+    step_fn = env_jit(
+        env, ("cycle", cfg), lambda: jax.jit(lambda a, p, s: cycle(env, cfg, a, p, s))
+    )
     if cfg.finetune:
         optimizer = optax.adam(cfg.learning_rate)
         opt_state = optimizer.init(agent.params)

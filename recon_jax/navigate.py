@@ -15,7 +15,6 @@ A jitted `nav_cycle` advances all N worlds by one horizon H:
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import jax
@@ -182,32 +181,120 @@ def run_navigation(
     start_poses,
     goal_poses,
     params: E.ExploreParams | None = None,
+    log=None,
 ) -> NavRun:
-    """Alg. 2 from start_poses [N, 3] to the goal images of goal_poses with graphs [N, ...]."""
+    """Alg. 2 from start_poses [N, 3] to the goal images of goal_poses with graphs [N, ...].
+
+    log(cycle, state, outputs), if given, is called after every cycle (progress displays).
+    """
     p = cfg.params() if params is None else params
     k_reset, k_run = jax.random.split(key)
     start = jnp.asarray(start_poses, jnp.float32)
-    env_state = env.reset(k_reset, start)
-    obs = env.observe(env_state)
-    goal = env.goal_images(env_state, jnp.asarray(goal_poses, jnp.float32))
-    s = jax.jit(lambda a, gr, es, o, gl, ps, k: init_nav(cfg, a, gr, es, o, gl, ps, k))(
-        agent, graph, env_state, obs, goal, start, k_run
+    env_state, obs, goal = E.start_episode(env, k_reset, start, goal_poses)
+    E.check_resolution(obs, agent)
+    init_fn = E.env_jit(
+        env,
+        ("init_nav", cfg),
+        lambda: jax.jit(lambda a, gr, es, o, gl, ps, k: init_nav(cfg, a, gr, es, o, gl, ps, k)),
     )
-    step_fn = jax.jit(lambda a, p, s: nav_cycle(env, cfg, a, p, s))
+    s = init_fn(agent, graph, env_state, obs, goal, start, k_run)
+    step_fn = E.env_jit(
+        env, ("nav_cycle", cfg), lambda: jax.jit(lambda a, p, s: nav_cycle(env, cfg, a, p, s))
+    )
     pieces = [[np.asarray(start[i])[None]] for i in range(obs.shape[0])]
     replans = np.zeros(obs.shape[0], int)
-    max_cycles = math.ceil(cfg.nav_time_limit_s * cfg.control_hz / cfg.horizon)
-    for _ in range(max_cycles):
+    for c in range(1, cfg.nav_max_cycles + 1):
         s, out = step_fn(agent, p, s)
         poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
         replans += np.asarray(out["replanned"]) & np.asarray(moving.any(axis=1))
         for i in range(len(pieces)):
             pieces[i].append(poses[i][moving[i]])
+        if log is not None:
+            log(c, s, out)
         if bool(jnp.all(s.done)):
             break
     return NavRun(
         s, [np.concatenate(pc) for pc in pieces], np.asarray(s.steps), np.asarray(s.done), replans
     )
+
+
+def world_t_star(cfg: E.ExploreConfig, occ_map, start_pose, goal_pose) -> float:
+    """T* (s) of one world on its true map (occ bool [G_y, G_x], origin, resolution)."""
+    occ, origin, res = occ_map
+    return metrics.t_star(
+        np.asarray(occ),
+        origin,
+        res,
+        np.asarray(start_pose, np.float64),
+        np.asarray(goal_pose, np.float64)[:2],
+        v_max=cfg.max_linear,
+        w_max=cfg.max_angular,
+    )
+
+
+def navigation_result(cfg: E.ExploreConfig, nav: NavRun, i, start_pose, goal_pose, t_star):
+    """Ground-truth scores of world i's navigation run: success, navigation_time_s, sct."""
+    m = metrics.episode_metrics(
+        positions=nav.trajectories[i],
+        goal_xy=np.asarray(goal_pose)[:2],
+        steps=nav.steps[i],
+        dt=cfg.dt,
+        time_limit_steps=cfg.nav_max_cycles * cfg.horizon,
+        t_star_s=t_star,
+    )
+    return {"success": bool(m["success"]), "navigation_time_s": m["time_s"], "sct": m["sct"]}
+
+
+def episode_result(
+    cfg: E.ExploreConfig,
+    ex: E.ExploreRun,
+    nav: NavRun,
+    i: int,
+    start_pose,
+    goal_pose,
+    occ_map,
+    *,
+    t_star=None,
+    world=None,
+    family="",
+    coverage_radius=1.0,
+) -> dict:
+    """World i's scores from an exploration run and the navigation run that followed it.
+
+    t_star: precomputed T* (s), else computed on occ_map. Success and SCT are from ground
+    truth. Includes host arrays: trajectory, nav_trajectory [T, 3] and graph (one world).
+    """
+    occ, origin, res = occ_map
+    start_pose, goal_pose = np.asarray(start_pose), np.asarray(goal_pose)
+    t_star = world_t_star(cfg, occ_map, start_pose, goal_pose) if t_star is None else t_star
+    me = metrics.episode_metrics(
+        positions=ex.trajectories[i],
+        goal_xy=goal_pose[:2],
+        steps=ex.steps[i],
+        dt=cfg.dt,
+        time_limit_steps=cfg.max_cycles * cfg.horizon,
+        t_star_s=t_star,
+    )
+    g_i = jax.tree.map(lambda x: np.asarray(x[i]), ex.state.graph)
+    return {
+        "world": int(i if world is None else world),
+        "family": family,
+        "goal_distance_m": float(np.hypot(*(goal_pose[:2] - start_pose[:2]))),
+        "t_star_s": float(t_star),
+        **navigation_result(cfg, nav, i, start_pose, goal_pose, t_star),
+        "explore_success": bool(me["success"]),
+        "exploration_time_s": me["time_s"],
+        "explore_sct": me["sct"],
+        "believed_at_goal": bool(ex.stopped[i]),
+        "graph_nodes": int(g_i.num_nodes),
+        "overflow": bool(g_i.overflow),
+        "area_covered_m2": metrics.area_covered(
+            ex.trajectories[i], np.shape(occ), origin, res, coverage_radius
+        ),
+        "trajectory": ex.trajectories[i],
+        "nav_trajectory": nav.trajectories[i],
+        "graph": g_i,
+    }
 
 
 def run_episodes(
@@ -221,72 +308,42 @@ def run_episodes(
     worlds=None,
     families=None,
     coverage_radius=1.0,
+    t_stars=None,
+    log=None,
 ):
     """Explore (Alg. 1) then navigate back to the goal from the start (Alg. 2) in N worlds.
 
     maps: per world (occupancy bool [G_y, G_x], origin (x, y), resolution) of the TRUE map
-    (planner.py convention), for T* and coverage. Returns (results: list of dicts, explore run,
-    nav run). Times are simulated seconds; success is judged from ground truth.
+    (planner.py convention), for T* and coverage; t_stars: optional precomputed T* per world.
+    log(phase, cycle, state, outputs) with phase "explore" | "navigate". Returns (results:
+    list of dicts, explore run, nav run). Times are simulated seconds; success is judged from
+    ground truth.
     """
     k_exp, k_nav = jax.random.split(key)
-    start_poses, goal_poses = (
-        np.asarray(start_poses, np.float32),
-        np.asarray(goal_poses, np.float32),
+    start_poses = np.asarray(start_poses, np.float32)
+    goal_poses = np.asarray(goal_poses, np.float32)
+    phase_log = (lambda ph: None) if log is None else (lambda ph: lambda *a: log(ph, *a))
+    ex = E.run_exploration(
+        env, agent, cfg, k_exp, start_poses, goal_poses, log=phase_log("explore")
     )
-    ex = E.run_exploration(env, agent, cfg, k_exp, start_poses, goal_poses)
-    nav = run_navigation(env, ex.agent, ex.state.graph, cfg, k_nav, start_poses, goal_poses)
-    results = []
-    limit_ex = cfg.max_cycles * cfg.horizon
-    limit_nav = math.ceil(cfg.nav_time_limit_s * cfg.control_hz / cfg.horizon) * cfg.horizon
-    for i in range(len(start_poses)):
-        occ, origin, res = maps[i]
-        occ = np.asarray(occ)
-        t_star = metrics.t_star(
-            occ,
-            origin,
-            res,
+    nav = run_navigation(
+        env, ex.agent, ex.state.graph, cfg, k_nav, start_poses, goal_poses,
+        log=phase_log("navigate"),
+    )  # fmt: skip
+    results = [
+        episode_result(
+            cfg,
+            ex,
+            nav,
+            i,
             start_poses[i],
-            goal_poses[i, :2],
-            v_max=cfg.max_linear,
-            w_max=cfg.max_angular,
-        )
-        me = metrics.episode_metrics(
-            positions=ex.trajectories[i],
-            goal_xy=goal_poses[i, :2],
-            steps=ex.steps[i],
-            dt=cfg.dt,
-            time_limit_steps=limit_ex,
-            t_star_s=t_star,
-        )
-        mn = metrics.episode_metrics(
-            positions=nav.trajectories[i],
-            goal_xy=goal_poses[i, :2],
-            steps=nav.steps[i],
-            dt=cfg.dt,
-            time_limit_steps=limit_nav,
-            t_star_s=t_star,
-        )
-        g_i = jax.tree.map(lambda x, i=i: np.asarray(x[i]), ex.state.graph)
-        results.append(
-            {
-                "world": int(worlds[i]) if worlds is not None else i,
-                "family": families[i] if families is not None else "",
-                "goal_distance_m": float(np.hypot(*(goal_poses[i, :2] - start_poses[i, :2]))),
-                "t_star_s": t_star,
-                "success": bool(mn["success"]),
-                "explore_success": bool(me["success"]),
-                "exploration_time_s": me["time_s"],
-                "navigation_time_s": mn["time_s"],
-                "sct": mn["sct"],
-                "explore_sct": me["sct"],
-                "graph_nodes": int(g_i.num_nodes),
-                "overflow": bool(g_i.overflow),
-                "area_covered_m2": metrics.area_covered(
-                    ex.trajectories[i], occ.shape, origin, res, coverage_radius
-                ),
-                "trajectory": ex.trajectories[i],
-                "nav_trajectory": nav.trajectories[i],
-                "graph": g_i,
-            }
-        )
+            goal_poses[i],
+            maps[i],
+            t_star=None if t_stars is None else t_stars[i],
+            world=None if worlds is None else worlds[i],
+            family="" if families is None else families[i],
+            coverage_radius=coverage_radius,
+        )  # fmt: skip
+        for i in range(len(start_poses))
+    ]
     return results, ex, nav
