@@ -1,0 +1,150 @@
+"""`recon train`: pretrain the latent goal model on RECON-layout HDF5 files (resumes by itself).
+
+Configs: defaults < --config FILE ({"model": {...}, "train": {...}}) < flags. When --workdir
+already holds a checkpoint, the model config comes from it and a flag or file that contradicts it
+is an error (train settings such as --steps may change). Multi-host: see recon_jax/train.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("train", help="pretrain the latent goal model (resumes from workdir)")
+    p.add_argument("--data", required=True, help="directory of RECON-layout .hdf5 files")
+    p.add_argument("--workdir", required=True, help="checkpoints, metrics.csv, config.json")
+    p.add_argument("--config", help='JSON file with keys "model" and "train"')
+    p.add_argument("--steps", type=int, help="total optimizer steps (default 10000)")
+    p.add_argument("--batch-size", type=int, help="global batch size (default 128)")
+    p.add_argument("--image-size", help="model input WxH (default 160x120)")
+    p.add_argument("--width", type=float, help="MobileNet width multiplier (default 1.0)")
+    p.add_argument("--beta", type=float, help="KL weight (default 1.0)")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default 1e-4)")
+    p.add_argument("--seed", type=int, help="init / sampling / data seed (default 0)")
+    p.add_argument("--bf16", action="store_true", default=None, help="bfloat16 compute")
+    p.add_argument(
+        "--no-bottleneck",
+        action="store_true",
+        default=None,
+        help="Vanilla Sampling ablation: deterministic z, no KL term",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _read_config_file(path):
+    from recon_jax.errors import UserError
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path}: config file not found") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}: not a readable JSON config ({e})") from None
+    if not isinstance(data, dict) or set(data) - {"model", "train"}:
+        raise UserError(f'{path}: expected a JSON object with keys "model" and/or "train"')
+    return data.get("model", {}), data.get("train", {})
+
+
+def _build(cls, base, updates: dict, source: str):
+    from recon_jax.errors import UserError
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(updates) - names)
+    if unknown:
+        raise UserError(f"{source}: unknown {cls.__name__} keys {unknown}")
+    try:
+        return dataclasses.replace(base, **updates)
+    except TypeError as e:
+        raise UserError(f"{source}: {e}") from None
+
+
+def resolve_configs(args):
+    """(ModelConfig, TrainConfig) from defaults, checkpoint, --config and flags (see module doc)."""
+    from recon_jax import checkpoint as ckpt
+    from recon_jax.config import ModelConfig, TrainConfig, parse_image_size
+    from recon_jax.errors import UserError
+
+    file_model, file_train = _read_config_file(args.config) if args.config else ({}, {})
+    flag_model = {}  # flag text -> field updates, kept apart to name the flag in errors
+    if args.image_size is not None:
+        w, h = parse_image_size(args.image_size)
+        flag_model[f"--image-size {args.image_size}"] = {"image_width": w, "image_height": h}
+    if args.width is not None:
+        flag_model[f"--width {args.width}"] = {"width": args.width}
+    if args.no_bottleneck:
+        flag_model["--no-bottleneck"] = {"bottleneck": False}
+    flag_train = {
+        k: v
+        for k, v in {
+            "steps": args.steps,
+            "batch_size": args.batch_size,
+            "beta": args.beta,
+            "learning_rate": args.lr,
+            "seed": args.seed,
+            "bf16": args.bf16,
+        }.items()
+        if v is not None
+    }
+
+    step = ckpt.latest_step(args.workdir)
+    if step is not None:
+        saved_model, saved_train = ckpt.read_configs(ckpt.checkpoints_dir(args.workdir) / str(step))
+        sources = [(str(args.config), file_model)] + list(flag_model.items())
+        for source, updates in sources:
+            for k, v in updates.items():
+                if getattr(saved_model, k, v) != v:
+                    raise UserError(
+                        f"{source} conflicts with the checkpoint in {args.workdir} "
+                        f"({k}={getattr(saved_model, k)!r}); use a new --workdir"
+                    )
+        model_cfg = saved_model
+        train_cfg = saved_train or TrainConfig()
+    else:
+        model_cfg = _build(ModelConfig, ModelConfig(), file_model, str(args.config))
+        for source, updates in flag_model.items():
+            model_cfg = _build(ModelConfig, model_cfg, updates, source)
+        train_cfg = TrainConfig()
+    train_cfg = _build(TrainConfig, train_cfg, file_train, str(args.config))
+    train_cfg = _build(TrainConfig, train_cfg, flag_train, "flags")
+    if train_cfg.steps < 1 or train_cfg.batch_size < 1:
+        raise UserError(f"--steps {train_cfg.steps} / --batch-size {train_cfg.batch_size}: >= 1")
+    return model_cfg, train_cfg
+
+
+def _maybe_init_distributed():
+    coord = os.environ.get("RECON_COORDINATOR")
+    if not coord:
+        return
+    import jax
+
+    if coord == "auto":
+        jax.distributed.initialize()
+    else:
+        jax.distributed.initialize(
+            coordinator_address=coord,
+            num_processes=int(os.environ["RECON_NUM_PROCESSES"]),
+            process_id=int(os.environ["RECON_PROCESS_ID"]),
+        )
+
+
+def run(args) -> int:
+    from recon_jax.errors import UserError
+
+    if not Path(args.data).is_dir():
+        raise UserError(f"--data {args.data}: not a directory")
+    _maybe_init_distributed()
+    from recon_jax import train as train_lib
+
+    model_cfg, train_cfg = resolve_configs(args)
+    result = train_lib.train(
+        args.data, args.workdir, model_cfg, train_cfg, progress=not args.no_progress
+    )
+    status = "stopped" if result.preempted else "done"
+    print(f"{status} at step {result.step}; checkpoints in {Path(args.workdir) / 'checkpoints'}")
+    return 0

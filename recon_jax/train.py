@@ -1,0 +1,270 @@
+"""Pretraining loop of the latent goal model: data -> sharded jitted steps -> metrics, checkpoints.
+
+`train(data_dir, workdir, model_cfg, train_cfg)` resumes from the latest checkpoint in workdir, so
+a killed run restarted with the same command ends with the same parameters as an uninterrupted
+one (the data iterator, optimizer state, step and PRNG key are all checkpointed, and the step key
+is fold_in(key, step)). Outputs in workdir: config.json, metrics.csv, checkpoints/<step>/.
+
+Multi-host launch (one process per host, each owning its local accelerators):
+
+    # on every host i of N, same command, same shared (or per-host mirrored) --data;
+    # --workdir must be on a filesystem every host can write (orbax writes one checkpoint):
+    RECON_COORDINATOR=host0:1234 RECON_NUM_PROCESSES=N RECON_PROCESS_ID=i \\
+        recon train --data /data/recon --workdir /shared/run1 --batch-size 1024
+
+`recon train` calls `jax.distributed.initialize(coordinator, N, i)` when RECON_COORDINATOR is
+set (on Slurm / TPU / Open MPI `RECON_COORDINATOR=auto` lets JAX detect the three values). Each
+process reads its own shard (per-process batch = batch_size // N) and
+`jax.make_array_from_process_local_data` assembles the global batch; the mesh spans all devices of
+all processes. Preemption: single-process runs save on SIGTERM; multi-process runs use orbax's
+synchronised preemption check (every host must stop at the same step).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from recon_jax import checkpoint as ckpt
+from recon_jax import train_state as ts
+from recon_jax.config import ModelConfig, TrainConfig
+from recon_jax.errors import UserError
+
+TRAIN_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "action_mae", "grad_norm")
+VAL_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "action_mae")
+CSV_FIELDS = ("step",) + TRAIN_KEYS + ("samples_per_s",) + tuple(f"val_{k}" for k in VAL_KEYS)
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """state: final TrainState; step: updates done; preempted: stopped early by a signal."""
+
+    state: ts.TrainState
+    step: int
+    preempted: bool
+    workdir: Path
+
+
+def default_iterator_fn(data_dir, model_cfg: ModelConfig, train_cfg: TrainConfig):
+    """`make(split, seed) -> grain iterator` over the RECON-layout files in data_dir."""
+
+    def make(split: str, seed: int):
+        from recon_jax.data import pipeline
+
+        out = pipeline.build_iterator(
+            data_dir,
+            model_cfg,
+            train_cfg,
+            split=split,
+            seed=seed,
+            process_index=jax.process_index(),
+            process_count=jax.process_count(),
+            num_workers=train_cfg.num_workers,
+        )
+        return out[0] if isinstance(out, tuple) else out
+
+    return make
+
+
+class _StopFlag:
+    """SIGTERM -> set a flag the loop polls between steps (saving inside a handler is unsafe)."""
+
+    def __init__(self):
+        self.set = False
+        self._old = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.set = True
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+
+
+class _MetricsLog:
+    """metrics.csv writer; on resume drops rows past the restored step (they were not saved)."""
+
+    def __init__(self, path: Path, resume_step: int, enabled: bool):
+        self.path, self.enabled = path, enabled
+        if not enabled:
+            return
+        rows = []
+        if resume_step > 0 and path.exists():
+            with path.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+        with path.open("w", newline="") as f:
+            w = csv.DictWriter(f, CSV_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+
+    def write(self, row: dict):
+        if self.enabled:
+            with self.path.open("a", newline="") as f:
+                csv.DictWriter(f, CSV_FIELDS).writerow(row)
+
+
+def _check_resume_config(workdir: Path, step: int, model_cfg: ModelConfig):
+    saved, _ = ckpt.read_configs(ckpt.checkpoints_dir(workdir) / str(step))
+    if saved != model_cfg:
+        diff = [
+            f"{f.name}={getattr(model_cfg, f.name)!r} (checkpoint: {getattr(saved, f.name)!r})"
+            for f in dataclasses.fields(ModelConfig)
+            if getattr(saved, f.name) != getattr(model_cfg, f.name)
+        ]
+        raise UserError(
+            f"{workdir}: checkpoint step {step} has a different model config: {', '.join(diff)}"
+        )
+
+
+def _validate(eval_step, state, val_it, val_state0, n_batches, mesh, beta):
+    """Mean eval metrics over the same first n_batches of the val split every time."""
+    val_it.set_state(val_state0)
+    out = []
+    for _ in range(n_batches):
+        try:
+            local = next(val_it)
+        except StopIteration:
+            break
+        out.append(eval_step(state, ts.global_batch(local, mesh), beta))
+    if not out:
+        return {}
+    out = jax.device_get(out)
+    return {f"val_{k}": float(np.mean([m[k] for m in out])) for k in VAL_KEYS}
+
+
+def train(
+    data_dir,
+    workdir,
+    model_cfg: ModelConfig,
+    train_cfg: TrainConfig,
+    *,
+    iterator_fn: Callable | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    on_step: Callable[[int, dict], None] | None = None,
+) -> TrainResult:
+    """Trains to train_cfg.steps, resuming from workdir's latest checkpoint if there is one.
+
+    iterator_fn(split, seed) -> grain DatasetIterator of per-process numpy batches; defaults to
+    recon_jax.data.pipeline over data_dir. Raises UserError on a non-finite loss (nothing is saved
+    after the last good checkpoint) or when workdir holds a checkpoint of another model config.
+    on_step(step, device_metrics), if given, runs after every step (hooks, tests).
+    """
+    workdir = Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    lead = jax.process_index() == 0
+    n_dev, n_proc = jax.device_count(), jax.process_count()
+    if train_cfg.batch_size % n_dev:
+        raise UserError(f"--batch-size {train_cfg.batch_size}: not divisible by {n_dev} devices")
+    mesh = ts.data_mesh()
+    train_step, eval_step = ts.cached_steps(train_cfg, mesh)
+    iterator_fn = iterator_fn or default_iterator_fn(data_dir, model_cfg, train_cfg)
+    beta = jnp.float32(train_cfg.beta)
+
+    start = ckpt.latest_step(workdir) or 0
+    if start:
+        _check_resume_config(workdir, start, model_cfg)
+    if lead:
+        (workdir / "config.json").write_text(
+            json.dumps(ckpt.configs_dict(model_cfg, train_cfg), indent=2, sort_keys=True)
+        )
+    train_it = iterator_fn("train", train_cfg.seed)
+    val_it = iterator_fn("val", train_cfg.seed) if train_cfg.val_every > 0 else None
+    val_state0 = val_it.get_state() if val_it is not None else None
+
+    mngr = ckpt.manager(workdir)
+    repl = ts.replicated(mesh)
+    if start:
+        abstract = ts.abstract_train_state(model_cfg, train_cfg)
+        state = ckpt.restore_train_state(mngr, start, abstract, repl, train_it)
+        log(f"resumed from {mngr.directory}/{start}")
+    else:
+        state = ts.replicate_state(ts.init_train_state(model_cfg, train_cfg), mesh)
+    metrics_log = _MetricsLog(workdir / "metrics.csv", start, lead)
+
+    pbar = None
+    if progress and lead:
+        from tqdm.auto import tqdm
+
+        pbar = tqdm(total=train_cfg.steps, initial=start, desc="train", dynamic_ncols=True)
+
+    pending: list = []  # (step, device metrics) since the last flush: no host sync per step
+    window_t0 = time.perf_counter()
+
+    def flush(step: int, extra: dict | None = None):
+        nonlocal pending, window_t0
+        if not pending:
+            return
+        host = jax.device_get([m for _, m in pending])
+        for (s, _), m in zip(pending, host, strict=True):
+            if not math.isfinite(float(m["loss"])):
+                mngr.wait_until_finished()
+                good = mngr.latest_step()
+                where = f"step {good} in {mngr.directory}" if good is not None else "none"
+                raise UserError(f"non-finite loss at step {s}; last good checkpoint is {where}")
+        elapsed = time.perf_counter() - window_t0
+        row = {"step": step}
+        row.update({k: float(np.mean([m[k] for m in host])) for k in TRAIN_KEYS})
+        row["samples_per_s"] = len(host) * train_cfg.batch_size / max(elapsed, 1e-9)
+        row.update(extra or {})
+        metrics_log.write(row)
+        if pbar is not None:
+            pbar.set_postfix(
+                loss=f"{row['loss']:.3f}",
+                kl=f"{row['kl']:.2f}",
+                d_mae=f"{row['distance_mae_steps']:.2f}",
+                sps=f"{row['samples_per_s']:.0f}",
+            )
+        pending, window_t0 = [], time.perf_counter()
+
+    step, preempted = start, False
+    try:
+        with _StopFlag() as stop:
+            while step < train_cfg.steps:
+                local = next(train_it)
+                state, metrics = train_step(state, ts.global_batch(local, mesh), beta)
+                step += 1
+                pending.append((step, metrics))
+                if on_step is not None:
+                    on_step(step, metrics)
+                if pbar is not None:
+                    pbar.update(1)
+                stopping = stop.set if n_proc == 1 else mngr.reached_preemption(step)
+                do_val = val_it is not None and step % train_cfg.val_every == 0
+                do_ckpt = step % train_cfg.checkpoint_every == 0 or step == train_cfg.steps
+                if do_val or do_ckpt or stopping or step % train_cfg.log_every == 0:
+                    extra = None
+                    if do_val:
+                        extra = _validate(
+                            eval_step, state, val_it, val_state0, train_cfg.val_batches, mesh, beta
+                        )
+                    flush(step, extra)  # raises on a non-finite loss before anything is saved
+                if do_ckpt or stopping:
+                    ckpt.save(mngr, step, state, model_cfg, train_cfg, train_it, force=True)
+                if stopping:
+                    preempted = True
+                    log(f"stopped by signal at step {step}; checkpoint saved, rerun to resume")
+                    break
+            flush(step)
+    finally:
+        mngr.wait_until_finished()
+        mngr.close()
+        if pbar is not None:
+            pbar.close()
+    return TrainResult(state=state, step=step, preempted=preempted, workdir=workdir)

@@ -1,0 +1,88 @@
+"""Eq. 2 terms against hand-computed values, and the beta / no-bottleneck invariants."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from recon_jax import losses
+from recon_jax.config import ModelConfig
+from recon_jax.models.goal_model import LatentGoalModel
+
+LOG2PI = math.log(2 * math.pi)
+
+
+def test_gaussian_nll_hand_values():
+    # y = (1, 2), mean = 0, std = (1, 2): standardised residuals (1, 1), so
+    # nll = 2 * 0.5 + (log 1 + log 2) + 2 * 0.5 * log(2 pi) = 1 + log 2 + log(2 pi)
+    y = jnp.array([1.0, 2.0])
+    nll = losses.gaussian_nll(y, jnp.zeros(2), jnp.log(jnp.array([1.0, 2.0])))
+    assert float(nll) == pytest.approx(1 + math.log(2) + LOG2PI, rel=1e-6)
+    # at the mean with unit std only the normaliser remains: K/2 log(2 pi), batched over [2, 3]
+    nll = losses.gaussian_nll(jnp.ones((2, 3)), jnp.ones((2, 3)), jnp.zeros((2, 3)))
+    np.testing.assert_allclose(nll, np.full(2, 1.5 * LOG2PI), rtol=1e-6)
+
+
+def test_kl_to_standard_normal_hand_values():
+    # mean (1, 0), std (1, 2): 0.5 * [(1 + 1 - 1 - 0) + (0 + 4 - 1 - 2 log 2)] = 2 - log 2
+    kl = losses.kl_to_standard_normal(jnp.array([1.0, 0.0]), jnp.log(jnp.array([1.0, 2.0])))
+    assert float(kl) == pytest.approx(2 - math.log(2), rel=1e-6)
+    # KL of the prior to itself is zero
+    assert float(losses.kl_to_standard_normal(jnp.zeros(64), jnp.zeros(64))) == 0.0
+
+
+def test_kl_matches_monte_carlo():
+    # E_p[log p(z) - log r(z)] estimated from 200k samples agrees with the closed form.
+    mean, log_std = jnp.array([0.5, -1.0, 0.2]), jnp.array([-0.3, 0.4, 0.0])
+    z = mean + jnp.exp(log_std) * jax.random.normal(jax.random.key(0), (200_000, 3))
+    log_p = -losses.gaussian_nll(z, mean, log_std)
+    log_r = -losses.gaussian_nll(z, jnp.zeros(3), jnp.zeros(3))
+    mc = float(jnp.mean(log_p - log_r))
+    assert mc == pytest.approx(float(losses.kl_to_standard_normal(mean, log_std)), abs=0.02)
+
+
+def _batch(b=4, hw=(32, 32), seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        "obs": rng.integers(0, 256, (b, *hw, 3), dtype=np.uint8),
+        "goal": rng.integers(0, 256, (b, *hw, 3), dtype=np.uint8),
+        "action": rng.normal(size=(b, 2)).astype(np.float32),
+        "distance": rng.uniform(0, 20, b).astype(np.float32),
+    }
+
+
+def _jitted_loss(cfg):
+    graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
+
+    @jax.jit
+    def f(state, batch, key, beta):
+        return losses.recon_loss(nnx.merge(graphdef, state, copy=True), batch, key, beta)
+
+    return lambda batch, key, beta: f(state, batch, key, jnp.float32(beta))
+
+
+def test_beta_adds_exactly_mean_kl():
+    loss_fn = _jitted_loss(ModelConfig(image_width=32, image_height=32, width=0.25))
+    batch, key = _batch(), jax.random.key(3)
+    loss0, m0 = loss_fn(batch, key, 0.0)
+    loss1, m1 = loss_fn(batch, key, 1.0)
+    loss2, _ = loss_fn(batch, key, 2.5)
+    assert float(m0["kl"]) > 0
+    np.testing.assert_allclose(loss1 - loss0, m0["kl"], rtol=1e-5)
+    np.testing.assert_allclose(loss2 - loss0, 2.5 * m0["kl"], rtol=1e-5)
+    np.testing.assert_allclose(loss0, m0["nll"], rtol=1e-6)
+    np.testing.assert_allclose(m0["nll"], m1["nll"], rtol=1e-6)  # same key, same z
+
+
+def test_no_bottleneck_has_zero_kl_and_deterministic_z():
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, bottleneck=False)
+    loss_fn = _jitted_loss(cfg)
+    batch = _batch()
+    loss_a, m_a = loss_fn(batch, jax.random.key(0), 1.0)
+    loss_b, m_b = loss_fn(batch, jax.random.key(1), 1.0)
+    assert float(m_a["kl"]) == 0.0
+    np.testing.assert_array_equal(loss_a, loss_b)  # different keys, same z = encoder mean
+    np.testing.assert_allclose(loss_a, m_a["nll"], rtol=1e-6)

@@ -1,0 +1,210 @@
+"""Train step (sharded == single device, overfits), loop (resume, SIGTERM, NaN), `recon train`."""
+
+import csv
+import json
+import os
+import signal
+
+import grain
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from recon_jax import checkpoint as ckpt
+from recon_jax import cli
+from recon_jax import train as train_lib
+from recon_jax import train_state as ts
+from recon_jax.config import ModelConfig, TrainConfig
+from recon_jax.data import synthetic
+from recon_jax.errors import UserError
+
+MODEL = ModelConfig(image_width=32, image_height=32, width=0.25)
+B = 8
+
+
+def random_batch(seed, b=B, hw=(32, 32)):
+    rng = np.random.default_rng(seed)
+    return {
+        "obs": rng.integers(0, 256, (b, *hw, 3), dtype=np.uint8),
+        "goal": rng.integers(0, 256, (b, *hw, 3), dtype=np.uint8),
+        "action": rng.normal(0, 0.5, (b, 2)).astype(np.float32),
+        "distance": rng.integers(0, 20, b).astype(np.float32),
+    }
+
+
+def fake_iterator_fn(batches):
+    """An in-memory grain iterator (checkpointable) cycling over the given batches."""
+    return lambda split, seed: iter(grain.MapDataset.source(batches).repeat().to_iter_dataset())
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fast_compile():
+    # XLA:CPU compiles of the two MobileNets dominate these tests; skipping most optimisations
+    # halves them (measured 22 s -> 10 s per step function) and costs little at these sizes.
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+def params_of(state):
+    return jax.device_get(jax.tree.leaves((state.params, state.batch_stats)))
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("recon_data")
+    synthetic.write_synthetic_dataset(d, sessions=3, files_per_session=1, num_steps=24)
+    return d
+
+
+# SGD for the equivalence test: Adam's first steps are ~lr * sign(grad), so parameters with a
+# ~0 gradient flip direction on reduction-order noise (measured: 9 of 461k after one step, 20%
+# off by > 1e-6 after two), which would hide real differences. SGD keeps errors proportional.
+SGD = optax.sgd(1e-7)  # gradient norms at init are ~2e4; larger steps make SGD unstable
+_SGD_STEPS: dict = {}
+
+
+def sgd_step(mesh):
+    """The train step with SGD, compiled once per mesh for the whole session."""
+    if mesh not in _SGD_STEPS:
+        _SGD_STEPS[mesh] = ts.make_train_step(TrainConfig(batch_size=B), mesh, tx=SGD)
+    return _SGD_STEPS[mesh]
+
+
+def run_sgd_steps(mesh, batches):
+    state = ts.init_train_state(MODEL, TrainConfig(batch_size=B), tx=SGD)
+    if mesh is not None:
+        state = ts.replicate_state(state, mesh)
+    metrics = []
+    for b in batches:
+        state, m = sgd_step(mesh)(state, b if mesh is None else ts.global_batch(b, mesh), 1.0)
+        metrics.append(jax.device_get(m))
+    return state, metrics
+
+
+def assert_updates_close(s0, a, b):
+    """Total change since s0 agrees: sum |da - db| / sum |da| (measured 7e-6), and the
+    parameters and running statistics themselves agree elementwise (measured max 3.4e-5)."""
+    p0, pa, pb = params_of(s0), params_of(a), params_of(b)
+    num = sum(np.abs(x - y).sum() for x, y in zip(pa, pb, strict=True))
+    den = sum(np.abs(x - x0).sum() for x0, x in zip(p0, pa, strict=True))
+    assert den > 0 and num / den < 1e-3, (num, den)
+    for x, y in zip(pa, pb, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=5e-5)
+
+
+def test_sharded_step_matches_single_device():
+    assert jax.device_count() == 4
+    batches = [random_batch(i) for i in range(3)]
+    s1, m1 = run_sgd_steps(None, batches)
+    mesh = ts.data_mesh()
+    assert len(ts.global_batch(batches[0], mesh)["obs"].sharding.device_set) == 4
+    s4, m4 = run_sgd_steps(mesh, batches)
+    assert int(s1.step) == int(s4.step) == 3
+    for a, b in zip(m1, m4, strict=True):
+        np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-4)
+        np.testing.assert_allclose(a["grad_norm"], b["grad_norm"], rtol=1e-3)
+    s0 = ts.init_train_state(MODEL, TrainConfig(batch_size=B), tx=SGD)
+    assert_updates_close(s0, s1, s4)  # params and BatchNorm running statistics
+
+
+def test_overfits_a_fixed_batch():
+    tcfg = TrainConfig(batch_size=B)  # paper lr 1e-4, beta 1; shares the compiled step above
+    mesh = ts.data_mesh()
+    step, _ = ts.cached_steps(tcfg, mesh)
+    state = ts.replicate_state(ts.init_train_state(MODEL, tcfg), mesh)
+    batch = ts.global_batch(random_batch(7), mesh)
+    history = []
+    for _ in range(100):
+        state, m = step(state, batch, jnp.float32(1.0))
+        history.append(m)
+    history = jax.device_get(history)
+
+    def mean(key, sl):
+        return float(np.mean([h[key] for h in history[sl]]))
+
+    # measured (32x32, width 0.25, batch 8): loss 85 -> 6.8, nll 18 -> 3.5, kl 67 -> 3.3
+    assert mean("loss", slice(-5, None)) < 0.25 * mean("loss", slice(0, 5))
+    assert mean("nll", slice(-5, None)) < 0.5 * mean("nll", slice(0, 5))
+    assert mean("kl", slice(-5, None)) < 0.25 * mean("kl", slice(0, 5))
+
+
+def _cfg(steps, **kw):
+    base = dict(
+        batch_size=B, steps=steps, checkpoint_every=4, val_every=3, val_batches=2, log_every=2
+    )
+    return TrainConfig(**(base | kw))
+
+
+def test_resume_after_sigterm_matches_uninterrupted(data_dir, tmp_path):
+    straight = train_lib.train(data_dir, tmp_path / "a", MODEL, _cfg(6), progress=False)
+    assert straight.step == 6 and not straight.preempted
+
+    def kill_at_3(step, _metrics):
+        if step == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    first = train_lib.train(
+        data_dir, tmp_path / "b", MODEL, _cfg(6), progress=False, on_step=kill_at_3
+    )
+    assert first.preempted and first.step == 3
+    assert ckpt.latest_step(tmp_path / "b") == 3
+    resumed = train_lib.train(data_dir, tmp_path / "b", MODEL, _cfg(6), progress=False)
+    assert resumed.step == 6 and not resumed.preempted
+    for a, b in zip(params_of(straight.state), params_of(resumed.state), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+    with (tmp_path / "b" / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [2, 3, 4, 6]
+    assert all(float(r["samples_per_s"]) > 0 for r in rows)
+    val_rows = [r for r in rows if r["val_loss"]]
+    assert [int(r["step"]) for r in val_rows] == [3, 6]
+    saved = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert saved["model"]["image_width"] == 32 and saved["train"]["steps"] == 6
+
+    # inference users load the latest step of the workdir in eval mode
+    model, cfg = ckpt.load_model(tmp_path / "b")
+    assert cfg == MODEL
+    np.testing.assert_array_equal(
+        jax.device_get(model.decoder_head.kernel[...]),
+        jax.device_get(resumed.state.params["decoder_head"]["kernel"][...]),
+    )
+
+    with pytest.raises(UserError, match="different model config: width=0.5"):
+        train_lib.train(data_dir, tmp_path / "b", MODEL.__class__(32, 32, 0.5), _cfg(8))
+
+
+def test_nonfinite_loss_stops_without_saving(tmp_path):
+    batches = [random_batch(i) for i in range(6)]
+    batches[4]["action"][:] = np.nan  # step 5 consumes batch index 4
+    with pytest.raises(UserError) as e:
+        train_lib.train(
+            None,
+            tmp_path,
+            MODEL,
+            _cfg(8, checkpoint_every=2, val_every=0, log_every=1),
+            iterator_fn=fake_iterator_fn(batches),
+            progress=False,
+        )
+    ckdir = ckpt.checkpoints_dir(tmp_path)
+    assert str(e.value) == f"non-finite loss at step 5; last good checkpoint is step 4 in {ckdir}"
+    assert ckpt.latest_step(tmp_path) == 4
+
+
+def test_cli_train_and_conflicting_resume(data_dir, tmp_path, capsys):
+    args = ["train", "--data", str(data_dir), "--workdir", str(tmp_path / "w")]
+    small = ["--image-size", "32x32", "--width", "0.25", "--batch-size", "8"]
+    assert cli.main(args + small + ["--steps", "2", "--no-progress"]) == 0
+    assert ckpt.latest_step(tmp_path / "w") == 2
+    # resume: the model comes from the checkpoint; only --steps changes
+    assert cli.main(args + ["--steps", "3", "--batch-size", "8", "--no-progress"]) == 0
+    assert ckpt.latest_step(tmp_path / "w") == 3
+    capsys.readouterr()
+    assert cli.main(args + ["--steps", "4", "--width", "0.5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--width 0.5" in err and "0.25" in err
+    assert ckpt.latest_step(tmp_path / "w") == 3
