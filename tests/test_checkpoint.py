@@ -1,0 +1,153 @@
+"""Checkpoint round trips (train state + grain iterator, model-only), bad dirs, `recon predict`."""
+
+import json
+
+import grain
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+from PIL import Image
+
+from recon_jax import checkpoint as ckpt
+from recon_jax import cli
+from recon_jax import train_state as ts
+from recon_jax.commands import predict as predict_cmd
+from recon_jax.config import ModelConfig, TrainConfig
+from recon_jax.errors import UserError
+from recon_jax.models.goal_model import LatentGoalModel
+
+MODEL = ModelConfig(image_width=32, image_height=32, width=0.25)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fast_compile():
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+def leaves(tree):
+    return jax.device_get(jax.tree.leaves(tree))
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    """A model-only checkpoint whose BatchNorm statistics are not the init values."""
+    model = LatentGoalModel(MODEL, rngs=nnx.Rngs(3))
+    stats = nnx.state(model, nnx.BatchStat)
+    rng = np.random.default_rng(0)
+    nnx.update(model, jax.tree.map(lambda x: x + rng.uniform(0.1, 1, x.shape), stats))
+    path = ckpt.save_model_only(model, MODEL, tmp_path_factory.mktemp("m") / "model")
+    return path, model
+
+
+def test_save_model_only_round_trip(model_dir):
+    path, original = model_dir
+    loaded, cfg = ckpt.load_model(path)
+    assert cfg == MODEL
+    for a, b in zip(leaves(nnx.state(original)), leaves(nnx.state(loaded)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert loaded.decoder_net.layers[0].bn.use_running_average  # eval mode
+
+
+def test_train_state_and_iterator_round_trip(tmp_path):
+    tcfg = TrainConfig(batch_size=2, seed=5)
+    state = ts.init_train_state(MODEL, tcfg)
+    state = state.replace(step=state.step + 7)
+    data = grain.MapDataset.range(100).seed(1).shuffle().batch(2).repeat()
+    it = iter(data.to_iter_dataset())
+    for _ in range(3):
+        next(it)
+    mngr = ckpt.manager(tmp_path)
+    ckpt.save(mngr, 7, state, MODEL, tcfg, it)
+    mngr.wait_until_finished()
+    expected_next = next(it)
+    assert ckpt.latest_step(tmp_path) == 7
+
+    fresh = iter(data.to_iter_dataset())
+    abstract = ts.abstract_train_state(MODEL, tcfg)
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    restored = ckpt.restore_train_state(mngr, 7, abstract, device, fresh)
+    mngr.close()
+    np.testing.assert_array_equal(next(fresh), expected_next)  # data resumes at the next batch
+    assert int(restored.step) == 7
+    assert jax.tree.structure(restored.opt_state) == jax.tree.structure(state.opt_state)
+    for a, b in zip(
+        leaves((state.params, state.batch_stats, state.opt_state)),
+        leaves((restored.params, restored.batch_stats, restored.opt_state)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(jax.random.key_data(restored.rng), jax.random.key_data(state.rng))
+    assert ckpt.read_configs(tmp_path) == (MODEL, tcfg)
+    # inference users may point at the workdir, its checkpoints/ or the step directory
+    for where in (tmp_path, tmp_path / "checkpoints", tmp_path / "checkpoints" / "7"):
+        model, cfg = ckpt.load_model(where)
+        assert cfg == MODEL
+        np.testing.assert_array_equal(
+            jax.device_get(model.encoder_head.kernel[...]),
+            jax.device_get(state.params["encoder_head"]["kernel"][...]),
+        )
+
+
+def test_bad_checkpoint_dirs(tmp_path, model_dir):
+    with pytest.raises(UserError, match="checkpoint directory not found"):
+        ckpt.load_model(tmp_path / "missing")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UserError, match="not a directory"):
+        ckpt.load_model(tmp_path / "file")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UserError, match="no checkpoint found"):
+        ckpt.load_model(tmp_path / "empty")
+    # a checkpoint whose stored config no longer matches its arrays
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(model_dir[0], bad)
+    meta = bad / "config" / "metadata"
+    cfg = json.loads(meta.read_text())
+    cfg["model"]["latent_dim"] = 16
+    meta.write_text(json.dumps(cfg))
+    with pytest.raises(UserError, match="does not match its config") as e:
+        ckpt.load_model(bad)
+    assert "\n" not in str(e.value)
+    meta.write_text("{not json")
+    with pytest.raises(UserError, match="unreadable checkpoint config"):
+        ckpt.load_model(bad)
+
+
+def _png(path, seed, size=(64, 48)):
+    rng = np.random.default_rng(seed)
+    Image.fromarray(rng.integers(0, 256, (size[1], size[0], 3), dtype=np.uint8)).save(path)
+    return path
+
+
+def test_cli_predict(model_dir, tmp_path, capsys):
+    path, _ = model_dir
+    obs, goal = _png(tmp_path / "obs.png", 0), _png(tmp_path / "goal.jpg", 1)
+    argv = ["predict", "--checkpoint", str(path), "--obs", str(obs), "--goal", str(goal)]
+    assert cli.main(argv + ["--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"distance", "linear", "angular", "prior_logpdf"}
+
+    # same numbers from the library on images resized independently with Pillow
+    def resized(p):
+        return np.asarray(Image.open(p).convert("RGB").resize((32, 32), Image.BILINEAR))
+
+    model, _ = ckpt.load_model(path)
+    ref = predict_cmd.predict(model, resized(obs), resized(goal))
+    assert out == pytest.approx(ref, rel=1e-6)
+    # log N(z; 0, I) is at most its value at z = 0, -(64 / 2) log(2 pi)
+    assert out["prior_logpdf"] <= -32 * np.log(2 * np.pi) + 1e-4
+
+    assert cli.main(argv) == 0
+    assert "distance" in capsys.readouterr().out
+
+    (tmp_path / "junk.png").write_text("not an image")
+    for bad in (tmp_path / "nope.png", tmp_path / "junk.png"):
+        bad_argv = ["predict", "--checkpoint", str(path), "--obs", str(bad), "--goal", str(goal)]
+        assert cli.main(bad_argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(bad) in err
