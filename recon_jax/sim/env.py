@@ -55,6 +55,9 @@ class EnvConfig:
     contact_force_threshold: float = 1.0
     contacts_per_world: int = 16
     njmax: int = 48
+    # Also render planar depth (metres along the optical axis, 0 = no hit) into info["depth"]
+    # [N, H, W]; used by the Active Neural SLAM baseline's metric map (baselines/ans.py).
+    render_depth: bool = False
 
     @property
     def dt(self) -> float:
@@ -177,7 +180,7 @@ class BatchedEnv:
             nworld=n,
             cam_res=(cfg.image_width, cfg.image_height),
             render_rgb=True,
-            render_depth=False,
+            render_depth=cfg.render_depth,
             use_textures=True,
             use_shadows=False,
             enable_backface_culling=False,  # the camera sits inside the sky sphere
@@ -188,6 +191,7 @@ class BatchedEnv:
                 ctx.ray.assign(rays)
         self._rcp = self.rc.pytree()
         self._rgb_adr = int(self.rc.rgb_adr.numpy()[0])
+        self._depth_adr = int(self.rc.depth_adr.numpy()[0]) if cfg.render_depth else -1
         naconmax = n * cfg.contacts_per_world
         self._d0 = jax.jit(
             jax.vmap(
@@ -271,14 +275,36 @@ class BatchedEnv:
         return self._render(state.fields, state.data)[0]
 
     def _render(self, fields, d):
+        rgb, _, d = self._render_full(fields, d)
+        return rgb, d
+
+    def _render_full(self, fields, d):
+        """(rgb uint8 [N,H,W,3], planar depth float32 [N,H,W] or None, data)."""
         m = self._model(fields)
         d = self._place_camera(d)
         d = self._vmap(mjx.refit_bvh, 0)(m, d, self._rcp)
-        packed, _, d = self._vmap(mjx.render, 0)(m, d, self._rcp)
+        packed, depth, d = self._vmap(mjx.render, 0)(m, d, self._rcp)
         h, w = self.cfg.image_height, self.cfg.image_width
         packed = packed[:, self._rgb_adr : self._rgb_adr + h * w]
         rgb = jnp.stack([(packed >> 16) & 0xFF, (packed >> 8) & 0xFF, packed & 0xFF], -1)
-        return rgb.astype(jnp.uint8).reshape(-1, h, w, 3), d
+        if self.cfg.render_depth:
+            a = self._depth_adr
+            depth = depth[:, a : a + h * w].astype(jnp.float32).reshape(-1, h, w)
+        else:
+            depth = None
+        return rgb.astype(jnp.uint8).reshape(-1, h, w, 3), depth, d
+
+    def depth_bearings(self) -> np.ndarray:
+        """float32 [W]: bearing (rad, left positive) of each image column's centre-row ray, and
+        float32 [W] cos of its angle to the optical axis (planar depth / cos = range)."""
+        cfg = self.cfg
+        u = np.arange(cfg.image_width) + 0.5 - cfg.image_width / 2
+        if cfg.projection == "fisheye":
+            theta = u / ((cfg.image_width / 2) / math.radians(cfg.fov_deg / 2))
+        else:
+            fx = (cfg.image_width / 2) / math.tan(math.radians(min(cfg.fov_deg, 175) / 2))
+            theta = np.arctan(u / fx)
+        return (-theta).astype(np.float32), np.cos(theta).astype(np.float32)
 
     # -- dynamics -----------------------------------------------------------------------------
     def reset(
@@ -359,7 +385,7 @@ class BatchedEnv:
             & (want > 0.2)
             & (moved < cfg.stuck_ratio * want * cfg.stuck_window * cfg.dt)
         )
-        obs, d = self._render(state.fields, d)
+        obs, depth, d = self._render_full(state.fields, d)
         c, s = jnp.cos(yaw), jnp.sin(yaw)
         vel = jnp.stack([d.qvel[:, 0] * c + d.qvel[:, 1] * s, d.qvel[:, 2]], -1)
         info = {
@@ -369,6 +395,8 @@ class BatchedEnv:
             "stuck": stuck,
             "action": action,
         }
+        if depth is not None:
+            info["depth"] = depth
         state = state.replace(data=d, t=t, trail=trail, cmd_trail=cmd_trail)
         return state, obs, info
 
