@@ -1,0 +1,193 @@
+"""`recon sweep`: a grid of exploration settings x methods over batched sim worlds.
+
+Vectorisation: delta1, delta2 and eps are TRACED (ExploreParams): every grid point of them gets
+its own copy of the worlds in ONE batched env (per-world [N] params), so a whole (method, beta,
+H) group runs as one compiled program. beta is traced too but fine-tuning shares one model
+across the batch, so each beta is its own run (no recompile). H (horizon_s) sets array shapes
+(static): each value recompiles. Grid points batched together also share the fine-tuned
+weights, as worlds already do.
+
+Output: OUT/sweep.json ({"points": {key: {...settings, "results": [...], "mean": {...}}}}) and
+OUT/sweep.png (success / SCT / exploration time against each swept parameter). Resumable: a
+group whose points are all in sweep.json is skipped; the file is rewritten atomically after
+every group.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from pathlib import Path
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("sweep", help="sweep exploration settings and methods in sim")
+    p.add_argument("--checkpoint", required=True, help="model checkpoint (workdir or step dir)")
+    p.add_argument("--vanilla-checkpoint", help="no-bottleneck model for vanilla_sampling")
+    p.add_argument("--out", required=True)
+    p.add_argument("--worlds", type=int, default=4)
+    p.add_argument("--family", default=None)
+    p.add_argument("--split", default="heldout")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--goal-distance", type=float, default=None, help="metres (default: random)")
+    p.add_argument("--size-m", type=float, default=100.0)
+    p.add_argument("--delta1", default="4")
+    p.add_argument("--delta2", default="15")
+    p.add_argument("--eps", default="0.01")
+    p.add_argument("--beta", default="1")
+    p.add_argument("--horizon-s", default="5")
+    p.add_argument("--methods", default="recon")
+    p.add_argument("--time-limit-s", type=float, default=1200.0)
+    p.add_argument("--nav-time-limit-s", type=float, default=300.0)
+    p.add_argument("--no-finetune", action="store_true")
+    p.set_defaults(func=run)
+    return p
+
+
+TRACED = ("delta1", "delta2", "eps")
+OUTER = ("beta", "horizon_s")
+METRICS = ("success", "sct", "exploration_time_s", "navigation_time_s", "explore_success")
+
+
+def floats(text: str, flag: str) -> list[float]:
+    from recon_jax.errors import UserError
+
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise UserError(f"--{flag}: expected comma-separated numbers, got {text!r}") from None
+    if not vals:
+        raise UserError(f"--{flag}: no values")
+    return vals
+
+
+def point_key(method: str, setting: dict) -> str:
+    return ",".join([f"method={method}"] + [f"{k}={setting[k]:g}" for k in TRACED + OUTER])
+
+
+def groups(methods, grid: dict[str, list[float]]):
+    """[(method, outer setting, [traced settings])]: one batched run per entry."""
+    traced = [
+        dict(zip(TRACED, v, strict=True)) for v in itertools.product(*(grid[k] for k in TRACED))
+    ]
+    out = []
+    for m in methods:
+        for ov in itertools.product(*(grid[k] for k in OUTER)):
+            outer = dict(zip(OUTER, ov, strict=True))
+            out.append((m, outer, [{**t, **outer} for t in traced]))
+    return out
+
+
+def load(path: Path) -> dict:
+    if not path.exists():
+        return {"points": {}}
+    from recon_jax.errors import UserError
+
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}: unreadable sweep results ({e})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("points"), dict):
+        raise UserError(f"{path}: not a sweep.json (no 'points' object)")
+    return data
+
+
+def save(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def mean_row(rows: list[dict]) -> dict:
+    import numpy as np
+
+    return {k: float(np.mean([float(r[k]) for r in rows])) for k in METRICS}
+
+
+def plot(data: dict, grid: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    swept = [k for k in TRACED + OUTER if len(grid[k]) > 1] or ["delta1"]
+    fig, axes = plt.subplots(3, len(swept), figsize=(4 * len(swept), 9), squeeze=False)
+    pts = list(data["points"].values())
+    for j, k in enumerate(swept):
+        for method in sorted({p["method"] for p in pts}):
+            mine = sorted((p for p in pts if p["method"] == method), key=lambda p: p[k])
+            for i, metric in enumerate(("success", "sct", "exploration_time_s")):
+                xs = sorted({p[k] for p in mine})
+                ys = [sum(p["mean"][metric] for p in mine if p[k] == x)
+                      / sum(1 for p in mine if p[k] == x) for x in xs]  # fmt: skip
+                axes[i, j].plot(xs, ys, "o-", label=method)
+                axes[i, j].set_xlabel(k)
+                axes[i, j].set_ylabel(metric)
+    axes[0, 0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from recon_jax import agent_model as am
+    from recon_jax import baselines as B
+    from recon_jax import checkpoint as ckpt
+    from recon_jax.errors import UserError
+    from recon_jax.explore import ExploreConfig
+    from recon_jax.sim import scenes
+    from recon_jax.sim.env import BatchedEnv, EnvConfig
+
+    methods = B.parse_methods(args.methods)
+    grid = {k: floats(getattr(args, k), k.replace("_", "-")) for k in TRACED + OUTER}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "sweep.json"
+    data = load(path)
+    model, mcfg = ckpt.load_model(args.checkpoint)[:2]
+    agents = {True: am.split_model(model)}
+    if any(not m.bottleneck for m in methods):
+        if not args.vanilla_checkpoint:
+            raise UserError("--methods vanilla_sampling needs --vanilla-checkpoint")
+        agents[False] = am.split_model(ckpt.load_model(args.vanilla_checkpoint)[0])
+    worlds = scenes.generate_worlds(args.worlds, family=args.family, split=args.split,
+                                    seed=args.seed, size_m=args.size_m,
+                                    goal_distance_m=args.goal_distance)  # fmt: skip
+    n_pts = len(groups(methods[:1], {**grid, **{k: grid[k][:1] for k in OUTER}})[0][2])
+    rep = worlds.take(list(range(args.worlds)) * n_pts)
+    occ, origin, res = scenes.occupancy_grid(rep, resolution_m=0.5)
+    maps = [(occ[i], origin, res) for i in range(rep.num_worlds)]
+    env_cfg = EnvConfig(num_worlds=rep.num_worlds, image_width=mcfg.image_width,
+                        image_height=mcfg.image_height,
+                        render_depth=any(m.name == "ans" for m in methods))  # fmt: skip
+    env = BatchedEnv(env_cfg, rep)
+    for method, outer, pts in groups(methods, grid):
+        keys = [point_key(method.name, s) for s in pts]
+        if all(k in data["points"] for k in keys):
+            print(f"skip {method.name} {outer} (done)")
+            continue
+        cfg = ExploreConfig.from_env(env_cfg, horizon_s=outer["horizon_s"], beta=outer["beta"],
+                                     time_limit_s=args.time_limit_s,
+                                     nav_time_limit_s=args.nav_time_limit_s,
+                                     finetune=not args.no_finetune)  # fmt: skip
+        vals = {k: jnp.asarray([s[k] for s in pts], jnp.float32) for k in TRACED}
+        params = cfg.params().replace(**{k: jnp.repeat(v, args.worlds) for k, v in vals.items()})
+        opts = {"worlds": list(rep.index), "families": list(rep.family)}
+        res_all = method.run(env, agents[method.bottleneck], cfg, jax.random.key(args.seed),
+                             rep.start, rep.goal, maps, params=params, options=opts)  # fmt: skip
+        for j, (k, s) in enumerate(zip(keys, pts, strict=True)):
+            rows = [B.summary_row(r) for r in res_all[j * args.worlds : (j + 1) * args.worlds]]
+            rows = [{kk: (v.item() if isinstance(v, np.generic) else v) for kk, v in r.items()}
+                    for r in rows]  # fmt: skip
+            data["points"][k] = {"method": method.name, **s, "results": rows,
+                                 "mean": mean_row(rows)}  # fmt: skip
+            print(k, data["points"][k]["mean"])
+        save(path, data)
+    plot(data, grid, out / "sweep.png")
+    print(f"wrote {path} and {out / 'sweep.png'}")
+    return 0

@@ -1,0 +1,57 @@
+"""`recon sweep` grid bookkeeping: groups (traced points batched), keys, resume file, plot."""
+
+import json
+
+import pytest
+
+from recon_jax.commands import sweep as S
+from recon_jax.errors import UserError
+
+
+def test_groups_batch_traced_points_and_split_static_ones():
+    grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01, 0.1, 1.0],
+            "beta": [1.0], "horizon_s": [2.0, 5.0]}  # fmt: skip
+    gs = S.groups(["recon", "ecr"], grid)
+    # One batched run per (method, beta, H); each holds every (delta1, delta2, eps) point.
+    assert len(gs) == 2 * 1 * 2
+    for _, outer, pts in gs:
+        assert len(pts) == 2 * 1 * 3
+        assert all(p["horizon_s"] == outer["horizon_s"] for p in pts)
+    keys = {S.point_key(m, p) for m, _, pts in gs for p in pts}
+    assert len(keys) == 2 * 2 * 6  # all distinct
+    assert S.point_key("recon", gs[0][2][0]) == (
+        "method=recon,delta1=2,delta2=15,eps=0.01,beta=1,horizon_s=2"
+    )
+
+
+def test_resume_file_round_trip_and_bad_input(tmp_path):
+    path = tmp_path / "sweep.json"
+    assert S.load(path) == {"points": {}}
+    data = {"points": {"k": {"method": "recon", "mean": {"success": 0.5}}}}
+    S.save(path, data)
+    assert S.load(path) == data and not list(tmp_path.glob(".*tmp"))
+    path.write_text("[1, 2]")
+    with pytest.raises(UserError, match="sweep.json"):
+        S.load(path)
+    with pytest.raises(UserError, match="--eps"):
+        S.floats("0.1,x", "eps")
+
+
+def test_mean_and_plot(tmp_path):
+    rows = [{"success": True, "sct": 0.5, "exploration_time_s": 10.0, "navigation_time_s": 2.0,
+             "explore_success": True},
+            {"success": False, "sct": 0.0, "exploration_time_s": 30.0, "navigation_time_s": 4.0,
+             "explore_success": False}]  # fmt: skip
+    m = S.mean_row(rows)
+    assert m == {"success": 0.5, "sct": 0.25, "exploration_time_s": 20.0,
+                 "navigation_time_s": 3.0, "explore_success": 0.5}  # fmt: skip
+    grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01], "beta": [1.0],
+            "horizon_s": [5.0]}  # fmt: skip
+    pts = {}
+    for d1 in (2.0, 4.0):
+        p = {"method": "recon", "delta1": d1, "delta2": 15.0, "eps": 0.01, "beta": 1.0,
+             "horizon_s": 5.0, "mean": m}  # fmt: skip
+        pts[S.point_key("recon", p)] = p
+    S.plot({"points": pts}, grid, tmp_path / "sweep.png")
+    assert (tmp_path / "sweep.png").stat().st_size > 1000
+    json.dumps(pts)  # JSON-ready
