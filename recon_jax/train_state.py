@@ -99,8 +99,23 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def replicate_state(state: TrainState, mesh: Mesh) -> TrainState:
-    """Places every leaf of the state, replicated, on the mesh."""
-    return jax.device_put(state, replicated(mesh))
+    """Places every leaf of the state, replicated, on the mesh.
+
+    Multi-process: every process holds the same full values (same seed), and device_put cannot
+    target other hosts' devices, so each process contributes its copy as its local data.
+    """
+    sharding = replicated(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(state, sharding)
+
+    def put(x):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(
+                put(jax.random.key_data(x)), impl=jax.random.key_impl(x)
+            )
+        return jax.make_array_from_process_local_data(sharding, np.asarray(x), x.shape)
+
+    return jax.tree.map(put, state)
 
 
 def global_batch(local_batch: dict, mesh: Mesh) -> dict:

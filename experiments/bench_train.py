@@ -1,0 +1,154 @@
+"""Train-step throughput of the latent goal model (samples/s), and of the input pipeline.
+
+Paper config on an accelerator (160x120, width 1.0, batch 128 and larger, f32 and bf16):
+    python experiments/bench_train.py --batch-sizes 128,256,512 --dtypes f32,bf16 --out bench.json
+Small smoke run on CPU (~1 min on 2 cores):
+    python experiments/bench_train.py --image-size 64x48 --width 0.25 --batch-sizes 8 --steps 3
+Input pipeline (samples/s per CPU core of `recon_jax.data.pipeline`) when --data is given.
+
+Random uint8 batches are placed on the devices once, so the step timing excludes input. Reported
+time is the mean of --steps steps after --warmup steps (the first includes compilation), with the
+state donated as in training. Prints jax.devices()[0].device_kind; --out writes the results JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+
+def bench_step(model_cfg, batch, bf16, steps, warmup):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from recon_jax import train_state as ts
+    from recon_jax.config import TrainConfig
+
+    train_cfg = TrainConfig(batch_size=batch, bf16=bf16)
+    mesh = ts.data_mesh()
+    step = ts.make_train_step(train_cfg, mesh)
+    state = ts.replicate_state(ts.init_train_state(model_cfg, train_cfg), mesh)
+    rng = np.random.default_rng(0)
+    h, w, _ = model_cfg.image_shape
+    local = {
+        "obs": rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8),
+        "goal": rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8),
+        "action": rng.normal(size=(batch, 2)).astype(np.float32),
+        "distance": rng.integers(0, 20, batch).astype(np.float32),
+    }
+    data = ts.global_batch(local, mesh)
+    beta = jnp.float32(1.0)
+    t0 = time.perf_counter()
+    for _ in range(warmup):
+        state, metrics = step(state, data, beta)
+    jax.block_until_ready(metrics)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, metrics = step(state, data, beta)
+    jax.block_until_ready((state, metrics))
+    per_step = (time.perf_counter() - t0) / steps
+    return {
+        "batch_size": batch,
+        "dtype": "bf16" if bf16 else "f32",
+        "step_s": per_step,
+        "samples_per_s": batch / per_step,
+        "warmup_s": first,
+        "loss": float(metrics["loss"]),
+    }
+
+
+def bench_pipeline(data_dir, model_cfg, batch, num_workers, batches):
+    """Samples/s of the grain pipeline (decode + resize + relabel) and per CPU core used."""
+    from recon_jax.config import TrainConfig
+    from recon_jax.data import pipeline
+
+    train_cfg = TrainConfig(batch_size=batch, num_workers=num_workers)
+    out = pipeline.build_iterator(data_dir, model_cfg, train_cfg, num_workers=num_workers)
+    it = out[0] if isinstance(out, tuple) else out
+    next(it)  # opening files, starting workers
+    t0 = time.perf_counter()
+    for _ in range(batches):
+        next(it)
+    elapsed = time.perf_counter() - t0
+    if hasattr(it, "close"):
+        it.close()
+    cores = max(1, num_workers) if num_workers else 1
+    sps = batches * batch / elapsed
+    return {
+        "batch_size": batch,
+        "num_workers": num_workers,
+        "samples_per_s": sps,
+        "samples_per_s_per_core": sps / cores,
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch-sizes", default="128,256,512")
+    p.add_argument("--dtypes", default="f32,bf16")
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--image-size", default="160x120")
+    p.add_argument("--width", type=float, default=1.0)
+    p.add_argument("--data", help="also time the input pipeline over this RECON-layout dir")
+    p.add_argument("--workers", default="0", help="grain worker counts for --data, e.g. 0,4,8")
+    p.add_argument("--pipeline-batches", type=int, default=20)
+    p.add_argument("--out", help="write results JSON here")
+    args = p.parse_args(argv)
+
+    import jax
+
+    from recon_jax.config import ModelConfig, parse_image_size
+    from recon_jax.models.goal_model import count_params
+
+    w, h = parse_image_size(args.image_size)
+    model_cfg = ModelConfig(image_width=w, image_height=h, width=args.width)
+    kind = jax.devices()[0].device_kind
+    print(f"device: {kind} x{jax.device_count()}  jax {jax.__version__}  {args.image_size}")
+    from flax import nnx
+
+    from recon_jax.models.goal_model import LatentGoalModel
+
+    n_params = count_params(nnx.eval_shape(lambda: LatentGoalModel(model_cfg, rngs=nnx.Rngs(0))))
+    results = {
+        "device_kind": kind,
+        "device_count": jax.device_count(),
+        "jax": jax.__version__,
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "image_size": args.image_size,
+        "width": args.width,
+        "params": n_params,
+        "train_step": [],
+        "pipeline": [],
+    }
+    for dtype in args.dtypes.split(","):
+        for batch in (int(b) for b in args.batch_sizes.split(",")):
+            r = bench_step(model_cfg, batch, dtype == "bf16", args.steps, args.warmup)
+            results["train_step"].append(r)
+            print(
+                f"train {r['dtype']:4s} batch {batch:5d}: {r['samples_per_s']:10.1f} samples/s "
+                f"({1e3 * r['step_s']:.2f} ms/step, warm-up {r['warmup_s']:.1f} s)"
+            )
+    if args.data:
+        batch = int(args.batch_sizes.split(",")[0])
+        for workers in (int(x) for x in args.workers.split(",")):
+            r = bench_pipeline(args.data, model_cfg, batch, workers, args.pipeline_batches)
+            results["pipeline"].append(r)
+            print(
+                f"pipeline workers {workers}: {r['samples_per_s']:.1f} samples/s, "
+                f"{r['samples_per_s_per_core']:.1f} per core"
+            )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(results, f, indent=2)
+    return results
+
+
+if __name__ == "__main__":
+    main()
