@@ -5,6 +5,10 @@ Paper config on an accelerator (160x120, width 1.0, batch 128 and larger, f32 an
 Small smoke run on CPU (~1 min on 2 cores):
     python experiments/bench_train.py --image-size 64x48 --width 0.25 --batch-sizes 8 --steps 3
 Input pipeline (samples/s per CPU core of `recon_jax.data.pipeline`) when --data is given.
+Side by side with the PyTorch reference (experiments/torch_reference.py: torch.compile,
+channels_last, fused Adam, bf16 autocast) in the same run, on the same GPU, with --torch; the
+ratio JAX / PyTorch is printed per (dtype, batch):
+    python experiments/bench_train.py --batch-sizes 128,512 --dtypes f32,bf16 --torch
 
 Random uint8 batches are placed on the devices once, so the step timing excludes input. Reported
 time is the mean of --steps steps after --warmup steps (the first includes compilation), with the
@@ -99,6 +103,7 @@ def main(argv=None):
     p.add_argument("--workers", default="0", help="grain worker counts for --data, e.g. 0,4,8")
     p.add_argument("--pipeline-batches", type=int, default=20)
     p.add_argument("--out", help="write results JSON here")
+    p.add_argument("--torch", action="store_true", help="also run the PyTorch reference (CUDA)")
     args = p.parse_args(argv)
 
     import jax
@@ -135,6 +140,19 @@ def main(argv=None):
                 f"train {r['dtype']:4s} batch {batch:5d}: {r['samples_per_s']:10.1f} samples/s "
                 f"({1e3 * r['step_s']:.2f} ms/step, warm-up {r['warmup_s']:.1f} s)"
             )
+            if args.torch:
+                import sys
+
+                sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+                import torch_reference
+
+                t = torch_reference.benchmark(
+                    batch, h, w, width=args.width, bf16=dtype == "bf16", steps=args.steps
+                )
+                r["torch_samples_per_s"] = t
+                r["jax_over_torch"] = r["samples_per_s"] / t
+                print(f"      torch {dtype:4s} batch {batch:5d}: {t:10.1f} samples/s "
+                      f"-> JAX/PyTorch = {r['jax_over_torch']:.2f}x")  # fmt: skip
     if args.data:
         batch = int(args.batch_sizes.split(",")[0])
         for workers in (int(x) for x in args.workers.split(",")):
