@@ -1,0 +1,492 @@
+"""Shared pieces of the experiment scripts (table1.py, table2.py, coverage.py, nonstationary.py).
+
+- Flags shared by every script (`add_run_args`) and their checks.
+- Resumable chunked results (`ChunkStore`): the work is split into chunks (a batch of worlds,
+  for one method and goal distance where that applies); a finished chunk is one JSON file under
+  OUT/chunks/, written atomically with the settings it ran with. A rerun skips chunks whose
+  file exists, refuses (UserError) when their settings differ from the current flags, and
+  rebuilds the final outputs from all chunk files.
+- Episodes: `chunk_episodes` wraps recon_jax.episodes.build_episodes (worlds + batched env +
+  true maps) and keeps the last one, so that several methods of one chunk (and, in the tests,
+  several scripts on the same worlds) share one env and its compiled functions.
+- Statistics: percentile bootstrap confidence intervals (`bootstrap_ci`), mm:ss formatting.
+- The Table 1 / Table 2 driver (`run_table`): methods x goal distances x chunks of worlds ->
+  results.json, <name>.md (ours beside the paper) and <name>_per_env.png.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as `python experiments/x.py` from anywhere
+    sys.path.insert(0, str(REPO))
+
+from recon_jax.errors import UserError  # noqa: E402
+
+# Maps handed to the methods for T* and coverage: 0.5 m cells (T* on the whole 100 m map costs
+# ~0.35 s per world instead of ~1.9 s at 0.25 m; the lattice planner's T* differs by < 1%).
+MAP_RESOLUTION_M = 0.5
+METRICS = ("exploration_time_s", "navigation_time_s", "sct", "success", "explore_success")
+
+
+# -- flags ------------------------------------------------------------------------------------
+def add_run_args(p, *, worlds: int, explore: bool = True, minutes: float = 30.0) -> None:
+    p.add_argument("--checkpoint", required=True, help="model checkpoint (workdir or step dir)")
+    p.add_argument("--out", required=True, help="output directory (chunks/ keeps the progress)")
+    p.add_argument(
+        "--worlds", type=int, default=worlds,
+        help=f"worlds per chunk, run together in one batched env (default {worlds})",
+    )  # fmt: skip
+    p.add_argument("--split", default="heldout", help="scene split (default heldout)")
+    p.add_argument("--family", default=None, help="scene family (default: cycle the split's)")
+    p.add_argument("--seed", type=int, default=0, help="world and policy seed")
+    p.add_argument("--size-m", type=float, default=None, help="map side in m (default 100)")
+    p.add_argument("--horizon-s", type=float, default=5.0, help="subgoal horizon H (s)")
+    if explore:
+        p.add_argument(
+            "--max-minutes", type=float, default=minutes,
+            help=f"exploration time limit in simulated minutes (default {minutes:g})",
+        )  # fmt: skip
+        p.add_argument("--nav-max-minutes", type=float, default=5.0, help="navigation limit")
+        p.add_argument("--no-finetune", action="store_true", help="no fine-tuning (Eq. 2)")
+
+
+def check_run_args(args) -> None:
+    if args.worlds < 1:
+        raise UserError(f"--worlds: need at least 1 world per chunk, got {args.worlds}")
+    if args.seed < 0:
+        raise UserError(f"--seed: must be >= 0, got {args.seed}")
+    h = args.horizon_s
+    if not (math.isfinite(h) and 0 < h <= 60):
+        raise UserError(f"--horizon-s: must be in (0, 60] s, got {h}")
+    for flag in ("max_minutes", "nav_max_minutes"):
+        v = getattr(args, flag, None)
+        if v is not None and not (math.isfinite(v) and v * 60 >= h):
+            raise UserError(f"--{flag.replace('_', '-')}: must cover one horizon ({h} s), got {v}")
+
+
+def floats(text: str, flag: str) -> list[float]:
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise UserError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise UserError(f"{flag}: expected positive numbers, got {text!r}")
+    return vals
+
+
+def auto_size_m(args, goal_distances=()) -> float:
+    """--size-m, else the smallest map >= 100 m that fits the longest goal distance
+    (episodes.EpisodeSpec needs goal <= 0.8 * size - 8)."""
+    if args.size_m is not None:
+        return float(args.size_m)
+    longest = max(goal_distances, default=0.0)
+    return float(max(100.0, math.ceil((longest + 8.0) / 0.8)))
+
+
+def device_line() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return f"{jax.default_backend()} ({d.device_kind}, {jax.device_count()} device(s))"
+
+
+def say(tag: str, msg: str) -> None:
+    print(f"[{tag}] {msg}", flush=True)
+
+
+def entry(main) -> None:
+    """`sys.exit(main())` with a UserError as one line on stderr and exit status 2."""
+    try:
+        sys.exit(main())
+    except UserError as e:
+        sys.stderr.write(f"{Path(sys.argv[0]).name}: error: {e}\n")
+        sys.exit(2)
+
+
+# -- resumable chunks --------------------------------------------------------------------------
+def plain(v):
+    """JSON-safe copy of nested results: numpy scalars/arrays to Python, non-finite to None."""
+    if isinstance(v, dict):
+        return {str(k): plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return plain(v.tolist())
+    if isinstance(v, bool | np.bool_):
+        return bool(v)
+    if isinstance(v, int | np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    return v
+
+
+def write_json(path: Path, data) -> None:
+    """Atomic write (temp file + rename): a killed run never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(plain(data), indent=1))
+    os.replace(tmp, path)
+
+
+class ChunkStore:
+    """OUT/chunks/<name>.json per finished chunk, each holding the settings it ran with."""
+
+    def __init__(self, out, settings: dict):
+        self.dir = Path(out) / "chunks"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.settings = plain(settings)
+
+    def path(self, name: str) -> Path:
+        return self.dir / f"{name}.json"
+
+    def load(self, name: str) -> dict | None:
+        """The chunk's payload, or None when it has not finished yet."""
+        path = self.path(name)
+        if not path.exists():
+            return None
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"{path}: unreadable chunk result ({e}); delete it to rerun") from None
+        if not isinstance(data, dict) or "settings" not in data or "payload" not in data:
+            raise UserError(f"{path}: not a chunk result (no settings/payload); delete it")
+        diff = sorted(
+            k for k in set(data["settings"]) | set(self.settings)
+            if data["settings"].get(k) != self.settings.get(k)
+        )  # fmt: skip
+        if diff:
+            k = diff[0]
+            raise UserError(
+                f"{path}: ran with {k}={data['settings'].get(k)!r}, now {k}="
+                f"{self.settings.get(k)!r}; use another --out or the same flags"
+            )
+        return data["payload"]
+
+    def save(self, name: str, payload: dict) -> None:
+        write_json(self.path(name), {"settings": self.settings, "payload": payload})
+
+
+def chunk_ranges(total: int, per_chunk: int) -> list[range]:
+    """World index ranges of each chunk: [0, W), [W, 2W), ... (the last may be shorter)."""
+    return [range(s, min(s + per_chunk, total)) for s in range(0, total, per_chunk)]
+
+
+# -- episodes ----------------------------------------------------------------------------------
+_LAST_EPISODES: dict = {}
+
+
+def chunk_episodes(spec, idx, image_size, *, render_depth: bool = False):
+    """episodes.build_episodes for the worlds `idx` of `spec` (the same worlds a full batch
+    holds). The last result is kept: methods of one chunk share its env, so every jitted
+    function compiles once per env (explore.env_jit caches them on the env object)."""
+    from recon_jax import episodes
+
+    key = (spec, tuple(idx), tuple(image_size), bool(render_depth))
+    if key not in _LAST_EPISODES:
+        _LAST_EPISODES.clear()  # one env at a time: each holds a render context
+        overrides = {"render_depth": True} if render_depth else None
+        _LAST_EPISODES[key] = episodes.build_episodes(
+            spec, tuple(image_size), only=list(idx), env_overrides=overrides
+        )
+    return _LAST_EPISODES[key]
+
+
+def method_maps(ep) -> list:
+    """Per-world (occupancy, origin, resolution) true maps at MAP_RESOLUTION_M."""
+    from recon_jax.sim.scenes import occupancy_grid
+
+    occ, origin, res = occupancy_grid(ep.worlds, MAP_RESOLUTION_M)
+    return [(occ[i], np.asarray(origin), res) for i in range(ep.num_worlds)]
+
+
+def explore_config(ep, args, **overrides):
+    """ExploreConfig of the flags, with the env's rate and limits, and one graph slot per
+    exploration cycle (+ the start): the graph can never overflow within the time limit."""
+    import dataclasses
+
+    cfg = ep.explore_config(
+        horizon_s=args.horizon_s,
+        time_limit_s=60.0 * args.max_minutes,
+        nav_time_limit_s=60.0 * args.nav_max_minutes,
+        finetune=not args.no_finetune,
+        **overrides,
+    )
+    return dataclasses.replace(cfg, capacity=cfg.max_cycles + 1)
+
+
+def load_agent(checkpoint):
+    """(AgentModel, ModelConfig) of a checkpoint directory."""
+    from recon_jax import agent_model as am
+    from recon_jax import checkpoint as ckpt
+
+    model, mcfg = ckpt.load_model(checkpoint)
+    return am.split_model(model), mcfg
+
+
+# -- statistics --------------------------------------------------------------------------------
+def bootstrap_ci(values, *, stat=None, n_boot: int = 10_000, level: float = 0.95, seed: int = 0):
+    """(point estimate, lower, upper): percentile bootstrap over the first axis of `values`.
+
+    stat maps resamples [B, n, ...] to [B] (default: the mean over axis 1); the point estimate
+    is stat of the data itself. Empty input gives NaNs; one value gives a zero-width interval.
+    """
+    x = np.asarray(values, np.float64)
+    stat = stat or (lambda s: s.mean(axis=1))
+    n = len(x)
+    if n == 0:
+        return (math.nan, math.nan, math.nan)
+    point = float(stat(x[None])[0])
+    idx = np.random.default_rng(seed).integers(0, n, (n_boot, n))
+    boots = np.asarray(stat(x[idx]), np.float64)
+    lo, hi = np.percentile(boots, [50.0 * (1 - level), 50.0 * (1 + level)])
+    return (point, float(lo), float(hi))
+
+
+def summarize(rows: list[dict], keys=METRICS) -> dict:
+    """{"n": count, key: {"mean", "lo", "hi"}} with 95% bootstrap CIs (booleans as 0/1)."""
+    out = {"n": len(rows)}
+    for k in keys:
+        vals = [float(r[k]) for r in rows if r.get(k) is not None]
+        mean, lo, hi = bootstrap_ci(vals)
+        out[k] = {"mean": mean, "lo": lo, "hi": hi}
+    return out
+
+
+def mmss(seconds, decimals: int = 0) -> str:
+    """594 -> "09:54", (25.8, 1) -> "00:25.8" (the paper's tables)."""
+    if seconds is None or not math.isfinite(seconds):
+        return "-"
+    m, s = divmod(round(float(seconds), decimals), 60)
+    sec = f"{s:0{3 + decimals}.{decimals}f}" if decimals else f"{int(s):02d}"
+    return f"{int(m):02d}:{sec}"
+
+
+def fmt_ci(entry: dict, kind: str) -> str:
+    """'mean [lo, hi]' of a summarize() entry; kind "time" (mm:ss) or "frac"."""
+    f = (lambda v: mmss(v)) if kind == "time" else (lambda v: "-" if math.isnan(v) else f"{v:.2f}")
+    return f"{f(entry['mean'])} [{f(entry['lo'])}, {f(entry['hi'])}]"
+
+
+# -- plots -------------------------------------------------------------------------------------
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def per_env_chart(rows: list[dict], methods: list[str], path, title: str) -> None:
+    """Per-family grouped bars (like the paper's appendix figure): mean exploration time
+    (left) and navigation time (right) per method. Each bar stacks the share of successful
+    episodes (solid) and of failed ones (hatched: exploration / navigation did not reach the
+    goal, counted at the time they stopped or hit the limit)."""
+    plt = pyplot()
+    fams = sorted({r["family"] for r in rows})
+    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.6 * len(fams) * 2), 4.5), squeeze=False)
+    width = 0.8 / max(1, len(methods))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    panels = (("exploration_time_s", "explore_success", "exploration time (min)"),
+              ("navigation_time_s", "success", "navigation time (s)"))  # fmt: skip
+    for ax, (key, ok_key, label) in zip(axes[0], panels, strict=True):
+        scale = 60.0 if key == "exploration_time_s" else 1.0
+        for j, m in enumerate(methods):
+            for f_i, fam in enumerate(fams):
+                mine = [r for r in rows if r["method"] == m and r["family"] == fam]
+                if not mine:
+                    continue
+                n = len(mine)
+                good = sum(r[key] for r in mine if r[ok_key]) / n / scale
+                bad = sum(r[key] for r in mine if not r[ok_key]) / n / scale
+                x = f_i + (j - (len(methods) - 1) / 2) * width
+                c = colors[j % len(colors)]
+                ax.bar(x, good, width, color=c, label=m if f_i == 0 else None)
+                ax.bar(x, bad, width, bottom=good, color="white", edgecolor=c, hatch="///")
+        ax.set_xticks(range(len(fams)), fams, rotation=30, ha="right")
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"{title} (hatched: failed episodes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# -- Table 1 / Table 2 driver --------------------------------------------------------------------
+def add_table_args(p, *, methods_default: str) -> None:
+    add_run_args(p, worlds=25)
+    p.add_argument("--methods", default=methods_default, help="comma-separated METHODS names")
+    p.add_argument(
+        "--vanilla-checkpoint", default=None,
+        help="model trained with bottleneck=False, for vanilla_sampling (skipped without it)",
+    )  # fmt: skip
+    p.add_argument(
+        "--goal-distances", default="10,20,40,80", help="start-goal distances in m (default "
+        "10,20,40,80; the map grows to fit the longest)",
+    )  # fmt: skip
+    p.add_argument(
+        "--goals", type=int, default=25,
+        help="goals (worlds) per distance (default 25: 100 goals per method over 4 distances)",
+    )  # fmt: skip
+
+
+def table_agents(args, methods):
+    """({bottleneck: AgentModel}, methods kept, {skipped method: reason}, ModelConfig)."""
+    from recon_jax import checkpoint as ckpt
+
+    agent, mcfg = load_agent(args.checkpoint)
+    if not mcfg.bottleneck:
+        raise UserError(f"{args.checkpoint}: --checkpoint must be a bottleneck model")
+    agents, kept, skipped = {True: agent}, [], {}
+    for m in methods:
+        if not m.bottleneck and False not in agents:
+            if not args.vanilla_checkpoint:
+                skipped[m.name] = (
+                    "needs a no-bottleneck model (ModelConfig(bottleneck=False)): pass "
+                    "--vanilla-checkpoint DIR"
+                )
+                continue
+            vcfg = ckpt.read_configs(args.vanilla_checkpoint)[0]
+            if vcfg.bottleneck or vcfg.image_shape != mcfg.image_shape:
+                raise UserError(
+                    f"{args.vanilla_checkpoint}: --vanilla-checkpoint must be a bottleneck=False "
+                    f"model at {mcfg.image_width}x{mcfg.image_height}"
+                )
+            agents[False] = load_agent(args.vanilla_checkpoint)[0]
+        kept.append(m)
+    return agents, kept, skipped
+
+
+def run_table(args, *, name: str, title: str, paper: dict) -> int:
+    """Every method of --methods over --goals worlds per goal distance, in chunks of --worlds;
+    writes OUT/chunks/*.json, OUT/results.json, OUT/<name>.md, OUT/<name>_per_env.png.
+
+    paper: method -> (exploration s, navigation s, SCT) printed beside ours.
+    """
+    import jax
+
+    from recon_jax import baselines as B
+    from recon_jax.episodes import EpisodeSpec, json_ready
+
+    check_run_args(args)
+    if args.goals < 1:
+        raise UserError(f"--goals: need at least 1 goal per distance, got {args.goals}")
+    distances = floats(args.goal_distances, "--goal-distances")
+    methods = B.parse_methods(args.methods)
+    if not methods:
+        raise UserError("--methods: no method given")
+    say(name, f"device {device_line()}")
+    agents, methods, skipped = table_agents(args, methods)
+    for m, why in skipped.items():
+        say(name, f"SKIP {m}: {why}")
+    mcfg = agents[True].acting().cfg
+    size_m = auto_size_m(args, distances)
+    settings = {
+        "checkpoint": str(Path(args.checkpoint).resolve()),
+        "split": args.split, "family": args.family, "seed": args.seed, "size_m": size_m,
+        "horizon_s": args.horizon_s, "max_minutes": args.max_minutes,
+        "nav_max_minutes": args.nav_max_minutes, "finetune": not args.no_finetune,
+        "worlds_per_chunk": args.worlds,
+    }  # fmt: skip
+    store = ChunkStore(args.out, settings)
+    chunks = chunk_ranges(args.goals, args.worlds)
+    t_start = time.monotonic()
+    for k, d in enumerate(distances):
+        for c, idx in enumerate(chunks):
+            tag = f"d={d:g} m chunk {c + 1}/{len(chunks)} (worlds {idx.start}-{idx.stop - 1})"
+            names = {m.name: f"{m.name}_d{d:g}_c{c:03d}" for m in methods}
+            pending = [m for m in methods if store.load(names[m.name]) is None]
+            if not pending:
+                say(name, f"{tag}: done, skipped")
+                continue
+            spec = EpisodeSpec(
+                num_worlds=idx.stop, family=args.family, split=args.split,
+                seed=args.seed + k, goal_distance_m=d, size_m=size_m,
+            )  # fmt: skip
+            say(name, f"{tag}: building worlds and env ...")
+            ep = chunk_episodes(spec, idx, (mcfg.image_width, mcfg.image_height),
+                                render_depth=any(m.name == "ans" for m in pending))  # fmt: skip
+            cfg = explore_config(ep, args)
+            maps = method_maps(ep)
+            key = jax.random.fold_in(jax.random.key(args.seed), k * 100_003 + c)
+            for m in pending:
+                t0 = time.monotonic()
+                say(name, f"{tag}: {m.name} ...")
+                opts = {"worlds": list(idx), "families": list(ep.worlds.family)}
+                res = m.run(ep.env, agents[m.bottleneck], cfg, key, ep.starts, ep.goals, maps,
+                            options=opts)  # fmt: skip
+                rows = [{**json_ready(r)[0], "goal_distance_arg": d} for r in res]
+                wall = time.monotonic() - t0
+                ckpt = args.checkpoint if m.bottleneck else args.vanilla_checkpoint
+                store.save(names[m.name], {"method": m.name, "goal_distance_arg": d, "chunk": c,
+                                           "model": str(Path(ckpt).resolve()), "rows": rows,
+                                           "wall_s": wall, "device": device_line()})  # fmt: skip
+                ok = np.mean([r["success"] for r in rows])
+                say(name, f"{tag}: {m.name} done in {wall:.0f} s, nav success {ok:.2f}")
+    rows = [
+        r
+        for d in distances
+        for c in range(len(chunks))
+        for m in methods
+        for r in store.load(f"{m.name}_d{d:g}_c{c:03d}")["rows"]
+    ]
+    write_table_outputs(args.out, name, title, rows, [m.name for m in methods], distances,
+                        paper, skipped, settings)  # fmt: skip
+    say(name, f"wrote {args.out}/results.json, {name}.md, {name}_per_env.png "
+              f"({time.monotonic() - t_start:.0f} s)")  # fmt: skip
+    return 0
+
+
+def write_table_outputs(out, name, title, rows, methods, distances, paper, skipped, settings):
+    out = Path(out)
+    summary = {m: summarize([r for r in rows if r["method"] == m]) for m in methods}
+    by_dist = {
+        m: {f"{d:g}": summarize([r for r in rows if r["method"] == m
+                                 and r["goal_distance_arg"] == d]) for d in distances}
+        for m in methods
+    }  # fmt: skip
+    from recon_jax.baselines import METHODS
+
+    write_json(out / "results.json", {
+        "device": device_line(), "settings": settings, "methods": methods,
+        "goal_distances_m": distances, "summary": summary, "by_distance": by_dist,
+        "paper": {m: paper.get(m) for m in methods}, "skipped": skipped, "rows": rows,
+        "descriptions": {m: METHODS[m].description for m in methods},
+    })  # fmt: skip
+    lines = [f"# {title}", "",
+             f"{len(distances)} goal distances ({', '.join(f'{d:g}' for d in distances)} m), "
+             f"95% bootstrap CIs in brackets, paper numbers from the RECON paper. Device: "
+             f"{device_line()}.", "",
+             "| Method | n | Success | Expl. time | Expl. (paper) | Nav. time | Nav. (paper) "
+             "| SCT | SCT (paper) |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for m in methods:
+        s, p = summary[m], paper.get(m)
+        pe, pn, ps = (mmss(p[0]), mmss(p[1], 1 if p[1] % 1 else 0), f"{p[2]:.2f}") if p else "---"
+        lines.append(
+            f"| {m} | {s['n']} | {fmt_ci(s['success'], 'frac')} | "
+            f"{fmt_ci(s['exploration_time_s'], 'time')} | {pe} | "
+            f"{fmt_ci(s['navigation_time_s'], 'time')} | {pn} | {fmt_ci(s['sct'], 'frac')} | {ps} |"
+        )
+    lines += ["", "Success and mean exploration time (mm:ss) per goal distance:", "",
+              "| Method | " + " | ".join(f"{d:g} m" for d in distances) + " |",
+              "|---|" + "---|" * len(distances)]  # fmt: skip
+    for m in methods:
+        cells = [f"{by_dist[m][f'{d:g}']['success']['mean']:.2f} / "
+                 f"{mmss(by_dist[m][f'{d:g}']['exploration_time_s']['mean'])}"
+                 for d in distances]  # fmt: skip
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    for m, why in skipped.items():
+        lines += ["", f"Skipped {m}: {why}."]
+    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+    per_env_chart(rows, methods, out / f"{name}_per_env.png", title)

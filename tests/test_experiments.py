@@ -1,0 +1,199 @@
+"""The experiment scripts (experiments/*.py) end to end on CPU: real MJX worlds, a tiny untrained
+checkpoint, 2 worlds, a few seconds of simulated time; the statistics helpers by hand.
+
+The table, non-stationary and coverage tests share one world spec (2 junkyard worlds, goal at
+10 m, seed 0), so experiments/common.chunk_episodes hands them the same env and every jitted
+function compiles once (explore.env_jit caches them on the env).
+"""
+
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "experiments"))
+
+import common  # noqa: E402
+import coverage  # noqa: E402
+import nonstationary  # noqa: E402
+import table1  # noqa: E402
+import table2  # noqa: E402
+
+from recon_jax import baselines as B  # noqa: E402
+from recon_jax.errors import UserError  # noqa: E402
+
+FAST = ["--worlds", "2", "--family", "junkyard", "--horizon-s", "2", "--max-minutes", "0.1",
+        "--nav-max-minutes", "0.05", "--no-finetune"]  # fmt: skip
+TABLE = [*FAST, "--goal-distances", "10", "--goals", "2"]
+LIMIT_EX, LIMIT_NAV = 6.0, 2.0  # 0.1 min = 3 cycles of 2 s; 0.05 min = 1 cycle
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    from flax import nnx
+
+    from recon_jax.checkpoint import save_model_only
+    from recon_jax.config import ModelConfig
+    from recon_jax.models.goal_model import LatentGoalModel
+
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.25)
+    d = tmp_path_factory.mktemp("ckpt") / "tiny"
+    return str(save_model_only(LatentGoalModel(cfg, rngs=nnx.Rngs(0)), cfg, d))
+
+
+def _no_env(*a, **k):
+    raise AssertionError("a finished chunk was recomputed")
+
+
+def test_bootstrap_ci_hand_computed():
+    # [0, 0, 0, 1]: a resample's mean is k/4 with k ~ Binomial(4, 1/4): P(k = 0) = 0.316 > 2.5%,
+    # so the lower bound is 0; P(k <= 2) = 0.949 < 97.5% <= P(k <= 3) = 0.996: upper = 3/4.
+    assert common.bootstrap_ci([0, 0, 0, 1]) == (0.25, 0.0, 0.75)
+    # [0, 1]: means 0, 1/2, 1 with probabilities 1/4, 1/2, 1/4.
+    assert common.bootstrap_ci([0.0, 1.0]) == (0.5, 0.0, 1.0)
+    assert common.bootstrap_ci([3.0]) == (3.0, 3.0, 3.0)
+    assert all(math.isnan(v) for v in common.bootstrap_ci([]))
+    # A statistic of pairs: the ratio of means is 2 in every resample.
+    pairs = np.array([[2.0, 1.0], [6.0, 3.0], [4.0, 2.0]])
+    r = common.bootstrap_ci(pairs, stat=lambda s: s[..., 0].mean(1) / s[..., 1].mean(1))
+    assert r == pytest.approx((2.0, 2.0, 2.0))
+    # Wider intervals at a higher level, the same data.
+    x = np.random.default_rng(0).normal(size=50)
+    _, lo90, hi90 = common.bootstrap_ci(x, level=0.9)
+    m, lo99, hi99 = common.bootstrap_ci(x, level=0.99)
+    assert lo99 < lo90 < m < hi90 < hi99 and m == pytest.approx(x.mean())
+
+
+def test_mmss_like_the_paper():
+    assert common.mmss(594) == "09:54" and common.mmss(1416) == "23:36"
+    assert common.mmss(25.8, 1) == "00:25.8" and common.mmss(59.6) == "01:00"
+    assert common.mmss(float("nan")) == "-"
+    assert common.chunk_ranges(5, 2) == [range(0, 2), range(2, 4), range(4, 5)]
+
+
+def test_table1_outputs_resume_and_settings_check(ckpt, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "t1"
+    argv = ["--checkpoint", ckpt, "--out", str(out), *TABLE]
+    assert table1.main([*argv, "--methods", "recon,vanilla_sampling"]) == 0
+    log = capsys.readouterr().out
+    assert "device cpu" in log and "SKIP vanilla_sampling" in log
+    res = json.loads((out / "results.json").read_text())
+    assert res["methods"] == ["recon"] and "vanilla_sampling" in res["skipped"]
+    rows = res["rows"]
+    assert len(rows) == 2 and {r["world"] for r in rows} == {0, 1}
+    scalar_keys = set(B.RESULT_KEYS) - {"trajectory", "nav_trajectory", "graph"}
+    for r in rows:
+        assert scalar_keys | {"goal_distance_arg"} <= set(r) and r["family"] == "junkyard"
+        assert 0 <= r["exploration_time_s"] <= LIMIT_EX and 0 <= r["navigation_time_s"] <= LIMIT_NAV
+        assert r["goal_distance_m"] == pytest.approx(10.0, abs=1.0) and r["t_star_s"] > 5
+    s = res["summary"]["recon"]
+    assert s["n"] == 2
+    for k in common.METRICS:
+        assert s[k]["lo"] <= s[k]["mean"] <= s[k]["hi"]
+        assert s[k]["mean"] == pytest.approx(np.mean([float(r[k]) for r in rows]))
+    md = (out / "table1.md").read_text()
+    assert "| recon | 2 |" in md and "09:54" in md and "Skipped vanilla_sampling" in md
+    assert (out / "table1_per_env.png").stat().st_size > 5000
+    chunk = out / "chunks" / "recon_d10_c000.json"
+    stamp = chunk.stat().st_mtime_ns
+
+    # Rerun with one more method: the finished recon chunk is read back, only ecr runs.
+    calls = []
+
+    def fake_ecr(env, agent, cfg, key, starts, goals, maps, *, params=None, options=None):
+        calls.append(options["worlds"])
+        return [{**r, "method": "ecr"} for r in rows]
+
+    monkeypatch.setitem(B.METHODS, "ecr", dataclasses.replace(B.METHODS["ecr"], run=fake_ecr))
+    assert table1.main([*argv, "--methods", "recon,ecr"]) == 0
+    assert calls == [[0, 1]] and chunk.stat().st_mtime_ns == stamp
+    res2 = json.loads((out / "results.json").read_text())
+    assert res2["methods"] == ["recon", "ecr"] and len(res2["rows"]) == 4
+
+    # Everything finished: no env is built, outputs are rebuilt from the chunks alone.
+    monkeypatch.setattr(common, "chunk_episodes", _no_env)
+    capsys.readouterr()
+    assert table1.main([*argv, "--methods", "recon,ecr"]) == 0
+    assert "done, skipped" in capsys.readouterr().out
+    assert json.loads((out / "results.json").read_text())["rows"] == res2["rows"]
+    # Other flags than the chunks were run with: refused, naming the file and the flag.
+    with pytest.raises(UserError, match=r"recon_d10_c000.json: ran with max_minutes=0.1"):
+        table1.main([*argv, "--methods", "recon", "--max-minutes", "0.2"])
+    chunk.write_text("{")
+    with pytest.raises(UserError, match="unreadable chunk"):
+        table1.main([*argv, "--methods", "recon"])
+
+
+def test_table2_paper_numbers_and_vanilla_checks(ckpt, tmp_path, capsys):
+    out = tmp_path / "t2"
+    argv = ["--checkpoint", ckpt, "--out", str(out), *TABLE]
+    with pytest.raises(UserError, match="bottleneck=False"):
+        table2.main([*argv, "--vanilla-checkpoint", ckpt])
+    assert table2.main([*argv, "--methods", "recon,vanilla_sampling"]) == 0
+    assert "SKIP vanilla_sampling" in capsys.readouterr().out
+    md = (out / "table2.md").read_text()
+    assert "| recon | 2 |" in md and "09:56" in md and "00:25.8" in md
+    res = json.loads((out / "results.json").read_text())
+    assert res["paper"]["recon"] == [596.0, 25.8, 0.92]
+    assert (out / "table2_per_env.png").exists()
+
+
+def test_nonstationary_outputs(ckpt, tmp_path):
+    out = tmp_path / "ns"
+    argv = ["--checkpoint", ckpt, "--out", str(out), *FAST, "--num-worlds", "2",
+            "--goal-distance", "10", "--conditions", "sunny,new_obstacles"]  # fmt: skip
+    assert nonstationary.main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    conds = ["unchanged", "sunny", "new_obstacles"]
+    assert list(res["summary"]) == conds
+    rows = res["rows"]
+    assert len(rows) == 6 and [r["condition"] for r in rows[::2]] == conds
+    by = {(r["world"], r["condition"]): r for r in rows}
+    for w in (0, 1):
+        base = by[(w, "unchanged")]
+        for c in conds:
+            r = by[(w, c)]
+            # One exploration per world: its fields are the same under every condition.
+            assert r["exploration_time_s"] == base["exploration_time_s"]
+            assert r["graph_nodes"] == base["graph_nodes"] and r["family"] == "junkyard"
+            assert 0 <= r["navigation_time_s"] <= LIMIT_NAV and 0 <= r["sct"] <= 1
+        # Lighting leaves the map alone; new obstacles can only lengthen the shortest path.
+        assert by[(w, "sunny")]["t_star_s"] == pytest.approx(base["t_star_s"])
+        assert by[(w, "new_obstacles")]["t_star_s"] >= base["t_star_s"] - 1e-6
+    views = np.load(out / "chunks" / "views_c000.npy")
+    assert views.shape == (4, 48, 64, 3) and views.dtype == np.uint8
+    assert "| new_obstacles |" in (out / "nonstationary.md").read_text()
+    assert (out / "nonstationary.png").stat().st_size > 5000
+    with pytest.raises(UserError, match="--conditions"):
+        nonstationary.main([*argv[:-1], "fog"])
+
+
+def test_coverage_outputs_and_resume(ckpt, tmp_path, monkeypatch):
+    out = tmp_path / "cov"
+    argv = ["--checkpoint", ckpt, "--out", str(out), "--worlds", "2", "--num-worlds", "2",
+            "--family", "junkyard", "--horizon-s", "2", "--minutes", "0.1"]  # fmt: skip
+    assert coverage.main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    rows, s = res["rows"], res["summary"]
+    assert sorted((r["world"], r["mode"]) for r in rows) == [
+        (w, m) for w in (0, 1) for m in ("latent", "random")
+    ]
+    for r in rows:
+        assert len(r["trajectory"]) == 13  # 24 steps + the start, every 2nd pose
+        curve = r["area_curve"]
+        assert len(curve) == 10 and np.all(np.diff(curve) >= 0) and curve[-1] == r["area_m2"]
+        # Never faster than the 1.5 m/s limit; cells within 1 m of the path.
+        assert 0 < r["path_length_m"] <= 1.5 * 6.0 + 1e-3 and r["area_m2"] > 0
+        assert r["area_m2"] <= 2 * r["path_length_m"] * 1.5 + math.pi * 1.5**2
+    ratio = s["latent"]["mean"] / s["random"]["mean"]
+    assert s["ratio_latent_over_random"]["mean"] == pytest.approx(ratio)
+    assert "Ratio latent / random" in (out / "coverage.md").read_text()
+    assert (out / "coverage.png").stat().st_size > 5000
+    monkeypatch.setattr(coverage, "chunk_episodes", _no_env)
+    assert coverage.main(argv) == 0
+    assert json.loads((out / "results.json").read_text())["rows"] == rows
