@@ -417,6 +417,19 @@ def start_episode(env, key, start_poses, goal_poses):
     return fn(key, jnp.asarray(start_poses, jnp.float32), jnp.asarray(goal_poses, jnp.float32))
 
 
+def record_poses(pieces, poses, moving, stopped) -> None:
+    """Appends a cycle's driven poses (poses [N, H, 3] where moving [N, H]) to each world's
+    trajectory pieces; a world that stopped in this cycle (stopped [N]) also gets the pose it
+    came to rest at (the robot coasts for a moment after its last command, and success is
+    judged where it stands)."""
+    for i, pc in enumerate(pieces):
+        pc.append(poses[i][moving[i]])
+        if stopped[i] and not moving[i, -1]:
+            last = next(p[-1] for p in reversed(pc) if len(p))
+            if np.max(np.abs(poses[i, -1] - last)) > 1e-4:
+                pc.append(poses[i, -1:])
+
+
 def check_resolution(obs, agent: am.AgentModel) -> None:
     """The camera must render at the model's input size (no silent resizing)."""
     want = tuple(agent.acting().cfg.image_shape)
@@ -471,11 +484,13 @@ def run_exploration(
         ft = am.make_finetune(optimizer, batch_size=cfg.finetune_batch, chunk=cfg.finetune_chunk)
     pieces = [[np.asarray(start_poses[i])[None]] for i in range(obs.shape[0])]
     losses, c = [], 0
+    was_done = np.zeros(len(pieces), bool)
     for c in range(1, cfg.max_cycles + 1):
         s, out = step_fn(agent, p, s)
         poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
-        for i in range(len(pieces)):
-            pieces[i].append(poses[i][moving[i]])
+        done = np.asarray(s.done)
+        record_poses(pieces, poses, moving, done & ~was_done)
+        was_done = done
         if log is not None:
             log(c, s, out)
         if bool(jnp.all(s.done)):

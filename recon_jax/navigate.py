@@ -203,12 +203,14 @@ def run_navigation(
     )
     pieces = [[np.asarray(start[i])[None]] for i in range(obs.shape[0])]
     replans = np.zeros(obs.shape[0], int)
+    was_done = np.zeros(obs.shape[0], bool)
     for c in range(1, cfg.nav_max_cycles + 1):
         s, out = step_fn(agent, p, s)
         poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
         replans += np.asarray(out["replanned"]) & np.asarray(moving.any(axis=1))
-        for i in range(len(pieces)):
-            pieces[i].append(poses[i][moving[i]])
+        done = np.asarray(s.done)
+        E.record_poses(pieces, poses, moving, done & ~was_done)
+        was_done = done
         if log is not None:
             log(c, s, out)
         if bool(jnp.all(s.done)):

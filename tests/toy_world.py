@@ -165,3 +165,39 @@ class OracleModel(nnx.Module):
 
     def decode(self, z, obs):
         return self.decode_features(z, self.obs_features(obs))
+
+
+def stamp_pose(images, poses):
+    """Writes the row-0 pose codes of `poses` [N, 3] into images [N, H, W, 3] (uint8)."""
+    poses = jnp.asarray(poses, jnp.float32)
+    code = jnp.stack(
+        [
+            _code(poses[:, 0], -CODE_RANGE, CODE_RANGE),
+            _code(poses[:, 1], -CODE_RANGE, CODE_RANGE),
+            _code(jnp.mod(poses[:, 2] + math.pi, 2 * math.pi) - math.pi, -math.pi, math.pi),
+        ],
+        1,
+    )
+    return images.at[:, 0, :3].set(code)
+
+
+class PoseStampedEnv:
+    """Wraps the real sim BatchedEnv so its frames carry the ground-truth pose codes that
+    OracleModel reads (the rest of each frame is the real MJX-Warp render). Test-only: it hands
+    the oracle ground truth to check the exploration loop, not perception."""
+
+    def __init__(self, env):
+        self.env, self.cfg = env, env.cfg
+
+    def reset(self, key, start_poses=None):
+        return self.env.reset(key, start_poses)
+
+    def observe(self, state):
+        return stamp_pose(self.env.observe(state), self.env.pose(state))
+
+    def goal_images(self, state, poses):
+        return stamp_pose(self.env.goal_images(state, poses), poses)
+
+    def step(self, state, action):
+        state, obs, info = self.env.step(state, action)
+        return state, stamp_pose(obs, info["pose"]), info

@@ -1,0 +1,194 @@
+"""`recon explore`: RECON exploration (Alg. 1) then navigation (Alg. 2) in N simulated worlds.
+
+Writes OUT/results.json (one object per world), OUT/config.json, OUT/world_<i>/ (episode.json,
+graph.npz, trajectory.npy, nav_trajectory.npy, map.png, camera_strip.png) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def add_world_args(p, *, split_default="heldout") -> None:
+    """World-selection flags shared with `recon navigate`."""
+    p.add_argument("--family", default=None, help="scene family (default: cycle the split's)")
+    p.add_argument("--split", default=split_default, help="heldout | train")
+    p.add_argument("--seed", type=int, default=None, help="world seed (default 0)")
+    p.add_argument(
+        "--goal-distance", type=float, default=None,
+        help="start-goal distance in m (default: drawn from U(10, 0.4 * size))",
+    )  # fmt: skip
+    p.add_argument("--size-m", type=float, default=None, help="map side in m (default 100)")
+    p.add_argument(
+        "--horizon-s", type=float, default=None, help="subgoal horizon H in s (default 5)"
+    )
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "explore",
+        help="explore N simulated worlds with RECON, then navigate to the goal again",
+        description="Alg. 1 (explore until the agent believes it reached the goal image) and "
+        "Alg. 2 (reach it again from the start with the graph) on the batched MJX env.",
+    )
+    p.add_argument("--checkpoint", required=True, help="model checkpoint (workdir or step dir)")
+    p.add_argument("--worlds", type=int, default=4, help="number of worlds (run together)")
+    add_world_args(p)
+    p.add_argument("--max-minutes", type=float, default=20.0, help="exploration time limit")
+    p.add_argument("--nav-max-minutes", type=float, default=5.0, help="navigation time limit")
+    p.add_argument("--no-finetune", action="store_true", help="no fine-tuning while exploring")
+    p.add_argument(
+        "--capacity", type=int, default=None,
+        help="graph slots per world (default: one per cycle in the time limit, + 1)",
+    )  # fmt: skip
+    p.add_argument("--frames", type=int, default=8, help="frames per route in camera_strip.png")
+    p.add_argument(
+        "--max-pictures", type=int, default=None, help="draw PNGs for the first N worlds only"
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=run)
+
+
+def world_spec(args, num_worlds, saved=None):
+    """EpisodeSpec from the flags; unset flags fall back to `saved` (an episode.json), then
+    to the defaults."""
+    from recon_jax.episodes import EpisodeSpec
+
+    saved = saved or {}
+
+    def pick(flag, key, default):
+        return flag if flag is not None else saved.get(key, default)
+
+    spec = EpisodeSpec(
+        num_worlds=num_worlds,
+        family=pick(args.family, "family_arg", None),
+        split=pick(args.split, "split", "heldout"),
+        seed=pick(args.seed, "seed", 0),
+        goal_distance_m=pick(args.goal_distance, "goal_distance_arg", None),
+        size_m=pick(args.size_m, "size_m", 100.0),
+    )
+    spec.validate()
+    return spec
+
+
+def check_common(args) -> float:
+    """Validates flags shared by explore and navigate; returns the horizon in s."""
+    from recon_jax.errors import UserError
+
+    horizon = 5.0 if args.horizon_s is None else args.horizon_s
+    if not (math.isfinite(horizon) and 0 < horizon <= 60):
+        raise UserError(f"--horizon-s: must be in (0, 60] s, got {horizon}")
+    if args.size_m is not None and not (math.isfinite(args.size_m) and args.size_m >= 30):
+        raise UserError(f"--size-m: must be >= 30 m, got {args.size_m}")
+    nav = args.nav_max_minutes
+    if not (math.isfinite(nav) and nav * 60 >= horizon):
+        raise UserError(f"--nav-max-minutes: must cover one horizon ({horizon} s), got {nav}")
+    if not 1 <= args.frames <= 32:
+        raise UserError(f"--frames: must be in 1..32, got {args.frames}")
+    return horizon
+
+
+def load_agent(checkpoint):
+    """(AgentModel, ModelConfig) of a checkpoint; a bad directory is a UserError."""
+    from recon_jax import agent_model as am
+    from recon_jax.checkpoint import load_model
+
+    model, mcfg = load_model(checkpoint)
+    return am.split_model(model), mcfg
+
+
+def console():
+    from rich.console import Console
+
+    return Console(stderr=True, highlight=False)
+
+
+def print_table(rows, title, *, explore=True, limit=64) -> None:
+    """Per-world rows (results.json objects) and a mean row, as a rich table on stdout."""
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    cols = [("world", "world", "{}"), ("family", "family", "{}"),
+            ("goal_distance_m", "goal (m)", "{:.1f}"), ("success", "success", "{}")]  # fmt: skip
+    if explore:
+        cols += [("exploration_time_s", "explore (s)", "{:.1f}"),
+                 ("graph_nodes", "nodes", "{}")]  # fmt: skip
+    cols += [("navigation_time_s", "navigate (s)", "{:.1f}"), ("sct", "SCT", "{:.2f}"),
+             ("t_star_s", "T* (s)", "{:.1f}")]  # fmt: skip
+    table = Table(title=title)
+    for _, name, _ in cols:
+        table.add_column(name, justify="right")
+    fmt = lambda f, v: "-" if v is None else f.format(v)  # noqa: E731
+    for r in rows[:limit]:
+        table.add_row(*(fmt(f, r.get(k)) for k, _, f in cols))
+    if len(rows) > limit:
+        table.add_row(f"... {len(rows) - limit} more", *[""] * (len(cols) - 1))
+    mean = {}
+    for k, _, f in cols[2:]:
+        vals = [float(r[k]) for r in rows if r.get(k) is not None]
+        mean[k] = fmt(f, float(np.mean(vals))) if vals else "-"
+    table.add_section()
+    table.add_row(f"mean ({len(rows)})", "", *(mean[k] for k, _, _ in cols[2:]), style="bold")
+    import sys
+
+    Console(width=None if sys.stdout.isatty() else 140).print(table)
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from recon_jax.errors import UserError
+
+    horizon = check_common(args)
+    if args.worlds < 1:
+        raise UserError(f"--worlds: need at least 1 world, got {args.worlds}")
+    if not (math.isfinite(args.max_minutes) and args.max_minutes * 60 >= horizon):
+        raise UserError(
+            f"--max-minutes: must cover one horizon ({horizon} s), got {args.max_minutes}"
+        )
+    if args.capacity is not None and args.capacity < 2:
+        raise UserError(f"--capacity: need at least 2 graph slots, got {args.capacity}")
+    if args.max_pictures is not None and args.max_pictures < 0:
+        raise UserError(f"--max-pictures: must be >= 0, got {args.max_pictures}")
+    spec = world_spec(args, args.worlds)
+    agent, mcfg = load_agent(args.checkpoint)
+
+    import jax
+
+    from recon_jax import episodes
+
+    con = console()
+    con.print(f"building {spec.num_worlds} worlds ({spec.split}) and the env ...")
+    ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height))
+    cfg = ep.explore_config(
+        horizon_s=horizon,
+        time_limit_s=60.0 * args.max_minutes,
+        nav_time_limit_s=60.0 * args.nav_max_minutes,
+        finetune=not args.no_finetune,
+    )
+    cfg = dataclasses.replace(
+        cfg, capacity=args.capacity if args.capacity is not None else cfg.max_cycles + 1
+    )
+    con.print(
+        f"device {jax.devices()[0].device_kind}; {cfg.max_cycles} cycles of {cfg.horizon} steps "
+        f"at {cfg.control_hz:g} Hz, graph capacity {cfg.capacity}"
+    )
+    log = episodes.progress_log(cfg, ep.num_worlds, con.print)
+    results, ex, _ = episodes.run_recon(ep, agent, cfg, jax.random.key(spec.seed), log=log)
+    extra = {
+        "checkpoint": str(args.checkpoint),
+        "spec": dataclasses.asdict(spec),
+        "explore": dataclasses.asdict(cfg),
+        "model": dataclasses.asdict(mcfg),
+        "env": dataclasses.asdict(ep.env.cfg),
+        "cycles": ex.cycles,
+        "finetune_rounds": len(ex.finetune_losses),
+    }
+    rows = episodes.write_results(
+        args.out, ep, results, frames=args.frames, max_pictures=args.max_pictures, extra=extra
+    )
+    print_table(rows, f"RECON exploration, {spec.split} worlds (seed {spec.seed})")
+    con.print(f"wrote {args.out}/results.json")
+    return 0

@@ -1,0 +1,125 @@
+"""`recon navigate`: reach a world's goal again with a saved graph (Alg. 2 only).
+
+World flags left out are taken from the episode.json written next to the graph by
+`recon explore` (so `--graph OUT/world_3/graph.npz --world 3` is enough); a graph from another
+world, or made with a model of another image size, is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    from recon_jax.commands.explore import add_world_args
+
+    p = subparsers.add_parser(
+        "navigate",
+        help="navigate to a world's goal with a graph saved by `recon explore`",
+        description="Alg. 2: AssociateToVertex, shortest path over predicted distances, "
+        "subgoal navigation node by node, from the world's start to its goal image.",
+    )
+    p.add_argument("--checkpoint", required=True, help="model checkpoint (workdir or step dir)")
+    p.add_argument("--graph", required=True, help="graph.npz written by `recon explore`")
+    p.add_argument("--world", type=int, required=True, help="world index in its batch")
+    add_world_args(p, split_default=None)
+    p.add_argument("--nav-max-minutes", type=float, default=5.0, help="navigation time limit")
+    p.add_argument("--frames", type=int, default=8, help="frames in camera_strip.png")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=run)
+
+
+def _saved_episode(graph_path: Path):
+    from recon_jax.errors import UserError
+
+    f = graph_path.parent / "episode.json"
+    if not f.is_file():
+        return None
+    try:
+        return json.loads(f.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{f}: unreadable episode record ({e})") from None
+
+
+def load_world_graph(path: Path, image_shape):
+    """One world's GraphState from `path`, checked against the model's image shape."""
+    from recon_jax import graph as G
+    from recon_jax.errors import UserError
+
+    g = G.load_graph(path)
+    if g.valid.ndim == 2 and g.valid.shape[0] == 1:
+        g = type(g)(**{f: getattr(g, f)[0] for f in G._FIELDS})
+    if g.valid.ndim != 1:
+        raise UserError(f"{path}: holds {g.valid.shape[0]} graphs; pass one world's graph.npz")
+    got = tuple(g.node_obs.shape[1:])
+    if got != tuple(image_shape):
+        raise UserError(
+            f"{path}: graph images are {got[1]}x{got[0]} but the checkpoint's model expects "
+            f"{image_shape[1]}x{image_shape[0]}"
+        )
+    if int(g.num_nodes) < 1:
+        raise UserError(f"{path}: the graph has no nodes")
+    return g
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from recon_jax.commands.explore import (
+        check_common,
+        console,
+        load_agent,
+        print_table,
+        world_spec,
+    )
+    from recon_jax.errors import UserError
+
+    horizon = check_common(args)
+    if args.world < 0:
+        raise UserError(f"--world: must be >= 0, got {args.world}")
+    graph_path = Path(args.graph)
+    saved = _saved_episode(graph_path)
+    if saved is not None and int(saved.get("world", args.world)) != args.world:
+        raise UserError(
+            f"{graph_path}: graph was made in world {saved['world']}, not --world {args.world}"
+        )
+    spec = world_spec(args, args.world + 1, saved)
+    agent, mcfg = load_agent(args.checkpoint)
+    graph = load_world_graph(graph_path, mcfg.image_shape)
+
+    import jax
+    import numpy as np
+
+    from recon_jax import episodes
+
+    con = console()
+    ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height), only=[args.world])
+    if saved is not None and not np.allclose(saved["start"], ep.starts[0], atol=1e-4):
+        raise UserError(
+            f"{graph_path}: graph was made in another world (start pose differs; check "
+            "--family/--split/--seed/--goal-distance/--size-m)"
+        )
+    cfg = ep.explore_config(
+        horizon_s=horizon,
+        nav_time_limit_s=60.0 * args.nav_max_minutes,
+        capacity=graph.capacity,
+        finetune=False,
+    )
+    graphs = jax.tree.map(lambda x: x[None], graph)
+    log = episodes.progress_log(cfg, 1, con.print)
+    results, _ = episodes.run_navigation_only(
+        ep, agent, graphs, cfg, jax.random.key(spec.seed), log=log
+    )
+    extra = {
+        "checkpoint": str(args.checkpoint),
+        "graph": str(graph_path),
+        "spec": dataclasses.asdict(spec),
+        "explore": dataclasses.asdict(cfg),
+        "model": dataclasses.asdict(mcfg),
+    }
+    rows = episodes.write_results(args.out, ep, results, frames=args.frames, extra=extra)
+    print_table(rows, f"RECON navigation with {graph_path}", explore=False)
+    con.print(f"wrote {args.out}/results.json")
+    return 0

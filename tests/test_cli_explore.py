@@ -1,0 +1,153 @@
+"""`recon explore` / `recon navigate` end to end on the real MJX env (CPU), and their errors.
+
+The checkpoint is a tiny 64x48 model whose decoder head is set by hand to drive forward on an
+arc (v = 1 m/s, w = 0.4 rad/s) and to predict 30 steps to any goal: the agent never believes it
+arrived, so it explores until the time limit, grows its graph one node per cycle, and the
+navigation phase drives too. Everything else is the untrained network.
+"""
+
+import contextlib
+import io
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from PIL import Image
+
+from recon_jax import cli
+from recon_jax import graph as G
+from recon_jax.checkpoint import save_model_only
+from recon_jax.config import ModelConfig
+from recon_jax.models.goal_model import LatentGoalModel
+
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+WORLD_ARGS = ["--seed", "1", "--goal-distance", "4", "--size-m", "30", "--horizon-s", "2"]
+# 0.2 min = 12 s = 6 cycles of 2 s; navigation 0.1 min = 3 cycles.
+EXPLORE_ARGS = ["--worlds", "2", *WORLD_ARGS, "--max-minutes", "0.2", "--nav-max-minutes",
+                "0.1", "--capacity", "8", "--no-finetune", "--frames", "4"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    model = LatentGoalModel(MCFG, rngs=nnx.Rngs(0))
+    head = model.decoder_head
+    head.kernel[...] = head.kernel[...].at[:, :3].set(0.0)
+    head.bias[...] = head.bias[...].at[:3].set(jnp.array([1.0, 0.4, 3.0]))
+    return save_model_only(model, MCFG, tmp_path_factory.mktemp("ckpt") / "model")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fast_compiles():
+    """~30% less XLA:CPU compile time (measured); restored for the other test modules."""
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+@pytest.fixture(scope="module")
+def explored(checkpoint, tmp_path_factory):
+    """(output directory, what the command printed on stdout, on stderr)."""
+    out = tmp_path_factory.mktemp("explore")
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = cli.main(
+            ["explore", "--checkpoint", str(checkpoint), *EXPLORE_ARGS, "--out", str(out)]
+        )
+    assert rc == 0, stderr.getvalue()
+    return out, stdout.getvalue(), stderr.getvalue()
+
+
+def test_explore_writes_sane_results(explored):
+    explored, printed_out, printed_err = explored
+    rows = json.loads((explored / "results.json").read_text())
+    assert [r["world"] for r in rows] == [0, 1]
+    cfg = json.loads((explored / "config.json").read_text())
+    assert cfg["explore"]["max_linear"] == 1.5 and cfg["explore"]["control_hz"] == 4.0
+    assert cfg["env"]["image_width"] == 64 and cfg["env"]["image_height"] == 48
+    for r in rows:
+        for k in ("world", "family", "goal_distance_m", "success", "exploration_time_s",
+                  "navigation_time_s", "sct", "graph_nodes", "explore_success", "explore_sct",
+                  "t_star_s", "area_covered_m2", "overflow"):  # fmt: skip
+            assert k in r, k
+        assert isinstance(r["success"], bool) and isinstance(r["explore_success"], bool)
+        assert r["goal_distance_m"] == pytest.approx(4.0, abs=1e-5)
+        # Never believes it arrived: explores for the whole limit, one node per cycle.
+        assert not r["believed_at_goal"] and r["exploration_time_s"] == 12.0
+        assert 0 < r["navigation_time_s"] <= 6.0
+        assert r["graph_nodes"] == 1 + 6 and not r["overflow"]
+        assert 0.0 <= r["sct"] <= 1.0 and 0.0 < r["t_star_s"] < 12.0
+        assert r["area_covered_m2"] > 4.0  # it drove: more than the 1 m disc around the start
+        d = explored / f"world_{r['world']}"
+        g = G.load_graph(d / "graph.npz")
+        assert int(g.num_nodes) == r["graph_nodes"] and G.check_graph(g) == []
+        tr = np.load(d / "trajectory.npy")
+        assert tr.shape == (1 + 48, 3) and np.isfinite(tr).all()
+        # Node poses are poses of the route (the start, then each cycle's endpoint).
+        nodes = np.asarray(g.node_pose)[np.asarray(g.valid)]
+        np.testing.assert_allclose(nodes, tr[::8], atol=1e-5)
+        nav = np.load(d / "nav_trajectory.npy")
+        assert nav.shape == (1 + round(r["navigation_time_s"] * 4), 3)
+        for png, min_size in (("map.png", (600, 400)), ("camera_strip.png", (300, 100))):
+            with Image.open(d / png) as im:
+                assert im.size[0] >= min_size[0] and im.size[1] >= min_size[1]
+                assert np.asarray(im.convert("L")).std() > 10  # not blank
+    # The summary table (per world + mean) and the progress lines.
+    assert "mean (2)" in printed_out and "SCT" in printed_out
+    assert "explore: cycle 6/6, 0/2 worlds finished, 0.2 simulated min" in printed_err
+
+
+def test_navigate_reuses_a_saved_graph(explored, checkpoint, tmp_path):
+    explored = explored[0]
+    graph = explored / "world_1" / "graph.npz"
+    rc = cli.main(["navigate", "--checkpoint", str(checkpoint), "--graph", str(graph),
+                   "--world", "1", "--nav-max-minutes", "0.1", "--frames", "2",
+                   "--out", str(tmp_path)])  # fmt: skip
+    assert rc == 0
+    (row,) = json.loads((tmp_path / "results.json").read_text())
+    first = json.loads((explored / "results.json").read_text())[1]
+    assert row["world"] == 1 and row["family"] == first["family"]
+    assert row["graph_nodes"] == first["graph_nodes"]
+    assert row["t_star_s"] == pytest.approx(first["t_star_s"])
+    assert isinstance(row["success"], bool) and 0 < row["navigation_time_s"] <= 6.0
+    assert (tmp_path / "world_1" / "map.png").is_file()
+    nav = np.load(tmp_path / "world_1" / "nav_trajectory.npy")
+    np.testing.assert_allclose(nav[0], np.load(explored / "world_1" / "trajectory.npy")[0])
+
+
+def _error(argv, capsys):
+    try:
+        rc = cli.main(argv)
+    except SystemExit as e:  # argparse errors
+        rc = e.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_bad_input_is_one_line_exit_2(explored, checkpoint, tmp_path, capsys):
+    explored = explored[0]
+    ck = ["--checkpoint", str(checkpoint)]
+    out = ["--out", str(tmp_path / "o")]
+    assert "checkpoint directory not found" in _error(
+        ["explore", "--checkpoint", str(tmp_path / "nope"), "--worlds", "1", *out], capsys
+    )
+    assert "--worlds" in _error(["explore", *ck, "--worlds", "0", *out], capsys)
+    assert "--goal-distance" in _error(["explore", *ck, "--goal-distance", "-3", *out], capsys)
+    assert "--max-minutes" in _error(["explore", *ck, "--max-minutes", "-1", *out], capsys)
+    assert "--capacity" in _error(["explore", *ck, "--capacity", "1", *out], capsys)
+    assert "--family" in _error(["explore", *ck, "--family", "moon", *out], capsys)
+    assert "invalid int" in _error(["explore", *ck, "--worlds", "two", *out], capsys)
+    # A graph whose node images are 32x32 does not fit a 64x48 model.
+    small = tmp_path / "small.npz"
+    g, _ = G.add_node(G.init_graph(4, (32, 32, 3)), jnp.zeros((32, 32, 3), jnp.uint8),
+                      jnp.zeros(3), jnp.zeros(4), jnp.zeros(4), 20.0)  # fmt: skip
+    G.save_graph(small, g)
+    nav = ["navigate", *ck, "--world", "0", *out]
+    assert "32x32" in _error([*nav, "--graph", str(small)], capsys)
+    assert "graph file not found" in _error([*nav, "--graph", str(tmp_path / "x.npz")], capsys)
+    # The graph of world 1 is refused for world 0.
+    assert "world 1" in _error([*nav, "--graph", str(explored / "world_1" / "graph.npz")], capsys)

@@ -1,0 +1,141 @@
+"""RECON's loop on the REAL simulator (MJX-Warp env on CPU), plus the episode helpers.
+
+The loop test uses the hand-built oracle of tests/toy_world.py on real frames that carry the
+ground-truth pose in row 0 (PoseStampedEnv): in open ground with the goal 3 m ahead (world 0)
+or 3 m to the left (world 1), Alg. 1 must drive there and stop, Alg. 2 must reach it again.
+"""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+from toy_world import OracleModel, PoseStampedEnv
+
+from recon_jax import agent_model as am
+from recon_jax import episodes, viz
+from recon_jax import graph as G
+from recon_jax import navigate as N
+from recon_jax.config import ModelConfig
+from recon_jax.errors import UserError
+from recon_jax.sim import scenes
+from recon_jax.sim.env import BatchedEnv, EnvConfig
+
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+
+
+def _open_ground():
+    """Two obstacle-free worlds; starts at the origin facing +x; goals 3 m ahead / 3 m left."""
+    w = scenes.generate_worlds(2, family="farmland", seed=0, size_m=30.0, goal_distance_m=3.0)
+    start = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], np.float32)
+    goal = np.array([[3.0, 0.0, 0.0], [0.0, 3.0, math.pi / 2]], np.float32)
+    return w.replace(active=np.zeros_like(w.active), start=start, goal=goal)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fast_compiles():
+    """~30% less XLA:CPU compile time (measured); restored for the other test modules."""
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+@pytest.fixture(scope="module")
+def open_ground_run():
+    worlds = _open_ground()
+    env = BatchedEnv(EnvConfig(num_worlds=2, image_width=64, image_height=48), worlds)
+    # Speed limits and control rate from the env (1.5 m/s, 2 rad/s, 4 Hz). delta1 = 2 steps
+    # = 0.75 m at full speed: the oracle stops well inside the 1.5 m success radius.
+    cfg = N.E.ExploreConfig.from_env(
+        env.cfg, capacity=8, horizon_s=1.0, time_limit_s=6.0, nav_time_limit_s=6.0,
+        buffer_segments=4, path_max_len=8, finetune=False, delta1=2.0,
+    )  # fmt: skip
+    oracle = OracleModel(MCFG, v_max=cfg.max_linear, dt=cfg.dt, w_max=cfg.max_angular)
+    occ, origin, res = scenes.occupancy_grid(worlds, 0.25)
+    maps = [(occ[i], origin, res) for i in range(2)]
+    out = N.run_episodes(
+        PoseStampedEnv(env), am.split_model(oracle), cfg, jax.random.key(0),
+        worlds.start, worlds.goal, maps,
+    )  # fmt: skip
+    return cfg, worlds, maps, out
+
+
+def test_oracle_reaches_goal_in_open_ground_on_real_env(open_ground_run):
+    cfg, worlds, _, (results, ex, nav) = open_ground_run
+    assert cfg.max_linear == 1.5 and cfg.max_angular == 2.0 and cfg.horizon == 4
+    # T* to the 1.5 m success region: 1.5 m at 1.5 m/s = 1 s straight ahead; the left goal
+    # adds a quarter turn at 2 rad/s (0.79 s). Lattice resolution 0.25 m: +- 1 cell.
+    assert results[0]["t_star_s"] == pytest.approx(1.0, abs=0.2)
+    assert results[1]["t_star_s"] == pytest.approx(1.0 + math.pi / 4, abs=0.25)
+    for r in results:
+        assert r["success"] and r["explore_success"] and r["believed_at_goal"]
+        final = r["trajectory"][-1]
+        d_goal = np.hypot(*(final[:2] - worlds.goal[r["world"], :2]))
+        assert d_goal < 0.8  # stopped on belief d < delta1 (0.75 m) one step late at most
+        # 2.25 m of driving at 1.5 m/s (+ spin-up, + the turn in world 1), a few cycles.
+        assert 1.5 <= r["exploration_time_s"] <= 3.5
+        assert r["navigation_time_s"] <= r["exploration_time_s"] + 0.5
+        assert 0.3 < r["sct"] <= 1.0 and not r["overflow"] and r["graph_nodes"] >= 2
+        assert G.check_graph(r["graph"]) == []
+    # Straight ahead: the trajectory stays on the start-goal line (real physics, no drift).
+    tr = results[0]["trajectory"]
+    assert np.abs(tr[:, 1]).max() < 0.02 and np.abs(tr[:, 2]).max() < 0.02
+    # The left goal: turn first, then drive; the final heading points at the goal (+y).
+    assert abs(results[1]["trajectory"][-1, 2] - math.pi / 2) < 0.3
+    assert ex.stopped.all() and nav.stopped.all()
+
+
+def test_graph_nodes_record_the_route(open_ground_run):
+    _, worlds, _, (results, _, _) = open_ground_run
+    g = results[0]["graph"]
+    nodes, segs = viz.graph_segments(g)
+    assert len(nodes) == results[0]["graph_nodes"]
+    # Node 0 is the start; every later node lies on the driven route (at a recorded pose).
+    np.testing.assert_allclose(nodes[0], worlds.start[0, :2], atol=1e-6)
+    tr = results[0]["trajectory"][:, :2]
+    for p in nodes[1:]:
+        assert np.min(np.hypot(*(tr - p).T)) < 1e-5
+    assert len(segs) >= len(nodes) - 1  # at least the temporal edges chain the nodes
+
+
+def test_t_star_window_equals_full_map_in_open_ground(open_ground_run):
+    cfg, worlds, maps, (results, _, _) = open_ground_run
+    for i in range(2):
+        full = N.world_t_star(cfg, maps[i], worlds.start[i], worlds.goal[i])
+        win = episodes.t_star_windowed(cfg, maps[i], worlds.start[i], worlds.goal[i], 2.0)
+        assert win == pytest.approx(full) and results[i]["t_star_s"] == pytest.approx(full)
+
+
+def test_t_star_window_falls_back_to_the_full_map():
+    # A wall across the window with a gap only outside it: the window has no path.
+    occ = np.zeros((80, 80), bool)  # 20 m x 20 m at 0.25 m, origin (-10, -10)
+    occ[:, 40] = True
+    occ[2:4, 40] = False  # gap near y = -9.4
+    cfg = N.E.ExploreConfig(max_linear=1.0, max_angular=1.0)
+    start, goal = np.array([-3.0, 5.0, 0.0]), np.array([3.0, 5.0, 0.0])
+    m = (occ, (-10.0, -10.0), 0.25)
+    t = episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
+    assert math.isfinite(t) and t == pytest.approx(N.world_t_star(cfg, m, start, goal))
+    assert t > (2 * math.hypot(3.0, 14.4) - 3.0) / 1.0  # had to detour through the gap
+
+
+def test_json_ready_splits_scalars_and_arrays():
+    r = {"world": np.int64(3), "success": np.bool_(True), "sct": np.float32(0.5),
+         "t_star_s": math.inf, "family": "farmland", "trajectory": np.zeros((2, 3))}  # fmt: skip
+    scalars, arrays = episodes.json_ready(r)
+    assert scalars == {"world": 3, "success": True, "sct": 0.5, "t_star_s": None,
+                       "family": "farmland"}  # fmt: skip
+    assert type(scalars["world"]) is int and type(scalars["success"]) is bool
+    assert list(arrays) == ["trajectory"]
+
+
+def test_episode_spec_rejects_bad_values():
+    for spec, msg in [
+        (episodes.EpisodeSpec(0), "--worlds"),
+        (episodes.EpisodeSpec(1, goal_distance_m=-2.0), "--goal-distance"),
+        (episodes.EpisodeSpec(1, goal_distance_m=500.0), "--goal-distance"),
+        (episodes.EpisodeSpec(1, seed=-1), "--seed"),
+    ]:
+        with pytest.raises(UserError, match=msg):
+            spec.validate()
