@@ -70,12 +70,14 @@ def plot_episode(ax, worlds, i, *, explore_traj=None, nav_traj=None, graph=None,
             label=f"graph ({len(nodes)} nodes, {len(segs)} edges)",
         )  # fmt: skip
         pts.append(nodes)
-    for tr, color, name in ((explore_traj, EXPLORE_COLOR, "exploration"),
-                            (nav_traj, NAV_COLOR, "navigation")):  # fmt: skip
+    # Navigation dashed on top of a wider exploration line: where they coincide (Alg. 2
+    # retracing the explored route) both stay visible.
+    for tr, color, name, style, lw in ((explore_traj, EXPLORE_COLOR, "exploration", "-", 2.4),
+                                       (nav_traj, NAV_COLOR, "navigation", "--", 1.4)):  # fmt: skip
         if tr is None:
             continue
         tr = np.asarray(tr)
-        ax.plot(tr[:, 0], tr[:, 1], "-", color=color, lw=1.6, zorder=5, label=name)
+        ax.plot(tr[:, 0], tr[:, 1], style, color=color, lw=lw, zorder=5, label=name)
         ax.plot(tr[-1, 0], tr[-1, 1], "o", ms=5, color=color, mec="k", zorder=6)
         pts.append(tr[:, :2])
     if zoom:

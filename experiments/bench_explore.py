@@ -1,0 +1,175 @@
+"""Exploration throughput (env steps/s) and where a cycle of Alg. 1 spends its time.
+
+    python experiments/bench_explore.py --worlds 256,1024,4096 --image-size 64x48,160x120
+    python experiments/bench_explore.py --worlds 4 --image-size 64x48 --width 0.25   # CPU, ~2 min
+
+For each (worlds N, image size) it builds N training worlds, the batched MJX-Warp env at that
+resolution and a model (random init, or --checkpoint), runs one exploration cycle to fill the
+state, then times, each as its own jitted function on the same state (mean of --repeats calls
+after a warm-up, block_until_ready):
+  step      physics + camera: env.step of all N worlds (one control step)
+  policy    decoder: MobileNet features of o_t + head -> clipped (v, w), N worlds (per step)
+  goal      encoder o_t -> o_g + distance head, N pairs (the per-step stop test)
+  assoc     the per-cycle graph work: encoder o_t -> every node slot (N x M pairs), node
+            features and o_H <-> every node (2 x N x M pairs): AssociateToVertex / ExpandGraph
+  finetune  one fine-tuning step (Adam on Eq. 2, --finetune-batch samples from the buffer)
+  cycle     the full jitted cycle (H steps + association + graph update), no fine-tuning
+Derived: steps/s = N * H / cycle; "sum" = H * (step + policy + goal) + assoc, to compare
+with the measured cycle; "steps/s ft" adds --finetune-steps fine-tuning steps per cycle
+(the paper's gamma = 10 epochs grows to the ExploreConfig cap of 100 steps per cycle).
+Association runs over all M slots (valid or not), so its cost does not depend on how full
+the graph is. Memory grows as N x M x frame (graph) and N x S x (H + 1) x frame (buffer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def _timed(fn, *args, repeats):
+    """(compile + first call seconds, mean seconds per call afterwards)."""
+    import jax
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return first, (time.perf_counter() - t0) / max(1, repeats)
+
+
+def measure(n, size, args):
+    import jax
+    import jax.numpy as jnp
+    import optax
+    from flax import nnx
+
+    from recon_jax import agent_model as am
+    from recon_jax import episodes
+    from recon_jax import explore as E
+    from recon_jax.config import ModelConfig
+    from recon_jax.models.goal_model import LatentGoalModel
+
+    if args.checkpoint:
+        from recon_jax.checkpoint import load_model
+
+        model, mcfg = load_model(args.checkpoint)
+        if (mcfg.image_width, mcfg.image_height) != size:
+            return None  # the checkpoint fixes the resolution
+    else:
+        mcfg = ModelConfig(image_width=size[0], image_height=size[1], width=args.width)
+        model = LatentGoalModel(mcfg, rngs=nnx.Rngs(0))
+    agent = am.split_model(model)
+    ep = episodes.build_episodes(episodes.EpisodeSpec(n, split="train", seed=0), size)
+    env = ep.env
+    cfg = ep.explore_config(
+        capacity=args.capacity, horizon_s=args.horizon_s, buffer_segments=args.buffer_segments,
+        finetune_batch=args.finetune_batch, finetune_chunk=1,
+    )  # fmt: skip
+    p = cfg.params()
+    key = jax.random.key(0)
+    env_state, obs, goal = E.start_episode(env, key, ep.starts, ep.goals)
+    s = E.init_state(cfg, env_state, obs, goal, jnp.asarray(ep.starts), key)
+    cycle = jax.jit(lambda a, p, s: E.cycle(env, cfg, a, p, s))
+    t_first_cycle, _ = _timed(cycle, agent, p, s, repeats=0)
+    s, _ = cycle(agent, p, s)  # one node more, a segment in the buffer
+    r = args.repeats
+    res = {"worlds": n, "size": f"{size[0]}x{size[1]}", "capacity": cfg.capacity,
+           "horizon": cfg.horizon, "compile_cycle_s": t_first_cycle}  # fmt: skip
+
+    step = jax.jit(env.step)
+    res["step"] = _timed(step, s.env, jnp.full((n, 2), 0.5), repeats=r)[1]
+
+    def policy(a, obs, z):
+        m = a.acting()
+        return am.policy_action(m, z, m.obs_features(obs), p.max_linear, p.max_angular)
+
+    z = jnp.zeros((n, mcfg.latent_dim))
+    res["policy"] = _timed(jax.jit(policy), agent, s.obs, z, repeats=r)[1]
+
+    def goal_check(a, obs, goal, feats):
+        return am.encode_distance(a.acting(), obs, goal, feats)
+
+    feats = jax.jit(lambda a, o: a.acting().obs_features(o))(agent, s.obs)
+    res["goal"] = _timed(jax.jit(goal_check), agent, s.obs, s.goal, feats, repeats=r)[1]
+
+    def assoc(a, s):  # the association / expansion work of explore.cycle, without the env
+        m = a.acting()
+        nw, mm = s.graph.node_obs.shape[:2]
+        f = m.obs_features(s.obs)
+        start = am.encode_distance_many(m, [am.obs_node_pairs(s.obs, f, s.graph.node_obs)])
+        flat = s.graph.node_obs.reshape(nw * mm, *s.obs.shape[1:])
+        f_h, f_nodes = jnp.split(m.obs_features(jnp.concatenate([s.obs, flat])), [nw])
+        to = am.obs_node_pairs(s.obs, f_h, s.graph.node_obs)
+        end = am.encode_distance_many(m, [to, (flat, to[0], f_nodes)])
+        return start, end
+
+    res["assoc"] = _timed(jax.jit(assoc), agent, s, repeats=r)[1]
+
+    opt = optax.adam(cfg.learning_rate)
+    ft = am.make_finetune(opt, batch_size=cfg.finetune_batch, chunk=1)
+    res["finetune"] = _timed(
+        ft, agent, opt.init(agent.params), s.buffer, key, jnp.float32(1.0), repeats=r
+    )[1]
+    res["cycle"] = _timed(cycle, agent, p, s, repeats=r)[1]
+    h = cfg.horizon
+    res["sum"] = h * (res["step"] + res["policy"] + res["goal"]) + res["assoc"]
+    res["steps_per_s"] = n * h / res["cycle"]
+    res["steps_per_s_ft"] = n * h / (res["cycle"] + args.finetune_steps * res["finetune"])
+    return res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--worlds", default="256,1024,4096", help="comma-separated world counts")
+    ap.add_argument("--image-size", default="64x48,160x120", help="comma-separated WxH")
+    ap.add_argument("--width", type=float, default=1.0, help="MobileNet width (random model)")
+    ap.add_argument("--checkpoint", default=None, help="use this model instead (fixes WxH)")
+    ap.add_argument("--capacity", type=int, default=64, help="graph slots M per world")
+    ap.add_argument("--buffer-segments", type=int, default=8, help="segments S per world")
+    ap.add_argument("--horizon-s", type=float, default=5.0)
+    ap.add_argument("--finetune-batch", type=int, default=64)
+    ap.add_argument("--finetune-steps", type=int, default=10, help="per cycle, for steps/s ft")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+
+    import jax
+
+    from recon_jax.config import parse_image_size
+
+    d = jax.devices()[0]
+    print(f"device: {jax.default_backend()} ({d.device_kind}), jax {jax.__version__}")
+    sizes = [parse_image_size(t) for t in args.image_size.split(",")]
+    counts = [int(t) for t in args.worlds.split(",")]
+    cols = ("step", "policy", "goal", "assoc", "finetune", "cycle", "sum")
+    print(
+        f"capacity M = {args.capacity}, H = {args.horizon_s} s; times in ms (step / policy / "
+        "goal per control step, assoc / cycle / sum per cycle, finetune per Adam step)"
+    )
+    print(f"{'worlds':>6} {'size':>8}" + "".join(f"{c:>9}" for c in cols)
+          + f"{'steps/s':>10}{'steps/s ft':>11}")  # fmt: skip
+    for size in sizes:
+        for n in counts:
+            r = measure(n, size, args)
+            if r is None:
+                continue
+            times = "".join(f"{1e3 * r[c]:>9.1f}" for c in cols)
+            print(
+                f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
+                f"{r['steps_per_s_ft']:>11.0f}   (cycle compile {r['compile_cycle_s']:.0f} s)",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
