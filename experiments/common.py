@@ -468,13 +468,16 @@ def write_table_outputs(out, name, title, rows, methods, distances, paper, skipp
              f"{len(distances)} goal distances ({', '.join(f'{d:g}' for d in distances)} m), "
              f"95% bootstrap CIs in brackets, paper numbers from the RECON paper. Device: "
              f"{device_line()}.", "",
-             "| Method | n | Success | Expl. time | Expl. (paper) | Nav. time | Nav. (paper) "
-             "| SCT | SCT (paper) |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "Found: exploration reached the goal; Success: navigation reached it again.", "",
+             "| Method | n | Found | Success | Expl. time | Expl. (paper) | Nav. time "
+             "| Nav. (paper) | SCT | SCT (paper) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for m in methods:
         s, p = summary[m], paper.get(m)
         pe, pn, ps = (mmss(p[0]), mmss(p[1], 1 if p[1] % 1 else 0), f"{p[2]:.2f}") if p else "---"
         lines.append(
-            f"| {m} | {s['n']} | {fmt_ci(s['success'], 'frac')} | "
+            f"| {m} | {s['n']} | {fmt_ci(s['explore_success'], 'frac')} | "
+            f"{fmt_ci(s['success'], 'frac')} | "
             f"{fmt_ci(s['exploration_time_s'], 'time')} | {pe} | "
             f"{fmt_ci(s['navigation_time_s'], 'time')} | {pn} | {fmt_ci(s['sct'], 'frac')} | {ps} |"
         )

@@ -20,7 +20,8 @@ rollouts. Produces OUT/chunks/c<k>.json (resumable), OUT/results.json (per-mode 
 paired bootstrap CI, every row), OUT/coverage.md and OUT/coverage.png (trajectories of both
 modes in a few worlds + mean area covered against time).
 
-Runtime: GPU: not yet run. CPU: see MEASURED below.
+Runtime: GPU: not yet run. CPU (2 cores shared with other jobs, load ~9; the small command
+above, untrained 64x48 width-0.25 checkpoint, 2 x 120 steps): 77 s wall.
 """
 
 from __future__ import annotations

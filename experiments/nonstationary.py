@@ -5,7 +5,7 @@ bins and a parked car near the start-goal line).
 
     python experiments/nonstationary.py --checkpoint CKPT --out runs/nonstationary       # GPU
     python experiments/nonstationary.py --checkpoint /tmp/tiny --out /tmp/ns --num-worlds 2 \
-        --worlds 2 --max-minutes 0.5 --nav-max-minutes 0.25 --conditions sunny,new_obstacles
+        --worlds 2 --max-minutes 0.5 --nav-max-minutes 0.25                        # CPU
 
 Per chunk of --worlds junkyard worlds (--family, default junkyard): RECON explores (Alg. 1,
 episodes.run_recon) and navigates back once in the unchanged world ("unchanged"). Then each
@@ -20,7 +20,8 @@ views under each condition, world 0), OUT/results.json (success rate per conditi
 worlds and over the worlds whose exploration reached the goal, with 95% bootstrap CIs; every
 row), OUT/nonstationary.md and OUT/nonstationary.png.
 
-Runtime: GPU: not yet run. CPU: see MEASURED below.
+Runtime: GPU: not yet run. CPU (2 cores shared with other jobs, load ~9; the small command
+above, untrained 64x48 width-0.25 checkpoint, all 5 conditions): 72 s wall.
 """
 
 from __future__ import annotations

@@ -3,8 +3,11 @@ to it again; exploration time, navigation time, SCT and success with 95% bootstr
 
     python experiments/table1.py --checkpoint CKPT --out runs/table1            # GPU defaults
     python experiments/table1.py --checkpoint CKPT --out runs/table1 --vanilla-checkpoint V
-    python experiments/table1.py --checkpoint /tmp/tiny --out /tmp/t1 --methods recon,ecr \
-        --goal-distances 10 --goals 2 --worlds 2 --max-minutes 0.5 --nav-max-minutes 0.25
+    python experiments/table1.py --checkpoint /tmp/tiny --out /tmp/t1 --goal-distances 10 \
+        --goals 2 --worlds 2 --max-minutes 0.5 --nav-max-minutes 0.25                 # CPU
+
+(/tmp/tiny: an untrained LatentGoalModel(ModelConfig(image_width=64, image_height=48,
+width=0.25)) written by recon_jax.checkpoint.save_model_only, as tests/test_experiments.py does.)
 
 Defaults: all of baselines.METHODS (vanilla_sampling is skipped, with a message, unless
 --vanilla-checkpoint gives a bottleneck=False model), held-out split (families cycled, incl. the
@@ -17,9 +20,9 @@ OUT/results.json (settings, per-method and per-distance summaries with CIs, ever
 OUT/table1.md (ours beside the paper's numbers, mm:ss) and OUT/table1_per_env.png (exploration
 and navigation time per scene family, failures hatched, like the paper's appendix figure).
 
-Runtime: GPU: not yet run. CPU (2 shared cores, tiny 64x48 width-0.25 untrained checkpoint,
---methods recon,ecr --goal-distances 10 --goals 2 --worlds 2 --max-minutes 0.5
---nav-max-minutes 0.25 --no-finetune): see MEASURED below.
+Runtime: GPU: not yet run. CPU (2 cores shared with other jobs, load ~9; the small command
+above, untrained 64x48 width-0.25 checkpoint, 7 methods, vanilla skipped): 278 s wall, of
+which 24-55 s per method (mostly compilation: each method's cycle compiles once per env).
 """
 
 from __future__ import annotations

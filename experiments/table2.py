@@ -14,7 +14,8 @@ with a message (and noted in table2.md). Defaults as table1.py (held-out split, 
 Produces OUT/chunks/*.json (resumable), OUT/results.json, OUT/table2.md (ours beside the
 paper's Table 2) and OUT/table2_per_env.png.
 
-Runtime: GPU: not yet run. CPU: see MEASURED below.
+Runtime: GPU: not yet run. CPU (2 cores shared with other jobs, load ~9; the small command
+above, untrained 64x48 width-0.25 checkpoint): 101 s wall (recon 55 s, reactive 30 s).
 """
 
 from __future__ import annotations
