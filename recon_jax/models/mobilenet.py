@@ -3,13 +3,24 @@
 The paper's encoder and decoder each use one MobileNet producing 1024-d features at width 1.0.
 Depthwise convolutions are `nnx.Conv(feature_group_count=C)`; each conv is followed by
 BatchNorm and ReLU6 (the Keras/TF reference form of v1).
+
+Depthwise convolutions on CPU: XLA:CPU's grouped convolution (and above all its gradient) is
+slow: fwd+bwd of one 3x3 depthwise layer at batch 64 took 160-470 ms as a grouped conv and
+14-71 ms as the sum of 9 shifted, strided slices times the kernel taps (measured on the 2-core
+CI-sized CPU; same result within 1e-4). So on the CPU backend the depthwise layers compute that
+sum from the very same `nnx.Conv` kernel; on GPU/TPU they call the grouped conv (cuDNN).
+Parameters, checkpoints and the ONNX export are identical either way. RECON_DEPTHWISE=conv|shift
+overrides the choice (benchmarks).
 """
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jax import lax
 
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
 MOBILENET_V1_BLOCKS = (
@@ -35,6 +46,42 @@ def scaled(channels: int, width: float) -> int:
     return max(8, int(channels * width + 4) // 8 * 8)
 
 
+def _use_shifted_depthwise() -> bool:
+    choice = os.environ.get("RECON_DEPTHWISE", "auto")
+    if choice in ("conv", "shift"):
+        return choice == "shift"
+    return jax.default_backend() == "cpu"
+
+
+def shifted_depthwise(x, kernel, stride: int):
+    """3x3 (any k) depthwise conv with SAME padding as a sum of strided slices.
+
+    x: [B, H, W, C]; kernel: [kh, kw, 1, C] (nnx.Conv layout) -> [B, ceil(H/s), ceil(W/s), C].
+    """
+    b, h, w, c = x.shape
+    kh, kw = kernel.shape[:2]
+
+    def pads(n, k):  # XLA's SAME: total = max((out - 1) * s + k - n, 0), low half first
+        out = -(-n // stride)
+        total = max((out - 1) * stride + k - n, 0)
+        return (total // 2, total - total // 2), out
+
+    (py, oh), (px, ow) = pads(h, kh), pads(w, kw)
+    xp = jnp.pad(x, ((0, 0), py, px, (0, 0)))
+    acc = None
+    for i in range(kh):
+        for j in range(kw):
+            tap = lax.slice(
+                xp,
+                (0, i, j, 0),
+                (b, i + (oh - 1) * stride + 1, j + (ow - 1) * stride + 1, c),
+                (1, stride, stride, 1),
+            )
+            term = tap * kernel[i, j, 0].astype(x.dtype)
+            acc = term if acc is None else acc + term
+    return acc
+
+
 class ConvBN(nnx.Module):
     """Conv -> BatchNorm -> ReLU6."""
 
@@ -54,7 +101,12 @@ class ConvBN(nnx.Module):
         self.bn = nnx.BatchNorm(cout, momentum=0.9, epsilon=1e-5, dtype=dtype, rngs=rngs)
 
     def __call__(self, x):
-        return jax.nn.relu6(self.bn(self.conv(x)))
+        conv = self.conv
+        if conv.feature_group_count > 1 and _use_shifted_depthwise():
+            y = shifted_depthwise(x.astype(conv.dtype), conv.kernel[...], conv.strides[0])
+        else:
+            y = conv(x)
+        return jax.nn.relu6(self.bn(y))
 
 
 class MobileNetV1(nnx.Module):
