@@ -26,8 +26,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="model checkpoint")
     p.add_argument("--worlds", type=int, default=3, help="held-out worlds (default 3)")
     p.add_argument("--goal-distance", type=float, default=12.0, help="start-goal distance, m")
-    p.add_argument("--max-minutes", type=float, default=4.0, help="exploration time limit")
-    p.add_argument("--nav-max-minutes", type=float, default=2.0, help="navigation time limit")
+    p.add_argument("--max-minutes", type=float, default=3.0, help="exploration time limit")
+    p.add_argument("--nav-max-minutes", type=float, default=1.5, help="navigation time limit")
+    p.add_argument(
+        "--finetune", action="store_true",
+        help="fine-tune while exploring (Alg. 1 line 13); off by default: a CPU backward pass of "
+        "the two MobileNets costs seconds per step, which would dominate a CPU demo",
+    )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="world seed")
     p.set_defaults(func=run)
 
@@ -56,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
             "--nav-max-minutes", str(args.nav_max_minutes),
             "--out", str(explore_out),
         ]
+        + ([] if args.finetune else ["--no-finetune"])
     )  # fmt: skip
     print(f"[1/3] exploring {args.worlds} held-out worlds with {ckpt}")
     explore_args.func(explore_args)
