@@ -15,7 +15,12 @@ directory, and rebuilds the model from the stored config, so callers need no con
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
+import logging
+import sys
+import time
 from pathlib import Path
 
 import jax
@@ -38,13 +43,27 @@ def manager(workdir: str | Path, *, max_to_keep: int = 3) -> ocp.CheckpointManag
     return ocp.CheckpointManager(checkpoints_dir(workdir), options=options)
 
 
+@contextlib.contextmanager
+def _read_only_manager(root: Path):
+    """A read-only CheckpointManager without orbax's absl WARNINGs about read-only options,
+    which would otherwise precede every one-line error on stderr."""
+    absl_logger = logging.getLogger("absl")
+    old = absl_logger.level
+    absl_logger.setLevel(logging.ERROR)
+    try:
+        options = ocp.CheckpointManagerOptions(read_only=True)
+        with ocp.CheckpointManager(root, options=options) as mngr:
+            yield mngr
+    finally:
+        absl_logger.setLevel(old)
+
+
 def latest_step(workdir: str | Path) -> int | None:
     """Newest complete checkpoint step under workdir, or None if there is none."""
     root = checkpoints_dir(workdir)
     if not root.is_dir():
         return None
-    options = ocp.CheckpointManagerOptions(read_only=True)
-    with ocp.CheckpointManager(root, options=options) as mngr:
+    with _read_only_manager(root) as mngr:
         return mngr.latest_step()
 
 
@@ -127,9 +146,7 @@ def resolve_step_dir(path: str | Path) -> Path:
         return path
     root = path / CHECKPOINTS if (path / CHECKPOINTS).is_dir() else path
     try:
-        with ocp.CheckpointManager(
-            root, options=ocp.CheckpointManagerOptions(read_only=True)
-        ) as mngr:
+        with _read_only_manager(root) as mngr:
             step = mngr.latest_step()
     except Exception as e:  # orbax raises assorted errors on foreign directories
         raise UserError(
@@ -157,15 +174,35 @@ def read_configs(path: str | Path) -> tuple[ModelConfig, TrainConfig | None]:
     return model_cfg, train_cfg
 
 
+def _never_retrieved_filter(record: logging.LogRecord) -> bool:
+    return "exception was never retrieved" not in record.getMessage()
+
+
 def _restore_model_item(step_dir: Path, target):
     ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-    try:
-        restored = ckptr.restore(
-            step_dir, args=ocp.args.Composite(model=ocp.args.StandardRestore(target))
-        )
-    except Exception as e:  # shape/structure mismatch or damaged files
-        msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
-        raise UserError(f"{step_dir}: checkpoint does not match its config ({msg})") from None
+    # When one array fails to read (damaged files), orbax closes its event loop while other reads
+    # are in flight; as they finish, tensorstore's threads print "RuntimeError: Event loop is
+    # closed" tracebacks on sys.stderr, and asyncio logs the other failed reads. Both are
+    # swallowed (until the reads go quiet for 1 s, at most 5 s): the failure is one UserError.
+    captured = io.StringIO()
+    with contextlib.redirect_stderr(captured):
+        try:
+            restored = ckptr.restore(
+                step_dir, args=ocp.args.Composite(model=ocp.args.StandardRestore(target))
+            )
+            error = None
+        except Exception as e:  # shape/structure mismatch or damaged files
+            error = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+            # the abandoned reads log "... exception was never retrieved" when freed (up to exit)
+            logging.getLogger("asyncio").addFilter(_never_retrieved_filter)
+            deadline, seen, quiet_since = time.monotonic() + 5.0, -1, time.monotonic()
+            while time.monotonic() < deadline and time.monotonic() - quiet_since < 1.0:
+                time.sleep(0.05)
+                if captured.tell() != seen:
+                    seen, quiet_since = captured.tell(), time.monotonic()
+    if error is not None:
+        raise UserError(f"{step_dir}: checkpoint does not match its config ({error})")
+    sys.stderr.write(captured.getvalue())  # a good restore: pass on whatever was printed
     return restored["model"]
 
 

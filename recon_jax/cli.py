@@ -2,7 +2,8 @@
 
 Each verb lives in `recon_jax/commands/<verb>.py` and exposes `add_parser(subparsers)` and
 `run(args) -> int`. Verbs are imported lazily so `recon --help` stays fast and a broken optional
-dependency of one verb cannot break the others. `UserError` becomes one line on stderr, exit 2.
+dependency of one verb cannot break the others. `UserError` becomes one line on stderr, exit 2;
+an OSError that names a path (a file given where a folder is expected, ...) one line, exit 1.
 """
 
 from __future__ import annotations
@@ -56,6 +57,13 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         sys.stderr.write(f"recon {args.verb}: error: {e}\n")
         return 2
+    except OSError as e:
+        if e.filename is None:
+            raise
+        # A path given on the command line is unusable (a file where a folder is expected, no
+        # permission, read-only disk): name it and the reason, exit 1, as for a UserError.
+        sys.stderr.write(f"recon {args.verb}: error: {e.filename}: {e.strerror or e}\n")
+        return 1
     except KeyboardInterrupt:
         sys.stderr.write(f"recon {args.verb}: interrupted\n")
         return 130

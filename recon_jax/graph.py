@@ -267,7 +267,7 @@ def load_graph(path: str | Path) -> GraphState:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise UserError(f"{path}: graph file not found") from None
-    except (OSError, ValueError, EOFError) as e:
+    except (OSError, ValueError, EOFError, TypeError) as e:  # TypeError: a bare .npy array
         raise UserError(f"{path}: not a recon_jax graph .npz ({type(e).__name__})") from None
     try:
         header = json.loads(str(data.pop("header")))

@@ -69,6 +69,10 @@ def _stats(args) -> int:
     import json
 
     from recon_jax.data.pipeline import scan_dataset
+    from recon_jax.errors import UserError
+
+    if not 0 <= args.val_fraction < 1:
+        raise UserError(f"--val-fraction {args.val_fraction}: must be in [0, 1)")
 
     summary = scan_dataset(args.dir, val_fraction=args.val_fraction, check_images=args.image_check)
     if args.json:
@@ -114,7 +118,15 @@ def _import_rosbag(args) -> int:
 
 def _synth(args) -> int:
     from recon_jax.data.synthetic import write_synthetic_dataset
+    from recon_jax.errors import UserError
 
+    for flag, value, least in (
+        ("--sessions", args.sessions, 1),
+        ("--files-per-session", args.files_per_session, 1),
+        ("--steps", args.steps, 5),  # a file ends in 3 collision steps; >= 2 must remain
+    ):
+        if value < least:
+            raise UserError(f"{flag} {value}: must be >= {least}")
     w, h = _size(args.image_size)
     paths = write_synthetic_dataset(
         args.out,

@@ -97,6 +97,7 @@ def resolve_configs(args):
         saved_model, saved_train = ckpt.read_configs(ckpt.checkpoints_dir(args.workdir) / str(step))
         sources = [(str(args.config), file_model)] + list(flag_model.items())
         for source, updates in sources:
+            _build(ModelConfig, saved_model, updates, source)  # unknown keys are an error
             for k, v in updates.items():
                 if getattr(saved_model, k, v) != v:
                     raise UserError(
@@ -114,6 +115,12 @@ def resolve_configs(args):
     train_cfg = _build(TrainConfig, train_cfg, flag_train, "flags")
     if train_cfg.steps < 1 or train_cfg.batch_size < 1:
         raise UserError(f"--steps {train_cfg.steps} / --batch-size {train_cfg.batch_size}: >= 1")
+    if not model_cfg.width > 0:
+        raise UserError(f"--width {model_cfg.width}: the width multiplier must be > 0")
+    if not train_cfg.learning_rate > 0 or not train_cfg.beta >= 0:
+        raise UserError(
+            f"--lr {train_cfg.learning_rate} / --beta {train_cfg.beta}: need lr > 0 and beta >= 0"
+        )
     return model_cfg, train_cfg
 
 

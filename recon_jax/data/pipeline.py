@@ -96,8 +96,10 @@ def _scan(
                 recon_h5.verify_frames(p, idx.segments, level)
             good.append(idx)
         except recon_h5.BadFileError as e:
-            log.warning("%s: skipped: %s", p, e)
             summary.skipped.append((str(p), str(e)))
+    if good:  # with none usable, build_source's one-line error names the first bad file instead
+        for p, reason in summary.skipped:
+            log.warning("%s: skipped: %s", p, reason)
     unnamed = [Path(f.path).name for f in good if not f.session_from_name]
     if unnamed:
         summary.notes.append(
@@ -286,7 +288,10 @@ def build_source(
         data_dir, val_fraction=train_cfg.val_fraction, image_hw=hw, check_images=check_images
     )
     if not good:
-        raise UserError(f"{data_dir}: no usable files ({len(summary.skipped)} skipped)")
+        first = summary.skipped[0]
+        raise UserError(
+            f"{data_dir}: no usable files ({len(summary.skipped)} skipped; {first[0]}: {first[1]})"
+        )
     files = [f for f in good if (f.session in val) == (split == "val")]
     if not files:
         raise UserError(
