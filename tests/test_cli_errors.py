@@ -105,6 +105,11 @@ CASES = [
      "graph images are 32x32 but the checkpoint's model expects 64x48"),
     ("sweep-unknown-method", ["sweep", "--checkpoint", "{ckpt}", "--out", "{tmp}/sw",
                               "--methods", "recon,nope"], "--methods: unknown method 'nope'"),
+    # demo (runs explore, export and the shim on a shipped checkpoint)
+    ("demo-missing-checkpoint", ["demo", "--checkpoint", "{tmp}/nope", "--out", "{tmp}/d"],
+     "{tmp}/nope: shipped checkpoint not found"),
+    ("demo-zero-worlds", ["demo", "--checkpoint", "{ckpt}", "--out", "{tmp}/d", "--worlds", "0"],
+     "--worlds"),
 ]  # fmt: skip
 
 
