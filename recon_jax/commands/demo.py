@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     start = nodes[0]
     dist, _ = shim.distances(start, shim.features(start[None]), nodes)
     print(f"      predicted steps from the start frame to the first graph nodes of "
-          f"{graph_file.parent.name}: {np.round(dist, 1).tolist()}")  # fmt: skip
+          f"{graph_file.parent.name}: {[round(float(x), 1) for x in dist]}")  # fmt: skip
 
     ok = sum(bool(r["success"]) for r in results)
     print()
