@@ -1,0 +1,43 @@
+"""The shipped pretrained model (data/pretrained) loads and drives a real exploration run."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from recon_jax import cli
+from recon_jax.checkpoint import load_model
+
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "pretrained"
+
+
+def test_shipped_model_loads_and_predicts():
+    model, cfg = load_model(SHIPPED)
+    assert (cfg.image_width, cfg.image_height, cfg.latent_dim) == (64, 48, 64)
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
+    mean, log_std = model.encode(obs, obs[::-1])
+    dec, _ = model.decode(mean, obs)
+    assert mean.shape == (2, 64) and dec.shape == (2, 3)
+    assert np.all(np.isfinite(np.asarray(dec))) and np.all(np.isfinite(np.asarray(log_std)))
+
+
+def test_shipped_model_explores_a_heldout_world(tmp_path):
+    out = tmp_path / "explore"
+    rc = cli.main(
+        [
+            "explore", "--checkpoint", str(SHIPPED), "--worlds", "1", "--split", "heldout",
+            "--goal-distance", "10", "--max-minutes", "0.25", "--nav-max-minutes", "0.25",
+            "--no-finetune", "--out", str(out),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    (row,) = json.loads((out / "results.json").read_text())
+    assert row["goal_distance_m"] == 10.0 and isinstance(row["success"], bool)
+    # 0.25 min = 3 cycles of H = 5 s: times are bounded by the limits, the graph grew by cycles
+    assert 0 < row["exploration_time_s"] <= 15.0 + 1e-6
+    assert 0 < row["navigation_time_s"] <= 15.0 + 1e-6
+    assert 1 <= row["graph_nodes"] <= 4 and 0.0 <= row["sct"] <= 1.0
+    assert math.isfinite(row["t_star_s"]) and row["t_star_s"] > 0
+    assert (out / f"world_{row['world']}" / "map.png").stat().st_size > 10_000
