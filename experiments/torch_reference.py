@@ -15,25 +15,11 @@ import time
 import torch
 from torch import nn
 
-BLOCKS = (
-    (64, 1),
-    (128, 2),
-    (128, 1),
-    (256, 2),
-    (256, 1),
-    (512, 2),
-    (512, 1),
-    (512, 1),
-    (512, 1),
-    (512, 1),
-    (512, 1),
-    (1024, 2),
-    (1024, 1),
-)
+from recon_jax.models.mobilenet import MOBILENET_V1_BLOCKS, scaled
 
-
-def _scaled(c, width):
-    return max(8, int(c * width + 4) // 8 * 8)
+# The same block table and channel rounding as the JAX model, so both benchmark one architecture.
+BLOCKS = MOBILENET_V1_BLOCKS
+_scaled = scaled
 
 
 def _conv_bn(cin, cout, k, s, groups=1):

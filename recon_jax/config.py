@@ -70,8 +70,8 @@ def to_json(obj) -> str:
     return json.dumps(dataclasses.asdict(obj), indent=2, sort_keys=True)
 
 
-def load_json_config(cls, path: str | Path):
-    """Reads a dataclass config from a JSON file with a clear error on bad input."""
+def read_json_config(path: str | Path) -> dict:
+    """A JSON object from a config file, or a one-line UserError naming the file."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -81,7 +81,12 @@ def load_json_config(cls, path: str | Path):
         raise UserError(f"{path}: not a readable JSON config ({e})") from None
     if not isinstance(data, dict):
         raise UserError(f"{path}: config must be a JSON object")
-    return _from_dict(cls, data, str(path))
+    return data
+
+
+def load_json_config(cls, path: str | Path):
+    """Reads a dataclass config from a JSON file with a clear error on bad input."""
+    return _from_dict(cls, read_json_config(path), str(path))
 
 
 def parse_image_size(text: str) -> tuple[int, int]:

@@ -8,7 +8,6 @@ is an error (train settings such as --steps may change). Multi-host: see recon_j
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 
@@ -37,16 +36,11 @@ def add_parser(subparsers):
 
 
 def _read_config_file(path):
+    from recon_jax.config import read_json_config
     from recon_jax.errors import UserError
 
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"{path}: config file not found") from None
-    except (OSError, json.JSONDecodeError) as e:
-        raise UserError(f"{path}: not a readable JSON config ({e})") from None
-    if not isinstance(data, dict) or set(data) - {"model", "train"}:
+    data = read_json_config(path)
+    if set(data) - {"model", "train"}:
         raise UserError(f'{path}: expected a JSON object with keys "model" and/or "train"')
     return data.get("model", {}), data.get("train", {})
 
