@@ -55,6 +55,13 @@ class TrainConfig:
     log_every: int = 50
     bf16: bool = False
     seed: int = 0
+    # Optimisation aids (0 = the paper's plain objective from step 0). The KL weight ramps
+    # linearly from 0 to beta over kl_warmup_steps, so the encoder learns to carry goal
+    # information before the prior pulls it shut (posterior collapse otherwise: see
+    # data/README.md). For the first variance_warmup_steps the decoder's log-std is held at 0
+    # (a squared-error fit of the means) so it cannot explain unfitted targets away as noise.
+    kl_warmup_steps: int = 0
+    variance_warmup_steps: int = 0
     num_workers: int = 0  # grain worker processes; 0 = in-process
 
 

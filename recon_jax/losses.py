@@ -33,10 +33,12 @@ def labels(cfg: ModelConfig, action, distance):
     return jnp.concatenate([action, (distance / cfg.distance_scale)[:, None]], axis=-1)
 
 
-def recon_loss(model, batch, key, beta):
+def recon_loss(model, batch, key, beta, fit_std=True):
     """Eq. 2 on a batch {"obs", "goal": [B,H,W,3] uint8, "action": [B,2], "distance": [B]}.
 
     Returns (scalar loss, metrics dict of scalars). beta may be a traced array (sweepable).
+    fit_std: bool or traced [] bool; False holds the decoder log-std at 0 (unit-variance
+    Gaussian, i.e. squared error on the means), used as a warm-up (TrainConfig).
     """
     cfg = model.cfg
     enc_mean, enc_log_std = model.encode(batch["obs"], batch["goal"])
@@ -47,6 +49,7 @@ def recon_loss(model, batch, key, beta):
         z = enc_mean
         kl = jnp.zeros(enc_mean.shape[:1], jnp.float32)
     dec_mean, dec_log_std = model.decode(z, batch["obs"])
+    dec_log_std = jnp.where(fit_std, dec_log_std, 0.0)
     y = labels(cfg, batch["action"], batch["distance"])
     nll = gaussian_nll(y, dec_mean, dec_log_std)
     loss = jnp.mean(nll + beta * kl)

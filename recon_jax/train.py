@@ -41,7 +41,7 @@ from recon_jax import train_state as ts
 from recon_jax.config import ModelConfig, TrainConfig
 from recon_jax.errors import UserError
 
-TRAIN_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "action_mae", "grad_norm")
+TRAIN_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "action_mae", "grad_norm", "beta")
 VAL_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "action_mae")
 CSV_FIELDS = ("step",) + TRAIN_KEYS + ("samples_per_s",) + tuple(f"val_{k}" for k in VAL_KEYS)
 

@@ -148,13 +148,21 @@ def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
     """
     tx = tx or make_optimizer(train_cfg)
 
+    kl_warmup = max(int(train_cfg.kl_warmup_steps), 0)
+    variance_warmup = max(int(train_cfg.variance_warmup_steps), 0)
+
     def step(state: TrainState, batch, beta):
         key = jax.random.fold_in(state.rng, state.step)
+        # Warm-ups are functions of the step counter in the state, so a resumed run continues
+        # the same schedule.
+        if kl_warmup:
+            beta = beta * jnp.minimum(1.0, (state.step + 1).astype(jnp.float32) / kl_warmup)
+        fit_std = state.step >= variance_warmup
 
         # copy=True: fresh Variables at this trace level, so train-mode BatchNorm may update them.
         def loss_fn(params, batch_stats):
             model = nnx.merge(state.graphdef, params, batch_stats, copy=True)
-            loss, metrics = losses.recon_loss(model, batch, key, beta)
+            loss, metrics = losses.recon_loss(model, batch, key, beta, fit_std)
             return loss, (metrics, nnx.state(model, nnx.BatchStat))
 
         grads, (metrics, batch_stats) = jax.grad(loss_fn, has_aux=True)(
@@ -168,7 +176,7 @@ def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
             opt_state=opt_state,
             step=state.step + 1,
         )
-        metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, grad_norm=optax.global_norm(grads), beta=jnp.float32(beta))
         return new_state, metrics
 
     if mesh is None:
@@ -177,14 +185,19 @@ def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
     return jax.jit(step, donate_argnums=0, out_shardings=(repl, repl))
 
 
-# One jitted function per (learning rate, mesh): repeated train() calls in one process (resume,
+# One jitted function per (learning rate, warm-ups, mesh): repeated train() calls in one process (resume,
 # tests, sweeps) reuse the compiled step instead of tracing and compiling a fresh closure.
 _STEP_CACHE: dict = {}
 
 
 def cached_steps(train_cfg: TrainConfig, mesh: Mesh | None = None):
-    """(make_train_step, make_eval_step) for this learning rate and mesh, built once."""
-    key = (train_cfg.learning_rate, mesh)
+    """(make_train_step, make_eval_step) for this learning rate, warm-ups and mesh, built once."""
+    key = (
+        train_cfg.learning_rate,
+        train_cfg.kl_warmup_steps,
+        train_cfg.variance_warmup_steps,
+        mesh,
+    )
     if key not in _STEP_CACHE:
         _STEP_CACHE[key] = (make_train_step(train_cfg, mesh), make_eval_step(mesh))
     return _STEP_CACHE[key]

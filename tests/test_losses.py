@@ -10,7 +10,7 @@ from flax import nnx
 
 from recon_jax import losses
 from recon_jax.config import ModelConfig
-from recon_jax.models.goal_model import LatentGoalModel
+from recon_jax.models.goal_model import LatentGoalModel, sample_latent
 
 LOG2PI = math.log(2 * math.pi)
 
@@ -86,3 +86,27 @@ def test_no_bottleneck_has_zero_kl_and_deterministic_z():
     assert float(m_a["kl"]) == 0.0
     np.testing.assert_array_equal(loss_a, loss_b)  # different keys, same z = encoder mean
     np.testing.assert_allclose(loss_a, m_a["nll"], rtol=1e-6)
+
+
+def test_variance_warmup_is_squared_error_on_the_means():
+    # fit_std=False holds the decoder log-std at 0: nll = 0.5 |y - mean|^2 + 1.5 log(2 pi).
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25)
+    graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
+
+    @jax.jit
+    def f(state, batch, key):
+        model = nnx.merge(graphdef, state, copy=True)
+        _, m_fixed = losses.recon_loss(model, batch, key, 1.0, fit_std=False)
+        _, m_fit = losses.recon_loss(model, batch, key, 1.0, fit_std=True)
+        z = sample_latent(key, *model.encode(batch["obs"], batch["goal"]))
+        mean, log_std = model.decode(z, batch["obs"])
+        return m_fixed, m_fit, mean, log_std
+
+    batch, key = _batch(), jax.random.key(5)
+    m_fixed, m_fit, mean, log_std = f(state, batch, key)
+    y = np.concatenate([batch["action"], batch["distance"][:, None] / cfg.distance_scale], -1)
+    sq = 0.5 * np.sum((y - np.asarray(mean)) ** 2, -1) + 1.5 * LOG2PI
+    np.testing.assert_allclose(m_fixed["nll"], np.mean(sq), rtol=1e-5)
+    full = np.mean(losses.gaussian_nll(jnp.asarray(y), mean, log_std))
+    np.testing.assert_allclose(m_fit["nll"], full, rtol=1e-5)
+    assert abs(float(m_fit["nll"]) - float(m_fixed["nll"])) > 1e-3  # log-std is not 0 here

@@ -146,6 +146,24 @@ def test_overfits_a_fixed_batch():
     assert mean("kl", slice(-5, None)) < 0.25 * mean("kl", slice(0, 5))
 
 
+def test_warmup_schedules_follow_the_step_counter():
+    # kl_warmup 4, beta 2: the effective beta is 2 * min(1, (step + 1) / 4) per update;
+    # variance_warmup 2: the first two updates fit unit-variance Gaussians, i.e. their nll is
+    # 0.5 * sq. error + 1.5 log(2 pi) >= 1.5 log(2 pi) ~ 2.757, after which log-std is learned.
+    tcfg = TrainConfig(batch_size=B, kl_warmup_steps=4, variance_warmup_steps=2)
+    step = ts.make_train_step(tcfg, None, tx=SGD)
+    state = ts.init_train_state(MODEL, tcfg, tx=SGD)
+    batch = random_batch(11)
+    seen = []
+    for _ in range(5):
+        state, m = step(state, batch, jnp.float32(2.0))
+        seen.append(jax.device_get(m))
+    np.testing.assert_allclose([m["beta"] for m in seen], [0.5, 1.0, 1.5, 2.0, 2.0], rtol=1e-6)
+    for m in seen:  # the loss uses the ramped beta
+        np.testing.assert_allclose(m["loss"], m["nll"] + m["beta"] * m["kl"], rtol=1e-5)
+    assert all(m["nll"] >= 1.5 * np.log(2 * np.pi) for m in seen[:2])
+
+
 def _cfg(steps, **kw):
     base = dict(
         batch_size=B, steps=steps, checkpoint_every=4, val_every=3, val_batches=2, log_every=2

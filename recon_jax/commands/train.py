@@ -23,6 +23,14 @@ def add_parser(subparsers):
     p.add_argument("--width", type=float, help="MobileNet width multiplier (default 1.0)")
     p.add_argument("--beta", type=float, help="KL weight (default 1.0)")
     p.add_argument("--lr", type=float, help="Adam learning rate (default 1e-4)")
+    p.add_argument(
+        "--kl-warmup-steps", type=int, help="ramp beta linearly from 0 over N steps (default 0)"
+    )
+    p.add_argument(
+        "--variance-warmup-steps",
+        type=int,
+        help="hold the decoder log-std at 0 for the first N steps (default 0)",
+    )
     p.add_argument("--seed", type=int, help="init / sampling / data seed (default 0)")
     p.add_argument("--bf16", action="store_true", default=None, help="bfloat16 compute")
     p.add_argument(
@@ -82,6 +90,8 @@ def resolve_configs(args):
             "learning_rate": args.lr,
             "seed": args.seed,
             "bf16": args.bf16,
+            "kl_warmup_steps": args.kl_warmup_steps,
+            "variance_warmup_steps": args.variance_warmup_steps,
         }.items()
         if v is not None
     }
@@ -109,6 +119,8 @@ def resolve_configs(args):
     train_cfg = _build(TrainConfig, train_cfg, flag_train, "flags")
     if train_cfg.steps < 1 or train_cfg.batch_size < 1:
         raise UserError(f"--steps {train_cfg.steps} / --batch-size {train_cfg.batch_size}: >= 1")
+    if train_cfg.kl_warmup_steps < 0 or train_cfg.variance_warmup_steps < 0:
+        raise UserError("--kl-warmup-steps / --variance-warmup-steps: must be >= 0")
     if not model_cfg.width > 0:
         raise UserError(f"--width {model_cfg.width}: the width multiplier must be > 0")
     if not train_cfg.learning_rate > 0 or not train_cfg.beta >= 0:
