@@ -185,8 +185,8 @@ def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
     return jax.jit(step, donate_argnums=0, out_shardings=(repl, repl))
 
 
-# One jitted function per (learning rate, warm-ups, mesh): repeated train() calls in one process (resume,
-# tests, sweeps) reuse the compiled step instead of tracing and compiling a fresh closure.
+# One jitted function per (learning rate, warm-ups, mesh): repeated train() calls in one process
+# (resume, tests, sweeps) reuse the compiled step instead of tracing and compiling a fresh closure.
 _STEP_CACHE: dict = {}
 
 
