@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # The raw argv, for verbs that start copies of themselves (`recon explore --devices`).
+    args.argv = list(argv if argv is not None else sys.argv[1:])
     try:
         return int(args.func(args) or 0)
     except UserError as e:

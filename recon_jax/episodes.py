@@ -306,10 +306,11 @@ def world_record(ep: Episodes, i: int) -> dict:
 
 
 def write_results(out_dir, ep: Episodes, results, *, frames=8, max_pictures=None, extra=None):
-    """Writes out_dir/results.json (JSON-safe scalars, one object per world, in order) and per
-    world out_dir/world_<index>/: episode.json, graph.npz (graph.save_graph), trajectory.npy
-    (exploration, [T, 3]), nav_trajectory.npy, and for the first max_pictures worlds (None: all)
-    map.png (viz.save_episode_map) and camera_strip.png (`frames` frames per route).
+    """Writes out_dir/results.json (JSON-safe scalars, one object per world, in order; written
+    last) and per world out_dir/world_<index>/: episode.json, graph.npz (graph.save_graph),
+    trajectory.npy (exploration, [T, 3]), nav_trajectory.npy, and for the first max_pictures
+    worlds (None: all) map.png (viz.save_episode_map) and camera_strip.png (`frames` frames per
+    route).
 
     extra: optional dict written as out_dir/config.json. Returns the list of JSON objects.
     """
@@ -322,7 +323,6 @@ def write_results(out_dir, ep: Episodes, results, *, frames=8, max_pictures=None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, arrays = zip(*(json_ready(r) for r in results), strict=True)
-    (out / "results.json").write_text(json.dumps(list(rows), indent=1))
     if extra is not None:
         (out / "config.json").write_text(json.dumps(extra, indent=1))
     n_pic = len(rows) if max_pictures is None else min(len(rows), max(0, max_pictures))
@@ -353,4 +353,6 @@ def write_results(out_dir, ep: Episodes, results, *, frames=8, max_pictures=None
             [(labels[k], v[i]) for k, v in strips.items()],
             goal_image=goal_imgs[i],
         )
+    # Last, so that its presence means the run finished (`recon explore --devices` resumes on it).
+    (out / "results.json").write_text(json.dumps(list(rows), indent=1))
     return list(rows)
