@@ -2,6 +2,8 @@
 
 Writes OUT/results.json (one object per world), OUT/config.json, OUT/world_<i>/ (episode.json,
 graph.npz, trajectory.npy, nav_trajectory.npy, map.png, camera_strip.png) and prints a table.
+`--devices D` runs the same sweep as D child processes, one per GPU (`--shard k/D`), and merges
+their outputs into the same layout (recon_jax/sharded.py).
 """
 
 from __future__ import annotations
@@ -47,6 +49,15 @@ def add_parser(subparsers) -> None:
         "--max-pictures", type=int, default=None, help="draw PNGs for the first N worlds only"
     )
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument(
+        "--devices", type=int, default=None,
+        help="split the worlds over D GPUs of this host: one child process per GPU "
+        "(OUT/shards/k), results merged into OUT (see recon_jax/sharded.py)",
+    )  # fmt: skip
+    p.add_argument(
+        "--shard", default=None, metavar="K/D",
+        help="run only worlds i with i %% D == K (what each --devices child runs)",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -128,6 +139,7 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
     mean = {}
     for k, _, f in cols[2:]:
         vals = [float(r[k]) for r in rows if r.get(k) is not None]
+        f = "{:.2f}" if k == "success" else f  # a rate, not a bool
         mean[k] = fmt(f, float(np.mean(vals))) if vals else "-"
     table.add_section()
     table.add_row(f"mean ({len(rows)})", "", *(mean[k] for k, _, _ in cols[2:]), style="bold")
@@ -139,6 +151,7 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from recon_jax import sharded
     from recon_jax.errors import UserError
 
     horizon = check_common(args)
@@ -152,6 +165,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--capacity: need at least 2 graph slots, got {args.capacity}")
     if args.max_pictures is not None and args.max_pictures < 0:
         raise UserError(f"--max-pictures: must be >= 0, got {args.max_pictures}")
+    if args.devices is not None:
+        if args.shard is not None:
+            raise UserError("--devices: starts its own --shard children; pass one of the two")
+        if not 1 <= args.devices <= args.worlds:
+            raise UserError(f"--devices: need 1 <= D <= --worlds {args.worlds}, got {args.devices}")
+        if args.devices > 1:
+            return sharded.launch(args)  # the parent does not import jax
+    shard = None if args.shard is None else sharded.parse_shard(args.shard, args.worlds)
+    only = None if shard is None else sharded.shard_worlds(*shard, args.worlds)
     spec = world_spec(args, args.worlds)
     agent, mcfg = load_agent(args.checkpoint)
 
@@ -161,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
 
     con = console()
     con.print(f"building {spec.num_worlds} worlds ({spec.split}) and the env ...")
-    ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height))
+    ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height), only=only)
     cfg = ep.explore_config(
         horizon_s=horizon,
         time_limit_s=60.0 * args.max_minutes,
@@ -176,7 +198,14 @@ def run(args: argparse.Namespace) -> int:
         f"at {cfg.control_hz:g} Hz, graph capacity {cfg.capacity}"
     )
     log = episodes.progress_log(cfg, ep.num_worlds, con.print)
-    results, ex, _ = episodes.run_recon(ep, agent, cfg, jax.random.key(spec.seed), log=log)
+    key = jax.random.key(spec.seed)
+    max_pictures = args.max_pictures
+    if shard is not None:
+        if shard[1] > 1:  # shards draw their own numbers (see recon_jax/sharded.py)
+            key = jax.random.fold_in(key, shard[0])
+        if max_pictures is not None:  # pictures of the run's first N worlds, as unsharded
+            max_pictures = sum(i < max_pictures for i in only)
+    results, ex, _ = episodes.run_recon(ep, agent, cfg, key, log=log)
     extra = {
         "checkpoint": str(args.checkpoint),
         "spec": dataclasses.asdict(spec),
@@ -186,9 +215,13 @@ def run(args: argparse.Namespace) -> int:
         "cycles": ex.cycles,
         "finetune_rounds": len(ex.finetune_losses),
     }
+    title = f"RECON exploration, {spec.split} worlds (seed {spec.seed})"
+    if shard is not None:
+        extra.update(shard=args.shard, shard_worlds=only, shard_argv=sharded.strip_flags(args.argv))
+        title += f", shard {args.shard}"
     rows = episodes.write_results(
-        args.out, ep, results, frames=args.frames, max_pictures=args.max_pictures, extra=extra
+        args.out, ep, results, frames=args.frames, max_pictures=max_pictures, extra=extra
     )
-    print_table(rows, f"RECON exploration, {spec.split} worlds (seed {spec.seed})")
+    print_table(rows, title)
     con.print(f"wrote {args.out}/results.json")
     return 0
