@@ -1,5 +1,6 @@
 """Random-walk collection: policy statistics, RECON layout, reader round trip, kill + resume."""
 
+import json
 import os
 import signal
 import subprocess
@@ -179,3 +180,21 @@ def test_bad_flags_one_line(argv, msg, tmp_path, capsys):
     rc = cli.main(["collect", "--out", str(tmp_path), *argv])
     err = capsys.readouterr().err
     assert rc == 2 and msg in err and err.count("\n") == 1
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    # A folder's collection.json fixes its settings: resuming with another walk or image size
+    # would mix two datasets, so it is a one-line error; the same settings pass.
+    import dataclasses
+
+    from recon_jax.errors import UserError
+    from recon_jax.sim import collect as C
+
+    base = {"seed": 1, "image_size": [64, 48], "walk": dataclasses.asdict(C.WalkConfig())}
+    (tmp_path / "collection.json").write_text(json.dumps(dict(base, sessions={})))
+    C._check_same_collection(tmp_path / "collection.json", dict(base, sessions={"x": 1}))
+    other = dict(base, walk=dataclasses.asdict(C.WalkConfig(angular_frac=0.3)))
+    with pytest.raises(UserError, match=r"other settings \(walk\); use a new --out"):
+        C._check_same_collection(tmp_path / "collection.json", other)
+    with pytest.raises(UserError, match=r"image_size"):
+        C._check_same_collection(tmp_path / "collection.json", dict(base, image_size=[32, 32]))

@@ -21,6 +21,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--image-size", default="160x120", help="WxH of the stored frames")
     p.add_argument("--chunk-steps", type=int, default=200, help="commands per file")
     p.add_argument("--size-m", type=float, default=100.0, help="side of each square map (m)")
+    p.add_argument(
+        "--turn-frac", type=float, default=0.7,
+        help="random-walk turn targets up to this fraction of the max turn rate (default 0.7)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -48,12 +52,14 @@ def check_args(args: argparse.Namespace) -> tuple[int, int]:
         raise UserError(f"--chunk-steps: must be >= 2, got {args.chunk_steps}")
     if args.seed < 0:
         raise UserError(f"--seed: must be >= 0, got {args.seed}")
+    if not 0 <= args.turn_frac <= 1:
+        raise UserError(f"--turn-frac: must be in [0, 1], got {args.turn_frac}")
     return _image_size(args.image_size)
 
 
 def run(args: argparse.Namespace) -> int:
     size = check_args(args)
-    from recon_jax.sim.collect import collect
+    from recon_jax.sim.collect import WalkConfig, collect
     from recon_jax.sim.scenes import generate_worlds
 
     worlds = generate_worlds(
@@ -67,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         image_size=size,
         progress=not args.no_progress,
+        walk=WalkConfig(angular_frac=args.turn_frac),
     )
     print(f"{len(paths)} files in {args.out}")
     return 0

@@ -222,6 +222,28 @@ def write_file(path: Path, rec: dict, i: int, meta: dict, quality: int = 90) -> 
     os.replace(tmp, path)
 
 
+def _check_same_collection(path: Path, manifest: dict) -> None:
+    """Resuming into a folder collected with other settings would mix two datasets."""
+    if not path.exists():
+        return
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return  # unreadable manifest: rewritten below; the files themselves are checked by name
+    keys = [k for k in manifest if k != "sessions" and k in old]
+    if "walk" in manifest and "walk" not in old:
+        keys.append("walk")  # made before the walk was recorded: default walk
+        old = dict(old, walk=dataclasses.asdict(WalkConfig()))
+    changed = [k for k in keys if json.loads(json.dumps(manifest[k])) != old[k]]
+    if changed:
+        from recon_jax.errors import UserError
+
+        raise UserError(
+            f"{path.parent}: already holds a collection with other settings "
+            f"({', '.join(changed)}); use a new --out"
+        )
+
+
 def collect(
     out_dir,
     worlds: WorldBatch,
@@ -232,9 +254,10 @@ def collect(
     image_size: tuple[int, int] = (160, 120),
     progress: bool = True,
     env_overrides: dict | None = None,
+    walk: WalkConfig = WalkConfig(),
 ) -> list[Path]:
     """Collect `steps` commands per world in chunks; returns the paths of all files (new and
-    already present). Writes `collection.json` describing sessions and settings."""
+    already present). Writes `collection.json` describing sessions and settings (walk included)."""
     from recon_jax.sim.env import BatchedEnv, EnvConfig
 
     out = Path(out_dir)
@@ -255,6 +278,7 @@ def collect(
         "chunk_steps": chunk_steps,
         "image_size": list(image_size),
         "control_hz": cfg.control_hz,
+        "walk": dataclasses.asdict(walk),
         "sessions": {
             session_name(worlds, i, seed): {
                 "family": worlds.family[i],
@@ -264,12 +288,13 @@ def collect(
             for i in range(n)
         },
     }
+    _check_same_collection(out / "collection.json", manifest)
     (out / ".collection.json.tmp").write_text(json.dumps(manifest, indent=1))
     os.replace(out / ".collection.json.tmp", out / "collection.json")
     todo = [k for k in range(n_chunks) if not all(p.exists() for p in names[k])]
     if todo:
         env = BatchedEnv(cfg, worlds)
-        run = jax.jit(rollout_fn(env, chunk_steps))
+        run = jax.jit(rollout_fn(env, chunk_steps, walk))
         reset = jax.jit(env.reset)
         bar = _progress(len(todo) * n, progress, "collect")
         for k in todo:
