@@ -20,6 +20,7 @@ sys.path.insert(0, str(REPO / "experiments"))
 
 import common  # noqa: E402
 import coverage  # noqa: E402
+import eval_distance  # noqa: E402
 import nonstationary  # noqa: E402
 import table1  # noqa: E402
 import table2  # noqa: E402
@@ -197,3 +198,28 @@ def test_coverage_outputs_and_resume(ckpt, tmp_path, monkeypatch):
     monkeypatch.setattr(coverage, "chunk_episodes", _no_env)
     assert coverage.main(argv) == 0
     assert json.loads((out / "results.json").read_text())["rows"] == rows
+
+
+def test_goal_auc_matches_mann_whitney():
+    # AUC of "small predicted distance = near pair" = U / (n_pos n_neg) for the negated scores.
+    from scipy.stats import mannwhitneyu
+
+    rng = np.random.default_rng(0)
+    pos = np.round(rng.normal(3, 2, 40), 1)  # rounded: ties are counted as one half
+    neg = np.round(rng.normal(6, 3, 55), 1)
+    u = mannwhitneyu(-pos, -neg).statistic
+    assert eval_distance.auc(pos, neg) == pytest.approx(u / (40 * 55), rel=1e-12)
+    assert eval_distance.auc([1, 2], [3, 4]) == 1.0 and eval_distance.auc([3, 4], [1, 2]) == 0.0
+    assert eval_distance.auc([1, 1], [1, 1]) == 0.5
+
+
+def test_eval_distance_on_synthetic_data(ckpt, tmp_path):
+    from recon_jax.data import synthetic
+
+    synthetic.write_synthetic_dataset(tmp_path, sessions=3, files_per_session=1, num_steps=40)
+    res = eval_distance.evaluate(ckpt, tmp_path, max_horizon=10, per_segment=16, far=12)
+    assert res["near_pairs"] + res["far_pairs"] == res["pairs"] > 0
+    assert res["far_pairs"] > 0 and sum(b["n"] for b in res["buckets"].values()) == res["near_pairs"]
+    for key in ("distance_mae", "constant_mae", "kl_nats", "goal_auc_near3_vs_ge10"):
+        assert math.isfinite(res[key]), key
+    assert 0.0 <= res["goal_auc_near3_vs_far"] <= 1.0 and res["kl_nats"] >= 0.0

@@ -1,0 +1,182 @@
+"""How well a checkpoint predicts temporal distance and recognises goals on RECON-layout data.
+
+    python experiments/eval_distance.py --checkpoint data/pretrained --data DIR [--out eval.json]
+        [--max-horizon 20] [--pairs-per-segment 64] [--far 40] [--seed 0]
+
+For (o_t, o_g) pairs drawn from each trajectory segment (collision cuts as in training) with
+g - t uniform in 0..max_horizon, plus "far" pairs (g - t >= --far steps in the same segment,
+or frames of another session) it reports, on the encoder mean as the agent uses it:
+  distance MAE per bucket of true distance, against a constant predictor (the median label);
+  Spearman rank correlation of predicted and true distance;
+  goal recognition AUC: predicted distance separating near pairs (d <= 3 steps) from far ones,
+  which is what the agent's stop test (predicted distance < delta) needs;
+  mean KL of the encoder to the prior (nats; ~0 means the latent carries no goal information).
+This is the check that tells whether a model is worth exploring with, in seconds on a CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def draw_pairs(indices, rng, max_horizon: int, per_segment: int, far: int):
+    """[(file i, t, g, label)]: label = g - t for near pairs, -1 for far / cross-session pairs."""
+    near, far_pairs = [], []
+    for i, idx in enumerate(indices):
+        for start, end in idx.segments:
+            n = end - start
+            if n < 2:
+                continue
+            t = rng.integers(start, end - 1, per_segment)
+            k = rng.integers(0, max_horizon + 1, per_segment)
+            ok = t + k < end
+            near += [(i, int(a), int(a + b), int(b)) for a, b in zip(t[ok], k[ok], strict=True)]
+            if n > far + 1:
+                t = rng.integers(start, end - far, per_segment // 4)
+                g = np.minimum(t + far + rng.integers(0, n, t.size), end - 1)
+                far_pairs += [(i, int(a), int(b), -1) for a, b in zip(t, g, strict=True)]
+    # cross-session pairs: the goal frame comes from another file
+    for _ in range(max(len(near) // 8, 1)):
+        i, j = rng.choice(len(indices), 2, replace=len(indices) < 2)
+        if indices[i].session == indices[j].session:
+            continue
+        far_pairs.append((int(i), int(indices[i].segments[0][0]), -int(j) - 1, -1))
+    return near, far_pairs
+
+
+def auc(pos_scores, neg_scores) -> float:
+    """P(score of a positive < score of a negative) + ties / 2 (small distance = positive)."""
+    pos, neg = np.asarray(pos_scores), np.asarray(neg_scores)
+    allv = np.concatenate([pos, neg])
+    ranks = np.argsort(np.argsort(allv, kind="stable"), kind="stable").astype(np.float64)
+    # average ranks for ties
+    _, inv, counts = np.unique(allv, return_inverse=True, return_counts=True)
+    sums = np.bincount(inv, weights=ranks)
+    ranks = (sums / counts)[inv]
+    r_pos = ranks[: len(pos)].sum()
+    u = r_pos - len(pos) * (len(pos) - 1) / 2
+    return float(1.0 - u / (len(pos) * len(neg)))
+
+
+def spearman(a, b) -> float:
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(a, b).statistic)
+
+
+def evaluate(checkpoint, data_dir, *, max_horizon=20, per_segment=64, far=40, seed=0, batch=256):
+    import h5py
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from recon_jax import losses
+    from recon_jax.checkpoint import load_model
+    from recon_jax.data import recon_h5
+
+    model, cfg = load_model(checkpoint)
+    model.eval()
+    hw = (cfg.image_height, cfg.image_width)
+    files = recon_h5.list_files(data_dir)
+    indices = []
+    for f in files:
+        try:
+            indices.append(recon_h5.index_file(f, check_images="none"))
+        except recon_h5.BadFileError:
+            continue
+    if not indices:
+        raise SystemExit(f"{data_dir}: no usable RECON-layout files")
+    rng = np.random.default_rng(seed)
+    near, far_pairs = draw_pairs(indices, rng, max_horizon, per_segment, far)
+    pairs = near + far_pairs
+    frames = {}
+    for i, idx in enumerate(indices):
+        with h5py.File(idx.path) as h:
+            frames[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
+    obs = np.stack([frames[i][t] for i, t, _, _ in pairs])
+    goal = np.stack([frames[i][g] if g >= 0 else frames[-g - 1][0] for i, _, g, _ in pairs])
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def forward(state, o, g):
+        m = nnx.merge(graphdef, state)
+        mean, log_std = m.encode(o, g)
+        dec, _ = m.decode(mean, o)
+        return dec[:, 2] * cfg.distance_scale, losses.kl_to_standard_normal(mean, log_std)
+
+    dist, kl = [], []
+    for s in range(0, len(pairs), batch):
+        o, g = obs[s : s + batch], goal[s : s + batch]
+        pad = batch - len(o)
+        if pad:
+            o, g = np.concatenate([o, o[:pad] * 0]), np.concatenate([g, g[:pad] * 0])
+        d, k = jax.device_get(forward(state, jnp.asarray(o), jnp.asarray(g)))
+        dist.append(d[: batch - pad]), kl.append(k[: batch - pad])
+    dist, kl = np.concatenate(dist), np.concatenate(kl)
+    labels = np.array([p[3] for p in pairs])
+    is_near = labels >= 0
+    d_true, d_pred = labels[is_near].astype(float), dist[is_near]
+    const = np.median(d_true)
+    buckets = {}
+    for lo, hi in [(0, 3), (4, 8), (9, 14), (15, max_horizon)]:
+        sel = (d_true >= lo) & (d_true <= hi)
+        if sel.any():
+            buckets[f"{lo}-{hi}"] = {
+                "n": int(sel.sum()),
+                "mae": float(np.abs(d_pred[sel] - d_true[sel]).mean()),
+                "mean_pred": float(d_pred[sel].mean()),
+            }
+    return {
+        "checkpoint": str(checkpoint),
+        "data": str(data_dir),
+        "pairs": int(len(pairs)),
+        "near_pairs": int(is_near.sum()),
+        "far_pairs": int((~is_near).sum()),
+        "distance_mae": float(np.abs(d_pred - d_true).mean()),
+        "constant_mae": float(np.abs(const - d_true).mean()),
+        "spearman": spearman(d_pred, d_true),
+        "buckets": buckets,
+        "far_mean_pred": float(dist[~is_near].mean()) if (~is_near).any() else None,
+        "goal_auc_near3_vs_far": auc(d_pred[d_true <= 3], dist[~is_near])
+        if (~is_near).any()
+        else None,
+        "goal_auc_near3_vs_ge10": auc(d_pred[d_true <= 3], d_pred[d_true >= 10]),
+        "kl_nats": float(kl[is_near].mean()),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="RECON-layout directory (e.g. held-out sim)")
+    p.add_argument("--max-horizon", type=int, default=20)
+    p.add_argument("--pairs-per-segment", type=int, default=64)
+    p.add_argument("--far", type=int, default=40, help="far pairs: at least this many steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="write the JSON here too")
+    args = p.parse_args(argv)
+    import jax
+
+    print(f"device: {jax.devices()[0].device_kind}", file=sys.stderr)
+    res = evaluate(
+        args.checkpoint,
+        args.data,
+        max_horizon=args.max_horizon,
+        per_segment=args.pairs_per_segment,
+        far=args.far,
+        seed=args.seed,
+    )
+    text = json.dumps(res, indent=1)
+    print(text)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
