@@ -219,7 +219,8 @@ def test_eval_distance_on_synthetic_data(ckpt, tmp_path):
     synthetic.write_synthetic_dataset(tmp_path, sessions=3, files_per_session=1, num_steps=40)
     res = eval_distance.evaluate(ckpt, tmp_path, max_horizon=10, per_segment=16, far=12)
     assert res["near_pairs"] + res["far_pairs"] == res["pairs"] > 0
-    assert res["far_pairs"] > 0 and sum(b["n"] for b in res["buckets"].values()) == res["near_pairs"]
+    assert res["far_pairs"] > 0
+    assert sum(b["n"] for b in res["buckets"].values()) == res["near_pairs"]
     for key in ("distance_mae", "constant_mae", "kl_nats", "goal_auc_near3_vs_ge10"):
         assert math.isfinite(res[key]), key
     assert 0.0 <= res["goal_auc_near3_vs_far"] <= 1.0 and res["kl_nats"] >= 0.0
