@@ -84,10 +84,11 @@ def area_covered(positions, grid_shape, origin, resolution, radius) -> float:
 
     positions: [T, >=2] metres. The polyline is resampled at resolution / 2 so that fast
     segments do not leave gaps; cells are marked, then dilated exactly by a Euclidean distance
-    transform.
+    transform. The lattice is the map's (origin, resolution), extended past grid_shape to
+    wherever the robot went: open worlds have no walls at the map's edge, and ground covered
+    beyond it is still explored ground.
     """
     p = np.asarray(positions, np.float64)[:, :2]
-    gy, gx = int(grid_shape[0]), int(grid_shape[1])
     if len(p) == 0:
         return 0.0
     pts = [p[:1]]
@@ -97,13 +98,12 @@ def area_covered(positions, grid_shape, origin, resolution, radius) -> float:
     pts = np.concatenate(pts)
     ix = np.floor((pts[:, 0] - origin[0]) / resolution).astype(int)
     iy = np.floor((pts[:, 1] - origin[1]) / resolution).astype(int)
-    inside = (ix >= 0) & (ix < gx) & (iy >= 0) & (iy < gy)
     # Distances are measured between cell centres, so points are rounded to their cell: the
     # result is exact to within half a cell of `radius`.
-    marked = np.zeros((gy, gx), bool)
-    marked[iy[inside], ix[inside]] = True
-    if not marked.any():
-        return 0.0
+    pad = int(math.ceil(radius / resolution)) + 1
+    x0, y0 = ix.min() - pad, iy.min() - pad
+    marked = np.zeros((iy.max() - y0 + pad + 1, ix.max() - x0 + pad + 1), bool)
+    marked[iy - y0, ix - x0] = True
     near = ndimage.distance_transform_edt(~marked) * resolution <= radius
     return float(near.sum()) * resolution * resolution
 

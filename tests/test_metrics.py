@@ -125,5 +125,10 @@ def test_area_covered_disc_and_stripe():
     # 671 + 70 = 741 cells (continuous estimate 2 r L + pi r^2 = 6.79 m^2, same ballpark).
     a = metrics.area_covered([[2.05, 5.05], [8.05, 5.05]], shape, origin, RES, 0.5)
     assert a == pytest.approx(741 * RES * RES)
-    # Points outside the grid count nothing.
-    assert metrics.area_covered([[-5.0, -5.0]], shape, origin, RES, 0.5) == 0.0
+    # Beyond the map's grid the same lattice continues: a disc off the map counts the same 81
+    # cells, and a stripe leaving the map counts both parts.
+    assert metrics.area_covered([[-4.95, -4.95]], shape, origin, RES, 0.5) == pytest.approx(
+        81 * RES * RES
+    )
+    a = metrics.area_covered([[-3.95, 5.05], [2.05, 5.05]], shape, origin, RES, 0.5)
+    assert a == pytest.approx(741 * RES * RES)
