@@ -62,6 +62,10 @@ class TrainConfig:
     # (a squared-error fit of the means) so it cannot explain unfitted targets away as noise.
     kl_warmup_steps: int = 0
     variance_warmup_steps: int = 0
+    # "Free bits" (Kingma et al. 2016): the KL term of each example is max(KL, kl_free_nats), so
+    # the first kl_free_nats nats of goal information cost nothing and the latent cannot be
+    # pushed all the way to the prior. 0 = the paper's objective.
+    kl_free_nats: float = 0.0
     num_workers: int = 0  # grain worker processes; 0 = in-process
 
 

@@ -33,12 +33,14 @@ def labels(cfg: ModelConfig, action, distance):
     return jnp.concatenate([action, (distance / cfg.distance_scale)[:, None]], axis=-1)
 
 
-def recon_loss(model, batch, key, beta, fit_std=True):
+def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0):
     """Eq. 2 on a batch {"obs", "goal": [B,H,W,3] uint8, "action": [B,2], "distance": [B]}.
 
     Returns (scalar loss, metrics dict of scalars). beta may be a traced array (sweepable).
     fit_std: bool or traced [] bool; False holds the decoder log-std at 0 (unit-variance
     Gaussian, i.e. squared error on the means), used as a warm-up (TrainConfig).
+    free_nats: the KL penalty of each example is beta * max(KL, free_nats) ("free bits"); the
+    reported "kl" metric stays the true KL.
     """
     cfg = model.cfg
     enc_mean, enc_log_std = model.encode(batch["obs"], batch["goal"])
@@ -52,7 +54,7 @@ def recon_loss(model, batch, key, beta, fit_std=True):
     dec_log_std = jnp.where(fit_std, dec_log_std, 0.0)
     y = labels(cfg, batch["action"], batch["distance"])
     nll = gaussian_nll(y, dec_mean, dec_log_std)
-    loss = jnp.mean(nll + beta * kl)
+    loss = jnp.mean(nll + beta * jnp.maximum(kl, free_nats))
     metrics = {
         "loss": loss,
         "nll": jnp.mean(nll),

@@ -162,7 +162,9 @@ def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
         # copy=True: fresh Variables at this trace level, so train-mode BatchNorm may update them.
         def loss_fn(params, batch_stats):
             model = nnx.merge(state.graphdef, params, batch_stats, copy=True)
-            loss, metrics = losses.recon_loss(model, batch, key, beta, fit_std)
+            loss, metrics = losses.recon_loss(
+                model, batch, key, beta, fit_std, train_cfg.kl_free_nats
+            )
             return loss, (metrics, nnx.state(model, nnx.BatchStat))
 
         grads, (metrics, batch_stats) = jax.grad(loss_fn, has_aux=True)(
@@ -196,6 +198,7 @@ def cached_steps(train_cfg: TrainConfig, mesh: Mesh | None = None):
         train_cfg.learning_rate,
         train_cfg.kl_warmup_steps,
         train_cfg.variance_warmup_steps,
+        train_cfg.kl_free_nats,
         mesh,
     )
     if key not in _STEP_CACHE:

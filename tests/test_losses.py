@@ -110,3 +110,24 @@ def test_variance_warmup_is_squared_error_on_the_means():
     full = np.mean(losses.gaussian_nll(jnp.asarray(y), mean, log_std))
     np.testing.assert_allclose(m_fit["nll"], full, rtol=1e-5)
     assert abs(float(m_fit["nll"]) - float(m_fixed["nll"])) > 1e-3  # log-std is not 0 here
+
+
+def test_free_nats_floor_the_kl_penalty_per_example():
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25)
+    graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
+
+    @jax.jit
+    def f(state, batch, key, free):
+        model = nnx.merge(graphdef, state, copy=True)
+        per_kl = losses.kl_to_standard_normal(*model.encode(batch["obs"], batch["goal"]))
+        return losses.recon_loss(model, batch, key, 2.0, free_nats=free), per_kl
+
+    batch, key = _batch(), jax.random.key(3)
+    (loss0, m0), kl = f(state, batch, key, 0.0)
+    np.testing.assert_allclose(loss0, m0["nll"] + 2.0 * m0["kl"], rtol=1e-5)
+    floor = float(np.median(kl))  # half of the examples fall under the floor
+    (loss1, m1), _ = f(state, batch, key, floor)
+    np.testing.assert_allclose(m1["kl"], m0["kl"], rtol=1e-6)  # the metric is the true KL
+    expected = m0["nll"] + 2.0 * np.mean(np.maximum(np.asarray(kl), floor))
+    np.testing.assert_allclose(loss1, expected, rtol=1e-5)
+    assert float(loss1) > float(loss0)

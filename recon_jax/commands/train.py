@@ -26,6 +26,7 @@ def add_parser(subparsers):
     p.add_argument(
         "--kl-warmup-steps", type=int, help="ramp beta linearly from 0 over N steps (default 0)"
     )
+    p.add_argument("--kl-free-nats", type=float, help="KL below this many nats is free (default 0)")
     p.add_argument(
         "--variance-warmup-steps",
         type=int,
@@ -92,6 +93,7 @@ def resolve_configs(args):
             "bf16": args.bf16,
             "kl_warmup_steps": args.kl_warmup_steps,
             "variance_warmup_steps": args.variance_warmup_steps,
+            "kl_free_nats": args.kl_free_nats,
         }.items()
         if v is not None
     }
@@ -121,6 +123,8 @@ def resolve_configs(args):
         raise UserError(f"--steps {train_cfg.steps} / --batch-size {train_cfg.batch_size}: >= 1")
     if train_cfg.kl_warmup_steps < 0 or train_cfg.variance_warmup_steps < 0:
         raise UserError("--kl-warmup-steps / --variance-warmup-steps: must be >= 0")
+    if not train_cfg.kl_free_nats >= 0:
+        raise UserError(f"--kl-free-nats {train_cfg.kl_free_nats}: must be >= 0")
     if not model_cfg.width > 0:
         raise UserError(f"--width {model_cfg.width}: the width multiplier must be > 0")
     if not train_cfg.learning_rate > 0 or not train_cfg.beta >= 0:
