@@ -34,6 +34,7 @@ from flax import struct
 from recon_jax import agent_model as am
 from recon_jax import graph as G
 from recon_jax.errors import UserError
+from recon_jax.sim import robot as R
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +56,11 @@ class ExploreConfig:
     path_max_len: int = 64
     stop_every_step: bool = True
     temporal_edges: bool = True
+    # After a collision or getting stuck, run the data collection's back-up manoeuvre (reverse
+    # 1 s, turn 1 s; sim/robot.py) before the policy drives again. Without it a robot that
+    # drives into a car keeps pushing against it for the rest of the cycle, and the next cycle
+    # starts there too (measured: whole 3-minute demo explorations pinned to one car).
+    backup: bool = True
     # Baseline / ablation hooks (recon_jax/baselines); the defaults are RECON.
     # "random_actions": at the frontier execute a random action sequence (the data-collection
     # random walk, scaled to the action limits) instead of a rollout to a prior-sampled latent
@@ -223,6 +229,18 @@ def goal_check(m, obs, goal, feats, key, p: ExploreParams):
     return (d_goal, *goal_test(mean, log_std, d_goal, key, p))
 
 
+def backup_override(cfg: ExploreConfig, bs, hit, action, key):
+    """(action [N, 2], BackupState): the back-up manoeuvre's command where one runs or where
+    hit [N] (collision / stuck at the previous step) starts one; the policy's action elsewhere.
+    Identity when cfg.backup is False. A world's turn direction comes from its own key."""
+    if not cfg.backup:
+        return action, bs
+    keys = jax.random.split(jax.random.fold_in(key, 0x0BAC), action.shape[0])
+    bs = R.backup_trigger(bs, hit, keys)
+    a_bk, backing, bs = R.backup_action(bs)
+    return jnp.where(backing[:, None], a_bk, action), bs
+
+
 def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None):
     """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
 
@@ -235,7 +253,7 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=N
 
     def step(carry, xs):
         k, ext_t = xs
-        env_state, obs, alive, seg_ok, seg_len = carry
+        env_state, obs, alive, seg_ok, seg_len, bs, hit = carry
         feats = m.obs_features(obs)
         if cfg.stop_every_step:
             _, _, _, arrived = goal_check(m, obs, goal, feats, k, p)
@@ -243,6 +261,7 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=N
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
         if ext is not None:
             action = jnp.where(ext[1][:, None], ext_t, action)
+        action, bs = backup_override(cfg, bs, hit, action, k)
         action = jnp.where(alive[:, None], action, 0.0)
         env_state, new_obs, info = env.step(env_state, action)
         # Cut at the first collision (or stuck) like the offline data, and at the stop.
@@ -250,13 +269,14 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=N
         seg_ok = seg_ok & alive & ~bad
         seg_len = seg_len + seg_ok.astype(jnp.int32)
         out = (obs, action, info["pose"].astype(jnp.float32), alive)
-        return (env_state, new_obs, alive, seg_ok, seg_len), out
+        return (env_state, new_obs, alive, seg_ok, seg_len, bs, bad), out
 
     n = obs.shape[0]
-    init = (env_state, obs, active, active, jnp.zeros((n,), jnp.int32))
+    z_n = jnp.zeros((n,), bool)
+    init = (env_state, obs, active, active, jnp.zeros((n,), jnp.int32), R.backup_init(n), z_n)
     keys = jax.random.split(key, cfg.horizon)
     ext_seq = None if ext is None else jnp.moveaxis(ext[0], 1, 0)  # [H, N, 2]
-    (env_state, obs_h, alive, _, seg_len), (frames, actions, poses, moving) = jax.lax.scan(
+    (env_state, obs_h, alive, _, seg_len, _, _), (frames, actions, poses, moving) = jax.lax.scan(
         step, init, (keys, ext_seq)
     )
     tm = lambda x: jnp.moveaxis(x, 0, 1)  # [H, N, ...] -> [N, H, ...]

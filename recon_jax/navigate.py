@@ -26,6 +26,7 @@ from recon_jax import agent_model as am
 from recon_jax import explore as E
 from recon_jax import graph as G
 from recon_jax import metrics
+from recon_jax.sim import robot as R
 
 
 @struct.dataclass
@@ -108,7 +109,7 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     pos = jnp.where(replan, 0, skip_to)
 
     def step(carry, k):
-        env_state, obs, alive, pos, z, sub_steps, fresh, steps = carry
+        env_state, obs, alive, pos, z, sub_steps, fresh, steps, bs, hit = carry
         feats = m.obs_features(obs)
         tgt = _target(path, path_len, pos)
         nxt = _target(path, path_len, pos + 1)
@@ -126,8 +127,10 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         z = jnp.where((fresh | switch)[:, None], mean2, z)
         sub_steps = jnp.where(switch | fresh, 0, sub_steps)
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
+        action, bs = E.backup_override(cfg, bs, hit, action, k)
         action = jnp.where(alive[:, None], action, 0.0)
         env_state, obs, info = env.step(env_state, action)
+        hit = info["collision"].astype(bool) | info.get("stuck", False)
         carry = (
             env_state,
             obs,
@@ -137,12 +140,15 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
             sub_steps + 1,
             jnp.zeros_like(fresh),
             steps + alive.astype(jnp.int32),
+            bs,
+            hit,
         )
         return carry, (info["pose"].astype(jnp.float32), alive)
 
     n = s.obs.shape[0]
-    init = (s.env, s.obs, ~s.done, pos, s.z, s.sub_steps, jnp.ones((n,), bool), s.steps)
-    (env_state, obs, alive, pos, z, sub_steps, _, steps), (poses, moving) = jax.lax.scan(
+    init = (s.env, s.obs, ~s.done, pos, s.z, s.sub_steps, jnp.ones((n,), bool), s.steps,
+            R.backup_init(n), jnp.zeros((n,), bool))  # fmt: skip
+    (env_state, obs, alive, pos, z, sub_steps, _, steps, _, _), (poses, moving) = jax.lax.scan(
         step, init, jax.random.split(k_run, cfg.horizon)
     )
     poses, moving = jnp.moveaxis(poses, 0, 1), jnp.moveaxis(moving, 0, 1)

@@ -158,3 +158,27 @@ def test_untrained_model_with_finetuning_is_sane():
         # Success is judged from ground truth only.
         final = r["nav_trajectory"][-1]
         assert r["success"] == (np.hypot(*(final[:2] - goals[r["world"], :2])) < 1.5)
+
+
+def test_backup_override_reverses_then_turns_after_a_hit():
+    # World 0 hit something at the previous step: 4 commands of -0.5 m/s, then 4 of +-1.5 rad/s
+    # (sim/robot.BackupConfig), then the policy again; world 1 keeps the policy's command.
+    from recon_jax.sim import robot as R
+
+    cfg = E.ExploreConfig()
+    bs, key = R.backup_init(2), jax.random.key(0)
+    policy = jnp.array([[1.0, 0.2], [1.0, 0.2]])
+    hit = jnp.array([True, False])
+    seen = []
+    for t in range(9):
+        a, bs = E.backup_override(cfg, bs, hit if t == 0 else jnp.zeros(2, bool), policy, key)
+        seen.append(np.asarray(a))
+    seen = np.stack(seen)
+    np.testing.assert_allclose(seen[:4, 0], [[-0.5, 0.0]] * 4)
+    assert np.all(seen[4:8, 0, 0] == 0.0) and np.all(np.abs(seen[4:8, 0, 1]) == 1.5)
+    assert len(set(np.sign(seen[4:8, 0, 1]))) == 1  # one turn direction per manoeuvre
+    np.testing.assert_allclose(seen[8, 0], [1.0, 0.2])
+    np.testing.assert_allclose(seen[:, 1], np.tile([1.0, 0.2], (9, 1)))
+    off = dataclasses.replace(cfg, backup=False)
+    a, _ = E.backup_override(off, R.backup_init(2), hit, policy, key)
+    np.testing.assert_array_equal(a, policy)
