@@ -41,3 +41,16 @@ def test_shipped_model_explores_a_heldout_world(tmp_path):
     assert 1 <= row["graph_nodes"] <= 4 and 0.0 <= row["sct"] <= 1.0
     assert math.isfinite(row["t_star_s"]) and row["t_star_s"] > 0
     assert (out / f"world_{row['world']}" / "map.png").stat().st_size > 10_000
+
+
+def test_shipped_vanilla_model_is_deterministic_and_loads():
+    model, cfg = load_model(SHIPPED.parent / "pretrained_vanilla")
+    assert not cfg.bottleneck and (cfg.image_width, cfg.image_height) == (64, 48)
+    rng = np.random.default_rng(1)
+    obs = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
+    mean, _ = model.encode(obs, obs[::-1])
+    dec, _ = model.decode(mean, obs)
+    assert mean.shape == (2, 64) and np.all(np.isfinite(np.asarray(dec)))
+    # deterministic encoder: the same pair gives the same z (no sampling anywhere)
+    again, _ = model.encode(obs, obs[::-1])
+    np.testing.assert_array_equal(np.asarray(mean), np.asarray(again))
