@@ -139,7 +139,8 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
     mean = {}
     for k, _, f in cols[2:]:
         vals = [float(r[k]) for r in rows if r.get(k) is not None]
-        f = "{:.2f}" if k == "success" else f  # a rate, not a bool
+        # a success rate, not a bool; a mean node count, not an int
+        f = "{:.2f}" if k == "success" else ("{:.1f}" if f == "{}" else f)
         mean[k] = fmt(f, float(np.mean(vals))) if vals else "-"
     table.add_section()
     table.add_row(f"mean ({len(rows)})", "", *(mean[k] for k, _, _ in cols[2:]), style="bold")
