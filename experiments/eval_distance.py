@@ -50,15 +50,11 @@ def draw_pairs(indices, rng, max_horizon: int, per_segment: int, far: int):
 
 def auc(pos_scores, neg_scores) -> float:
     """P(score of a positive < score of a negative) + ties / 2 (small distance = positive)."""
+    from scipy.stats import rankdata
+
     pos, neg = np.asarray(pos_scores), np.asarray(neg_scores)
-    allv = np.concatenate([pos, neg])
-    ranks = np.argsort(np.argsort(allv, kind="stable"), kind="stable").astype(np.float64)
-    # average ranks for ties
-    _, inv, counts = np.unique(allv, return_inverse=True, return_counts=True)
-    sums = np.bincount(inv, weights=ranks)
-    ranks = (sums / counts)[inv]
-    r_pos = ranks[: len(pos)].sum()
-    u = r_pos - len(pos) * (len(pos) - 1) / 2
+    ranks = rankdata(np.concatenate([pos, neg]))  # 1-based, ties averaged
+    u = ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2
     return float(1.0 - u / (len(pos) * len(neg)))
 
 
