@@ -93,6 +93,20 @@ def obs_to_nodes(m, obs, feats, node_obs):
     return mean.reshape(n, mm, -1), log_std.reshape(n, mm, -1), d.reshape(n, mm)
 
 
+def nodes_to_obs(m, node_obs, obs):
+    """From each of a world's nodes to that world's observation (e.g. its goal image).
+
+    node_obs: [N, M, H, W, 3], obs: [N, H, W, 3] -> mean, log_std [N, M, L], d bar [N, M]
+    (steps from node j, as o_t, to obs, as the goal): the direction of the graph's in-edges
+    (graph.add_node's dists_from_nodes) and of the stop test d(o_t -> o_g) < delta1.
+    """
+    n, mm = node_obs.shape[:2]
+    flat = node_obs.reshape(n * mm, *obs.shape[1:])
+    rep = jnp.broadcast_to(obs[:, None], (n, mm, *obs.shape[1:])).reshape(flat.shape)
+    mean, log_std, d = encode_distance(m, flat, rep, m.obs_features(flat))
+    return mean.reshape(n, mm, -1), log_std.reshape(n, mm, -1), d.reshape(n, mm)
+
+
 def prior_tail_prob(z):
     """P_{z' ~ N(0, I)}(r(z') <= r(z)) = P(chi2_L >= ||z||^2) = Q(L / 2, ||z||^2 / 2). [..., L].
 

@@ -1,6 +1,7 @@
 """RECON goal navigation with the explored graph (paper Alg. 2), and per-world results.
 
 A jitted `nav_cycle` advances all N worlds by one horizon H:
+- The goal's vertex v_g is associated once, by d bar FROM each node TO the goal image (init_nav).
 - AssociateToVertex(o_t); if the vertex lies on the rest of the current path, skip ahead to it,
   otherwise replan: ShortestPath(v_t, v_g) over predicted-distance edges (graph.shortest_path).
 - Then up to H control steps. The subgoal is the next node on the path (the goal image itself
@@ -33,7 +34,9 @@ from recon_jax.sim import robot as R
 class NavState:
     """Navigation in N worlds. path: int32 [N, P] node indices (-1 pad); path_len, pos: int32 [N]
     (pos = index in path of the vertex the robot is at; the subgoal is path[pos + 1]);
-    z: [N, L] latent of the current subgoal; sub_steps: int32 [N]; v_goal: int32 [N];
+    z: [N, L] latent of the current subgoal; sub_steps: int32 [N] control steps spent on the
+    current subgoal (it carries over into the next cycle while the subgoal stays the same);
+    v_goal: int32 [N];
     done: bool [N]; steps: int32 [N]; other fields as in explore.ExploreState."""
 
     env: Any
@@ -65,9 +68,18 @@ def _image(graph, goal, tgt):
 
 
 def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key) -> NavState:
-    """AssociateToVertex(o_g) once; the first nav_cycle associates o_t and plans."""
+    """AssociateToVertex(o_g) once; the first nav_cycle associates o_t and plans.
+
+    The goal is a destination, so its vertex is the node FROM which the goal is predicted
+    nearest, argmin_v d(v.o -> o_g): the quantity of the stop test (d(o_t -> o_g) < delta1, so
+    the node exploration added where it recognised the goal scores < delta1) and of the graph's
+    edges into a node. The reverse, d(o_g -> v.o), is the drive from the goal pose to each
+    node, usually behind the robot that stopped short of the goal facing it; a goal model
+    trained on pairs that run forward in time predicts that poorly (demo, world 1: it chose
+    a node 8 m from the goal over the one exploration added 0.75 m from it).
+    """
     m = agent.acting()
-    _, _, d = am.obs_to_nodes(m, goal, m.obs_features(goal), graph.node_obs)
+    _, _, d = am.nodes_to_obs(m, graph.node_obs, goal)
     v_goal, _ = jax.vmap(G.associate)(d, graph)
     n = obs.shape[0]
     zeros = jnp.zeros((n,), jnp.int32)
@@ -107,6 +119,10 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     path = jnp.where(replan[:, None], new_path, s.path)
     path_len = jnp.minimum(jnp.where(replan, new_len, s.path_len), cfg.path_max_len)
     pos = jnp.where(replan, 0, skip_to)
+    # A new path or a skip ahead gives a new subgoal: its H-step budget starts now. (Resetting
+    # only on a switch, the count from the previous cycle, H, fired the timeout at the first
+    # step of the next cycle and skipped the subgoal just planned.)
+    sub_steps0 = jnp.where(replan | (pos != s.pos), 0, s.sub_steps)
 
     def step(carry, k):
         env_state, obs, alive, pos, z, sub_steps, fresh, steps, bs, hit = carry
@@ -125,7 +141,7 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         pos = pos + switch.astype(jnp.int32)
         mean2 = jnp.where(switch[:, None], m_nxt, m_cur)
         z = jnp.where((fresh | switch)[:, None], mean2, z)
-        sub_steps = jnp.where(switch | fresh, 0, sub_steps)
+        sub_steps = jnp.where(switch, 0, sub_steps)
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
         action, bs = E.backup_override(cfg, bs, hit, action, k)
         action = jnp.where(alive[:, None], action, 0.0)
@@ -146,7 +162,7 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         return carry, (info["pose"].astype(jnp.float32), alive)
 
     n = s.obs.shape[0]
-    init = (s.env, s.obs, ~s.done, pos, s.z, s.sub_steps, jnp.ones((n,), bool), s.steps,
+    init = (s.env, s.obs, ~s.done, pos, s.z, sub_steps0, jnp.ones((n,), bool), s.steps,
             R.backup_init(n), jnp.zeros((n,), bool))  # fmt: skip
     (env_state, obs, alive, pos, z, sub_steps, _, steps, _, _), (poses, moving) = jax.lax.scan(
         step, init, jax.random.split(k_run, cfg.horizon)

@@ -60,6 +60,7 @@ class FakeModel:
     hparams = {"delta1": 4.0, "delta2": 15.0, "eps": 1e-2, "horizon_s": 0.25, "rate_hz": 4.0,
                "max_linear": 1.0, "max_angular": 0.5, "map_capacity": 16}  # fmt: skip
     distances = ExportedModel.distances
+    distances_to = ExportedModel.distances_to
 
     def prepare(self, image):
         return prepare_image(image, self.width, self.height)
@@ -284,6 +285,25 @@ def test_navigate_follows_shortest_path_and_replans():
     nav.step(frame(59))
     assert nav.path == [6] and nav.subgoal_kind == "goal"
     assert nav.step(frame(64)) == (0.0, 0.0) and nav.status == "reached"  # d(o_t, o_g) = 2 < 4
+
+
+class ForwardModel(FakeModel):
+    """As FakeModel, but driving backwards (to a lower id) costs 3x: d(a -> b) != d(b -> a)."""
+
+    def head(self, z, features):
+        mean, log_std = super().head(z, features)
+        mean[:, 2] *= np.where(z[:, 0] < 0, 3.0, 1.0)
+        return mean, log_std
+
+
+def test_goal_node_is_the_one_the_goal_is_nearest_from():
+    """The goal is a destination: its node minimises d(node -> o_g), not d(o_g -> node)."""
+    m = TopoMap(8, (6, 8, 3))
+    for i in (0, 20, 33, 45):
+        m.add_node(frame(i))
+    nav = Navigator(ForwardModel(), mode="navigate", topomap=m)
+    nav.set_goal(frame(40))  # node->goal: 40, 20, 7, 15; goal->node: 120, 60, 21, 5
+    assert nav.goal_node == 2
 
 
 def test_explore_branches_and_graph_growth():

@@ -98,9 +98,8 @@ class Navigator:
         self.status = "running"
         self.path, self._steps_left = None, 0
         if self.mode == "navigate":
-            d, _ = self.model.distances(
-                self.goal, self.model.features(self.goal[None]), self._nodes()
-            )
+            # From each node TO the goal, as navigate.init_nav: the goal is a destination.
+            d = self.model.distances_to(self._nodes(), self.goal)
             self.goal_node = int(np.argmin(d))
 
     def step(self, image, now: float | None = None) -> tuple[float, float]:

@@ -131,3 +131,14 @@ class ExportedModel:
         feats = np.broadcast_to(obs_features.reshape(1, -1), (n, self.feature_dim))
         dec, _ = self.head(mean, feats)
         return dec[:, 2] * self.distance_scale, mean
+
+    def distances_to(self, sources: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Predicted steps from each source frame to one target (the goal's AssociateToVertex).
+
+        sources: uint8 [N, H, W, 3]; target: uint8 [H, W, 3]. Returns distance [N] in steps.
+        """
+        if len(sources) == 0:
+            return np.zeros(0, np.float32)
+        mean, _ = self.encode(sources, np.broadcast_to(target, sources.shape))
+        dec, _ = self.head(mean, self.features(sources))
+        return dec[:, 2] * self.distance_scale

@@ -1,0 +1,99 @@
+"""Alg. 2 (navigate.py) on hand-built graphs in the toy world, with oracle models (toy_world.py).
+
+Goal localisation: a unicycle cannot drive sideways or backwards, so the true steps from o_t
+to o_g depend on where o_g lies relative to o_t's heading: d(o_t -> o_g) != d(o_g -> o_t).
+Exploration stops short of the goal, facing it (d(o_t -> o_g) < delta1); that node is the
+goal's vertex, although from the goal pose it is behind the robot.
+Subgoal budget: a subgoal is given up after H steps on it, counted from when it was planned.
+"""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from toy_world import OracleModel, ToyEnv
+
+from recon_jax import agent_model as am
+from recon_jax import explore as E
+from recon_jax import graph as G
+from recon_jax import navigate as N
+from recon_jax.config import ModelConfig
+
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+CFG = E.ExploreConfig(capacity=4, horizon_s=1.0, path_max_len=4, finetune=False)
+
+
+class HeadingOracle(OracleModel):
+    """OracleModel whose distance is the unicycle's time to the goal position: turn in place
+    towards it, then drive (in steps). Directed: a goal behind the robot costs a half turn."""
+
+    def decode_features(self, z, features):
+        mean, log_std = super().decode_features(z, features)
+        rel = z[:, :2] * 10.0 - features[:, :2]
+        rng = jnp.hypot(rel[:, 0], rel[:, 1])
+        err = jnp.arctan2(rel[:, 1], rel[:, 0]) - features[:, 2]
+        err = jnp.abs(jnp.mod(err + math.pi, 2 * math.pi) - math.pi)
+        err = jnp.where(rng > 1e-3, err, 0.0)
+        steps = (rng / self.v_max + err / self.w_max) / self.dt
+        return mean.at[:, 2].set(steps / self.cfg.distance_scale), log_std
+
+
+def _graph(env, node_poses, edges):
+    """A one-world batch [1, ...] of a graph with nodes at node_poses and the given edges."""
+    g = G.init_graph(CFG.capacity, (48, 64, 3))
+    far = jnp.full((CFG.capacity,), jnp.inf)
+    for pose in np.asarray(node_poses, np.float32):
+        g, _ = G.add_node(g, env.render(pose[None])[0], jnp.asarray(pose), far, far, 20.0)
+    for (a, b), w in edges.items():
+        g = G.set_edge(g, a, b, w)
+    return jax.tree.map(lambda x: x[None], g)
+
+
+def test_goal_vertex_is_the_node_the_goal_is_reached_from():
+    env = ToyEnv(1)
+    agent = am.split_model(HeadingOracle(MCFG))
+    goal_pose = np.array([[3.0, 0.0, 0.0]], np.float32)  # facing +x
+    # Node 1: where exploration stopped, 0.5 m short of the goal and facing it (2 steps to the
+    # goal; from the goal pose it is behind: half a turn + 0.5 m = 14.6 steps). Node 2: 1 m past
+    # the goal, straight ahead of it (4 steps from the goal; 16.6 steps to the goal).
+    node_poses = np.array([[0.0, 0.0, 0.0], [2.5, 0.0, 0.0], [4.0, 0.0, 0.0]], np.float32)
+    graph = _graph(env, node_poses, {})
+    goal = env.render(goal_pose)
+    m = agent.acting()
+    _, _, d_to_goal = am.nodes_to_obs(m, graph.node_obs, goal)
+    _, _, d_from_goal = am.obs_to_nodes(m, goal, m.obs_features(goal), graph.node_obs)
+    np.testing.assert_allclose(d_to_goal[0, :3], [12.0, 2.0, 4 + 4 * math.pi], rtol=1e-3)
+    np.testing.assert_allclose(
+        d_from_goal[0, :3], [12 + 4 * math.pi, 2 + 4 * math.pi, 4.0], rtol=1e-3
+    )
+
+    state = env.reset(jax.random.key(0), node_poses[:1])
+    s = N.init_nav(
+        CFG, agent, graph, state, env.observe(state), goal, state.pose, jax.random.key(1)
+    )
+    assert int(s.v_goal[0]) == 1
+
+
+def test_a_replanned_subgoal_gets_its_own_horizon():
+    # Nodes on the x axis: 0 start, 3 at 1.1 m (no edge from 0), 1 at 3 m, 2 (the goal's) at 6 m.
+    # Cycle 1 plans 0 -> 1 -> 2 and drives 1 m (4 steps at 1 m/s) towards node 1 without
+    # reaching it: H steps spent. Cycle 2 associates to node 3, off the path, and replans
+    # 3 -> 1 -> 2: node 1 is a fresh subgoal and must be driven to, not skipped at once because
+    # the previous subgoal used up its H steps.
+    env = ToyEnv(1)
+    agent = am.split_model(OracleModel(MCFG))
+    nodes = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [6.0, 0.0, 0.0], [1.1, 0.0, 0.0]]
+    graph = _graph(env, nodes, {(0, 1): 12.0, (1, 2): 12.0, (3, 1): 8.0})
+    cfg = dataclasses.replace(CFG, nav_time_limit_s=2.0 * CFG.horizon_s)
+    seen = []
+
+    def log(c, s, out):
+        path = np.asarray(s.path[0, : int(s.path_len[0])]).tolist()
+        seen.append((int(out["vertex"][0]), path, int(s.pos[0])))
+
+    start, goal = np.zeros((1, 3), np.float32), np.array([[6.5, 0.0, 0.0]], np.float32)
+    N.run_navigation(env, agent, graph, cfg, jax.random.key(0), start, goal, log=log)
+    assert seen[0] == (0, [0, 1, 2], 0)  # still on the way to node 1 after H steps
+    assert seen[1] == (3, [3, 1, 2], 0)  # replanned; node 1 is still the subgoal
