@@ -27,7 +27,7 @@ def main() -> None:
     from recon_jax.sim.env import BatchedEnv, EnvConfig
     from recon_jax.sim.scenes import generate_worlds
 
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()})")
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()})", flush=True)
     for size in args.sizes.split(","):
         w, h = (int(v) for v in size.split("x"))
         for n in (int(v) for v in args.worlds.split(",")):
@@ -44,14 +44,17 @@ def main() -> None:
 
                 return jax.lax.scan(body, state, None, length=args.steps)
 
+            t = time.perf_counter()
             state = jax.jit(env.reset)(jax.random.key(0))
             jax.block_until_ready(run(state))
+            first = time.perf_counter() - t  # compile (XLA and Warp kernels) + one run
             t = time.perf_counter()
             jax.block_until_ready(run(state))
             sec = time.perf_counter() - t
             print(
                 f"{size:>8} worlds={n:>6} T={args.steps}: {sec / args.steps * 1e3:8.1f} ms/step "
-                f"{n * args.steps / sec:10.0f} env steps/s (frames/s)"
+                f"{n * args.steps / sec:10.0f} env steps/s (frames/s), first call {first:.1f} s",
+                flush=True,
             )
 
 

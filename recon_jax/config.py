@@ -66,6 +66,14 @@ class TrainConfig:
     # the first kl_free_nats nats of goal information cost nothing and the latent cannot be
     # pushed all the way to the prior. 0 = the paper's objective.
     kl_free_nats: float = 0.0
+    # Negative mining (ViNG/ViNT, not in the RECON paper): this fraction of examples pairs o_t
+    # with a goal frame from another trajectory segment, labelled negative_distance steps with no
+    # action target. Without it the model never sees a goal farther than max_horizon, so its
+    # distance to an unrelated image is arbitrary (on simulated data ~10 steps for anything),
+    # which floods the graph with false edges and makes the stop test fire or fail at random.
+    # 0 = the paper's relabelling.
+    negative_fraction: float = 0.0
+    negative_distance: float = 40.0
     num_workers: int = 0  # grain worker processes; 0 = in-process
 
 

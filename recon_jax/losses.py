@@ -16,10 +16,13 @@ from recon_jax.config import ModelConfig
 from recon_jax.models.goal_model import sample_latent
 
 
-def gaussian_nll(y, mean, log_std):
-    """-log N(y | mean, diag(exp(log_std))^2) summed over the last axis. [..., K] -> [...]."""
+def gaussian_nll(y, mean, log_std, weight=1.0):
+    """-log N(y | mean, diag(exp(log_std))^2) summed over the last axis. [..., K] -> [...].
+
+    weight (broadcast to [..., K]): per-dimension weights, 0 drops a dimension (no target).
+    """
     z = (y - mean) * jnp.exp(-log_std)
-    return jnp.sum(0.5 * z * z + log_std + 0.5 * math.log(2 * math.pi), axis=-1)
+    return jnp.sum(weight * (0.5 * z * z + log_std + 0.5 * math.log(2 * math.pi)), axis=-1)
 
 
 def kl_to_standard_normal(mean, log_std):
@@ -31,6 +34,22 @@ def kl_to_standard_normal(mean, log_std):
 def labels(cfg: ModelConfig, action, distance):
     """action: [B, 2], distance: [B] steps -> y: [B, 3]."""
     return jnp.concatenate([action, (distance / cfg.distance_scale)[:, None]], axis=-1)
+
+
+def target_weights(batch, y):
+    """[B, 3] weights of the label dimensions: a negative (TrainConfig.negative_fraction: a goal
+    mined from another trajectory) has a distance label but no action target."""
+    weight = jnp.ones_like(y)
+    negative = batch.get("negative")
+    if negative is None:
+        return weight
+    return weight.at[:, :2].set(1.0 - negative.astype(y.dtype)[:, None])
+
+
+def action_mae(dec_mean, y, weight):
+    """Mean |action error| over the examples that have an action target."""
+    w = weight[:, :2]
+    return jnp.sum(jnp.abs(dec_mean[:, :2] - y[:, :2]) * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
 def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0):
@@ -53,13 +72,14 @@ def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0):
     dec_mean, dec_log_std = model.decode(z, batch["obs"])
     dec_log_std = jnp.where(fit_std, dec_log_std, 0.0)
     y = labels(cfg, batch["action"], batch["distance"])
-    nll = gaussian_nll(y, dec_mean, dec_log_std)
+    dim_weight = target_weights(batch, y)
+    nll = gaussian_nll(y, dec_mean, dec_log_std, dim_weight)
     loss = jnp.mean(nll + beta * jnp.maximum(kl, free_nats))
     metrics = {
         "loss": loss,
         "nll": jnp.mean(nll),
         "kl": jnp.mean(kl),
         "distance_mae_steps": jnp.mean(jnp.abs(dec_mean[:, 2] - y[:, 2])) * cfg.distance_scale,
-        "action_mae": jnp.mean(jnp.abs(dec_mean[:, :2] - y[:, :2])),
+        "action_mae": action_mae(dec_mean, y, dim_weight),
     }
     return loss, metrics

@@ -223,14 +223,15 @@ def make_eval_step(mesh: Mesh | None = None):
         )
         dec_mean, dec_log_std = model.decode(enc_mean, batch["obs"])
         y = losses.labels(model.cfg, batch["action"], batch["distance"])
-        nll = losses.gaussian_nll(y, dec_mean, dec_log_std)
+        weight = losses.target_weights(batch, y)
+        nll = losses.gaussian_nll(y, dec_mean, dec_log_std, weight)
         return {
             "loss": jnp.mean(nll + beta * kl),
             "nll": jnp.mean(nll),
             "kl": jnp.mean(kl),
             "distance_mae_steps": jnp.mean(jnp.abs(dec_mean[:, 2] - y[:, 2]))
             * model.cfg.distance_scale,
-            "action_mae": jnp.mean(jnp.abs(dec_mean[:, :2] - y[:, :2])),
+            "action_mae": losses.action_mae(dec_mean, y, weight),
         }
 
     if mesh is None:

@@ -165,3 +165,27 @@ def test_worker_process_gives_the_same_batches(data_dir):
     for x, y in zip(inproc, workers, strict=True):
         for k in x:
             np.testing.assert_array_equal(x[k], y[k])
+
+
+def test_negative_mining_pairs_frames_of_different_segments(data_dir, reference):
+    tc = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3, negative_fraction=0.5)
+    frames_of = {}  # goal frame bytes -> segments holding that frame
+    for path, t, frames, seg, _ in reference.values():
+        frames_of.setdefault(frames[t].tobytes(), set()).add((path, seg))
+    it = pipeline.build_iterator(data_dir, MC, tc, seed=0)
+    negatives = 0
+    for batch in take(it, 6):
+        for i in range(tc.batch_size):
+            path, t, frames, seg, _ = reference[tuple(batch["action"][i].tolist())]
+            np.testing.assert_array_equal(batch["obs"][i], frames[t])
+            if batch["negative"][i]:
+                negatives += 1
+                assert batch["distance"][i] == tc.negative_distance
+                # A frame of another segment (synthetic walks all start at the same pose, so a
+                # first frame may also occur in the example's own segment).
+                assert frames_of[batch["goal"][i].tobytes()] - {(path, seg)}
+            else:
+                d = int(batch["distance"][i])
+                assert 1 <= d <= tc.max_horizon
+                np.testing.assert_array_equal(batch["goal"][i], frames[t + d])
+    assert 12 <= negatives <= 36  # Binomial(48, 0.5): mean 24, sd 3.5

@@ -107,3 +107,24 @@ def test_split_small_cases():
         for frac in (0.0, 0.01, 0.99):
             train, val = split_sessions(pair, frac)
             assert len(train) == 1 and len(val) == 1
+
+
+def test_negative_goals_come_from_other_segments_at_the_asked_rate():
+    seg_len = np.array([5, 30, 1, 14, 50], np.int64)
+    assert relabel.negative_goal(0, 7, 1, seg_len, 0.0) is None
+    n, fraction = 20_000, 0.3
+    picks = [relabel.negative_goal(3, d, d % 5, seg_len, fraction) for d in range(n)]
+    negs = [(d % 5, p) for d, p in enumerate(picks) if p is not None]
+    # Binomial(20000, 0.3): sd 65 examples; 4.4 sd.
+    assert abs(len(negs) - fraction * n) < 290
+    for own, (seg, step) in negs:
+        assert seg != own and 0 <= step < seg_len[seg]
+    # From segment 1, a goal frame is uniform over the 70 frames of the others: per segment
+    # counts follow their lengths (chi-square, 3 dof, p = 0.001 critical value 16.3).
+    from_1 = np.array([seg for own, (seg, _) in negs if own == 1])
+    counts = np.bincount(from_1, minlength=5)[[0, 2, 3, 4]]
+    expected = len(from_1) * np.array([5, 1, 14, 50]) / 70
+    assert np.sum((counts - expected) ** 2 / expected) < 16.3
+    # A pure function of (seed, draw): the same again, another seed differs.
+    assert picks == [relabel.negative_goal(3, d, d % 5, seg_len, fraction) for d in range(n)]
+    assert picks != [relabel.negative_goal(4, d, d % 5, seg_len, fraction) for d in range(n)]

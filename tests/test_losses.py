@@ -131,3 +131,24 @@ def test_free_nats_floor_the_kl_penalty_per_example():
     expected = m0["nll"] + 2.0 * np.mean(np.maximum(np.asarray(kl), floor))
     np.testing.assert_allclose(loss1, expected, rtol=1e-5)
     assert float(loss1) > float(loss0)
+
+
+def test_negatives_carry_no_action_target():
+    loss_fn = _jitted_loss(ModelConfig(image_width=32, image_height=32, width=0.25))
+    batch, key = _batch(), jax.random.key(0)
+    batch["negative"] = np.array([True, False, True, False])
+    loss, m = loss_fn(batch, key, 1.0)
+    moved = dict(batch, action=batch["action"].copy())
+    moved["action"][[0, 2]] += 5.0  # the negatives' actions: no effect
+    loss_neg, m_neg = loss_fn(moved, key, 1.0)
+    np.testing.assert_allclose(loss_neg, loss, rtol=1e-6)
+    np.testing.assert_allclose(m_neg["action_mae"], m["action_mae"], rtol=1e-6)
+    moved["action"][1] += 5.0  # a positive's action: counts
+    assert float(loss_fn(moved, key, 1.0)[0]) > float(loss) + 1.0
+    # With no negatives the loss is the all-positive one, and the negatives' nll is the
+    # distance term alone: the difference is the mean of their action terms.
+    all_pos = dict(batch, negative=np.zeros(4, bool))
+    loss_pos, m_pos = loss_fn(all_pos, key, 1.0)
+    assert float(loss_pos) > float(loss)
+    np.testing.assert_allclose(loss_fn({k: v for k, v in batch.items() if k != "negative"},
+                                       key, 1.0)[0], loss_pos, rtol=1e-6)  # fmt: skip

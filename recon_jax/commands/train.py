@@ -28,6 +28,11 @@ def add_parser(subparsers):
     )
     p.add_argument("--kl-free-nats", type=float, help="KL below this many nats is free (default 0)")
     p.add_argument(
+        "--negative-fraction",
+        type=float,
+        help="fraction of examples with a goal from another trajectory, labelled far (default 0)",
+    )
+    p.add_argument(
         "--variance-warmup-steps",
         type=int,
         help="hold the decoder log-std at 0 for the first N steps (default 0)",
@@ -94,6 +99,7 @@ def resolve_configs(args):
             "kl_warmup_steps": args.kl_warmup_steps,
             "variance_warmup_steps": args.variance_warmup_steps,
             "kl_free_nats": args.kl_free_nats,
+            "negative_fraction": args.negative_fraction,
         }.items()
         if v is not None
     }
@@ -123,6 +129,11 @@ def resolve_configs(args):
         raise UserError(f"--steps {train_cfg.steps} / --batch-size {train_cfg.batch_size}: >= 1")
     if train_cfg.kl_warmup_steps < 0 or train_cfg.variance_warmup_steps < 0:
         raise UserError("--kl-warmup-steps / --variance-warmup-steps: must be >= 0")
+    if not 0 <= train_cfg.negative_fraction < 1 or not train_cfg.negative_distance > 0:
+        raise UserError(
+            f"--negative-fraction {train_cfg.negative_fraction}: must be in [0, 1) "
+            f"(negative_distance {train_cfg.negative_distance} > 0)"
+        )
     if not train_cfg.kl_free_nats >= 0:
         raise UserError(f"--kl-free-nats {train_cfg.kl_free_nats}: must be >= 0")
     if not model_cfg.width > 0:

@@ -152,7 +152,17 @@ class ReconSource:
     raw JPEG bytes (h5py serialises anyway); decoding happens outside it so reader threads overlap.
     """
 
-    def __init__(self, data_dir, files, image_hw, max_horizon: int, seed: int, use_cache=True):
+    def __init__(
+        self,
+        data_dir,
+        files,
+        image_hw,
+        max_horizon: int,
+        seed: int,
+        use_cache=True,
+        negative_fraction: float = 0.0,
+        negative_distance: float = 40.0,
+    ):
         self.data_dir = str(data_dir)
         self.paths = [f.path for f in files]
         self.num_steps = np.array([f.num_steps for f in files], np.int64)
@@ -166,6 +176,12 @@ class ReconSource:
         self.max_horizon = int(max_horizon)
         self.seed = int(seed)
         self.use_cache = use_cache
+        self.negative_fraction = float(negative_fraction)
+        self.negative_distance = float(negative_distance)
+        if not 0.0 <= self.negative_fraction < 1.0:
+            raise UserError(f"negative_fraction {negative_fraction}: must be in [0, 1)")
+        if self.negative_fraction > 0 and len(self.seg_len) < 2:
+            raise UserError(f"{data_dir}: negative mining needs >= 2 trajectory segments")
         self._init_runtime()
 
     def _init_runtime(self):
@@ -247,7 +263,16 @@ class ReconSource:
         seg, t, g = relabel.relabel([example_id], [draw], self.seg_len, self.max_horizon, self.seed)
         seg, t, g = int(seg[0]), int(t[0]), int(g[0])
         file_id, start = int(self.seg_file[seg]), int(self.seg_start[seg])
-        frames = self._frames(file_id, (start + t, start + g))
+        neg = relabel.negative_goal(self.seed, draw, seg, self.seg_len, self.negative_fraction)
+        if neg is None:
+            frames = self._frames(file_id, (start + t, start + g))
+        else:  # o_g from another segment (possibly of the same file): one read per file
+            nseg, ng = neg
+            nfile, nstart = int(self.seg_file[nseg]), int(self.seg_start[nseg])
+            frames = self._frames(file_id, (start + t,))
+            if isinstance(frames, list):
+                other = self._frames(nfile, (nstart + ng,))
+                frames = other if isinstance(other, tuple) else frames + other
         if isinstance(frames, tuple):
             return frames
         obs, goal = frames
@@ -255,7 +280,8 @@ class ReconSource:
             "obs": obs,
             "goal": goal,
             "action": self.commands[file_id][start + t].astype(np.float32),
-            "distance": np.float32(g - t),
+            "distance": np.float32(g - t if neg is None else self.negative_distance),
+            "negative": np.bool_(neg is not None),
         }
 
 
@@ -297,7 +323,17 @@ def build_source(
         raise UserError(
             f"{data_dir}: no {split} files ({summary.sessions} session(s); validation needs >= 2)"
         )
-    return ReconSource(data_dir, files, hw, train_cfg.max_horizon, seed, use_cache), summary
+    source = ReconSource(
+        data_dir,
+        files,
+        hw,
+        train_cfg.max_horizon,
+        seed,
+        use_cache,
+        negative_fraction=train_cfg.negative_fraction,
+        negative_distance=train_cfg.negative_distance,
+    )
+    return source, summary
 
 
 def build_iterator(

@@ -6,6 +6,9 @@ t + 1 .. t + min(H, L - 1 - t) (H = TrainConfig.max_horizon), d = g - t in steps
 command executed at t. Draws are a hash of (seed, draw index), so an example's goal is a pure
 function of its index: deterministic, order-free, identical in every worker process.
 
+Negative mining (TrainConfig.negative_fraction): hash(seed, draw) decides whether an example's
+goal is replaced by a frame of another segment, drawn by a second hash (negative_goal).
+
 Example ids are flat: segment s owns ids cum[s] .. cum[s + 1] - 1, with cum the running sum of
 examples per segment (cum[0] = 0).
 """
@@ -75,3 +78,30 @@ def relabel(example_ids, draws, lengths, max_horizon: int, seed: int):
     seg, t = locate(example_ids, cum)
     g = t + goal_offset(seed, draws, goal_count(lengths[seg], t, max_horizon))
     return seg, t, g
+
+
+_NEG_SALT = 0x5EED_0F_4E6A  # separates the negative-mining streams from the goal stream
+
+
+def negative_goal(seed: int, draw: int, seg: int, seg_len, fraction: float):
+    """(segment, step) of a goal frame from a segment other than `seg`, or None (a positive).
+
+    A pure function of (seed, draw), like the positive goal: with probability `fraction` the
+    example is a negative; its goal is a uniformly drawn frame of the other segments (a frame
+    index over all frames, skipping seg's own). seg_len: int64 [S] segment lengths.
+    """
+    if fraction <= 0.0:
+        return None
+    h = splitmix64(splitmix64(np.uint64((seed ^ _NEG_SALT) & 0xFFFFFFFFFFFFFFFF)) ^ np.uint64(draw))
+    if float(h >> np.uint64(11)) / float(1 << 53) >= fraction:
+        return None
+    seg_len = np.asarray(seg_len, np.int64)
+    starts = np.concatenate([[0], np.cumsum(seg_len)])
+    others = int(starts[-1] - seg_len[seg])
+    if others <= 0:
+        return None
+    k = int(splitmix64(h) % np.uint64(others))
+    if k >= starts[seg]:  # skip the example's own segment
+        k += int(seg_len[seg])
+    nseg = int(np.searchsorted(starts, k, side="right") - 1)
+    return nseg, k - int(starts[nseg])
