@@ -1,5 +1,6 @@
 """Two local processes (jax.distributed on 127.0.0.1, one CPU device each) train together on
-their halves of each global batch and end with the parameters of a single-process run."""
+their halves of each global batch: bit for bit the 2-device sharded program of one process, and
+within float32 rounding of one device on the global batch (see the test for the numbers)."""
 
 import os
 import subprocess
@@ -11,6 +12,7 @@ import jax
 import numpy as np
 import pytest
 import test_train as tt
+from jax.sharding import Mesh
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -23,9 +25,10 @@ WORKER = textwrap.dedent(
     pid, port, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
     jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=pid)
     jax.config.update("jax_disable_most_optimizations", True)
-    import numpy as np, optax
+    jax.config.update("jax_threefry_partitionable", True)  # as tests/conftest.py: same noise
+    import numpy as np
     from recon_jax import train_state as ts
-    from recon_jax.config import ModelConfig, TrainConfig
+    from recon_jax.config import TrainConfig
     sys.path.insert(0, sys.argv[4])
     from test_train import MODEL, SGD, random_batch
 
@@ -34,15 +37,17 @@ WORKER = textwrap.dedent(
     mesh = ts.data_mesh()
     step = ts.make_train_step(tcfg, mesh, tx=SGD)
     state = ts.replicate_state(ts.init_train_state(MODEL, tcfg, tx=SGD), mesh)
+    local_copy = lambda tree: [np.array(x.addressable_data(0)) for x in jax.tree.leaves(tree)]
     losses = []
     for i in range(3):
         full = random_batch(i)
         local = {k: v[pid * 4 : (pid + 1) * 4] for k, v in full.items()}  # this host's shard
         state, m = step(state, ts.global_batch(local, mesh), 1.0)
         losses.append(float(m["loss"]))
-    leaves = jax.tree.leaves((state.params, state.batch_stats))
-    host = [np.asarray(x.addressable_data(0)) for x in leaves]  # replicated: local copy
-    np.savez(out, losses=np.array(losses), *host)
+        if i == 0:
+            grads = local_copy(state.opt_state)  # SGD's state: this step's gradient
+    final = local_copy((state.params, state.batch_stats))  # replicated: the local copy
+    np.savez(out, losses=np.array(losses), *grads, *final)
     """
 )
 
@@ -68,13 +73,14 @@ def _free_port():
             return s.getsockname()[1]
 
 
-@pytest.mark.slow  # two fresh interpreters compile the step: ~40 s quiet, ~100 s on busy cores
+@pytest.mark.slow  # 2 fresh interpreters + 2 references compile the step: ~2 min on busy cores
 def test_two_processes_match_single_process(tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     port = _free_port()
     env = dict(os.environ, PYTHONPATH=str(REPO))
     env.pop("XLA_FLAGS", None)
+    logs = [open(tmp_path / f"p{i}.log", "w") for i in range(2)]  # noqa: SIM115 (closed below)
     procs = [
         subprocess.Popen(
             [
@@ -86,37 +92,62 @@ def test_two_processes_match_single_process(tmp_path):
                 str(REPO / "tests"),
             ],
             env=env,
-            stdout=subprocess.PIPE,
+            stdout=logs[i],
             stderr=subprocess.STDOUT,
-            text=True,
         )
         for i in range(2)
     ]
     try:
-        outs = [p.communicate(timeout=120)[0] for p in procs]
+        # While the workers compile: two references in this process, the same 2-way sharded
+        # program on 2 of the 4 virtual devices, and one device on the global batch.
+        batches = [tt.random_batch(i) for i in range(3)]
+        mesh2 = Mesh(np.array(jax.devices()[:2]), ("data",))
+        ref2, ref2_metrics = tt.run_sgd_steps(mesh2, batches)
+        ref1, ref1_metrics = tt.run_sgd_steps(None, batches)
+        for p in procs:
+            p.wait(timeout=150)
     finally:
         for p in procs:
             p.kill()
-    for p, out in zip(procs, outs, strict=True):
-        assert p.returncode == 0, out[-3000:]
+        for f in logs:
+            f.close()
+    for i, p in enumerate(procs):
+        assert p.returncode == 0, (tmp_path / f"p{i}.log").read_text()[-3000:]
 
-    batches = [tt.random_batch(i) for i in range(3)]
-    ref, ref_metrics = tt.run_sgd_steps(None, batches)
-    ref_leaves = tt.params_of(ref)
+    ref2_final, ref1_final = tt.params_of(ref2), tt.params_of(ref1)
+    n = len(jax.tree.leaves(ref1.params))  # params, then BatchNorm statistics
     init = tt.params_of(tt.ts.init_train_state(tt.MODEL, tt.TrainConfig(batch_size=8), tx=tt.SGD))
-    ref_losses = [float(m["loss"]) for m in ref_metrics]
+    ng = len(ref1_metrics[0]["grads"])
     for i in range(2):
         with np.load(tmp_path / f"p{i}.npz", allow_pickle=False) as f:
-            got = [f[f"arr_{j}"] for j in range(len(ref_leaves))]
             losses = f["losses"]
-        # step 1 sees identical parameters; later losses amplify f32 noise through decoder
-        # log-stds near their lower clip (measured 1e-3 relative at step 3)
-        np.testing.assert_allclose(losses[0], ref_losses[0], rtol=1e-5)
-        np.testing.assert_allclose(losses, ref_losses, rtol=5e-3)
-        n = len(jax.tree.leaves(ref.params))  # params, then BatchNorm statistics
-        # OPEN ISSUE, measured: after 3 steps the two-process params differ by 6.8% of their
-        # (tiny, SGD 1e-7) total change, and one BatchNorm bias moved 1.8e-4 vs 1.3e-4, while 4
-        # devices in one process agree to 7e-6. Step 1 (same params) matches to 1e-5, so data
-        # sharding and global BatchNorm are right; the later-step drift is not yet explained.
-        tt.assert_updates_close(init[:n], ref_leaves[:n], got[:n], tol=0.1, elementwise=False)
-        tt.assert_updates_close(init[n:], ref_leaves[n:], got[n:], tol=0.2, elementwise=False)
+            grads = [f[f"arr_{j}"] for j in range(ng)]
+            final = [f[f"arr_{j}"] for j in range(ng, ng + len(ref1_final))]
+
+        # 1) Two processes run exactly the program of a 2-device mesh in one process. Measured:
+        # bit-identical losses, step-1 gradients, and parameters and BatchNorm statistics after
+        # 3 steps (with two participants each all-reduce is one commutative f32 add). The 1e-6
+        # slack only allows another kernel choice; the bugs this guards against (per-process
+        # BatchNorm statistics or loss mean, latent noise repeated per process, shards in the
+        # wrong order) change step-1 gradients by whole percents.
+        np.testing.assert_allclose(losses, [m["loss"] for m in ref2_metrics], rtol=1e-6)
+        for got, want in ((grads, ref2_metrics[0]["grads"]), (final, ref2_final)):
+            for a, b in zip(got, want, strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6 * np.abs(b).max())
+
+        # 2) Against one device on the same global batch. Step 1 (same parameters): loss within
+        # 1.7e-7 and the whole gradient within 4.7e-5 (L1-relative); a float64 evaluation of
+        # that step puts the f32 gradient of 1 device 6.2e-5 and of 2 processes 5.4e-5 from the
+        # exact one, so at step 1 the difference is f32 rounding (BatchNorm over 8 examples).
+        np.testing.assert_allclose(losses[0], ref1_metrics[0]["loss"], rtol=1e-5)
+        assert tt.rel_l1(ref1_metrics[0]["grads"], grads) < 2e-4
+        # Later steps: measured update-relative parameter differences 4.7e-5, 1.0e-3, 2.0e-3
+        # after steps 1-3 (1-device f32 vs f64 training: 6.1e-5, 8.2e-4, 8.5e-4); losses differ
+        # 1.1e-5, 2.8e-5 at steps 2, 3. OPEN: at the step-1 parameters of the 1-device run, its
+        # f32 gradient is 6.0e-5 from float64 but the 2-way sharded one 1.5e-3 (the error sits
+        # in the decoder MobileNet's conv kernels), so the sharded backward loses more digits
+        # there; not a multi-process effect (1 above), cause not yet found.
+        np.testing.assert_allclose(losses, [m["loss"] for m in ref1_metrics], rtol=2e-4)
+        tt.assert_updates_close(init[:n], ref1_final[:n], final[:n], tol=1e-2, elementwise=False)
+        # running statistics: 5.6e-6 of their change after 3 steps (f32 vs f64: 4.3e-6)
+        tt.assert_updates_close(init[n:], ref1_final[n:], final[n:], tol=1e-4, elementwise=False)

@@ -63,7 +63,19 @@ def data_dir(tmp_path_factory):
 # SGD for the equivalence test: Adam's first steps are ~lr * sign(grad), so parameters with a
 # ~0 gradient flip direction on reduction-order noise (measured: 9 of 461k after one step, 20%
 # off by > 1e-6 after two), which would hide real differences. SGD keeps errors proportional.
-SGD = optax.sgd(1e-7)  # gradient norms at init are ~2e4; larger steps make SGD unstable
+LR = 1e-7  # gradient norms at init are ~2e4; larger steps make SGD unstable
+
+
+def sgd_recording_grads(lr):
+    """optax.sgd(lr) (the same update, -lr * g) whose state is the gradient of the last step, so
+    a test reads each step's gradient out of the compiled train step itself (no second compile)."""
+    return optax.GradientTransformation(
+        lambda params: jax.tree.map(jnp.zeros_like, params),
+        lambda grads, state, params=None: (jax.tree.map(lambda g: -lr * g, grads), grads),
+    )
+
+
+SGD = sgd_recording_grads(LR)
 _SGD_STEPS: dict = {}
 
 
@@ -75,14 +87,22 @@ def sgd_step(mesh):
 
 
 def run_sgd_steps(mesh, batches):
+    """(final state, per-step host metrics); metrics[i]["grads"]: leaves of step i's gradient."""
     state = ts.init_train_state(MODEL, TrainConfig(batch_size=B), tx=SGD)
     if mesh is not None:
         state = ts.replicate_state(state, mesh)
     metrics = []
     for b in batches:
         state, m = sgd_step(mesh)(state, b if mesh is None else ts.global_batch(b, mesh), 1.0)
-        metrics.append(jax.device_get(m))
+        grads = [np.array(g) for g in jax.device_get(jax.tree.leaves(state.opt_state))]  # copies
+        metrics.append(dict(jax.device_get(m), grads=grads))
     return state, metrics
+
+
+def rel_l1(ref, got):
+    """sum |got - ref| / sum |ref| over lists of arrays (one number for a whole gradient)."""
+    num = sum(np.abs(np.float64(a) - b).sum() for a, b in zip(ref, got, strict=True))
+    return num / sum(np.abs(np.float64(a)).sum() for a in ref)
 
 
 def assert_updates_close(p0, pa, pb, tol=1e-3, elementwise=True):
@@ -119,6 +139,12 @@ def test_sharded_step_matches_single_device():
     for a, b in zip(m1, m4, strict=True):
         np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-4)
         np.testing.assert_allclose(a["grad_norm"], b["grad_norm"], rtol=1e-3)
+    # Step 1 (same parameters): the whole gradient agrees to 4.0e-5 (measured, L1-relative).
+    # That is the f32 accuracy of this gradient, not a sharding error: against a float64
+    # evaluation of the same step, 1 device is off by 6.2e-5 and 4 devices by 6.2e-5 (and 2
+    # devices, or 2 processes, by 5.4e-5); BatchNorm over 8 examples and 27 layers is what
+    # loses the digits. Later steps start from different parameters and drift further.
+    assert rel_l1(m1[0]["grads"], m4[0]["grads"]) < 2e-4
     s0 = ts.init_train_state(MODEL, TrainConfig(batch_size=B), tx=SGD)
     assert_updates_close(
         params_of(s0), params_of(s1), params_of(s4)
