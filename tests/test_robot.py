@@ -346,13 +346,29 @@ def test_predict_cli(export_dir, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_closed_loop_through_simulator(tmp_path):
-    """MJX frames -> shim -> commands -> MJX, 2 worlds x 10 steps (~30 s: the warp compile)."""
+    """The worlds of `recon explore` -> MJX frames -> shim -> commands -> MJX, Alg. 1 then
+    Alg. 2, scored from ground truth: 2 worlds, 3 s + 1.5 s at H = 0.5 s (~30 s: the compile)."""
     sys.path.insert(0, str(REPO / "experiments"))
     import shim_closed_loop
 
-    export_dir = shim_closed_loop.random_export(tmp_path / "e", (64, 48), {"horizon_s": 0.5})
-    res = shim_closed_loop.run(export_dir, worlds=2, size=(64, 48), steps=10)
-    assert res["steps"] == 10  # the random model never "reaches" the 6 m goal
-    assert all(n >= 1 for n in res["map_nodes"])  # decisions every 2 steps fed the maps
-    # The biased random decoder drives forward at 0.5 m/s (within the env's limits): ~2 m moved.
-    assert all(0.5 < m < 3.0 for m in res["moved_m"])
+    from recon_jax.episodes import EpisodeSpec
+
+    export_dir = shim_closed_loop.random_export(tmp_path / "e", (64, 48), {"horizon_s": 5.0})
+    spec = EpisodeSpec(num_worlds=2, goal_distance_m=12.0)
+    res = shim_closed_loop.run(
+        export_dir, spec, horizon_s=0.5, max_minutes=0.05, nav_max_minutes=0.025,
+        t_stars=False, maps_dir=tmp_path / "maps", log=lambda s: None,
+    )  # fmt: skip
+    c, rows = res["config"], res["rows"]
+    assert c["horizon_steps"] == 2 and c["time_limit_s"] == 3.0 and c["nav_time_limit_s"] == 1.5
+    assert [r["world"] for r in rows] == [0, 1]
+    for r in rows:
+        assert r["goal_distance_m"] == pytest.approx(12.0, abs=1e-3)
+        for k in ("explore_success", "success", "believed_at_goal_explore", "navigated"):
+            assert type(r[k]) is bool, k
+        # The random model never finds a 12 m goal in 3 s: a ground-truth failure, whatever
+        # the shim believed.
+        assert not r["explore_success"] and not r["success"] and r["navigated"]
+        assert 0.0 <= r["exploration_time_s"] <= 3.0 and 0.0 <= r["navigation_time_s"] <= 1.5
+        assert 1 <= r["graph_nodes"] <= 7  # one decision per H-step cycle, the first included
+        assert (tmp_path / "maps" / f"world_{r['world']}" / "topomap.npz").exists()

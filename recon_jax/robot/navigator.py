@@ -19,8 +19,8 @@ navigate (Alg. 2): associate o_t; if that node is not on the current plan, repla
   path (Dijkstra over edges < delta2) to the goal's node; z_w = posterior mean towards the next node
   on the path (the goal image itself once at the goal's node). A subgoal also ends early when the
   decoder's distance under z_w drops below delta1, so the robot does not idle at a passed node.
-In both modes the goal is checked every step: predicted distance to o_g < delta1 -> "reached",
-commands (0, 0).
+In both modes the goal is checked every step, as explore.goal_test: predicted distance to o_g <
+delta1 and a latent sampled from p(z | o_t, o_g) feasible -> "reached", commands (0, 0).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ class Navigator:
         if self.goal is not None:
             zg_mean, zg_log_std = self.model.encode(obs[None], self.goal[None])
             d_goal = self.model.head(zg_mean, feats)[0][0, 2] * self.model.distance_scale
-            if d_goal < self.delta1:
+            if d_goal < self.delta1 and self._goal_feasible(zg_mean, zg_log_std):
                 self.status = "reached"
                 self._cmd = (0.0, 0.0)
                 return self._cmd
@@ -158,6 +158,13 @@ class Navigator:
             self._node_feats[missing] = self.model.features(self.map.images[missing])
             self._feats_known[missing] = True
         return self._node_feats[idx]
+
+    def _goal_feasible(self, zg_mean, zg_log_std) -> bool:
+        """The stop test's second half, as explore.goal_test: a latent sampled from
+        p(z | o_t, o_g) passes the prior feasibility test (a close-looking but atypical pair is
+        not the goal)."""
+        zg = zg_mean[0] + np.exp(zg_log_std[0]) * self.rng.standard_normal(zg_mean.shape[1])
+        return bool(prior.feasible(zg, self.eps))
 
     def _sample_posterior(self, obs, target) -> np.ndarray:
         mean, log_std = self.model.encode(obs[None], target[None])
