@@ -10,15 +10,23 @@ after a warm-up, block_until_ready):
   step      physics + camera: env.step of all N worlds (one control step)
   policy    decoder: MobileNet features of o_t + head -> clipped (v, w), N worlds (per step)
   goal      encoder o_t -> o_g + distance head, N pairs (the per-step stop test)
-  assoc     the per-cycle graph work: encoder o_t -> every node slot (N x M pairs), node
-            features and o_H <-> every node (2 x N x M pairs): AssociateToVertex / ExpandGraph
+  assoc     the per-cycle graph work: encoder o_t -> every used node slot (N x M pairs at
+            most), node features and o_H <-> every used node (2 x N x M pairs at most):
+            AssociateToVertex / ExpandGraph, in chunks of the first --association-chunk slots
   finetune  one fine-tuning step (Adam on Eq. 2, --finetune-batch samples from the buffer)
   cycle     the full jitted cycle (H steps + association + graph update), no fine-tuning
 Derived: steps/s = N * H / cycle; "sum" = H * (step + policy + goal) + assoc, to compare
 with the measured cycle; "steps/s ft" adds --finetune-steps fine-tuning steps per cycle
 (the paper's gamma = 10 epochs grows to the ExploreConfig cap of 100 steps per cycle).
-Association runs over all M slots (valid or not), so its cost does not depend on how full
-the graph is. Memory grows as N x M x frame (graph) and N x S x (H + 1) x frame (buffer).
+Association skips chunks of slots that no world uses yet (am.node_pairs_chunked), so its cost
+grows with the graph; a second table times it for each --association-chunk value (0 = all M
+slots in one call, the pre-chunking behaviour) at three fills of the same state: early (the 2
+nodes after one cycle), half and full (the valid mask set to M / 2 and M slots: timing only,
+the encoder's cost does not depend on the images). Memory grows as N x M x frame (graph) and
+N x S x (H + 1) x frame (buffer).
+
+    python experiments/bench_explore.py --worlds 4 --image-size 64x48 --width 0.25 \
+        --capacity 32 --association-chunk 0,8 --repeats 2          # chunked vs one call, CPU
 """
 
 from __future__ import annotations
@@ -73,7 +81,7 @@ def measure(n, size, args):
     env = ep.env
     cfg = ep.explore_config(
         capacity=args.capacity, horizon_s=args.horizon_s, buffer_segments=args.buffer_segments,
-        finetune_batch=args.finetune_batch, finetune_chunk=1,
+        finetune_batch=args.finetune_batch, finetune_chunk=1, association_chunk=args.chunks[0],
     )  # fmt: skip
     p = cfg.params()
     key = jax.random.key(0)
@@ -102,18 +110,25 @@ def measure(n, size, args):
     feats = jax.jit(lambda a, o: a.acting().obs_features(o))(agent, s.obs)
     res["goal"] = _timed(jax.jit(goal_check), agent, s.obs, s.goal, feats, repeats=r)[1]
 
-    def assoc(a, s):  # the association / expansion work of explore.cycle, without the env
+    def assoc(a, s, chunk):  # the association / expansion work of explore.cycle, no env
         m = a.acting()
-        nw, mm = s.graph.node_obs.shape[:2]
-        f = m.obs_features(s.obs)
-        start = am.encode_distance_many(m, [am.obs_node_pairs(s.obs, f, s.graph.node_obs)])
-        flat = s.graph.node_obs.reshape(nw * mm, *s.obs.shape[1:])
-        f_h, f_nodes = jnp.split(m.obs_features(jnp.concatenate([s.obs, flat])), [nw])
-        to = am.obs_node_pairs(s.obs, f_h, s.graph.node_obs)
-        end = am.encode_distance_many(m, [to, (flat, to[0], f_nodes)])
-        return start, end
+        g = s.graph
+        nodes = lambda o, f, dirs: am.node_pairs_chunked(m, o, f, g.node_obs, g.valid, chunk, dirs)
+        start = nodes(s.obs, m.obs_features(s.obs), ("to",))
+        return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
 
-    res["assoc"] = _timed(jax.jit(assoc), agent, s, repeats=r)[1]
+    m_slots = cfg.capacity
+    fills = {"early": s.graph.valid, "half": jnp.arange(m_slots) < m_slots // 2,
+             "full": jnp.ones(m_slots, bool)}  # fmt: skip
+    res["assoc_by_chunk"] = {}
+    for c in args.chunks:
+        fn = jax.jit(lambda a, s, c=c: assoc(a, s, c))
+        for fill, valid in fills.items():
+            sf = s.replace(graph=s.graph.replace(valid=jnp.broadcast_to(valid, (n, m_slots))))
+            res["assoc_by_chunk"][c, fill] = _timed(fn, agent, sf, repeats=r)[1]
+    res["assoc"] = res["assoc_by_chunk"][args.chunks[0], "early"]
+    if args.assoc_only:
+        return res
 
     opt = optax.adam(cfg.learning_rate)
     ft = am.make_finetune(opt, batch_size=cfg.finetune_batch, chunk=1)
@@ -140,7 +155,13 @@ def main() -> int:
     ap.add_argument("--finetune-batch", type=int, default=64)
     ap.add_argument("--finetune-steps", type=int, default=10, help="per cycle, for steps/s ft")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument(
+        "--association-chunk", default="16", help="comma-separated slot chunk sizes C to time "
+        "association with (0 = all slots in one call); the first one is used by the cycle",
+    )  # fmt: skip
+    ap.add_argument("--assoc-only", action="store_true", help="time the association only")
     args = ap.parse_args()
+    args.chunks = [int(t) for t in args.association_chunk.split(",")]
 
     import jax
 
@@ -157,10 +178,14 @@ def main() -> int:
     )
     print(f"{'worlds':>6} {'size':>8}" + "".join(f"{c:>9}" for c in cols)
           + f"{'steps/s':>10}{'steps/s ft':>11}")  # fmt: skip
+    rows = []
     for size in sizes:
         for n in counts:
             r = measure(n, size, args)
             if r is None:
+                continue
+            rows.append(r)
+            if args.assoc_only:
                 continue
             times = "".join(f"{1e3 * r[c]:>9.1f}" for c in cols)
             print(
@@ -168,7 +193,25 @@ def main() -> int:
                 f"{r['steps_per_s_ft']:>11.0f}   (cycle compile {r['compile_cycle_s']:.0f} s)",
                 flush=True,
             )
+    print_association(rows, args)
     return 0
+
+
+def print_association(rows, args) -> None:
+    """Association ms per cycle for each chunk size and fill, with the ratio to C = 0 (the
+    first chunk size when 0 was not timed)."""
+    fills = ("early", "half", "full")
+    ref = 0 if 0 in args.chunks else args.chunks[0]
+    print(f"\nassociation per cycle (ms), chunk C (0 = one call over all M = {args.capacity}) "
+          f"by fill; ratio = time / time at C = {ref}")  # fmt: skip
+    print(f"{'worlds':>6} {'size':>8} {'C':>4}" + "".join(f"{f:>9}" for f in fills)
+          + "".join(f"{'x ' + f:>10}" for f in fills))  # fmt: skip
+    for r in rows:
+        t = r["assoc_by_chunk"]
+        for c in args.chunks:
+            ms = "".join(f"{1e3 * t[c, f]:>9.1f}" for f in fills)
+            ratio = "".join(f"{t[c, f] / t[ref, f]:>10.2f}" for f in fills)
+            print(f"{r['worlds']:>6} {r['size']:>8} {c:>4}{ms}{ratio}", flush=True)
 
 
 if __name__ == "__main__":

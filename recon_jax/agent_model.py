@@ -72,13 +72,10 @@ def encode_distance_many(m, pairs):
     )
 
 
-def obs_node_pairs(obs, feats, node_obs):
-    """(obs repeated, node_obs, feats repeated) flattened to [N * M, ...]: obs -> every node."""
-    n, mm = node_obs.shape[:2]
-    rep = lambda x: jnp.broadcast_to(x[:, None], (n, mm, *x.shape[1:])).reshape(
-        n * mm, *x.shape[1:]
-    )
-    return rep(obs), node_obs.reshape(n * mm, *obs.shape[1:]), rep(feats)
+def _per_slot(x, mm):
+    """[N, ...] -> [N * mm, ...]: each world's row repeated once per node slot."""
+    n = x.shape[0]
+    return jnp.broadcast_to(x[:, None], (n, mm, *x.shape[1:])).reshape(n * mm, *x.shape[1:])
 
 
 def obs_to_nodes(m, obs, feats, node_obs):
@@ -88,9 +85,7 @@ def obs_to_nodes(m, obs, feats, node_obs):
     -> mean, log_std [N, M, L], d bar [N, M] (steps from obs to node). The encoder runs on all
     N * M pairs at once; invalid slots are computed too and masked by the graph ops.
     """
-    n, mm = node_obs.shape[:2]
-    mean, log_std, d = encode_distance(m, *obs_node_pairs(obs, feats, node_obs))
-    return mean.reshape(n, mm, -1), log_std.reshape(n, mm, -1), d.reshape(n, mm)
+    return node_pairs(m, obs, feats, node_obs, ("to",))[0]
 
 
 def nodes_to_obs(m, node_obs, obs):
@@ -100,11 +95,63 @@ def nodes_to_obs(m, node_obs, obs):
     (steps from node j, as o_t, to obs, as the goal): the direction of the graph's in-edges
     (graph.add_node's dists_from_nodes) and of the stop test d(o_t -> o_g) < delta1.
     """
+    return node_pairs(m, obs, None, node_obs, ("from",))[0]
+
+
+def node_pairs(m, obs, feats, node_obs, directions):
+    """Encoder + distance head between each world's observation and every one of its node
+    slots, all requested directions in ONE call (valid or not: the graph ops mask).
+
+    obs: [N, H, W, 3]; feats: [N, F] decoder features of obs (read by "to" only, else None);
+    node_obs: [N, M, H, W, 3]; directions: "to" (obs as o_t -> node j as goal, obs_to_nodes)
+    and / or "from" (node j as o_t -> obs as goal, nodes_to_obs).
+    Returns one (mean [N, M, L], log_std [N, M, L], d bar [N, M]) per direction, in order.
+    """
     n, mm = node_obs.shape[:2]
     flat = node_obs.reshape(n * mm, *obs.shape[1:])
-    rep = jnp.broadcast_to(obs[:, None], (n, mm, *obs.shape[1:])).reshape(flat.shape)
-    mean, log_std, d = encode_distance(m, flat, rep, m.obs_features(flat))
-    return mean.reshape(n, mm, -1), log_std.reshape(n, mm, -1), d.reshape(n, mm)
+    rep = _per_slot(obs, mm)
+    pairs = {"to": lambda: (rep, flat, _per_slot(feats, mm)),
+             "from": lambda: (flat, rep, m.obs_features(flat))}  # fmt: skip
+    out = encode_distance_many(m, [pairs[d]() for d in directions])
+    per_world = lambda x: x.reshape(n, mm, *x.shape[1:])
+    return [tuple(per_world(x) for x in r) for r in out]
+
+
+def node_pairs_chunked(m, obs, feats, node_obs, valid, chunk, directions):
+    """`node_pairs` that skips the node slots no world uses. valid: bool [N, M]; chunk: C.
+
+    Association and graph expansion used to run the encoder on every (world, slot) pair, but a
+    graph fills its slots as a prefix (graph.add_node takes the first free slot; nothing is
+    deleted) and grows by at most one node per cycle, so early in an episode most slots are
+    empty. Here the M slots are cut into K = ceil(M / C) chunks of C, encoded one after another
+    (lax.map); a chunk in which no world has a valid slot is skipped: lax.cond on a SCALAR
+    predicate, a real branch as long as no caller vmaps this (under vmap cond becomes a select
+    that runs both sides). Its slots read d bar = +inf and mean = log_std = 0: absent for every
+    graph op, which mask by valid anyway. When C does not divide M the last chunk starts at
+    M - C, overlapping the one before (padding node_obs to K * C slots would copy all of it).
+    C <= 0 or C >= M: one chunk, exactly `node_pairs`. Valid slots get node_pairs' values (up
+    to float rounding of a different batch size); the cost is ~C / M of it per used chunk.
+    """
+    n, mm = node_obs.shape[:2]
+    if chunk <= 0 or chunk >= mm:
+        return node_pairs(m, obs, feats, node_obs, directions)
+    k = -(-mm // chunk)
+    starts = np.minimum(np.arange(k) * chunk, mm - chunk)
+
+    def one(start):
+        take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk, axis=1)
+        run = lambda: node_pairs(m, obs, feats, take(node_obs), directions)
+        absent = lambda: [
+            (jnp.zeros_like(mu), jnp.zeros_like(ls), jnp.full_like(d, jnp.inf))
+            for mu, ls, d in jax.eval_shape(run)
+        ]
+        return jax.lax.cond(jnp.any(take(valid)), run, absent)
+
+    out = jax.lax.map(one, jnp.asarray(starts, jnp.int32))  # leaves [K, N, C, ...]
+    # Slot j from its chunk (static indices): the last chunk holds the slots past (K - 1) * C.
+    of = np.minimum(np.arange(mm) // chunk, k - 1)
+    at = np.arange(mm) - starts[of]
+    return jax.tree.map(lambda x: jnp.moveaxis(x[of, :, at], 0, 1), out)
 
 
 def prior_tail_prob(z):

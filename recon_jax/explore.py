@@ -72,6 +72,10 @@ class ExploreConfig:
     # False: no memory ("Reactive"): every cycle either rolls out to the goal latent (feasible)
     # or explores from where the robot is; no nodes are added.
     use_graph: bool = True
+    # Association / ExpandGraph encode o_t <-> node pairs in chunks of this many graph slots
+    # and skip chunks no world has filled yet (am.node_pairs_chunked); <= 0 or >= capacity:
+    # all slots in one call. Changes the cost only (results agree to float rounding).
+    association_chunk: int = 16
     # traced
     delta1: float = 4.0
     delta2: float = 15.0
@@ -289,13 +293,13 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     m = agent.acting()
     key, k_goal, k_prior, k_front, k_nav = jax.random.split(s.key, 5)
     feats = m.obs_features(s.obs)
-    n, mm = s.graph.node_obs.shape[:2]
-    # One encoder call for o_t -> every node (association, LeastExploredNeighbor) and o_t -> o_g.
-    (n_mean, n_log_std, d_nodes), (g_mean, g_log_std, d_goal) = am.encode_distance_many(
-        m, [am.obs_node_pairs(s.obs, feats, s.graph.node_obs), (s.obs, s.goal, feats)]
+    n = s.obs.shape[0]
+    # o_t -> every used node slot (association, the frontier's latent) and o_t -> o_g.
+    nodes = lambda o, f, dirs: am.node_pairs_chunked(
+        m, o, f, s.graph.node_obs, s.graph.valid, cfg.association_chunk, dirs
     )
-    n_mean, n_log_std = n_mean.reshape(n, mm, -1), n_log_std.reshape(n, mm, -1)
-    d_nodes = d_nodes.reshape(n, mm)
+    ((n_mean, n_log_std, d_nodes),) = nodes(s.obs, feats, ("to",))
+    g_mean, g_log_std, d_goal = am.encode_distance(m, s.obs, s.goal, feats)
     # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.
     v, _ = jax.vmap(G.associate)(d_nodes, s.graph)
     delta2 = jnp.broadcast_to(p.delta2, (n,))  # scalar or per-world [N]
@@ -327,12 +331,8 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     steps_taken = jnp.sum(moving, axis=1).astype(jnp.int32)
     pose_h = jnp.where((steps_taken > 0)[:, None], poses[:, -1], s.pose)
     # AssociateToVertex(o_H), count += 1; ExpandGraph(o_H) in worlds that drove this cycle.
-    flat_nodes = s.graph.node_obs.reshape(n * mm, *obs_h.shape[1:])
-    feats_h, feats_nodes = jnp.split(m.obs_features(jnp.concatenate([obs_h, flat_nodes])), [n])
-    pairs_to = am.obs_node_pairs(obs_h, feats_h, s.graph.node_obs)  # o_H -> node j
-    pairs_from = (flat_nodes, pairs_to[0], feats_nodes)  # node j -> o_H
-    (_, _, d_h_nodes), (_, _, d_nodes_h) = am.encode_distance_many(m, [pairs_to, pairs_from])
-    d_h_nodes, d_nodes_h = d_h_nodes.reshape(n, mm), d_nodes_h.reshape(n, mm)
+    # One pass over the used slots for both directions: o_H -> node j, node j -> o_H.
+    (_, _, d_h_nodes), (_, _, d_nodes_h) = nodes(obs_h, m.obs_features(obs_h), ("to", "from"))
     v_h, _ = jax.vmap(G.associate)(d_h_nodes, s.graph)
     g = jax.vmap(G.increment_count)(s.graph, v_h)
     g, new = jax.vmap(G.add_node)(

@@ -79,7 +79,9 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
     a node 8 m from the goal over the one exploration added 0.75 m from it).
     """
     m = agent.acting()
-    _, _, d = am.nodes_to_obs(m, graph.node_obs, goal)
+    ((_, _, d),) = am.node_pairs_chunked(
+        m, goal, None, graph.node_obs, graph.valid, cfg.association_chunk, ("from",)
+    )
     v_goal, _ = jax.vmap(G.associate)(d, graph)
     n = obs.shape[0]
     zeros = jnp.zeros((n,), jnp.int32)
@@ -107,7 +109,9 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     g = s.graph
     key, k_run = jax.random.split(s.key)
     feats = m.obs_features(s.obs)
-    _, _, d_nodes = am.obs_to_nodes(m, s.obs, feats, g.node_obs)
+    ((_, _, d_nodes),) = am.node_pairs_chunked(
+        m, s.obs, feats, g.node_obs, g.valid, cfg.association_chunk, ("to",)
+    )
     v, _ = jax.vmap(G.associate)(d_nodes, g)
     idx = jnp.arange(cfg.path_max_len)[None]
     on_path = (s.path == v[:, None]) & (idx >= s.pos[:, None]) & (idx < s.path_len[:, None])

@@ -182,3 +182,97 @@ def test_backup_override_reverses_then_turns_after_a_hit():
     off = dataclasses.replace(cfg, backup=False)
     a, _ = E.backup_override(off, R.backup_init(2), hit, policy, key)
     np.testing.assert_array_equal(a, policy)
+
+
+class CountingOracle(OracleModel):
+    """OracleModel that records the batch size of every encoder call the device executes
+    (jax.debug.callback runs only in the branch of a lax.cond that is taken)."""
+
+    def __init__(self, cfg, calls):
+        super().__init__(cfg)
+        self.calls = calls
+
+    def encode(self, obs, goal):
+        jax.debug.callback(lambda b: self.calls.append(int(b)), obs.shape[0])
+        return super().encode(obs, goal)
+
+
+def test_chunked_node_pairs_skip_empty_chunks_and_match_one_call():
+    # 2 worlds x 7 slots in chunks of 3: {0-2}, {3-5} and {4-6} (the last overlaps, no padding).
+    calls = []
+    m, env = CountingOracle(MCFG, calls), ToyEnv(2)
+    node_obs = jax.vmap(env.render)(
+        jax.random.uniform(jax.random.key(0), (2, 7, 3), minval=-3.0, maxval=3.0)
+    )
+    obs = env.render(jnp.array([[0.0, 0.0, 0.0], [1.0, -1.0, 2.0]]))
+    dirs = ("to", "from")
+    pairs = jax.jit(
+        lambda valid, c: am.node_pairs_chunked(
+            m, obs, m.obs_features(obs), node_obs, valid, c, dirs
+        ),
+        static_argnums=1,
+    )
+    prefix = jnp.arange(7)[None] < jnp.array([[2], [4]])  # slots 0-1 and 0-3 used
+    ref = pairs(prefix, 0)  # one call over every slot, as before chunking
+    jax.block_until_ready(ref)
+    assert calls == [2 * 2 * 7]  # both directions x N x M
+    calls.clear()
+    out = pairs(prefix, 3)
+    jax.block_until_ready(out)
+    assert calls == [2 * 2 * 3] * 2  # chunks {0-2}, {3-5} run; {4-6} skipped
+    v = np.asarray(prefix)
+    for r, o in zip(ref, out, strict=True):
+        for a, b in zip(r, o, strict=True):
+            assert a.shape == b.shape
+            np.testing.assert_allclose(np.asarray(b)[v], np.asarray(a)[v], rtol=1e-6, atol=1e-5)
+        assert np.isinf(np.asarray(o[2])[:, 6]).all() and not np.asarray(o[0])[:, 6].any()
+    # Not a prefix (a loaded graph may hold anything): {0-2} and {4-6} run, {3-5} is skipped.
+    calls.clear()
+    scattered = jnp.zeros((2, 7), bool).at[0, 0].set(True).at[1, 6].set(True)
+    out = pairs(scattered, 3)
+    jax.block_until_ready(out)
+    assert calls == [2 * 2 * 3] * 2
+    v = np.asarray(scattered)
+    for r, o in zip(ref, out, strict=True):
+        for a, b in zip(r, o, strict=True):
+            np.testing.assert_allclose(np.asarray(b)[v], np.asarray(a)[v], rtol=1e-6, atol=1e-5)
+
+
+def _explore_unchunked_and_chunked(env, agent):
+    """The same short exploration with association over all slots at once and in chunks of 3.
+
+    eps = 1: never feasible, so both explore for all 6 cycles and fill 7 of the 8 slots: the
+    graph starts with 1 node (chunks {3-5}, {5-7} skipped) and ends with every chunk in use.
+    """
+    starts = np.array([[0.0, 0.0, 0.0], [-2.0, 1.0, 1.0]], np.float32)
+    goals = np.array([[4.0, 4.0, 0.0], [2.0, -3.0, 0.0]], np.float32)
+    runs = []
+    for c in (0, 3):
+        cfg = dataclasses.replace(CFG, eps=1.0, association_chunk=c)
+        runs.append(E.run_exploration(env, agent, cfg, jax.random.key(4), starts, goals))
+    return runs
+
+
+def _assert_same_exploration(full, chunked):
+    """Same graph (dist to 1e-5, everything else exactly), same trajectories (1e-5 m)."""
+    assert full.cycles == chunked.cycles == CFG.max_cycles
+    gf, gc = full.state.graph, chunked.state.graph
+    assert (np.asarray(gf.num_nodes) == 1 + CFG.max_cycles).all()
+    for name in ("valid", "counts", "num_nodes", "overflow", "node_obs"):
+        np.testing.assert_array_equal(np.asarray(getattr(gc, name)), np.asarray(getattr(gf, name)))
+    df, dc = np.asarray(gf.dist), np.asarray(gc.dist)
+    np.testing.assert_array_equal(np.isinf(dc), np.isinf(df))
+    np.testing.assert_allclose(dc[np.isfinite(df)], df[np.isfinite(df)], rtol=1e-5, atol=1e-5)
+    for a, b in zip(full.trajectories, chunked.trajectories, strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-5)
+    np.testing.assert_array_equal(chunked.steps, full.steps)
+
+
+def test_chunked_association_gives_the_same_exploration_oracle(oracle_setup):
+    _assert_same_exploration(*_explore_unchunked_and_chunked(*oracle_setup))
+
+
+@pytest.mark.slow  # ~45 s CPU: compiles the MobileNet cycle twice (unchunked and chunked)
+def test_chunked_association_gives_the_same_exploration_tiny_model():
+    agent = am.split_model(LatentGoalModel(MCFG, rngs=nnx.Rngs(0)))
+    _assert_same_exploration(*_explore_unchunked_and_chunked(ToyEnv(2), agent))

@@ -40,10 +40,10 @@ class HeadingOracle(OracleModel):
         return mean.at[:, 2].set(steps / self.cfg.distance_scale), log_std
 
 
-def _graph(env, node_poses, edges):
+def _graph(env, node_poses, edges, capacity=CFG.capacity):
     """A one-world batch [1, ...] of a graph with nodes at node_poses and the given edges."""
-    g = G.init_graph(CFG.capacity, (48, 64, 3))
-    far = jnp.full((CFG.capacity,), jnp.inf)
+    g = G.init_graph(capacity, (48, 64, 3))
+    far = jnp.full((capacity,), jnp.inf)
     for pose in np.asarray(node_poses, np.float32):
         g, _ = G.add_node(g, env.render(pose[None])[0], jnp.asarray(pose), far, far, 20.0)
     for (a, b), w in edges.items():
@@ -97,3 +97,27 @@ def test_a_replanned_subgoal_gets_its_own_horizon():
     N.run_navigation(env, agent, graph, cfg, jax.random.key(0), start, goal, log=log)
     assert seen[0] == (0, [0, 1, 2], 0)  # still on the way to node 1 after H steps
     assert seen[1] == (3, [3, 1, 2], 0)  # replanned; node 1 is still the subgoal
+
+
+def test_chunked_association_navigates_the_same():
+    # The replanning scene in a graph of 8 slots, 4 used: in chunks of 2 slots init_nav and
+    # nav_cycle skip {4, 5} and {6, 7}; vertices, paths and trajectories must not change.
+    env = ToyEnv(1)
+    agent = am.split_model(OracleModel(MCFG))
+    nodes = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [6.0, 0.0, 0.0], [1.1, 0.0, 0.0]]
+    graph = _graph(env, nodes, {(0, 1): 12.0, (1, 2): 12.0, (3, 1): 8.0}, capacity=8)
+    start, goal = np.zeros((1, 3), np.float32), np.array([[6.5, 0.0, 0.0]], np.float32)
+    runs = []
+    for c in (0, 2):
+        cfg = dataclasses.replace(CFG, capacity=8, nav_time_limit_s=4.0, association_chunk=c)
+        seen = []
+        log = lambda c, s, out, seen=seen: seen.append(
+            (int(out["vertex"][0]), np.asarray(s.path[0]).tolist(), int(s.pos[0]))
+        )
+        nav = N.run_navigation(env, agent, graph, cfg, jax.random.key(0), start, goal, log=log)
+        runs.append((nav, seen))
+    (full, seen_full), (chunked, seen_chunked) = runs
+    assert seen_chunked == seen_full and len(seen_full) == 4
+    assert int(chunked.state.v_goal[0]) == int(full.state.v_goal[0]) == 2
+    np.testing.assert_allclose(chunked.trajectories[0], full.trajectories[0], atol=1e-5)
+    np.testing.assert_array_equal(chunked.steps, full.steps)
