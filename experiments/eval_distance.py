@@ -10,7 +10,11 @@ or frames of another session) it reports, on the encoder mean as the agent uses 
   Spearman rank correlation of predicted and true distance;
   goal recognition AUC: predicted distance separating near pairs (d <= 3 steps) from far ones,
   which is what the agent's stop test (predicted distance < delta) needs;
-  mean KL of the encoder to the prior (nats; ~0 means the latent carries no goal information).
+  mean KL of the encoder to the prior (nats; ~0 means the latent carries no goal information);
+  for bottleneck models, the exploration's feasibility test (prior tail probability of a latent
+  sampled from p(z | o_t, o_g) > eps): the rate at which near and far goals pass it, and the AUC
+  of the tail probability separating near from far. A test that passes far goals as often as
+  near ones makes Alg. 1 always drive at the goal latent and never use its frontier rule.
 This is the check that tells whether a model is worth exploring with, in seconds on a CPU.
 """
 
@@ -64,13 +68,16 @@ def spearman(a, b) -> float:
     return float(spearmanr(a, b).statistic)
 
 
-def evaluate(checkpoint, data_dir, *, max_horizon=20, per_segment=64, far=40, seed=0, batch=256):
+def evaluate(
+    checkpoint, data_dir, *, max_horizon=20, per_segment=64, far=40, seed=0, batch=256, eps=1e-2
+):
     import h5py
     import jax
     import jax.numpy as jnp
     from flax import nnx
 
     from recon_jax import losses
+    from recon_jax.agent_model import prior_tail_prob
     from recon_jax.checkpoint import load_model
     from recon_jax.data import recon_h5
 
@@ -98,21 +105,25 @@ def evaluate(checkpoint, data_dir, *, max_horizon=20, per_segment=64, far=40, se
     graphdef, state = nnx.split(model)
 
     @jax.jit
-    def forward(state, o, g):
+    def forward(state, o, g, key):
         m = nnx.merge(graphdef, state)
         mean, log_std = m.encode(o, g)
         dec, _ = m.decode(mean, o)
-        return dec[:, 2] * cfg.distance_scale, losses.kl_to_standard_normal(mean, log_std)
+        z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)  # as explore.goal_test
+        kl = losses.kl_to_standard_normal(mean, log_std)
+        return dec[:, 2] * cfg.distance_scale, kl, prior_tail_prob(z)
 
-    dist, kl = [], []
+    dist, kl, tail = [], [], []
+    key = jax.random.key(seed)
     for s in range(0, len(pairs), batch):
         o, g = obs[s : s + batch], goal[s : s + batch]
         pad = batch - len(o)
         if pad:
             o, g = np.concatenate([o, o[:pad] * 0]), np.concatenate([g, g[:pad] * 0])
-        d, k = jax.device_get(forward(state, jnp.asarray(o), jnp.asarray(g)))
-        dist.append(d[: batch - pad]), kl.append(k[: batch - pad])
-    dist, kl = np.concatenate(dist), np.concatenate(kl)
+        out = forward(state, jnp.asarray(o), jnp.asarray(g), jax.random.fold_in(key, s))
+        d, k, q = jax.device_get(out)
+        dist.append(d[: batch - pad]), kl.append(k[: batch - pad]), tail.append(q[: batch - pad])
+    dist, kl, tail = np.concatenate(dist), np.concatenate(kl), np.concatenate(tail)
     labels = np.array([p[3] for p in pairs])
     is_near = labels >= 0
     d_true, d_pred = labels[is_near].astype(float), dist[is_near]
@@ -142,6 +153,22 @@ def evaluate(checkpoint, data_dir, *, max_horizon=20, per_segment=64, far=40, se
         else None,
         "goal_auc_near3_vs_ge10": auc(d_pred[d_true <= 3], d_pred[d_true >= 10]),
         "kl_nats": float(kl[is_near].mean()),
+        "feasibility": feasibility_report(tail, is_near, d_true, eps) if cfg.bottleneck else None,
+    }
+
+
+def feasibility_report(tail, is_near, d_true, eps: float) -> dict:
+    """Pass rates of the feasibility test (tail > eps) for near (d <= 3), all near-horizon and far
+    pairs, and the AUC of the tail probability separating d <= 3 from far (1 = perfect)."""
+    near3 = tail[is_near][d_true <= 3]
+    far = tail[~is_near]
+    return {
+        "eps": eps,
+        "pass_rate_d_le_3": float(np.mean(near3 > eps)),
+        "pass_rate_within_horizon": float(np.mean(tail[is_near] > eps)),
+        "pass_rate_far": float(np.mean(far > eps)) if far.size else None,
+        # auc() counts small scores as positives: feed -tail so that high tail = near
+        "auc_near3_vs_far": auc(-near3, -far) if far.size else None,
     }
 
 
@@ -153,6 +180,7 @@ def main(argv=None) -> int:
     p.add_argument("--pairs-per-segment", type=int, default=64)
     p.add_argument("--far", type=int, default=40, help="far pairs: at least this many steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eps", type=float, default=1e-2, help="feasibility threshold (explore's eps)")
     p.add_argument("--out", help="write the JSON here too")
     args = p.parse_args(argv)
     import jax
@@ -165,6 +193,7 @@ def main(argv=None) -> int:
         per_segment=args.pairs_per_segment,
         far=args.far,
         seed=args.seed,
+        eps=args.eps,
     )
     text = json.dumps(res, indent=1)
     print(text)

@@ -80,6 +80,12 @@ class ExploreConfig:
     delta1: float = 4.0
     delta2: float = 15.0
     eps: float = 1e-2
+    # Not in the paper: the goal is also infeasible when its predicted distance is at least
+    # this many steps (inf = the paper's test alone). A model trained with a small beta passes
+    # far goals through r(z) > eps MORE often than near ones (experiments/eval_distance.py
+    # "feasibility"), so Alg. 1 drives at every goal latent and never explores; its distance
+    # head separates near from far goals far better.
+    feasible_max_steps: float = math.inf
     edge_threshold: float = 20.0  # = TrainConfig.max_horizon: longer predictions extrapolate
     max_linear: float = 1.0  # m/s, robot limits used to clip the decoder's action
     max_angular: float = 1.0  # rad/s
@@ -129,6 +135,7 @@ class ExploreConfig:
             delta1=f(self.delta1),
             delta2=f(self.delta2),
             eps=f(self.eps),
+            feasible_max_steps=f(self.feasible_max_steps),
             edge_threshold=f(self.edge_threshold),
             max_linear=f(self.max_linear),
             max_angular=f(self.max_angular),
@@ -149,6 +156,7 @@ class ExploreParams:
     delta1: jax.Array
     delta2: jax.Array
     eps: jax.Array
+    feasible_max_steps: jax.Array
     edge_threshold: jax.Array
     max_linear: jax.Array
     max_angular: jax.Array
@@ -219,11 +227,13 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
 def goal_test(mean, log_std, d_goal, key, p: ExploreParams):
     """From p(z | o_t, o_g) and d bar: (sampled goal latent [N, L], feasible [N], arrived [N]).
 
-    Feasible: prior tail probability of the SAMPLED latent > eps (the paper tests z ~ p).
+    Feasible: prior tail probability of the SAMPLED latent > eps (the paper tests z ~ p), and
+    d bar < feasible_max_steps (inf by default: the paper's test alone).
     Arrived (the agent believes it is at the goal): feasible and d bar < delta1.
     """
     z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
     feasible = am.prior_tail_prob((z - p.prior_mean) / p.prior_std) > p.eps
+    feasible = feasible & (d_goal < p.feasible_max_steps)
     return z, feasible, feasible & (d_goal < p.delta1)
 
 

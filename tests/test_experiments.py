@@ -224,3 +224,25 @@ def test_eval_distance_on_synthetic_data(ckpt, tmp_path):
     for key in ("distance_mae", "constant_mae", "kl_nats", "goal_auc_near3_vs_ge10"):
         assert math.isfinite(res[key]), key
     assert 0.0 <= res["goal_auc_near3_vs_far"] <= 1.0 and res["kl_nats"] >= 0.0
+    feas = res["feasibility"]  # the tiny checkpoint is a bottleneck model
+    for key in (
+        "pass_rate_d_le_3",
+        "pass_rate_within_horizon",
+        "pass_rate_far",
+        "auc_near3_vs_far",
+    ):
+        assert 0.0 <= feas[key] <= 1.0, key
+
+
+def test_feasibility_report_by_hand():
+    # 4 near pairs (d = 0, 2, 3, 9) and 3 far ones; tail probabilities chosen by hand.
+    tail = np.array([0.5, 0.2, 0.004, 0.9, 0.3, 0.001, 0.002])
+    is_near = np.array([True, True, True, True, False, False, False])
+    d_true = np.array([0, 2, 3, 9])
+    r = eval_distance.feasibility_report(tail, is_near, d_true, 1e-2)
+    assert r["pass_rate_d_le_3"] == pytest.approx(2 / 3)  # 0.5, 0.2 pass; 0.004 fails
+    assert r["pass_rate_within_horizon"] == pytest.approx(3 / 4)
+    assert r["pass_rate_far"] == pytest.approx(1 / 3)  # only 0.3
+    # near3 {0.5, 0.2, 0.004} vs far {0.3, 0.001, 0.002}: near > far in 2+1+... pairs:
+    # 0.5 beats 3, 0.2 beats 2, 0.004 beats 2 -> 7 of 9
+    assert r["auc_near3_vs_far"] == pytest.approx(7 / 9)

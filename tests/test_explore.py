@@ -276,3 +276,19 @@ def test_chunked_association_gives_the_same_exploration_oracle(oracle_setup):
 def test_chunked_association_gives_the_same_exploration_tiny_model():
     agent = am.split_model(LatentGoalModel(MCFG, rngs=nnx.Rngs(0)))
     _assert_same_exploration(*_explore_unchunked_and_chunked(ToyEnv(2), agent))
+
+
+def test_feasible_max_steps_adds_a_distance_condition():
+    # Posterior N(0, I)-like latents pass r(z) > eps; only the distance condition differs.
+    n, dim = 6, 64
+    mean, log_std = jnp.zeros((n, dim)), jnp.full((n, dim), -20.0)  # z = mean = 0: tail 1
+    d_goal = jnp.array([1.0, 3.9, 5.0, 7.9, 8.0, 30.0])
+    key = jax.random.key(0)
+    paper = E.ExploreConfig().params()
+    _, feasible, arrived = E.goal_test(mean, log_std, d_goal, key, paper)
+    assert feasible.all()  # inf: the paper's test alone
+    np.testing.assert_array_equal(arrived, d_goal < 4.0)
+    p = E.ExploreConfig(feasible_max_steps=8.0).params()
+    _, feasible, arrived = E.goal_test(mean, log_std, d_goal, key, p)
+    np.testing.assert_array_equal(feasible, [True, True, True, True, False, False])
+    np.testing.assert_array_equal(arrived, d_goal < 4.0)  # arrival unchanged below delta1

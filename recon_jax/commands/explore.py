@@ -41,6 +41,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--nav-max-minutes", type=float, default=5.0, help="navigation time limit")
     p.add_argument("--no-finetune", action="store_true", help="no fine-tuning while exploring")
     p.add_argument(
+        "--feasible-max-steps", type=float, default=None,
+        help="goal also infeasible when predicted >= this many steps away (default: off, paper)",
+    )  # fmt: skip
+    p.add_argument(
         "--capacity", type=int, default=None,
         help="graph slots per world (default: one per cycle in the time limit, + 1)",
     )  # fmt: skip
@@ -185,11 +189,15 @@ def run(args: argparse.Namespace) -> int:
     con = console()
     con.print(f"building {spec.num_worlds} worlds ({spec.split}) and the env ...")
     ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height), only=only)
+    fmax = args.feasible_max_steps
+    if fmax is not None and not fmax > 0:
+        raise UserError(f"--feasible-max-steps: must be > 0 steps, got {fmax}")
     cfg = ep.explore_config(
         horizon_s=horizon,
         time_limit_s=60.0 * args.max_minutes,
         nav_time_limit_s=60.0 * args.nav_max_minutes,
         finetune=not args.no_finetune,
+        **({} if fmax is None else {"feasible_max_steps": fmax}),
     )
     cfg = dataclasses.replace(
         cfg, capacity=args.capacity if args.capacity is not None else cfg.max_cycles + 1
