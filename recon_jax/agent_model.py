@@ -78,33 +78,13 @@ def _per_slot(x, mm):
     return jnp.broadcast_to(x[:, None], (n, mm, *x.shape[1:])).reshape(n * mm, *x.shape[1:])
 
 
-def obs_to_nodes(m, obs, feats, node_obs):
-    """From each world's observation to each of its nodes.
-
-    obs: [N, H, W, 3], feats: [N, F], node_obs: [N, M, H, W, 3]
-    -> mean, log_std [N, M, L], d bar [N, M] (steps from obs to node). The encoder runs on all
-    N * M pairs at once; invalid slots are computed too and masked by the graph ops.
-    """
-    return node_pairs(m, obs, feats, node_obs, ("to",))[0]
-
-
-def nodes_to_obs(m, node_obs, obs):
-    """From each of a world's nodes to that world's observation (e.g. its goal image).
-
-    node_obs: [N, M, H, W, 3], obs: [N, H, W, 3] -> mean, log_std [N, M, L], d bar [N, M]
-    (steps from node j, as o_t, to obs, as the goal): the direction of the graph's in-edges
-    (graph.add_node's dists_from_nodes) and of the stop test d(o_t -> o_g) < delta1.
-    """
-    return node_pairs(m, obs, None, node_obs, ("from",))[0]
-
-
 def node_pairs(m, obs, feats, node_obs, directions):
     """Encoder + distance head between each world's observation and every one of its node
     slots, all requested directions in ONE call (valid or not: the graph ops mask).
 
     obs: [N, H, W, 3]; feats: [N, F] decoder features of obs (read by "to" only, else None);
-    node_obs: [N, M, H, W, 3]; directions: "to" (obs as o_t -> node j as goal, obs_to_nodes)
-    and / or "from" (node j as o_t -> obs as goal, nodes_to_obs).
+    node_obs: [N, M, H, W, 3]; directions: "to" (obs as o_t -> node j as goal: association)
+    and / or "from" (node j as o_t -> obs as goal: the graph's in-edges, the goal's vertex).
     Returns one (mean [N, M, L], log_std [N, M, L], d bar [N, M]) per direction, in order.
     """
     n, mm = node_obs.shape[:2]

@@ -62,8 +62,9 @@ def test_goal_vertex_is_the_node_the_goal_is_reached_from():
     graph = _graph(env, node_poses, {})
     goal = env.render(goal_pose)
     m = agent.acting()
-    _, _, d_to_goal = am.nodes_to_obs(m, graph.node_obs, goal)
-    _, _, d_from_goal = am.obs_to_nodes(m, goal, m.obs_features(goal), graph.node_obs)
+    (_, _, d_to_goal), (_, _, d_from_goal) = am.node_pairs(
+        m, goal, m.obs_features(goal), graph.node_obs, ("from", "to")
+    )
     np.testing.assert_allclose(d_to_goal[0, :3], [12.0, 2.0, 4 + 4 * math.pi], rtol=1e-3)
     np.testing.assert_allclose(
         d_from_goal[0, :3], [12 + 4 * math.pi, 2 + 4 * math.pi, 4.0], rtol=1e-3

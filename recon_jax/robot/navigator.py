@@ -99,7 +99,8 @@ class Navigator:
         self.path, self._steps_left = None, 0
         if self.mode == "navigate":
             # From each node TO the goal, as navigate.init_nav: the goal is a destination.
-            d = self.model.distances_to(self._nodes(), self.goal)
+            nodes = np.arange(self.map.size)
+            d = self.model.distances_to(self._nodes(), self.goal, self._features_of(nodes))
             self.goal_node = int(np.argmin(d))
 
     def step(self, image, now: float | None = None) -> tuple[float, float]:
@@ -163,12 +164,14 @@ class Navigator:
         """The stop test's second half, as explore.goal_test: a latent sampled from
         p(z | o_t, o_g) passes the prior feasibility test (a close-looking but atypical pair is
         not the goal)."""
-        zg = zg_mean[0] + np.exp(zg_log_std[0]) * self.rng.standard_normal(zg_mean.shape[1])
-        return bool(prior.feasible(zg, self.eps))
+        return bool(prior.feasible(self._sample(zg_mean, zg_log_std), self.eps))
+
+    def _sample(self, mean, log_std) -> np.ndarray:
+        """z ~ N(mean[0], exp(log_std[0])^2) from the navigator's own generator."""
+        return mean[0] + np.exp(log_std[0]) * self.rng.standard_normal(mean.shape[1])
 
     def _sample_posterior(self, obs, target) -> np.ndarray:
-        mean, log_std = self.model.encode(obs[None], target[None])
-        return mean[0] + np.exp(log_std[0]) * self.rng.standard_normal(mean.shape[1])
+        return self._sample(*self.model.encode(obs[None], target[None]))
 
     def _expand(self, obs, feats, d_out) -> int:
         """ExpandGraph: obs becomes a node with edges to and from every existing node."""
@@ -202,7 +205,7 @@ class Navigator:
         n = self.map.least_explored_neighbor(v, self.delta2)
         self.subgoal_node = n
         if zg_mean is not None:
-            zg = zg_mean[0] + np.exp(zg_log_std[0]) * self.rng.standard_normal(zg_mean.shape[1])
+            zg = self._sample(zg_mean, zg_log_std)
             if prior.feasible(zg, self.eps):
                 self._z, self.subgoal_kind = zg, "goal"
                 return

@@ -132,13 +132,17 @@ class ExportedModel:
         dec, _ = self.head(mean, feats)
         return dec[:, 2] * self.distance_scale, mean
 
-    def distances_to(self, sources: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def distances_to(self, sources: np.ndarray, target: np.ndarray, source_features=None):
         """Predicted steps from each source frame to one target (the goal's AssociateToVertex).
 
-        sources: uint8 [N, H, W, 3]; target: uint8 [H, W, 3]. Returns distance [N] in steps.
+        sources: uint8 [N, H, W, 3]; target: uint8 [H, W, 3]; source_features: [N, F] decoder
+        features of the sources if already known (computed here otherwise).
+        Returns distance [N] in steps.
         """
         if len(sources) == 0:
             return np.zeros(0, np.float32)
         mean, _ = self.encode(sources, np.broadcast_to(target, sources.shape))
-        dec, _ = self.head(mean, self.features(sources))
+        if source_features is None:
+            source_features = self.features(sources)
+        dec, _ = self.head(mean, source_features)
         return dec[:, 2] * self.distance_scale
