@@ -132,10 +132,17 @@ def main(argv=None):
         "train_step": [],
         "pipeline": [],
     }
+
+    def save():  # after every configuration, so a run cut by a time limit keeps what it measured
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(results, f, indent=2)
+
     for dtype in args.dtypes.split(","):
         for batch in (int(b) for b in args.batch_sizes.split(",")):
             r = bench_step(model_cfg, batch, dtype == "bf16", args.steps, args.warmup)
             results["train_step"].append(r)
+            save()
             print(
                 f"train {r['dtype']:4s} batch {batch:5d}: {r['samples_per_s']:10.1f} samples/s "
                 f"({1e3 * r['step_s']:.2f} ms/step, warm-up {r['warmup_s']:.1f} s)"
@@ -153,6 +160,7 @@ def main(argv=None):
                 r["jax_over_torch"] = r["samples_per_s"] / t
                 print(f"      torch {dtype:4s} batch {batch:5d}: {t:10.1f} samples/s "
                       f"-> JAX/PyTorch = {r['jax_over_torch']:.2f}x")  # fmt: skip
+                save()
     if args.data:
         batch = int(args.batch_sizes.split(",")[0])
         for workers in (int(x) for x in args.workers.split(",")):
@@ -162,9 +170,7 @@ def main(argv=None):
                 f"pipeline workers {workers}: {r['samples_per_s']:.1f} samples/s, "
                 f"{r['samples_per_s_per_core']:.1f} per core"
             )
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(results, f, indent=2)
+    save()
     return results
 
 

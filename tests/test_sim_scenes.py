@@ -93,3 +93,38 @@ def test_occupancy_of_one_box_and_one_cylinder():
     # area: (2+1)*(4+1) box + pi*2^2 circle, within discretisation error
     area = occ[0].sum() * res**2
     assert abs(area - (15.0 + np.pi * 4.0)) < 2.0
+
+
+def test_skyline_walls_surround_the_map_and_leave_the_layout_alone():
+    from recon_jax.sim.families import PoolSpec
+
+    size = 60.0
+    w = scenes.generate_worlds(3, split="heldout", seed=4, size_m=size)
+    bare = scenes.generate_worlds(
+        3, split="heldout", seed=4, size_m=size, pool=PoolSpec(n_skyline=0)
+    )
+    sky = list(w.pool.skyline_slots())
+    assert len(sky) == 24 and all(w.slot_type[s] == BOX for s in sky)
+    for i in range(3):
+        assert w.active[i, sky].all() and (w.kind[i, sky] == KIND["skyline"]).all()
+        xy = w.pos[i, sky, :2]
+        # every wall just outside the map's square, six per side
+        assert (np.abs(xy).max(axis=1) > size / 2).all()
+        assert (np.abs(xy).max(axis=1) < size / 2 + 1.0).all()
+        for side in (
+            xy[:, 1] < -size / 2,
+            xy[:, 0] > size / 2,
+            xy[:, 1] > size / 2,
+            xy[:, 0] < -size / 2,
+        ):
+            assert side.sum() == 6
+        # the four sides together close the boundary: segment lengths sum to the perimeter
+        np.testing.assert_allclose(2 * w.size[i, sky, 0].sum(), 4 * size, rtol=1e-5)
+        # colours differ from wall to wall (a view tells its heading)
+        assert len({tuple(np.round(c, 3)) for c in w.rgba[i, sky, :3]}) == 24
+        # the layout (other slots), start and goal are those of a pool without skyline slots
+        layout = [s for s in range(w.pool.n_slots) if s not in sky]
+        np.testing.assert_array_equal(w.active[i, layout], bare.active[i])
+        np.testing.assert_allclose(w.pos[i, layout], bare.pos[i])
+    np.testing.assert_allclose(w.start, bare.start)
+    np.testing.assert_allclose(w.goal, bare.goal)

@@ -37,6 +37,7 @@ KINDS = (
     "table",
     "truck",
     "landmark",
+    "skyline",
 )
 KIND = {k: i for i, k in enumerate(KINDS)}
 
@@ -49,7 +50,8 @@ class PoolSpec:
     """Fixed pool of obstacle slots per world: boxes first, then cylinders, then spheres.
 
     The last `reserved_*` slots of each primitive are never used by the layouts: they hold the
-    unseen obstacles that `conditions.apply_condition` adds to an existing world.
+    unseen obstacles that `conditions.apply_condition` adds to an existing world. After all
+    `n_box` boxes come `n_skyline` more that only `skyline` fills (the map's boundary walls).
     """
 
     n_box: int = 72
@@ -57,19 +59,25 @@ class PoolSpec:
     n_sph: int = 40
     reserved_box: int = 4
     reserved_cyl: int = 6
+    n_skyline: int = 24
 
     @property
     def n_slots(self) -> int:
-        return self.n_box + self.n_cyl + self.n_sph
+        return self.n_box + self.n_skyline + self.n_cyl + self.n_sph
 
     @property
     def slot_type(self) -> np.ndarray:
         """int8 [S]: primitive of each slot (BOX, CYL, SPH)."""
-        return np.array([BOX] * self.n_box + [CYL] * self.n_cyl + [SPH] * self.n_sph, np.int8)
+        boxes = self.n_box + self.n_skyline
+        return np.array([BOX] * boxes + [CYL] * self.n_cyl + [SPH] * self.n_sph, np.int8)
+
+    def skyline_slots(self) -> range:
+        return range(self.n_box, self.n_box + self.n_skyline)
 
     def slots(self, prim: int, reserved: bool = False) -> range:
         """Slot indices of one primitive: the layout part, or the reserved tail."""
-        start = {BOX: 0, CYL: self.n_box, SPH: self.n_box + self.n_cyl}[prim]
+        boxes = self.n_box + self.n_skyline
+        start = {BOX: 0, CYL: boxes, SPH: boxes + self.n_cyl}[prim]
         n = {BOX: self.n_box, CYL: self.n_cyl, SPH: self.n_sph}[prim]
         res = {BOX: self.reserved_box, CYL: self.reserved_cyl, SPH: 0}[prim]
         return range(start + n - res, start + n) if reserved else range(start, start + n - res)
@@ -210,6 +218,51 @@ class Builder:
     def uniform_xy(self, margin=2.0) -> tuple[float, float]:
         h = self.size_m / 2 - margin
         return float(self.rng.uniform(-h, h)), float(self.rng.uniform(-h, h))
+
+
+def skyline(b: Builder, rng: np.random.Generator, heights=(4.0, 14.0)) -> None:
+    """Walls around the map, just outside it: `pool.n_skyline` segments, split evenly over the
+    four sides, each with its own height and colour (hues spread around the compass, so a view
+    tells its heading; every third segment checkered).
+
+    Why: the layouts leave most views of grass and sky only (at 64x48 an obstacle 20 m away is
+    a few pixels), so two frames of the same place facing other ways share nothing and the goal
+    photo cannot be told from any other empty view; real outdoor scenes always show something
+    on the horizon. The walls also end the open plane that rollouts used to drive off.
+    Uses its own slots and its own generator, so the layout of the map is unchanged."""
+    slots = list(b.pool.skyline_slots())
+    if not slots:
+        return
+    per_side = -(-len(slots) // 4)
+    half, thick = b.size_m / 2, 0.5
+    seg = b.size_m / per_side
+    hue0 = rng.uniform(0, 1)
+    k = 0
+    for side in range(4):  # counter-clockwise: south, east, north, west
+        for j in range(per_side):
+            if k == len(slots):
+                return
+            u = -half + (j + 0.5) * seg
+            x, y, yaw = {
+                0: (u, -half - thick, 0.0),
+                1: (half + thick, u, np.pi / 2),
+                2: (-u, half + thick, 0.0),
+                3: (-half - thick, -u, np.pi / 2),
+            }[side]
+            h = rng.uniform(*heights)
+            rgb = _hsv(
+                (hue0 + k / len(slots)) % 1.0, rng.uniform(0.25, 0.6), rng.uniform(0.5, 0.95)
+            )
+            mat = MAT_CHECKER if k % 3 == 0 else MAT_PLAIN
+            i = slots[k]
+            b._set(i, "skyline", (x, y, h / 2), (seg / 2, thick, h / 2), yaw, rgb, mat)
+            k += 1
+
+
+def _hsv(h: float, s: float, v: float) -> np.ndarray:
+    import colorsys
+
+    return np.array(colorsys.hsv_to_rgb(h, s, v))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ KIND_COLORS = {
     "wall": "#7b6f63", "fence": "#c8b27a", "car": "#1f77b4", "dumpster": "#0d47a1",
     "bin": "#2e7d5b", "bench": "#8d6e63", "cone": "#ff7f0e", "pole": "#607d8b",
     "hay_bale": "#e0c068", "crate": "#a0522d", "table": "#795548", "truck": "#d62728",
-    "landmark": "#e91e63",
+    "landmark": "#e91e63", "skyline": "#9e9e9e",
 }  # fmt: skip
 
 

@@ -19,7 +19,16 @@ from flax import struct
 from scipy import ndimage
 
 from recon_jax.errors import UserError
-from recon_jax.sim.families import BOX, CYL, FAMILY_SPECS, KIND, SPH, Builder, PoolSpec
+from recon_jax.sim.families import (
+    BOX,
+    CYL,
+    FAMILY_SPECS,
+    KIND,
+    SPH,
+    Builder,
+    PoolSpec,
+    skyline,
+)
 
 FAMILIES = tuple(f.name for f in FAMILY_SPECS)
 TRAIN_FAMILIES = tuple(f.name for f in FAMILY_SPECS if not f.heldout_only)
@@ -276,6 +285,7 @@ def generate_worlds(
         rng = np.random.default_rng(ss)
         spec = specs[name]
         b, start, goal = _build_world(spec, pool, rng, size_m, goal_distance_m)
+        skyline(b, np.random.default_rng(ss.spawn(1)[0]))
         light = LIGHT_PRESETS["sunny"]
         ldir = np.asarray(light[0]) + rng.normal(0, 0.15, 3) * np.array([1, 1, 0])
         out.append((b, start, goal, spec, ldir, light, rng))
