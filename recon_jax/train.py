@@ -132,6 +132,32 @@ def _check_resume_config(workdir: Path, step: int, model_cfg: ModelConfig):
         )
 
 
+def _with_weights_of(state, checkpoint_dir, model_cfg: ModelConfig, train_cfg: TrainConfig):
+    """state with the params and batch stats of checkpoint_dir (optimizer state re-initialised
+    for them). UserError if that checkpoint's model config differs."""
+    from flax import nnx
+
+    model, saved_cfg = ckpt.load_model(checkpoint_dir)
+    if saved_cfg != model_cfg:
+        diff = {
+            k: (getattr(saved_cfg, k), getattr(model_cfg, k))
+            for k in vars(model_cfg)
+            if getattr(saved_cfg, k) != getattr(model_cfg, k)
+        }
+        raise UserError(
+            f"--init-from {checkpoint_dir}: model config differs (saved, asked): {diff}"
+        )
+    _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    params = jax.tree.map(lambda new, old: jnp.asarray(new, old.dtype), params, state.params)
+    batch_stats = jax.tree.map(
+        lambda new, old: jnp.asarray(new, old.dtype), batch_stats, state.batch_stats
+    )
+    tx = ts.make_optimizer(train_cfg)
+    return dataclasses.replace(
+        state, params=params, batch_stats=batch_stats, opt_state=tx.init(params)
+    )
+
+
 def _validate(eval_step, state, val_it, val_state0, n_batches, mesh, beta):
     """Mean eval metrics over the same first n_batches of the val split every time."""
     val_it.set_state(val_state0)
@@ -158,6 +184,7 @@ def train(
     progress: bool = True,
     log: Callable[[str], None] = print,
     on_step: Callable[[int, dict], None] | None = None,
+    init_from=None,
 ) -> TrainResult:
     """Trains to train_cfg.steps, resuming from workdir's latest checkpoint if there is one.
 
@@ -165,6 +192,9 @@ def train(
     recon_jax.data.pipeline over data_dir. Raises UserError on a non-finite loss (nothing is saved
     after the last good checkpoint) or when workdir holds a checkpoint of another model config.
     on_step(step, device_metrics), if given, runs after every step (hooks, tests).
+    init_from: a checkpoint whose weights (params and batch-norm statistics) start a run that
+    has no checkpoint yet (fine-tuning on new data; the optimizer starts fresh). Its model
+    config must equal model_cfg. Ignored when resuming: the workdir's checkpoint wins.
     """
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -195,7 +225,11 @@ def train(
         state = ckpt.restore_train_state(mngr, start, abstract, repl, train_it)
         log(f"resumed from {mngr.directory}/{start}")
     else:
-        state = ts.replicate_state(ts.init_train_state(model_cfg, train_cfg), mesh)
+        state = ts.init_train_state(model_cfg, train_cfg)
+        if init_from is not None:
+            state = _with_weights_of(state, init_from, model_cfg, train_cfg)
+            log(f"initialised from the weights in {init_from}")
+        state = ts.replicate_state(state, mesh)
     metrics_log = _MetricsLog(workdir / "metrics.csv", start, lead)
 
     pbar = None

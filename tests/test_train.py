@@ -266,3 +266,36 @@ def test_cli_train_and_conflicting_resume(data_dir, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--width 0.5" in err and "0.25" in err
     assert ckpt.latest_step(tmp_path / "w") == 3
+
+
+def test_cli_init_from_starts_at_the_given_weights(data_dir, tmp_path, capsys):
+    base = ["train", "--data", str(data_dir), "--batch-size", "8", "--no-progress"]
+    small = ["--image-size", "32x32", "--width", "0.25", "--seed", "3"]
+    assert cli.main(base + small + ["--workdir", str(tmp_path / "src"), "--steps", "1"]) == 0
+    src, _ = ckpt.load_model(tmp_path / "src")
+    # fine-tune in a new workdir: the model config comes from --init-from (no size flags)
+    ft = ["--workdir", str(tmp_path / "ft"), "--init-from", str(tmp_path / "src"), "--steps", "1"]
+    assert cli.main(base + ft) == 0
+    assert "initialised from the weights" in capsys.readouterr().out
+    tuned, cfg = ckpt.load_model(tmp_path / "ft")
+    assert cfg == MODEL
+    a = jax.device_get(src.decoder_head.kernel[...])
+    b = jax.device_get(tuned.decoder_head.kernel[...])
+    # one Adam step moves each weight by at most about lr (1e-4); a fresh init (seed 0, not the
+    # source's seed 3) would differ by the init scale
+    assert np.abs(a - b).max() < 2e-4 and np.abs(a).max() > 1e-2
+    fresh = train_lib.ts.init_train_state(MODEL, TrainConfig())
+    assert np.abs(a - jax.device_get(fresh.params["decoder_head"]["kernel"][...])).max() > 1e-2
+    # a model config that differs from the source's is refused in one line, nothing written
+    bad = [
+        "--workdir",
+        str(tmp_path / "bad"),
+        "--init-from",
+        str(tmp_path / "src"),
+        "--width",
+        "0.5",
+    ]
+    assert cli.main(base + bad + ["--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--init-from" in err and "width" in err
+    assert ckpt.latest_step(tmp_path / "bad") is None

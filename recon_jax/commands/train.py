@@ -45,6 +45,12 @@ def add_parser(subparsers):
         default=None,
         help="Vanilla Sampling ablation: deterministic z, no KL term",
     )
+    p.add_argument(
+        "--init-from",
+        metavar="CKPT",
+        help="start from this model's weights (fine-tuning; fresh optimizer). Its model config "
+        "is used unless --config or flags set one; they must then agree with it",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -117,9 +123,13 @@ def resolve_configs(args):
                         f"({k}={getattr(saved_model, k)!r}); use a new --workdir"
                     )
         model_cfg = saved_model
+        init_model = None
         train_cfg = saved_train or TrainConfig()
     else:
-        model_cfg = _build(ModelConfig, ModelConfig(), file_model, str(args.config))
+        init_model = None
+        if getattr(args, "init_from", None):
+            init_model, _ = ckpt.read_configs(ckpt.resolve_step_dir(args.init_from))
+        model_cfg = _build(ModelConfig, init_model or ModelConfig(), file_model, str(args.config))
         for source, updates in flag_model.items():
             model_cfg = _build(ModelConfig, model_cfg, updates, source)
         train_cfg = TrainConfig()
@@ -171,7 +181,12 @@ def run(args) -> int:
 
     model_cfg, train_cfg = resolve_configs(args)
     result = train_lib.train(
-        args.data, args.workdir, model_cfg, train_cfg, progress=not args.no_progress
+        args.data,
+        args.workdir,
+        model_cfg,
+        train_cfg,
+        progress=not args.no_progress,
+        init_from=args.init_from,
     )
     status = "stopped" if result.preempted else "done"
     print(f"{status} at step {result.step}; checkpoints in {Path(args.workdir) / 'checkpoints'}")
