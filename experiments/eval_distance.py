@@ -154,6 +154,24 @@ def evaluate(
         "goal_auc_near3_vs_ge10": auc(d_pred[d_true <= 3], d_pred[d_true >= 10]),
         "kl_nats": float(kl[is_near].mean()),
         "feasibility": feasibility_report(tail, is_near, d_true, eps) if cfg.bottleneck else None,
+        "stop_test": stop_test_report(d_pred, d_true, dist[~is_near]),
+    }
+
+
+def stop_test_report(d_pred, d_true, far_pred, thresholds=(2, 3, 4, 5, 6, 7, 8, 10)) -> dict:
+    """How often Alg. 1's stop test (predicted distance < delta1) fires, per delta1, for pairs
+    truly at most 3 steps apart (should stop), 4-8 and 9+ steps apart and far pairs (should not):
+    picks delta1 for a model whose distances are compressed (the paper's delta1 = 4 assumes
+    calibrated ones)."""
+    groups = {
+        "d_le_3": d_pred[d_true <= 3],
+        "d_4_8": d_pred[(d_true >= 4) & (d_true <= 8)],
+        "d_ge_9": d_pred[d_true >= 9],
+        "far": far_pred,
+    }
+    return {
+        str(t): {k: float(np.mean(v < t)) if v.size else None for k, v in groups.items()}
+        for t in thresholds
     }
 
 

@@ -232,6 +232,8 @@ def test_eval_distance_on_synthetic_data(ckpt, tmp_path):
         "auc_near3_vs_far",
     ):
         assert 0.0 <= feas[key] <= 1.0, key
+    rates = [v["d_le_3"] for v in res["stop_test"].values()]
+    assert rates == sorted(rates)  # a larger delta1 stops at least as often
 
 
 def test_feasibility_report_by_hand():
@@ -246,3 +248,13 @@ def test_feasibility_report_by_hand():
     # near3 {0.5, 0.2, 0.004} vs far {0.3, 0.001, 0.002}: near > far in 2+1+... pairs:
     # 0.5 beats 3, 0.2 beats 2, 0.004 beats 2 -> 7 of 9
     assert r["auc_near3_vs_far"] == pytest.approx(7 / 9)
+
+
+def test_stop_test_report_by_hand():
+    d_true = np.array([0, 1, 3, 5, 8, 12])
+    d_pred = np.array([1.0, 4.5, 2.0, 3.0, 9.0, 3.5])
+    far = np.array([30.0, 3.9, 50.0, 6.0])
+    r = eval_distance.stop_test_report(d_pred, d_true, far, thresholds=(4, 7))
+    # delta1 = 4: near {1, 4.5, 2}: 2 of 3 stop; 4-8 {3, 9}: 1 of 2; 9+ {3.5}: 1; far 3.9: 1 of 4
+    assert r["4"] == pytest.approx({"d_le_3": 2 / 3, "d_4_8": 0.5, "d_ge_9": 1.0, "far": 0.25})
+    assert r["7"] == pytest.approx({"d_le_3": 1.0, "d_4_8": 0.5, "d_ge_9": 1.0, "far": 0.5})
