@@ -172,6 +172,27 @@ def test_overfits_a_fixed_batch():
     assert mean("kl", slice(-5, None)) < 0.25 * mean("kl", slice(0, 5))
 
 
+def test_bf16_compute_tracks_float32_and_learns():
+    # bf16 sets the compute dtype only: params stay float32, the first loss agrees with the
+    # float32 model's to bf16 rounding, and a fixed batch is fitted as in float32.
+    mesh = ts.data_mesh()
+    batch = ts.global_batch(random_batch(7), mesh)
+    losses = {}
+    for bf16 in (False, True):
+        tcfg = TrainConfig(batch_size=B, bf16=bf16)
+        step, _ = ts.cached_steps(tcfg, mesh)
+        state = ts.replicate_state(ts.init_train_state(MODEL, tcfg), mesh)
+        assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(state.params))
+        hist = []
+        for _ in range(30):
+            state, m = step(state, batch, jnp.float32(1.0))
+            hist.append(float(m["loss"]))
+        assert np.isfinite(hist).all(), (bf16, hist)
+        losses[bf16] = hist
+    assert losses[True][0] == pytest.approx(losses[False][0], rel=0.05)
+    assert np.mean(losses[True][-3:]) < 0.5 * np.mean(losses[True][:3])
+
+
 def test_warmup_schedules_follow_the_step_counter():
     # kl_warmup 4, beta 2: the effective beta is 2 * min(1, (step + 1) / 4) per update;
     # variance_warmup 2: the first two updates fit unit-variance Gaussians, i.e. their nll is
