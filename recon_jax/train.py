@@ -132,30 +132,33 @@ def _check_resume_config(workdir: Path, step: int, model_cfg: ModelConfig):
         )
 
 
-def _with_weights_of(state, checkpoint_dir, model_cfg: ModelConfig, train_cfg: TrainConfig):
-    """state with the params and batch stats of checkpoint_dir (optimizer state re-initialised
-    for them). UserError if that checkpoint's model config differs."""
-    from flax import nnx
-
-    model, saved_cfg = ckpt.load_model(checkpoint_dir)
-    if saved_cfg != model_cfg:
-        diff = {
-            k: (getattr(saved_cfg, k), getattr(model_cfg, k))
-            for k in vars(model_cfg)
-            if getattr(saved_cfg, k) != getattr(model_cfg, k)
-        }
+def _check_init_config(checkpoint_dir, model_cfg: ModelConfig) -> None:
+    """UserError unless checkpoint_dir (--init-from) holds a model of exactly model_cfg."""
+    saved, _ = ckpt.read_configs(ckpt.resolve_step_dir(checkpoint_dir))
+    diff = {
+        f.name: (getattr(saved, f.name), getattr(model_cfg, f.name))
+        for f in dataclasses.fields(model_cfg)
+        if getattr(saved, f.name) != getattr(model_cfg, f.name)
+    }
+    if diff:
         raise UserError(
             f"--init-from {checkpoint_dir}: model config differs (saved, asked): {diff}"
         )
+
+
+def _with_weights_of(state, checkpoint_dir):
+    """state with the params and batch stats of checkpoint_dir, cast to state's dtypes. The
+    optimizer state is init_train_state's own: fresh for these params' shapes."""
+    from flax import nnx
+
+    model, _ = ckpt.load_model(checkpoint_dir)
     _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    params = jax.tree.map(lambda new, old: jnp.asarray(new, old.dtype), params, state.params)
-    batch_stats = jax.tree.map(
-        lambda new, old: jnp.asarray(new, old.dtype), batch_stats, state.batch_stats
+    params, batch_stats = jax.tree.map(
+        lambda new, old: jnp.asarray(new, old.dtype),
+        (params, batch_stats),
+        (state.params, state.batch_stats),
     )
-    tx = ts.make_optimizer(train_cfg)
-    return dataclasses.replace(
-        state, params=params, batch_stats=batch_stats, opt_state=tx.init(params)
-    )
+    return dataclasses.replace(state, params=params, batch_stats=batch_stats)
 
 
 def _validate(eval_step, state, val_it, val_state0, n_batches, mesh, beta):
@@ -210,6 +213,8 @@ def train(
     start = ckpt.latest_step(workdir) or 0
     if start:
         _check_resume_config(workdir, start, model_cfg)
+    elif init_from is not None:
+        _check_init_config(init_from, model_cfg)  # before anything is written to workdir
     if lead:
         (workdir / "config.json").write_text(
             json.dumps(ckpt.configs_dict(model_cfg, train_cfg), indent=2, sort_keys=True)
@@ -227,7 +232,7 @@ def train(
     else:
         state = ts.init_train_state(model_cfg, train_cfg)
         if init_from is not None:
-            state = _with_weights_of(state, init_from, model_cfg, train_cfg)
+            state = _with_weights_of(state, init_from)
             log(f"initialised from the weights in {init_from}")
         state = ts.replicate_state(state, mesh)
     metrics_log = _MetricsLog(workdir / "metrics.csv", start, lead)

@@ -123,13 +123,12 @@ def resolve_configs(args):
                         f"({k}={getattr(saved_model, k)!r}); use a new --workdir"
                     )
         model_cfg = saved_model
-        init_model = None
         train_cfg = saved_train or TrainConfig()
     else:
-        init_model = None
-        if getattr(args, "init_from", None):
-            init_model, _ = ckpt.read_configs(ckpt.resolve_step_dir(args.init_from))
-        model_cfg = _build(ModelConfig, init_model or ModelConfig(), file_model, str(args.config))
+        base = ModelConfig()
+        if args.init_from:  # the fine-tuned model's config, unless --config / flags change it
+            base, _ = ckpt.read_configs(ckpt.resolve_step_dir(args.init_from))
+        model_cfg = _build(ModelConfig, base, file_model, str(args.config))
         for source, updates in flag_model.items():
             model_cfg = _build(ModelConfig, model_cfg, updates, source)
         train_cfg = TrainConfig()

@@ -10,6 +10,7 @@ object that does not fit is counted in `Builder.overflow`, never dropped silentl
 
 from __future__ import annotations
 
+import colorsys
 import dataclasses
 from collections.abc import Callable
 
@@ -260,8 +261,6 @@ def skyline(b: Builder, rng: np.random.Generator, heights=(4.0, 14.0)) -> None:
 
 
 def _hsv(h: float, s: float, v: float) -> np.ndarray:
-    import colorsys
-
     return np.array(colorsys.hsv_to_rgb(h, s, v))
 
 
