@@ -21,6 +21,7 @@ import io
 import logging
 import sys
 import time
+import traceback
 from pathlib import Path
 
 import jax
@@ -174,16 +175,30 @@ def read_configs(path: str | Path) -> tuple[ModelConfig, TrainConfig | None]:
     return model_cfg, train_cfg
 
 
-def _never_retrieved_filter(record: logging.LogRecord) -> bool:
-    return "exception was never retrieved" not in record.getMessage()
+def _is_abandoned_read_report(record: logging.LogRecord) -> bool:
+    """Whether an asyncio log record reports one of orbax's abandoned array reads."""
+    text = record.getMessage()
+    if record.exc_info and record.exc_info[1] is not None:
+        text += "".join(traceback.format_exception(*record.exc_info))
+    return "exception was never retrieved" in text or "orbax" in text or "tensorstore" in text
+
+
+def _drop_abandoned_read_reports(record: logging.LogRecord) -> bool:
+    return not _is_abandoned_read_report(record)
 
 
 def _restore_model_item(step_dir: Path, target):
     ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
     # When one array fails to read (damaged files), orbax closes its event loop while other reads
     # are in flight; as they finish, tensorstore's threads print "RuntimeError: Event loop is
-    # closed" tracebacks on sys.stderr, and asyncio logs the other failed reads. Both are
-    # swallowed (until the reads go quiet for 1 s, at most 5 s): the failure is one UserError.
+    # closed" tracebacks on sys.stderr, and asyncio logs the other failed reads (through handlers
+    # that may hold the real stderr, so redirecting it is not enough, and at any time up to exit).
+    # The stderr prints are swallowed until the reads go quiet (1 s, at most 5 s), and a filter on
+    # the asyncio logger, installed before the restore starts and kept, drops the reports that
+    # name orbax or tensorstore: the failure is one UserError. Other asyncio records pass.
+    asyncio_logger = logging.getLogger("asyncio")
+    if _drop_abandoned_read_reports not in asyncio_logger.filters:
+        asyncio_logger.addFilter(_drop_abandoned_read_reports)
     captured = io.StringIO()
     with contextlib.redirect_stderr(captured):
         try:
@@ -193,8 +208,6 @@ def _restore_model_item(step_dir: Path, target):
             error = None
         except Exception as e:  # shape/structure mismatch or damaged files
             error = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
-            # the abandoned reads log "... exception was never retrieved" when freed (up to exit)
-            logging.getLogger("asyncio").addFilter(_never_retrieved_filter)
             deadline, seen, quiet_since = time.monotonic() + 5.0, -1, time.monotonic()
             while time.monotonic() < deadline and time.monotonic() - quiet_since < 1.0:
                 time.sleep(0.05)

@@ -1,6 +1,7 @@
 """Checkpoint round trips (train state + grain iterator, model-only), bad dirs, `recon predict`."""
 
 import json
+import logging
 
 import grain
 import jax
@@ -151,3 +152,19 @@ def test_cli_predict(model_dir, tmp_path, capsys):
         assert cli.main(bad_argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(bad) in err
+
+
+def _record(msg, exc=None):
+    exc_info = (type(exc), exc, exc.__traceback__) if exc is not None else None
+    return logging.LogRecord("asyncio", logging.ERROR, __file__, 1, msg, None, exc_info)
+
+
+def test_abandoned_read_reports_are_dropped_and_others_pass():
+    try:
+        raise ValueError('OUT_OF_RANGE: Error opening "zarr" driver (tensorstore_spec=...)')
+    except ValueError as e:
+        read_failure = e
+    assert not ckpt._drop_abandoned_read_reports(_record("Task exception was never retrieved"))
+    assert not ckpt._drop_abandoned_read_reports(_record("Task failed", read_failure))
+    assert ckpt._drop_abandoned_read_reports(_record("Exception in callback Foo.bar()"))
+    assert ckpt._drop_abandoned_read_reports(_record("Task failed", RuntimeError("socket closed")))
