@@ -96,10 +96,12 @@ def evaluate(
     rng = np.random.default_rng(seed)
     near, far_pairs = draw_pairs(indices, rng, max_horizon, per_segment, far)
     pairs = near + far_pairs
-    frames = {}
+    frames, odometry = {}, {}
     for i, idx in enumerate(indices):
         with h5py.File(idx.path) as h:
             frames[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
+            if "jackal/position" in h and "jackal/yaw" in h:
+                odometry[i] = (np.asarray(h["jackal/position"])[:, :2], np.asarray(h["jackal/yaw"]))
     obs = np.stack([frames[i][t] for i, t, _, _ in pairs])
     goal = np.stack([frames[i][g] if g >= 0 else frames[-g - 1][0] for i, _, g, _ in pairs])
     graphdef, state = nnx.split(model)
@@ -111,9 +113,9 @@ def evaluate(
         dec, _ = m.decode(mean, o)
         z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)  # as explore.goal_test
         kl = losses.kl_to_standard_normal(mean, log_std)
-        return dec[:, 2] * cfg.distance_scale, kl, prior_tail_prob(z)
+        return dec[:, 2] * cfg.distance_scale, kl, prior_tail_prob(z), dec[:, :2]
 
-    dist, kl, tail = [], [], []
+    dist, kl, tail, act = [], [], [], []
     key = jax.random.key(seed)
     for s in range(0, len(pairs), batch):
         o, g = obs[s : s + batch], goal[s : s + batch]
@@ -121,9 +123,9 @@ def evaluate(
         if pad:
             o, g = np.concatenate([o, o[:pad] * 0]), np.concatenate([g, g[:pad] * 0])
         out = forward(state, jnp.asarray(o), jnp.asarray(g), jax.random.fold_in(key, s))
-        d, k, q = jax.device_get(out)
-        dist.append(d[: batch - pad]), kl.append(k[: batch - pad]), tail.append(q[: batch - pad])
-    dist, kl, tail = np.concatenate(dist), np.concatenate(kl), np.concatenate(tail)
+        d, k, q, a = (x[: batch - pad] for x in jax.device_get(out))
+        dist.append(d), kl.append(k), tail.append(q), act.append(a)
+    dist, kl, tail, act = (np.concatenate(x) for x in (dist, kl, tail, act))
     labels = np.array([p[3] for p in pairs])
     is_near = labels >= 0
     d_true, d_pred = labels[is_near].astype(float), dist[is_near]
@@ -155,7 +157,41 @@ def evaluate(
         "kl_nats": float(kl[is_near].mean()),
         "feasibility": feasibility_report(tail, is_near, d_true, eps) if cfg.bottleneck else None,
         "stop_test": stop_test_report(d_pred, d_true, dist[~is_near]),
+        "action": action_report(near, act[is_near], indices, odometry),
     }
+
+
+def action_report(near, pred, indices, odometry, min_steps=2, min_bearing_deg=10.0) -> dict:
+    """Does the decoder's action follow the goal? For near pairs at least `min_steps` apart:
+    correlation of the predicted with the executed command, and how often the predicted angular
+    velocity turns towards the goal frame's position (bearing from odometry, goals more than
+    `min_bearing_deg` off the heading), beside the same rate for the executed command (the
+    ceiling the paper's action label allows). A model whose decoder ignores the goal latent
+    turns towards it about half of the time."""
+    executed = np.array([indices[i].commands[t] for i, t, _, _ in near])
+    sel = np.array([g - t >= min_steps for _, t, g, _ in near])
+    out = {
+        "pairs": int(sel.sum()),
+        "corr_linear": float(np.corrcoef(pred[sel, 0], executed[sel, 0])[0, 1]),
+        "corr_angular": float(np.corrcoef(pred[sel, 1], executed[sel, 1])[0, 1]),
+    }
+    bearing, rows = [], []
+    for r, (i, t, g, _) in enumerate(near):
+        if not sel[r] or i not in odometry:
+            continue
+        pos, yaw = odometry[i]
+        d = pos[g] - pos[t]
+        c, s = np.cos(yaw[t]), np.sin(yaw[t])
+        bearing.append(np.arctan2(-s * d[0] + c * d[1], c * d[0] + s * d[1]))
+        rows.append(r)
+    bearing, rows = np.array(bearing), np.array(rows, int)
+    if rows.size:
+        turn = np.abs(bearing) > np.deg2rad(min_bearing_deg)
+        towards = lambda w: float(np.mean(np.sign(w[rows][turn]) == np.sign(bearing[turn])))
+        out["turns_towards_goal_pred"] = towards(pred[:, 1])
+        out["turns_towards_goal_executed"] = towards(executed[:, 1])
+        out["turn_pairs"] = int(turn.sum())
+    return out
 
 
 def stop_test_report(d_pred, d_true, far_pred, thresholds=(2, 3, 4, 5, 6, 7, 8, 10)) -> dict:

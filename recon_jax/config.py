@@ -74,6 +74,12 @@ class TrainConfig:
     # 0 = the paper's relabelling.
     negative_fraction: float = 0.0
     negative_distance: float = 40.0
+    # Weight of the action terms of the log-likelihood (1 = the paper's Eq. 2). With a
+    # bottleneck the latent carries what pays most per nat: on simulated random-walk data that is
+    # the distance, and the decoder's angular velocity then ignores the goal (it turned towards
+    # held-out goals 53% of the time while the executed command did 89%; eval_distance.py
+    # "action"). A larger weight makes the goal's direction worth its nats.
+    action_weight: float = 1.0
     num_workers: int = 0  # grain worker processes; 0 = in-process
 
 

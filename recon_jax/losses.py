@@ -52,7 +52,7 @@ def action_mae(dec_mean, y, weight):
     return jnp.sum(jnp.abs(dec_mean[:, :2] - y[:, :2]) * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0):
+def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0, action_weight=1.0):
     """Eq. 2 on a batch {"obs", "goal": [B,H,W,3] uint8, "action": [B,2], "distance": [B]}.
 
     Returns (scalar loss, metrics dict of scalars). beta may be a traced array (sweepable).
@@ -60,6 +60,8 @@ def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0):
     Gaussian, i.e. squared error on the means), used as a warm-up (TrainConfig).
     free_nats: the KL penalty of each example is beta * max(KL, free_nats) ("free bits"); the
     reported "kl" metric stays the true KL.
+    action_weight: multiplies the action dimensions' log-likelihood terms (1 = Eq. 2); the
+    reported "nll" is the weighted sum the loss uses.
     """
     cfg = model.cfg
     enc_mean, enc_log_std = model.encode(batch["obs"], batch["goal"])
@@ -73,7 +75,7 @@ def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0):
     dec_log_std = jnp.where(fit_std, dec_log_std, 0.0)
     y = labels(cfg, batch["action"], batch["distance"])
     dim_weight = target_weights(batch, y)
-    nll = gaussian_nll(y, dec_mean, dec_log_std, dim_weight)
+    nll = gaussian_nll(y, dec_mean, dec_log_std, dim_weight.at[:, :2].multiply(action_weight))
     loss = jnp.mean(nll + beta * jnp.maximum(kl, free_nats))
     metrics = {
         "loss": loss,

@@ -163,7 +163,7 @@ def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
         def loss_fn(params, batch_stats):
             model = nnx.merge(state.graphdef, params, batch_stats, copy=True)
             loss, metrics = losses.recon_loss(
-                model, batch, key, beta, fit_std, train_cfg.kl_free_nats
+                model, batch, key, beta, fit_std, train_cfg.kl_free_nats, train_cfg.action_weight
             )
             return loss, (metrics, nnx.state(model, nnx.BatchStat))
 
@@ -193,12 +193,14 @@ _STEP_CACHE: dict = {}
 
 
 def cached_steps(train_cfg: TrainConfig, mesh: Mesh | None = None):
-    """(make_train_step, make_eval_step) for this learning rate, warm-ups and mesh, built once."""
+    """(make_train_step, make_eval_step) for this learning rate, warm-ups, loss weights and
+    mesh, built once."""
     key = (
         train_cfg.learning_rate,
         train_cfg.kl_warmup_steps,
         train_cfg.variance_warmup_steps,
         train_cfg.kl_free_nats,
+        train_cfg.action_weight,
         mesh,
     )
     if key not in _STEP_CACHE:

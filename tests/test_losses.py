@@ -152,3 +152,32 @@ def test_negatives_carry_no_action_target():
     assert float(loss_pos) > float(loss)
     np.testing.assert_allclose(loss_fn({k: v for k, v in batch.items() if k != "negative"},
                                        key, 1.0)[0], loss_pos, rtol=1e-6)  # fmt: skip
+
+
+def test_action_weight_scales_only_the_action_terms():
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25)
+    graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
+
+    @jax.jit
+    def f(state, batch, key, weight):
+        model = nnx.merge(graphdef, state, copy=True)
+        loss, m = losses.recon_loss(model, batch, key, 0.5, action_weight=weight)
+        z = sample_latent(key, *model.encode(batch["obs"], batch["goal"]))
+        mean, log_std = model.decode(z, batch["obs"])
+        return loss, m, mean, log_std
+
+    batch, key = _batch(), jax.random.key(2)
+    batch["negative"] = np.array([False, True, False, False])
+    loss1, m1, mean, log_std = f(state, batch, key, 1.0)
+    loss3, m3, _, _ = f(state, batch, key, 3.0)
+    # per-dimension terms by hand: 0.5 r^2 + log std + 0.5 log 2 pi, r = (y - mean) / std
+    y = np.concatenate([batch["action"], batch["distance"][:, None] / cfg.distance_scale], -1)
+    mean, log_std = np.asarray(mean), np.asarray(log_std)
+    terms = 0.5 * ((y - mean) / np.exp(log_std)) ** 2 + log_std + 0.5 * LOG2PI
+    has_action = ~batch["negative"]
+    action = np.mean(terms[:, :2].sum(-1) * has_action)
+    distance = np.mean(terms[:, 2])
+    np.testing.assert_allclose(m1["nll"], distance + action, rtol=1e-5)
+    np.testing.assert_allclose(m3["nll"], distance + 3.0 * action, rtol=1e-5)
+    np.testing.assert_allclose(loss3 - loss1, 2.0 * action, rtol=1e-4)
+    np.testing.assert_allclose(m3["kl"], m1["kl"], rtol=1e-6)

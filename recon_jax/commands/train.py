@@ -8,6 +8,7 @@ is an error (train settings such as --steps may change). Multi-host: see recon_j
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 
@@ -36,6 +37,11 @@ def add_parser(subparsers):
         "--variance-warmup-steps",
         type=int,
         help="hold the decoder log-std at 0 for the first N steps (default 0)",
+    )
+    p.add_argument(
+        "--action-weight",
+        type=float,
+        help="weight of the action log-likelihood terms (default 1, the paper's Eq. 2)",
     )
     p.add_argument("--seed", type=int, help="init / sampling / data seed (default 0)")
     p.add_argument("--bf16", action="store_true", default=None, help="bfloat16 compute")
@@ -106,6 +112,7 @@ def resolve_configs(args):
             "variance_warmup_steps": args.variance_warmup_steps,
             "kl_free_nats": args.kl_free_nats,
             "negative_fraction": args.negative_fraction,
+            "action_weight": args.action_weight,
         }.items()
         if v is not None
     }
@@ -143,6 +150,8 @@ def resolve_configs(args):
             f"--negative-fraction {train_cfg.negative_fraction}: must be in [0, 1) "
             f"(negative_distance {train_cfg.negative_distance} > 0)"
         )
+    if not (train_cfg.action_weight > 0 and math.isfinite(train_cfg.action_weight)):
+        raise UserError(f"--action-weight {train_cfg.action_weight}: must be a finite number > 0")
     if not train_cfg.kl_free_nats >= 0:
         raise UserError(f"--kl-free-nats {train_cfg.kl_free_nats}: must be >= 0")
     if not model_cfg.width > 0:

@@ -1,0 +1,208 @@
+"""What the model sees around a goal: predicted distance and policy on a grid of poses.
+
+    python experiments/goal_landscape.py --checkpoint data/pretrained --worlds 4 \
+        [--split heldout] [--seed 0] [--goal-distance 6] [--radius 8] [--spacing 1] \
+        [--delta1 4] --out runs/landscape
+
+For each world (the ones `recon explore` builds with the same flags) the camera is placed on
+every free cell of a grid around the goal, twice: facing the goal photo's own heading, and facing
+the goal's position. Each frame is paired with the goal photo and scored by the model as the
+agent uses it (encoder mean, decoder mean). Reported per world and pooled:
+  - Spearman correlation of the predicted distance with the true distance to the goal, per
+    heading mode; how often the stop test d < delta1 fires within the success radius and
+    beyond 3 m (a stop test that works fires near and not far);
+  - the policy's steering: with the goal latent, how often the predicted angular velocity
+    turns towards the goal (sign of the bearing, for goals 20-90 degrees off the heading, as
+    in training pairs, whose goals lie ahead), and the mean
+    predicted linear velocity when facing the goal.
+Pictures (OUT/world_<i>.png): both distance maps over the true occupancy, start and goal marked,
+the goal photo beside them. OUT/landscape.json has the numbers. CPU: ~1 min for 4 worlds.
+
+This is the check that tells, before any exploration, whether the stop test and the goal policy
+can work in these worlds: exploration can only find a goal whose neighbourhood has a basin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import common  # noqa: F401  (puts the repo on sys.path)
+import numpy as np
+from common import device_line, entry, say
+
+SUCCESS_RADIUS_M = 1.5
+
+
+def grid_poses(goal, occ, origin, res, radius, spacing):
+    """Free grid points within `radius` of the goal: (xy [P, 2], yaw_goal [P], yaw_facing [P])."""
+    offs = np.arange(-radius, radius + 1e-6, spacing)
+    xx, yy = np.meshgrid(goal[0] + offs, goal[1] + offs)
+    xy = np.stack([xx.ravel(), yy.ravel()], -1)
+    xy = xy[np.linalg.norm(xy - goal[:2], axis=-1) <= radius]
+    col = ((xy[:, 0] - origin[0]) / res).astype(int)
+    row = ((xy[:, 1] - origin[1]) / res).astype(int)
+    inside = (row >= 0) & (row < occ.shape[0]) & (col >= 0) & (col < occ.shape[1])
+    xy, row, col = xy[inside], row[inside], col[inside]
+    xy = xy[~occ[row, col]]
+    to_goal = goal[:2] - xy
+    facing = np.arctan2(to_goal[:, 1], to_goal[:, 0])
+    return xy, np.full(len(xy), goal[2]), facing
+
+
+def wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--worlds", type=int, default=4)
+    p.add_argument("--split", default="heldout")
+    p.add_argument("--family", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--goal-distance", type=float, default=6.0)
+    p.add_argument("--radius", type=float, default=8.0, help="grid radius around the goal (m)")
+    p.add_argument("--spacing", type=float, default=1.0, help="grid spacing (m)")
+    p.add_argument("--delta1", type=float, default=4.0, help="stop threshold (steps)")
+    p.add_argument("--batch", type=int, default=64, help="frames rendered per call")
+    args = p.parse_args()
+
+    import jax
+    import jax.numpy as jnp
+    from scipy.stats import spearmanr
+
+    from recon_jax import agent_model as am
+    from recon_jax.checkpoint import load_model
+    from recon_jax.episodes import EpisodeSpec, build_episodes, render_at
+
+    t0 = time.monotonic()
+    say("landscape", f"device: {device_line()}")
+    model, mcfg = load_model(args.checkpoint)
+    agent = am.split_model(model)
+    size = (mcfg.image_width, mcfg.image_height)
+    spec = EpisodeSpec(args.worlds, args.family, args.split, args.seed, args.goal_distance)
+    ep = build_episodes(spec, size)
+    goals, starts = ep.goals, ep.starts
+    goal_imgs = render_at(ep.env, goals)
+
+    @jax.jit
+    def score(obs, goal):
+        m = agent.acting()
+        feats = m.obs_features(obs)
+        mean, _, d = am.encode_distance(m, obs, goal, feats)
+        dec, _ = m.decode_features(mean, feats)
+        return d, dec[:, 0], dec[:, 1]
+
+    # One env of `batch` copies of a world renders `batch` poses of that world per call.
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report, pooled = {"checkpoint": args.checkpoint, "worlds": []}, []
+    for i in range(ep.num_worlds):
+        occ = ep.occupancy[i]
+        xy, yaw_goal, yaw_face = grid_poses(
+            goals[i], occ, ep.origin, ep.resolution, args.radius, args.spacing
+        )
+        copies = build_episodes(spec, size, only=[i] * args.batch).env
+        res = {"goal_heading": [], "facing_goal": []}
+        for a in range(0, len(xy), args.batch):
+            sl = slice(a, a + args.batch)
+            k = len(xy[sl])
+            pad = lambda v, k=k: np.concatenate([v, np.repeat(v[-1:], args.batch - k, 0)])
+            pose_g = pad(np.c_[xy[sl], yaw_goal[sl]])
+            pose_f = pad(np.c_[xy[sl], yaw_face[sl]])
+            fg, ff = render_at(copies, pose_g, pose_f)
+            gimg = np.repeat(goal_imgs[i : i + 1], args.batch, 0)
+            for name, frames in (("goal_heading", fg), ("facing_goal", ff)):
+                d, v, w = (np.asarray(x)[:k] for x in score(jnp.asarray(frames), gimg))
+                res[name].append(np.stack([d, v, w], -1))
+        true = np.linalg.norm(xy - goals[i][:2], axis=-1)
+        rec = {"world": i, "family": ep.worlds.family[i], "points": len(xy)}
+        for name in res:
+            arr = np.concatenate(res[name])
+            res[name] = arr
+            near, far = true <= SUCCESS_RADIUS_M, true > 3.0
+            rec[name] = {
+                "spearman": float(spearmanr(arr[:, 0], true).statistic),
+                "stop_near": float(np.mean(arr[near, 0] < args.delta1)) if near.any() else None,
+                "stop_beyond_3m": float(np.mean(arr[far, 0] < args.delta1)),
+                "d_near": float(np.mean(arr[near, 0])) if near.any() else None,
+                "d_beyond_3m": float(np.mean(arr[far, 0])),
+            }
+        # steering: goal heading frames see the goal at a bearing; does w turn towards it?
+        bearing = wrap(yaw_face - yaw_goal)
+        turn = (np.abs(bearing) > np.deg2rad(20)) & (np.abs(bearing) < np.deg2rad(90))
+        w = res["goal_heading"][:, 2]
+        rec["turns_towards_goal"] = float(np.mean(np.sign(w[turn]) == np.sign(bearing[turn])))
+        rec["v_facing_goal"] = float(np.mean(res["facing_goal"][:, 1]))
+        report["worlds"].append(rec)
+        pooled.append((true, bearing, res))
+        plot_world(out_dir / f"world_{i}.png", rec, ep, i, xy, res, goal_imgs[i], starts[i], args)
+        say("landscape", f"world {i} ({rec['family']}): {json.dumps(rec)}")
+
+    true = np.concatenate([t for t, _, _ in pooled])
+    bearing = np.concatenate([b for _, b, _ in pooled])
+    summary = {}
+    for name in ("goal_heading", "facing_goal"):
+        arr = np.concatenate([r[name] for _, _, r in pooled])
+        summary[name] = {
+            "spearman": float(spearmanr(arr[:, 0], true).statistic),
+            "stop_near": float(np.mean(arr[true <= SUCCESS_RADIUS_M, 0] < args.delta1)),
+            "stop_beyond_3m": float(np.mean(arr[true > 3.0, 0] < args.delta1)),
+        }
+    w = np.concatenate([r["goal_heading"][:, 2] for _, _, r in pooled])
+    turn = (np.abs(bearing) > np.deg2rad(20)) & (np.abs(bearing) < np.deg2rad(90))
+    summary["turns_towards_goal"] = float(np.mean(np.sign(w[turn]) == np.sign(bearing[turn])))
+    report["pooled"] = summary
+    report["wall_s"] = round(time.monotonic() - t0, 1)
+    (out_dir / "landscape.json").write_text(json.dumps(report, indent=1))
+    say("landscape", f"pooled: {json.dumps(summary)}")
+    say("landscape", f"wrote {out_dir}/landscape.json and world_*.png ({report['wall_s']} s)")
+    return 0
+
+
+def plot_world(path, rec, ep, i, xy, res, goal_img, start, args):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    occ = ep.occupancy[i]
+    g = ep.goals[i]
+    r = args.radius + 1
+    ext = [ep.origin[0], ep.origin[0] + occ.shape[1] * ep.resolution,
+           ep.origin[1], ep.origin[1] + occ.shape[0] * ep.resolution]  # fmt: skip
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.6))
+    for ax, name in zip(axes[:2], ("goal_heading", "facing_goal"), strict=True):
+        ax.imshow(occ, origin="lower", extent=ext, cmap="Greys", vmin=0, vmax=1.5)
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=res[name][:, 0], s=30, cmap="viridis_r",
+                        vmin=0, vmax=25, marker="s")  # fmt: skip
+        stop = res[name][:, 0] < args.delta1
+        ax.scatter(xy[stop, 0], xy[stop, 1], s=60, facecolors="none", edgecolors="red")
+        ax.add_patch(plt.Circle(g[:2], 1.5, fill=False, color="red", ls="--"))
+        ax.arrow(g[0], g[1], 1.2 * np.cos(g[2]), 1.2 * np.sin(g[2]), color="red", width=0.08)
+        ax.plot(*start[:2], "b^", ms=9)
+        ax.set_xlim(g[0] - r, g[0] + r)
+        ax.set_ylim(g[1] - r, g[1] + r)
+        ax.set_aspect("equal")
+        st = rec[name]
+        ax.set_title(f"{name.replace('_', ' ')}: Spearman {st['spearman']:.2f}", fontsize=9)
+        fig.colorbar(sc, ax=ax, shrink=0.8, label="predicted distance (steps)")
+    axes[2].imshow(goal_img)
+    axes[2].set_title(f"goal photo (world {i}, {rec['family']})", fontsize=9)
+    axes[2].axis("off")
+    fig.suptitle(
+        f"red circles: stop test d < {args.delta1:g} fires; red dashed: success radius; "
+        f"blue: start; turns towards goal {rec['turns_towards_goal']:.0%}",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    entry(main)
