@@ -133,26 +133,52 @@ def _check_resume_config(workdir: Path, step: int, model_cfg: ModelConfig):
 
 
 def _check_init_config(checkpoint_dir, model_cfg: ModelConfig) -> None:
-    """UserError unless checkpoint_dir (--init-from) holds a model of exactly model_cfg."""
+    """UserError unless checkpoint_dir (--init-from) holds a model of exactly model_cfg, or the
+    same model without the bottleneck (a deterministic model whose bottleneck is opened)."""
     saved, _ = ckpt.read_configs(ckpt.resolve_step_dir(checkpoint_dir))
     diff = {
         f.name: (getattr(saved, f.name), getattr(model_cfg, f.name))
         for f in dataclasses.fields(model_cfg)
         if getattr(saved, f.name) != getattr(model_cfg, f.name)
     }
+    if diff == {"bottleneck": (False, True)}:
+        return
     if diff:
         raise UserError(
             f"--init-from {checkpoint_dir}: model config differs (saved, asked): {diff}"
         )
 
 
-def _with_weights_of(state, checkpoint_dir):
+# The posterior std a deterministic model's bottleneck opens with (see _open_bottleneck).
+OPENED_LOG_STD = math.log(0.1)
+
+
+def _open_bottleneck(params, latent_dim: int):
+    """A no-bottleneck model's params as a bottleneck model's: the encoder head's outputs become
+    the posterior means, and new log-std outputs start at OPENED_LOG_STD for every input (zero
+    weights). Why: with the bottleneck from the start, the latent carries the distance and
+    never the goal's direction (the decoder's turn agrees with the goal's bearing 49-53% of the
+    time on held-out pairs, against 71% for the deterministic model; RESULTS.md), so a
+    deterministic model that has learned both is trained on with the KL term instead."""
+    head = params["encoder_head"]
+    kernel, bias = head["kernel"].get_value(), head["bias"].get_value()
+    if kernel.shape[-1] != latent_dim:
+        raise UserError(f"encoder head of width {kernel.shape[-1]}, expected {latent_dim}")
+    head["kernel"].set_value(jnp.concatenate([kernel, jnp.zeros_like(kernel)], axis=-1))
+    head["bias"].set_value(jnp.concatenate([bias, jnp.full_like(bias, OPENED_LOG_STD)], axis=-1))
+    return params
+
+
+def _with_weights_of(state, checkpoint_dir, model_cfg: ModelConfig):
     """state with the params and batch stats of checkpoint_dir, cast to state's dtypes. The
-    optimizer state is init_train_state's own: fresh for these params' shapes."""
+    optimizer state is init_train_state's own: fresh for these params' shapes. A deterministic
+    model's bottleneck is opened (_open_bottleneck) when model_cfg has one."""
     from flax import nnx
 
-    model, _ = ckpt.load_model(checkpoint_dir)
+    model, saved_cfg = ckpt.load_model(checkpoint_dir)
     _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    if model_cfg.bottleneck and not saved_cfg.bottleneck:
+        params = _open_bottleneck(params, model_cfg.latent_dim)
     params, batch_stats = jax.tree.map(
         lambda new, old: jnp.asarray(new, old.dtype),
         (params, batch_stats),
@@ -232,7 +258,7 @@ def train(
     else:
         state = ts.init_train_state(model_cfg, train_cfg)
         if init_from is not None:
-            state = _with_weights_of(state, init_from)
+            state = _with_weights_of(state, init_from, model_cfg)
             log(f"initialised from the weights in {init_from}")
         state = ts.replicate_state(state, mesh)
     metrics_log = _MetricsLog(workdir / "metrics.csv", start, lead)

@@ -59,6 +59,7 @@ CASES = [
     ("train-malformed-size", train("--image-size", "64by48"), "--image-size '64by48'"),
     ("train-zero-width", train("--width", "0"), "--width 0"),
     ("train-zero-steps", train(*SMALL[:-1], "0"), "--steps 0"),
+    ("train-zero-action-weight", train(*SMALL, "--action-weight", "0"), "--action-weight 0.0"),
     ("train-config-garbage", train("--config", "{text}"), "{text}: not a readable JSON"),
     ("train-workdir-is-a-file", train(*SMALL, workdir="{text}"), "{text}"),
     ("train-resume-other-width", train("--width", "0.5", workdir="{wd}"),

@@ -1,6 +1,7 @@
 """Train step (sharded == single device, overfits), loop (resume, SIGTERM, NaN), `recon train`."""
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -320,3 +321,30 @@ def test_cli_init_from_starts_at_the_given_weights(data_dir, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--init-from" in err and "width" in err
     assert ckpt.latest_step(tmp_path / "bad") is None
+
+
+def test_opening_a_deterministic_models_bottleneck(tmp_path):
+    # The opened model's posterior means are the deterministic model's latents, its log-std is
+    # OPENED_LOG_STD for every input, and the rest of the network is unchanged.
+    from flax import nnx
+
+    from recon_jax.models.goal_model import LatentGoalModel
+
+    det_cfg = dataclasses.replace(MODEL, bottleneck=False)
+    det = LatentGoalModel(det_cfg, rngs=nnx.Rngs(4))
+    det.eval()
+    ckpt.save_model_only(det, det_cfg, tmp_path / "det")
+    train_lib._check_init_config(tmp_path / "det", MODEL)  # only the bottleneck differs: allowed
+    with pytest.raises(UserError, match="width"):
+        train_lib._check_init_config(tmp_path / "det", dataclasses.replace(MODEL, width=0.5))
+    state = train_lib.ts.init_train_state(MODEL, TrainConfig())
+    state = train_lib._with_weights_of(state, tmp_path / "det", MODEL)
+    opened = nnx.merge(state.graphdef, state.params, state.batch_stats)
+    opened.eval()
+    rng = np.random.default_rng(0)
+    obs, goal = (rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8) for _ in range(2))
+    z_det, _ = det.encode(obs, goal)
+    mean, log_std = opened.encode(obs, goal)
+    np.testing.assert_allclose(mean, z_det, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(log_std, np.full((3, MODEL.latent_dim), np.log(0.1)), rtol=1e-6)
+    np.testing.assert_allclose(opened.decode(mean, obs)[0], det.decode(z_det, obs)[0], rtol=1e-5)
