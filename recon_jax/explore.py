@@ -76,6 +76,12 @@ class ExploreConfig:
     # and skip chunks no world has filled yet (am.node_pairs_chunked); <= 0 or >= capacity:
     # all slots in one call. Changes the cost only (results agree to float rounding).
     association_chunk: int = 16
+    # Not in the paper: while the subgoal is an image (the goal in exploration's goal mode, a
+    # graph node or the goal in navigation), take its latent afresh from p(z | o_t, o_g) at every
+    # control step instead of once per subgoal: closed-loop steering at an image. The stop test
+    # computes that encoding at every step anyway (stop_every_step), so it costs nothing. False
+    # = SubgoalNavigate with a fixed latent, as the paper. Prior samples stay fixed either way.
+    goal_servo: bool = False
     # traced
     delta1: float = 4.0
     delta2: float = 15.0
@@ -255,8 +261,11 @@ def backup_override(cfg: ExploreConfig, bs, hit, action, key):
     return jnp.where(backing[:, None], a_bk, action), bs
 
 
-def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None):
+def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None, servo=None):
     """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
+
+    servo [N] (with cfg.goal_servo): worlds whose subgoal is the goal image itself re-encode
+    their latent as the mean of p(z | o_t, o_g) at every step.
 
     active [N]: worlds still exploring; they stop (zero action) when they believe they are at
     the goal (cfg.stop_every_step). ext: optional (actions [N, H, 2], use [N]): worlds with use
@@ -269,10 +278,15 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=N
         k, ext_t = xs
         env_state, obs, alive, seg_ok, seg_len, bs, hit = carry
         feats = m.obs_features(obs)
-        if cfg.stop_every_step:
-            _, _, _, arrived = goal_check(m, obs, goal, feats, k, p)
-            alive = alive & ~arrived
-        action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
+        z_t = z
+        if cfg.stop_every_step or (cfg.goal_servo and servo is not None):
+            g_mean, g_log_std, d_goal = am.encode_distance(m, obs, goal, feats)
+            if cfg.stop_every_step:
+                _, _, arrived = goal_test(g_mean, g_log_std, d_goal, k, p)
+                alive = alive & ~arrived
+            if cfg.goal_servo and servo is not None:
+                z_t = jnp.where(servo[:, None], g_mean, z)
+        action = am.policy_action(m, z_t, feats, p.max_linear, p.max_angular)
         if ext is not None:
             action = jnp.where(ext[1][:, None], ext_t, action)
         action, bs = backup_override(cfg, bs, hit, action, k)
@@ -336,7 +350,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         ext = (_random_actions(jax.random.fold_in(k_prior, 1), n, cfg.horizon, p), mode == 1)
     # SubgoalNavigate.
     env_state, obs_h, alive, seg_len, frames, actions, poses, moving = subgoal_navigate(
-        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext
+        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext, servo=mode == 0
     )
     steps_taken = jnp.sum(moving, axis=1).astype(jnp.int32)
     pose_h = jnp.where((steps_taken > 0)[:, None], poses[:, -1], s.pose)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from flax import nnx
 from scipy.stats import chi2
-from toy_world import OracleModel, ToyEnv
+from toy_world import OracleModel, ToyEnv, decode_pose
 
 from recon_jax import agent_model as am
 from recon_jax import explore as E
@@ -292,3 +292,44 @@ def test_feasible_max_steps_adds_a_distance_condition():
     _, feasible, arrived = E.goal_test(mean, log_std, d_goal, key, p)
     np.testing.assert_array_equal(feasible, [True, True, True, True, False, False])
     np.testing.assert_array_equal(arrived, d_goal < 4.0)  # arrival unchanged below delta1
+
+
+class _RelativeOracle(OracleModel):
+    """z = the goal's position in the robot frame AT ENCODING TIME (/ 10); the decoder steers from
+    z alone. With a latent fixed for the horizon it keeps the turn it started with; re-encoded
+    every step (goal_servo) it turns until it faces the goal, then drives to it."""
+
+    def encode(self, obs, goal):
+        p, g = decode_pose(obs), decode_pose(goal)
+        rel = g[:, :2] - p[:, :2]
+        c, s = jnp.cos(p[:, 2]), jnp.sin(p[:, 2])
+        local = jnp.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], -1)
+        mean = jnp.zeros((obs.shape[0], self.cfg.latent_dim)).at[:, :2].set(local / 10.0)
+        return mean, jnp.full_like(mean, -9.0)
+
+    def decode_features(self, z, features):
+        rel = z[:, :2] * 10.0
+        rng, err = jnp.hypot(rel[:, 0], rel[:, 1]), jnp.arctan2(rel[:, 1], rel[:, 0])
+        w = jnp.clip(2.0 * err, -self.w_max, self.w_max)
+        v = self.v_max * jnp.clip(jnp.cos(err), 0.0, 1.0) * jnp.clip(rng / 0.5, 0.0, 1.0)
+        mean = jnp.stack([v, w, rng / (self.v_max * self.dt) / self.cfg.distance_scale], -1)
+        return mean, jnp.full_like(mean, -3.0)
+
+
+def test_goal_servo_re_encodes_the_goal_latent_every_step():
+    env, agent = ToyEnv(1), am.split_model(_RelativeOracle(MCFG))
+    cfg = dataclasses.replace(CFG, horizon_s=3.0, time_limit_s=3.0)  # one 12-step cycle
+    starts = np.array([[0.0, 0.0, 0.0]], np.float32)
+    goals = np.array([[0.0, 3.0, 0.0]], np.float32)  # 3 m to the left: 90 degrees off
+    ends = {}
+    for servo in (False, True):
+        run = E.run_exploration(
+            env, agent, dataclasses.replace(cfg, goal_servo=servo), jax.random.key(0),
+            starts, goals,
+        )  # fmt: skip
+        ends[servo] = np.hypot(*(run.trajectories[0][-1, :2] - goals[0, :2]))
+    # Fixed latent: "turn left, range 3 m, goal 90 degrees off" for all 12 steps: it spins in
+    # place (v = cos 90 = 0) and ends where it started. Re-encoded: it turns to face the goal
+    # (~1.6 s at 1 rad/s) and drives the rest of the cycle.
+    assert ends[False] == pytest.approx(3.0, abs=0.05)
+    assert ends[True] < 2.2

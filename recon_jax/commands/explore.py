@@ -45,6 +45,18 @@ def add_parser(subparsers) -> None:
         help="goal also infeasible when predicted >= this many steps away (default: off, paper)",
     )  # fmt: skip
     p.add_argument(
+        "--goal-servo", action="store_true",
+        help="re-encode an image subgoal's latent at every step (default: fixed, paper)",
+    )  # fmt: skip
+    p.add_argument(
+        "--delta1", type=float, default=None,
+        help="stop / subgoal-reached threshold, predicted steps (default 4, paper)",
+    )  # fmt: skip
+    p.add_argument(
+        "--edge-threshold", type=float, default=None,
+        help="graph edges for predicted distances under this many steps (default 20)",
+    )  # fmt: skip
+    p.add_argument(
         "--capacity", type=int, default=None,
         help="graph slots per world (default: one per cycle in the time limit, + 1)",
     )  # fmt: skip
@@ -186,18 +198,29 @@ def run(args: argparse.Namespace) -> int:
 
     from recon_jax import episodes
 
-    con = console()
-    con.print(f"building {spec.num_worlds} worlds ({spec.split}) and the env ...")
-    ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height), only=only)
     fmax = args.feasible_max_steps
     if fmax is not None and not fmax > 0:
         raise UserError(f"--feasible-max-steps: must be > 0 steps, got {fmax}")
+    extra = {
+        "feasible_max_steps": fmax,
+        "delta1": args.delta1,
+        "edge_threshold": args.edge_threshold,
+    }
+    for name in ("delta1", "edge_threshold"):
+        value = extra[name]
+        if value is not None and not (math.isfinite(value) and value > 0):
+            flag = "--" + name.replace("_", "-")
+            raise UserError(f"{flag}: must be a finite number > 0 steps, got {value}")
+    con = console()
+    con.print(f"building {spec.num_worlds} worlds ({spec.split}) and the env ...")
+    ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height), only=only)
     cfg = ep.explore_config(
         horizon_s=horizon,
         time_limit_s=60.0 * args.max_minutes,
         nav_time_limit_s=60.0 * args.nav_max_minutes,
         finetune=not args.no_finetune,
-        **({} if fmax is None else {"feasible_max_steps": fmax}),
+        goal_servo=args.goal_servo,
+        **{k: v for k, v in extra.items() if v is not None},
     )
     cfg = dataclasses.replace(
         cfg, capacity=args.capacity if args.capacity is not None else cfg.max_cycles + 1
