@@ -98,7 +98,7 @@ def evaluate(
     pairs = near + far_pairs
     frames, odometry = {}, {}
     for i, idx in enumerate(indices):
-        with h5py.File(idx.path) as h:
+        with h5py.File(idx.path, "r", locking=False) as h:
             frames[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
             if "jackal/position" in h and "jackal/yaw" in h:
                 odometry[i] = (np.asarray(h["jackal/position"])[:, :2], np.asarray(h["jackal/yaw"]))

@@ -28,7 +28,7 @@ def reference(data_dir):
     ref = {}
     for path in recon_h5.list_files(data_dir):
         idx = recon_h5.index_file(path)
-        with h5py.File(path) as f:
+        with h5py.File(path, "r", locking=False) as f:
             frames = recon_h5.read_frames(f, range(idx.num_steps), HW)
         for a, b in idx.segments:
             for t in range(a, b):

@@ -16,7 +16,7 @@ HW = (48, 64)
 
 def test_written_file_has_release_layout(tmp_path):
     path = synthetic.write_recon_file(tmp_path / "a.hdf5", 12, image_hw=HW, collision_at=9)
-    with h5py.File(path) as f:
+    with h5py.File(path, "r", locking=False) as f:
         assert f["images/rgb_left"].dtype.kind == "S" and f["images/rgb_left"].shape == (12,)
         assert f["images/rgb_left"][0][:2] == b"\xff\xd8"  # JPEG SOI marker
         for key in (
@@ -207,7 +207,7 @@ def test_run_time_decode_failure_substitutes_the_next_example(tmp_path, monkeypa
     mc = ModelConfig(image_width=64, image_height=48, width=0.25)
     tc = TrainConfig(batch_size=4, max_horizon=3, val_fraction=0.3)
     src, _ = build_source(tmp_path, mc, tc, split="train")
-    with h5py.File(src.paths[0]) as f:
+    with h5py.File(src.paths[0], "r", locking=False) as f:
         poisoned = bytes(f["images/rgb_left"][0])
     real = recon_h5.decode_frame
 

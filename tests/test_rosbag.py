@@ -123,7 +123,7 @@ def check_imported(path, image_hw):
     idx = recon_h5.index_file(path)
     import h5py
 
-    with h5py.File(path) as f:
+    with h5py.File(path, "r", locking=False) as f:
         stamps = (f["time/stamp_ns"][()] - T0) / 1e9
         frames = recon_h5.read_frames(f, range(idx.num_steps), None)
         pos, yaw = f["jackal/position"][()], f["jackal/yaw"][()]

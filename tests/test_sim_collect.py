@@ -100,7 +100,7 @@ def test_layout_and_labels(runs):
         stem = p.stem.split("_")
         assert len(stem) == 4 and stem[3] == "r00" and len(stem[1]) == 19
         sessions.add(stem[1])
-        with h5py.File(p) as f:
+        with h5py.File(p, "r", locking=False) as f:
             t = f["collision/any"].shape[0]
             assert t == 12
             for k in (
@@ -139,7 +139,7 @@ def test_reader_reads_collected_files(runs):
     for p in files:
         idx = recon_h5.index_file(p, check_images="full")
         assert idx.num_steps == 12 and idx.segments
-        with h5py.File(p) as f:
+        with h5py.File(p, "r", locking=False) as f:
             col = f["collision/any"][:]
         for a, b in idx.segments:
             assert not col[a:b].any()
