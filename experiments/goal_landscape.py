@@ -73,7 +73,6 @@ def main() -> int:
 
     import jax
     import jax.numpy as jnp
-    from scipy.stats import spearmanr
 
     from recon_jax import agent_model as am
     from recon_jax.checkpoint import load_model
@@ -97,71 +96,90 @@ def main() -> int:
         dec, _ = m.decode_features(mean, feats)
         return d, dec[:, 0], dec[:, 1]
 
-    # One env of `batch` copies of a world renders `batch` poses of that world per call.
+    # One env holding `batch` copies of every world renders `batch` poses of each world per
+    # call: one compile for the whole run (a start_episode function is compiled per env).
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    report, pooled = {"checkpoint": args.checkpoint, "worlds": []}, []
-    for i in range(ep.num_worlds):
-        occ = ep.occupancy[i]
-        xy, yaw_goal, yaw_face = grid_poses(
-            goals[i], occ, ep.origin, ep.resolution, args.radius, args.spacing
-        )
-        copies = build_episodes(spec, size, only=[i] * args.batch).env
-        res = {"goal_heading": [], "facing_goal": []}
-        for a in range(0, len(xy), args.batch):
-            sl = slice(a, a + args.batch)
-            k = len(xy[sl])
-            pad = lambda v, k=k: np.concatenate([v, np.repeat(v[-1:], args.batch - k, 0)])
-            pose_g = pad(np.c_[xy[sl], yaw_goal[sl]])
-            pose_f = pad(np.c_[xy[sl], yaw_face[sl]])
-            fg, ff = render_at(copies, pose_g, pose_f)
-            gimg = np.repeat(goal_imgs[i : i + 1], args.batch, 0)
-            for name, frames in (("goal_heading", fg), ("facing_goal", ff)):
+    n, bsz = ep.num_worlds, args.batch
+    copies = build_episodes(spec, size, only=[i for i in range(n) for _ in range(bsz)]).env
+    grids = [
+        grid_poses(goals[i], ep.occupancy[i], ep.origin, ep.resolution, args.radius, args.spacing)
+        for i in range(n)
+    ]
+    res = [{"goal_heading": [], "facing_goal": []} for _ in range(n)]
+    for a in range(0, max(len(xy) for xy, _, _ in grids), bsz):
+        chunk = []  # per world: (poses facing the goal's heading, poses facing the goal, count)
+        for xy, yaw_goal, yaw_face in grids:
+            sl = slice(min(a, len(xy) - 1), a + bsz)  # a world with fewer poses repeats its last
+            k = len(xy[a : a + bsz])
+            pad = lambda v: np.concatenate([v, np.repeat(v[-1:], bsz - len(v), 0)])
+            chunk.append((pad(np.c_[xy[sl], yaw_goal[sl]]), pad(np.c_[xy[sl], yaw_face[sl]]), k))
+        fg, ff = render_at(copies, np.concatenate([c[0] for c in chunk]),
+                           np.concatenate([c[1] for c in chunk]))  # fmt: skip
+        for i, (_, _, k) in enumerate(chunk):
+            if k == 0:
+                continue
+            rows = slice(i * bsz, (i + 1) * bsz)
+            gimg = np.repeat(goal_imgs[i : i + 1], bsz, 0)
+            for name, frames in (("goal_heading", fg[rows]), ("facing_goal", ff[rows])):
                 d, v, w = (np.asarray(x)[:k] for x in score(jnp.asarray(frames), gimg))
-                res[name].append(np.stack([d, v, w], -1))
+                res[i][name].append(np.stack([d, v, w], -1))
+
+    report, pooled = {"checkpoint": args.checkpoint, "worlds": []}, []
+    for i, (xy, yaw_goal, yaw_face) in enumerate(grids):
+        r = {name: np.concatenate(parts) for name, parts in res[i].items()}
         true = np.linalg.norm(xy - goals[i][:2], axis=-1)
+        bearing = wrap(yaw_face - yaw_goal)  # where the goal lies seen from the goal heading
         rec = {"world": i, "family": ep.worlds.family[i], "points": len(xy)}
-        for name in res:
-            arr = np.concatenate(res[name])
-            res[name] = arr
-            near, far = true <= SUCCESS_RADIUS_M, true > 3.0
-            rec[name] = {
-                "spearman": float(spearmanr(arr[:, 0], true).statistic),
-                "stop_near": float(np.mean(arr[near, 0] < args.delta1)) if near.any() else None,
-                "stop_beyond_3m": float(np.mean(arr[far, 0] < args.delta1)),
-                "d_near": float(np.mean(arr[near, 0])) if near.any() else None,
-                "d_beyond_3m": float(np.mean(arr[far, 0])),
-            }
-        # steering: goal heading frames see the goal at a bearing; does w turn towards it?
-        bearing = wrap(yaw_face - yaw_goal)
-        turn = (np.abs(bearing) > np.deg2rad(20)) & (np.abs(bearing) < np.deg2rad(90))
-        w = res["goal_heading"][:, 2]
-        rec["turns_towards_goal"] = float(np.mean(np.sign(w[turn]) == np.sign(bearing[turn])))
-        rec["v_facing_goal"] = float(np.mean(res["facing_goal"][:, 1]))
+        for name, arr in r.items():
+            rec[name] = distance_stats(arr[:, 0], true, args.delta1, per_world=True)
+        rec["turns_towards_goal"] = turns_towards(r["goal_heading"][:, 2], bearing)
+        rec["v_facing_goal"] = float(np.mean(r["facing_goal"][:, 1]))
         report["worlds"].append(rec)
-        pooled.append((true, bearing, res))
-        plot_world(out_dir / f"world_{i}.png", rec, ep, i, xy, res, goal_imgs[i], starts[i], args)
+        pooled.append((true, bearing, r))
+        plot_world(out_dir / f"world_{i}.png", rec, ep, i, xy, r, goal_imgs[i], starts[i], args)
         say("landscape", f"world {i} ({rec['family']}): {json.dumps(rec)}")
 
     true = np.concatenate([t for t, _, _ in pooled])
     bearing = np.concatenate([b for _, b, _ in pooled])
-    summary = {}
-    for name in ("goal_heading", "facing_goal"):
-        arr = np.concatenate([r[name] for _, _, r in pooled])
-        summary[name] = {
-            "spearman": float(spearmanr(arr[:, 0], true).statistic),
-            "stop_near": float(np.mean(arr[true <= SUCCESS_RADIUS_M, 0] < args.delta1)),
-            "stop_beyond_3m": float(np.mean(arr[true > 3.0, 0] < args.delta1)),
-        }
+    summary = {
+        name: distance_stats(
+            np.concatenate([r[name][:, 0] for _, _, r in pooled]), true, args.delta1
+        )  # fmt: skip
+        for name in ("goal_heading", "facing_goal")
+    }
     w = np.concatenate([r["goal_heading"][:, 2] for _, _, r in pooled])
-    turn = (np.abs(bearing) > np.deg2rad(20)) & (np.abs(bearing) < np.deg2rad(90))
-    summary["turns_towards_goal"] = float(np.mean(np.sign(w[turn]) == np.sign(bearing[turn])))
+    summary["turns_towards_goal"] = turns_towards(w, bearing)
     report["pooled"] = summary
     report["wall_s"] = round(time.monotonic() - t0, 1)
     (out_dir / "landscape.json").write_text(json.dumps(report, indent=1))
     say("landscape", f"pooled: {json.dumps(summary)}")
     say("landscape", f"wrote {out_dir}/landscape.json and world_*.png ({report['wall_s']} s)")
     return 0
+
+
+def distance_stats(d, true, delta1, per_world=False) -> dict:
+    """Spearman of predicted d vs true distance (m) and how often d < delta1 fires within the
+    success radius and beyond 3 m; per world also the mean predictions there."""
+    from scipy.stats import spearmanr
+
+    near, far = true <= SUCCESS_RADIUS_M, true > 3.0
+    mean_or_none = lambda x: float(np.mean(x)) if x.size else None
+    out = {
+        "spearman": float(spearmanr(d, true).statistic),
+        "stop_near": mean_or_none(d[near] < delta1),
+        "stop_beyond_3m": float(np.mean(d[far] < delta1)),
+    }
+    if per_world:
+        out.update(d_near=mean_or_none(d[near]), d_beyond_3m=float(np.mean(d[far])))
+    return out
+
+
+def turns_towards(w, bearing) -> float:
+    """How often the angular velocity w turns towards goals 20-90 degrees off the heading (as in
+    training pairs, whose goals lie ahead)."""
+    turn = (np.abs(bearing) > np.deg2rad(20)) & (np.abs(bearing) < np.deg2rad(90))
+    return float(np.mean(np.sign(w[turn]) == np.sign(bearing[turn])))
 
 
 def plot_world(path, rec, ep, i, xy, res, goal_img, start, args):

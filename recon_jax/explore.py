@@ -273,18 +273,19 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=N
     Returns (env_state, obs, alive [N], seg_len [N], frames
     [N, H + 1, ...] (o_0 .. o_H), actions [N, H, 2], poses [N, H, 3], moving [N, H]).
     """
+    servoing = cfg.goal_servo and servo is not None
 
     def step(carry, xs):
         k, ext_t = xs
         env_state, obs, alive, seg_ok, seg_len, bs, hit = carry
         feats = m.obs_features(obs)
         z_t = z
-        if cfg.stop_every_step or (cfg.goal_servo and servo is not None):
+        if cfg.stop_every_step or servoing:
             g_mean, g_log_std, d_goal = am.encode_distance(m, obs, goal, feats)
             if cfg.stop_every_step:
                 _, _, arrived = goal_test(g_mean, g_log_std, d_goal, k, p)
                 alive = alive & ~arrived
-            if cfg.goal_servo and servo is not None:
+            if servoing:
                 z_t = jnp.where(servo[:, None], g_mean, z)
         action = am.policy_action(m, z_t, feats, p.max_linear, p.max_angular)
         if ext is not None:

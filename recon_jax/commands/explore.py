@@ -201,16 +201,14 @@ def run(args: argparse.Namespace) -> int:
     fmax = args.feasible_max_steps
     if fmax is not None and not fmax > 0:
         raise UserError(f"--feasible-max-steps: must be > 0 steps, got {fmax}")
-    extra = {
-        "feasible_max_steps": fmax,
-        "delta1": args.delta1,
-        "edge_threshold": args.edge_threshold,
-    }
-    for name in ("delta1", "edge_threshold"):
-        value = extra[name]
+    thresholds = {"delta1": args.delta1, "edge_threshold": args.edge_threshold}
+    for name, value in thresholds.items():
         if value is not None and not (math.isfinite(value) and value > 0):
             flag = "--" + name.replace("_", "-")
             raise UserError(f"{flag}: must be a finite number > 0 steps, got {value}")
+    overrides = {
+        k: v for k, v in {**thresholds, "feasible_max_steps": fmax}.items() if v is not None
+    }
     con = console()
     con.print(f"building {spec.num_worlds} worlds ({spec.split}) and the env ...")
     ep = episodes.build_episodes(spec, (mcfg.image_width, mcfg.image_height), only=only)
@@ -220,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
         nav_time_limit_s=60.0 * args.nav_max_minutes,
         finetune=not args.no_finetune,
         goal_servo=args.goal_servo,
-        **{k: v for k, v in extra.items() if v is not None},
+        **overrides,
     )
     cfg = dataclasses.replace(
         cfg, capacity=args.capacity if args.capacity is not None else cfg.max_cycles + 1
