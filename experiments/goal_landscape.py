@@ -16,7 +16,7 @@ agent uses it (encoder mean, decoder mean). Reported per world and pooled:
     in training pairs, whose goals lie ahead), and the mean
     predicted linear velocity when facing the goal.
 Pictures (OUT/world_<i>.png): both distance maps over the true occupancy, start and goal marked,
-the goal photo beside them. OUT/landscape.json has the numbers. CPU: ~1 min for 4 worlds.
+the goal photo beside them. OUT/landscape.json has the numbers. 2-core CPU: 23 s for 4 worlds.
 
 This is the check that tells, before any exploration, whether the stop test and the goal policy
 can work in these worlds: exploration can only find a goal whose neighbourhood has a basin.
