@@ -46,16 +46,22 @@ def bench_step(model_cfg, batch, bf16, steps, warmup):
     }
     data = ts.global_batch(local, mesh)
     beta = jnp.float32(1.0)
+    trace = []  # every step's metrics, kept on the device (no sync inside the timed loop)
     t0 = time.perf_counter()
     for _ in range(warmup):
         state, metrics = step(state, data, beta)
+        trace.append(metrics)
     jax.block_until_ready(metrics)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     for _ in range(steps):
         state, metrics = step(state, data, beta)
+        trace.append(metrics)
     jax.block_until_ready((state, metrics))
     per_step = (time.perf_counter() - t0) / steps
+    # Per-step scalars, to see when and in which term a non-finite value first appears.
+    trace = {k: [float(m[k]) for m in trace] for k in trace[0] if np.ndim(trace[0][k]) == 0}
+    bad = [i for i, v in enumerate(trace.get("loss", [])) if not np.isfinite(v)]
     return {
         "batch_size": batch,
         "dtype": "bf16" if bf16 else "f32",
@@ -63,6 +69,8 @@ def bench_step(model_cfg, batch, bf16, steps, warmup):
         "samples_per_s": batch / per_step,
         "warmup_s": first,
         "loss": float(metrics["loss"]),
+        "first_nonfinite_step": bad[0] if bad else None,
+        "trace": trace,
     }
 
 

@@ -1,0 +1,40 @@
+#!/bin/bash
+# The GPU benchmarks of docs/BENCHMARKS.md, one section per argument, each under its own time
+# limit, logs in $OUT (default bench_out/). Needs MuJoCo, MJX, Warp and Grain importable (on the
+# project's device image: ../shared/tools/device-wheels, then PYTHONPATH=/tmp/site:$PWD).
+#
+#   bash experiments/gpu_benchmarks.sh sim explore64 explore160 train
+#
+# sim         env steps/s with the camera, 1k/4k/16k worlds, 64x48 and 160x120   (~4 min, H100)
+# explore64   exploration loop with its time split, 256/1024/4096 worlds, 64x48
+# explore160  the same at 160x120, 256/1024 worlds (4096 x 64 graph slots do not fit at 160x120)
+# train       train step at the paper config, JAX vs the PyTorch reference, bf16 and f32
+# bf16nan     the bf16 batch-128 NaN of BENCHMARKS.md: loss and grad norm per step
+set -u
+OUT=${OUT:-bench_out}
+mkdir -p "$OUT"
+LIMIT=${LIMIT:-560}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$OUT/device.txt"
+date -u | tee -a "$OUT/device.txt"
+# Warp and XLA share the GPU: let XLA allocate on demand instead of taking 75% up front.
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+run() {  # name, command...
+  local name=$1
+  shift
+  echo "== $name: $*" | tee -a "$OUT/$name.log"
+  local t0=$(date +%s)
+  timeout -s INT "$LIMIT" "$@" 2>&1 | grep -v -i "warn" | tee -a "$OUT/$name.log"
+  echo "== $name done in $(( $(date +%s) - t0 )) s" | tee -a "$OUT/$name.log"
+  nvidia-smi --query-gpu=memory.used --format=csv,noheader | tee -a "$OUT/$name.log"
+}
+for section in "$@"; do
+  case $section in
+    sim) run sim python -u experiments/bench_sim.py --worlds 1024,4096,16384 --sizes 64x48,160x120 --steps 32 ;;
+    sim16k) run sim16k python -u experiments/bench_sim.py --worlds 4096,16384 --sizes 64x48,160x120 --steps 32 ;;
+    explore64) run explore64 python -u experiments/bench_explore.py --worlds 256,1024,4096 --image-size 64x48 ;;
+    explore160) run explore160 python -u experiments/bench_explore.py --worlds 256,1024 --image-size 160x120 ;;
+    train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
+    bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
+    *) echo "unknown section $section" ; exit 2 ;;
+  esac
+done
