@@ -74,6 +74,15 @@ class TrainConfig:
     # 0 = the paper's relabelling.
     negative_fraction: float = 0.0
     negative_distance: float = 40.0
+    # Share of the negatives whose goal comes from the example's OWN file (same world) at least
+    # same_file_min_gap steps and (with odometry) same_file_min_m metres away. Negatives from
+    # other files are mostly other worlds, so the model learns "another world is far" but not
+    # "another place in this world is far": measured on 12 explored held-out worlds, the
+    # predicted node-to-node distances of the graph ranked with the true distances at Spearman
+    # 0.07 (docs/RESULTS.md), so plans were noise. 0 = all negatives from other files.
+    same_file_negatives: float = 0.0
+    same_file_min_gap: int = 40
+    same_file_min_m: float = 4.0
     # Weight of the action terms of the log-likelihood (1 = the paper's Eq. 2). With a
     # bottleneck the latent carries what pays most per nat: on simulated random-walk data that is
     # the distance, and the decoder's angular velocity then ignores the goal (it turned towards

@@ -82,6 +82,15 @@ class ExploreConfig:
     # computes that encoding at every step anyway (stop_every_step), so it costs nothing. False
     # = SubgoalNavigate with a fixed latent, as the paper. Prior samples stay fixed either way.
     goal_servo: bool = False
+    # Not in the paper: in navigation (Alg. 2), when the robot reaches the end of its plan (the
+    # goal's vertex, or the goal image becomes the subgoal), turn in place one full turn at
+    # max_angular, running the stop test at every step, before driving at the goal image. The
+    # goal photo fixes a heading as well as a place: the distance head predicts a long way
+    # from the right place facing the wrong way (experiments/goal_landscape.py: facing the goal
+    # position instead of the photo's heading, the stop test fires at 0-14 % of the poses in
+    # the success radius against 28-44 % with the photo's heading), so a robot that arrives
+    # from another direction drives past. One turn per arrival; costs 2 pi / max_angular s.
+    final_spin: bool = False
     # traced
     delta1: float = 4.0
     delta2: float = 15.0

@@ -10,6 +10,8 @@ A jitted `nav_cycle` advances all N worlds by one horizon H:
   the subgoal is adopted and held fixed. The robot moves on to the next node when d bar to the
   subgoal < delta1 or after H steps on it, and stops for good when d bar to the goal image <
   delta1 and the goal is feasible (as in exploration). A time limit ends failures.
+- With ExploreConfig.final_spin, reaching the end of the plan first turns the robot in place
+  once (the stop test still runs at every step): the goal photo fixes a heading too.
 `run_episodes` chains exploration and navigation and scores both against the true maps.
 """
 
@@ -36,7 +38,8 @@ class NavState:
     (pos = index in path of the vertex the robot is at; the subgoal is path[pos + 1]);
     z: [N, L] latent of the current subgoal; sub_steps: int32 [N] control steps spent on the
     current subgoal (it carries over into the next cycle while the subgoal stays the same);
-    v_goal: int32 [N];
+    v_goal: int32 [N]; spin: int32 [N] control steps left of the final turn in place;
+    spun: bool [N] the final turn was made since the robot last planned a path of 2+ nodes;
     done: bool [N]; steps: int32 [N]; other fields as in explore.ExploreState."""
 
     env: Any
@@ -50,6 +53,8 @@ class NavState:
     z: jax.Array
     sub_steps: jax.Array
     v_goal: jax.Array
+    spin: jax.Array
+    spun: jax.Array
     done: jax.Array
     steps: jax.Array
     key: jax.Array
@@ -97,6 +102,8 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
         z=jnp.zeros((n, m.cfg.latent_dim), jnp.float32),
         sub_steps=zeros,
         v_goal=v_goal,
+        spin=zeros,
+        spun=jnp.zeros((n,), bool),
         done=jnp.zeros((n,), bool),
         steps=zeros,
         key=key,
@@ -127,9 +134,12 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     # only on a switch, the count from the previous cycle, H, fired the timeout at the first
     # step of the next cycle and skipped the subgoal just planned.)
     sub_steps0 = jnp.where(replan | (pos != s.pos), 0, s.sub_steps)
+    # A plan with somewhere to go first re-arms the final turn (final_spin).
+    spun0 = s.spun & ~(replan & (path_len > 1))
+    spin_len = jnp.ceil(2 * jnp.pi / (p.max_angular * cfg.dt)).astype(jnp.int32)
 
     def step(carry, k):
-        env_state, obs, alive, pos, z, sub_steps, fresh, steps, bs, hit = carry
+        env_state, obs, alive, pos, z, sub_steps, fresh, steps, bs, hit, spin, spun = carry
         feats = m.obs_features(obs)
         tgt = _target(path, path_len, pos)
         nxt = _target(path, path_len, pos + 1)
@@ -145,9 +155,21 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         pos = pos + switch.astype(jnp.int32)
         mean2 = jnp.where(switch[:, None], m_nxt, m_cur)
         # goal_servo: the subgoal's latent from this step's frame (explore.ExploreConfig)
-        z = mean2 if cfg.goal_servo else jnp.where((fresh | switch)[:, None], mean2, z)
         sub_steps = jnp.where(switch, 0, sub_steps)
+        if cfg.final_spin:
+            begin = alive & ~spun & (_target(path, path_len, pos) < 0)
+            spin = jnp.where(begin, spin_len, spin)
+            spun = spun | begin
+            spinning = spin > 0
+            spin = jnp.maximum(spin - 1, 0)
+            # The subgoal's latent is taken afresh at the last turning step: after a full turn
+            # the robot faces as before, but the turn's own frames are not what it was held for.
+            fresh = fresh | (spinning & (spin == 0))
+        z = mean2 if cfg.goal_servo else jnp.where((fresh | switch)[:, None], mean2, z)
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
+        if cfg.final_spin:
+            turn = jnp.stack([jnp.zeros_like(action[:, 0]), jnp.full_like(action[:, 1], 1.0)], -1)
+            action = jnp.where(spinning[:, None], turn * p.max_angular, action)
         action, bs = E.backup_override(cfg, bs, hit, action, k)
         action = jnp.where(alive[:, None], action, 0.0)
         env_state, obs, info = env.step(env_state, action)
@@ -163,15 +185,16 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
             steps + alive.astype(jnp.int32),
             bs,
             hit,
+            spin,
+            spun,
         )
         return carry, (info["pose"].astype(jnp.float32), alive)
 
     n = s.obs.shape[0]
     init = (s.env, s.obs, ~s.done, pos, s.z, sub_steps0, jnp.ones((n,), bool), s.steps,
-            R.backup_init(n), jnp.zeros((n,), bool))  # fmt: skip
-    (env_state, obs, alive, pos, z, sub_steps, _, steps, _, _), (poses, moving) = jax.lax.scan(
-        step, init, jax.random.split(k_run, cfg.horizon)
-    )
+            R.backup_init(n), jnp.zeros((n,), bool), s.spin, spun0)  # fmt: skip
+    final, (poses, moving) = jax.lax.scan(step, init, jax.random.split(k_run, cfg.horizon))
+    env_state, obs, alive, pos, z, sub_steps, _, steps, _, _, spin, spun = final
     poses, moving = jnp.moveaxis(poses, 0, 1), jnp.moveaxis(moving, 0, 1)
     drove = jnp.any(moving, axis=1)
     new = s.replace(
@@ -183,6 +206,8 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         pos=pos,
         z=z,
         sub_steps=sub_steps,
+        spin=spin,
+        spun=spun,
         done=~alive,
         steps=steps,
         key=key,

@@ -189,3 +189,24 @@ def test_negative_mining_pairs_frames_of_different_segments(data_dir, reference)
                 assert 1 <= d <= tc.max_horizon
                 np.testing.assert_array_equal(batch["goal"][i], frames[t + d])
     assert 12 <= negatives <= 36  # Binomial(48, 0.5): mean 24, sd 3.5
+
+
+def test_same_file_negatives_take_far_frames_of_the_examples_own_file(data_dir, reference):
+    tc = TrainConfig(
+        batch_size=8, max_horizon=4, val_fraction=0.3, negative_fraction=0.5,
+        same_file_negatives=1.0, same_file_min_gap=6, same_file_min_m=0.0,
+    )  # fmt: skip
+    it = pipeline.build_iterator(data_dir, MC, tc, seed=0)
+    own = other = 0
+    for batch in take(it, 6):
+        for i in np.flatnonzero(batch["negative"]):
+            path, t, frames, _, _ = reference[tuple(batch["action"][i].tolist())]
+            assert batch["distance"][i] == tc.negative_distance
+            far = [s for s in range(len(frames)) if abs(s - t) >= tc.same_file_min_gap]
+            if any(np.array_equal(batch["goal"][i], frames[s]) for s in far):
+                own += 1
+            else:  # no far frame found in 8 tries: the other-file negative stays
+                other += 1
+    # 14-step files, fewer usable steps where collisions cut them: from a middle step few
+    # frames are >= 6 steps away and 8 tries can miss; most negatives still come from the file.
+    assert own >= 12 and other < own / 2

@@ -128,3 +128,24 @@ def test_negative_goals_come_from_other_segments_at_the_asked_rate():
     # A pure function of (seed, draw): the same again, another seed differs.
     assert picks == [relabel.negative_goal(3, d, d % 5, seg_len, fraction) for d in range(n)]
     assert picks != [relabel.negative_goal(4, d, d % 5, seg_len, fraction) for d in range(n)]
+
+
+def test_same_file_negatives_are_far_in_time_and_space():
+    frames = np.arange(100, dtype=np.int64)
+    positions = np.stack([0.1 * frames, np.zeros(100)], -1).astype(np.float32)  # 0.1 m a step
+    for draw in range(200):
+        t = draw % 100
+        g = relabel.same_file_negative(5, draw, t, frames, positions, min_gap=10, min_m=4.0)
+        if g is None:  # 8 tries can miss (from t = 50 only 20 of 100 frames are >= 4 m away)
+            continue
+        assert g in frames and abs(g - t) >= 40  # 4 m at 0.1 m a step: the space rule binds
+        assert g == relabel.same_file_negative(5, draw, t, frames, positions, 10, 4.0)
+    # Without odometry only the time gap applies.
+    got = [relabel.same_file_negative(1, d, 0, frames, None, 10, 4.0) for d in range(50)]
+    assert all(g is not None and g >= 10 for g in got)
+    assert len(set(got)) > 20  # spread over the file, not one frame
+    # No frame far enough: None (the caller keeps the other-file negative).
+    assert relabel.same_file_negative(0, 3, 15, np.arange(30), None, 40, 0.0) is None
+    share = np.mean([relabel.is_same_file_negative(2, d, 0.25) for d in range(20_000)])
+    assert abs(share - 0.25) < 0.013  # Binomial sd 0.003
+    assert not any(relabel.is_same_file_negative(2, d, 0.0) for d in range(100))

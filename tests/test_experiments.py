@@ -21,6 +21,7 @@ sys.path.insert(0, str(REPO / "experiments"))
 import common  # noqa: E402
 import coverage  # noqa: E402
 import eval_distance  # noqa: E402
+import graph_edges  # noqa: E402
 import nonstationary  # noqa: E402
 import table1  # noqa: E402
 import table2  # noqa: E402
@@ -258,3 +259,21 @@ def test_stop_test_report_by_hand():
     # delta1 = 4: near {1, 4.5, 2}: 2 of 3 stop; 4-8 {3, 9}: 1 of 2; 9+ {3.5}: 1; far 3.9: 1 of 4
     assert r["4"] == pytest.approx({"d_le_3": 2 / 3, "d_4_8": 0.5, "d_ge_9": 1.0, "far": 0.25})
     assert r["7"] == pytest.approx({"d_le_3": 1.0, "d_4_8": 0.5, "d_ge_9": 1.0, "far": 0.5})
+
+
+def test_graph_edge_report_by_hand():
+    # Six node pairs: true 1, 2, 5, 7, 8, 12 m; the first four with matching headings.
+    true = np.array([1.0, 2.0, 5.0, 7.0, 8.0, 12.0])
+    turn = np.array([0.0, 0.1, 0.2, 0.5, 2.0, 3.0])
+    pred = np.array([4.0, 30.0, 10.0, 12.0, 25.0, 18.0])  # steps
+    r = graph_edges.summarize(pred, true, turn, edge_threshold=20.0)
+    assert r["pairs"] == 6 and r["aligned_pairs"] == 4
+    # Ranks of pred: 1, 6, 2, 3, 5, 4 against 1..6, sum d^2 = 22: 1 - 6 * 22 / (6 * 35).
+    assert r["spearman"] == pytest.approx(1 - 132 / 210)
+    # Aligned: pred ranks 1, 4, 2, 3 against 1..4: 1 - 6 * 6 / (4 * 15) = 0.4.
+    assert r["spearman_aligned"] == pytest.approx(0.4)
+    # Near (< 3 m): 4, 30; far (> 6 m): 12, 25, 18. Near predicted nearer in 3 of 6 pairs.
+    assert r["auc_near_far"] == pytest.approx(0.5)
+    assert r["far_pairs_as_edges"] == pytest.approx(2 / 3)  # 12 and 18 < 20
+    assert r["near_pairs_as_edges"] == pytest.approx(0.5)
+    assert r["by_true_distance"]["1.5-3 m"] == {"pairs": 1, "median_steps": 30.0}

@@ -13,7 +13,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from toy_world import OracleModel, ToyEnv
+from toy_world import OracleModel, ToyEnv, decode_pose
 
 from recon_jax import agent_model as am
 from recon_jax import explore as E
@@ -122,3 +122,46 @@ def test_chunked_association_navigates_the_same():
     assert int(chunked.state.v_goal[0]) == int(full.state.v_goal[0]) == 2
     np.testing.assert_allclose(chunked.trajectories[0], full.trajectories[0], atol=1e-5)
     np.testing.assert_array_equal(chunked.steps, full.steps)
+
+
+class PhotoOracle(OracleModel):
+    """OracleModel whose distance also counts the turn to the goal PHOTO's heading (z[:, 2]):
+    like a learned goal model, it recognises the goal only when the view matches, so a robot
+    at the goal's position facing another way is told it is far (range + heading error)."""
+
+    def encode(self, obs, goal):
+        mean, log_std = super().encode(obs, goal)
+        return mean.at[:, 2].set(decode_pose(goal)[:, 2] / 10.0), log_std
+
+    def decode_features(self, z, features):
+        mean, log_std = super().decode_features(z, features)
+        err = jnp.mod(z[:, 2] * 10.0 - features[:, 2] + math.pi, 2 * math.pi) - math.pi
+        extra = jnp.abs(err) / (self.w_max * self.dt)
+        return mean.at[:, 2].add(extra / self.cfg.distance_scale), log_std
+
+
+def test_final_spin_finds_the_goal_photos_heading():
+    # The goal photo was taken at the origin facing -y. The robot starts 0.3 m behind it,
+    # facing it (+y); the goal's vertex is the start node, so the plan is used up at once.
+    # Without the final turn it drives the 0.3 m to the goal position and stays there, facing
+    # the opposite way to the photo (half a turn: 12.6 steps, d bar > delta1) until the time
+    # limit. With it, it first turns in place (left: +y, -x, -y) and stops once range +
+    # heading error < delta1 = 4 steps (0.3 m = 1.2 steps, so within 0.7 rad of -y: about
+    # pi - 0.7 rad = 10 steps at 1 rad/s).
+    env = ToyEnv(1)
+    agent = am.split_model(PhotoOracle(MCFG))
+    start = np.array([[0.0, -0.3, math.pi / 2]], np.float32)
+    goal = np.array([[0.0, 0.0, -math.pi / 2]], np.float32)
+    graph = _graph(env, start, {})
+    cfg = dataclasses.replace(CFG, nav_time_limit_s=8.0, horizon_s=4.0)
+    runs = {}
+    for spin in (False, True):
+        c = dataclasses.replace(cfg, final_spin=spin)
+        runs[spin] = N.run_navigation(env, agent, graph, c, jax.random.key(0), start, goal)
+    plain, spun = runs[False], runs[True]
+    assert not plain.stopped[0] and plain.steps[0] == 32
+    assert np.hypot(*plain.trajectories[0][-1, :2]) < 0.1  # at the goal, facing the wrong way
+    assert spun.stopped[0] and 8 <= spun.steps[0] <= 12
+    end = spun.trajectories[0][-1]
+    assert np.hypot(end[0], end[1] + 0.3) < 0.02  # turned in place
+    assert abs(np.mod(end[2] + math.pi / 2 + math.pi, 2 * math.pi) - math.pi) < 0.75

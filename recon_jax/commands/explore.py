@@ -49,6 +49,10 @@ def add_parser(subparsers) -> None:
         help="re-encode an image subgoal's latent at every step (default: fixed, paper)",
     )  # fmt: skip
     p.add_argument(
+        "--final-spin", action="store_true",
+        help="navigation: turn in place once at the end of the plan, stop test on (default: off)",
+    )  # fmt: skip
+    p.add_argument(
         "--delta1", type=float, default=None,
         help="stop / subgoal-reached threshold, predicted steps (default 4, paper)",
     )  # fmt: skip
@@ -218,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
         nav_time_limit_s=60.0 * args.nav_max_minutes,
         finetune=not args.no_finetune,
         goal_servo=args.goal_servo,
+        final_spin=args.final_spin,
         **overrides,
     )
     cfg = dataclasses.replace(

@@ -34,6 +34,12 @@ def add_parser(subparsers):
         help="fraction of examples with a goal from another trajectory, labelled far (default 0)",
     )
     p.add_argument(
+        "--same-file-negatives",
+        type=float,
+        help="share of those negatives taken from the example's own file, >= 40 steps and "
+        "(with odometry) >= 4 m away (default 0)",
+    )
+    p.add_argument(
         "--variance-warmup-steps",
         type=int,
         help="hold the decoder log-std at 0 for the first N steps (default 0)",
@@ -112,6 +118,7 @@ def resolve_configs(args):
             "variance_warmup_steps": args.variance_warmup_steps,
             "kl_free_nats": args.kl_free_nats,
             "negative_fraction": args.negative_fraction,
+            "same_file_negatives": args.same_file_negatives,
             "action_weight": args.action_weight,
         }.items()
         if v is not None
@@ -149,6 +156,11 @@ def resolve_configs(args):
         raise UserError(
             f"--negative-fraction {train_cfg.negative_fraction}: must be in [0, 1) "
             f"(negative_distance {train_cfg.negative_distance} > 0)"
+        )
+    if not 0 <= train_cfg.same_file_negatives <= 1 or train_cfg.same_file_min_gap < 1:
+        raise UserError(
+            f"--same-file-negatives {train_cfg.same_file_negatives}: must be in [0, 1] "
+            f"(same_file_min_gap {train_cfg.same_file_min_gap} >= 1)"
         )
     if not (train_cfg.action_weight > 0 and math.isfinite(train_cfg.action_weight)):
         raise UserError(f"--action-weight {train_cfg.action_weight}: must be a finite number > 0")

@@ -162,6 +162,9 @@ class ReconSource:
         use_cache=True,
         negative_fraction: float = 0.0,
         negative_distance: float = 40.0,
+        same_file_negatives: float = 0.0,
+        same_file_min_gap: int = 40,
+        same_file_min_m: float = 4.0,
     ):
         self.data_dir = str(data_dir)
         self.paths = [f.path for f in files]
@@ -178,6 +181,13 @@ class ReconSource:
         self.use_cache = use_cache
         self.negative_fraction = float(negative_fraction)
         self.negative_distance = float(negative_distance)
+        share, gap, min_m = float(same_file_negatives), int(same_file_min_gap), same_file_min_m
+        self.same_file = (share, gap, float(min_m))
+        self.positions = [f.positions for f in files]
+        # Each file's usable steps (inside its segments), for same-file negatives.
+        self.file_frames = [
+            np.concatenate([np.arange(a, b) for a, b in f.segments]).astype(np.int64) for f in files
+        ]
         if not 0.0 <= self.negative_fraction < 1.0:
             raise UserError(f"negative_fraction {negative_fraction}: must be in [0, 1)")
         if self.negative_fraction > 0 and len(self.seg_len) < 2:
@@ -264,7 +274,17 @@ class ReconSource:
         seg, t, g = int(seg[0]), int(t[0]), int(g[0])
         file_id, start = int(self.seg_file[seg]), int(self.seg_start[seg])
         neg = relabel.negative_goal(self.seed, draw, seg, self.seg_len, self.negative_fraction)
-        if neg is None:
+        share, gap, min_m = self.same_file
+        if neg is not None and relabel.is_same_file_negative(self.seed, draw, share):
+            g_own = relabel.same_file_negative(
+                self.seed, draw, start + t, self.file_frames[file_id],
+                self.positions[file_id], gap, min_m,
+            )  # fmt: skip
+            if g_own is not None:  # else keep the other-file negative
+                neg = ("own", g_own)
+        if neg is not None and neg[0] == "own":
+            frames = self._frames(file_id, (start + t, neg[1]))
+        elif neg is None:
             frames = self._frames(file_id, (start + t, start + g))
         else:  # o_g from another segment (possibly of the same file): one read per file
             nseg, ng = neg
@@ -332,6 +352,9 @@ def build_source(
         use_cache,
         negative_fraction=train_cfg.negative_fraction,
         negative_distance=train_cfg.negative_distance,
+        same_file_negatives=train_cfg.same_file_negatives,
+        same_file_min_gap=train_cfg.same_file_min_gap,
+        same_file_min_m=train_cfg.same_file_min_m,
     )
     return source, summary
 

@@ -29,6 +29,7 @@ import numpy as np
 IMAGE_KEY = "images/rgb_left"
 LINEAR_KEY = "commands/linear_velocity"
 ANGULAR_KEY = "commands/angular_velocity"
+POSITION_KEY = "jackal/position"
 COLLISION_KEY = "collision/any"
 REQUIRED_KEYS = (IMAGE_KEY, LINEAR_KEY, ANGULAR_KEY, COLLISION_KEY)
 # Checked for length when present; absent is fine (training does not read them).
@@ -56,6 +57,8 @@ class FileIndex:
     session_from_name: False when the name did not match the release pattern.
     commands: float32 [T, 2] (linear, angular) commanded velocities, kept in memory (8 bytes a
       step) so the hot path never does tiny h5py reads.
+    positions: float32 [T, 2] odometry (x, y) from jackal/position when the file has it, else
+      None: lets same-file negatives skip frames that are near in space (pipeline).
     """
 
     path: str
@@ -64,6 +67,7 @@ class FileIndex:
     segments: tuple[tuple[int, int], ...]
     session_from_name: bool = True
     commands: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
+    positions: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
 
 
 def session_of(path: str | Path) -> tuple[str, bool]:
@@ -202,9 +206,14 @@ def index_file(path: str | Path, *, check_images: bool | str = True) -> FileInde
                 f"{int(collision.sum())} in collision): too short to make one example"
             )
         _verify_frames(f, segments, check_level(check_images))
+        positions = None
+        if POSITION_KEY in f and f[POSITION_KEY].ndim == 2 and f[POSITION_KEY].shape[1] >= 2:
+            positions = np.asarray(f[POSITION_KEY][:, :2], np.float32)
     session, matched = session_of(path)
     commands = np.stack([linear, angular], axis=-1).astype(np.float32)
-    return FileIndex(str(path), session, int(num_steps), tuple(segments), matched, commands)
+    return FileIndex(
+        str(path), session, int(num_steps), tuple(segments), matched, commands, positions
+    )
 
 
 CHECK_LEVELS = ("none", "quick", "full")

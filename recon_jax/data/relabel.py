@@ -9,6 +9,10 @@ function of its index: deterministic, order-free, identical in every worker proc
 Negative mining (TrainConfig.negative_fraction): hash(seed, draw) decides whether an example's
 goal is replaced by a frame of another segment, drawn by a second hash (negative_goal).
 
+Same-file negatives (TrainConfig.same_file_negatives): that share of the negatives takes its goal
+from the example's own file instead (same world, same session), at least `min_gap` steps away in
+time and, where the file has odometry, at least `min_m` metres away (same_file_negative).
+
 Example ids are flat: segment s owns ids cum[s] .. cum[s + 1] - 1, with cum the running sum of
 examples per segment (cum[0] = 0).
 """
@@ -105,3 +109,37 @@ def negative_goal(seed: int, draw: int, seg: int, seg_len, fraction: float):
         k += int(seg_len[seg])
     nseg = int(np.searchsorted(starts, k, side="right") - 1)
     return nseg, k - int(starts[nseg])
+
+
+_SAME_FILE_SALT = 0x5A3E_F11E
+SAME_FILE_TRIES = 8
+
+
+def is_same_file_negative(seed: int, draw: int, share: float) -> bool:
+    """Whether a negative example draws its goal from its own file (a pure function)."""
+    if share <= 0.0:
+        return False
+    h = splitmix64(np.uint64((seed ^ _SAME_FILE_SALT) & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(draw))
+    return float(h >> np.uint64(11)) / float(1 << 53) < share
+
+
+def same_file_negative(seed: int, draw: int, t: int, frames, positions, min_gap: int, min_m: float):
+    """A goal step of the example's own file far from step t, or None when none is found.
+
+    frames: int64 [F] the file's usable steps (those inside its segments); positions: float
+    [T, 2] or None. A candidate is drawn by hash up to SAME_FILE_TRIES times and kept when
+    |step - t| >= min_gap and (with positions) its distance to step t is >= min_m: the same
+    world seen from somewhere else, the pair that graph edges between nodes are made of.
+    """
+    frames = np.asarray(frames, np.int64)
+    h = splitmix64(np.uint64((seed ^ _SAME_FILE_SALT ^ 0xF00D) & 0xFFFFFFFFFFFFFFFF))
+    h = splitmix64(h ^ np.uint64(draw))
+    for _ in range(SAME_FILE_TRIES):
+        h = splitmix64(h)
+        g = int(frames[int(h % np.uint64(len(frames)))])
+        if abs(g - t) < min_gap:
+            continue
+        if positions is not None and float(np.hypot(*(positions[g] - positions[t]))) < min_m:
+            continue
+        return g
+    return None
