@@ -113,7 +113,9 @@ def measure(n, size, args):
     def assoc(a, s, chunk):  # the association / expansion work of explore.cycle, no env
         m = a.acting()
         g = s.graph
-        nodes = lambda o, f, dirs: am.node_pairs_chunked(m, o, f, g.node_obs, g.valid, chunk, dirs)
+        nodes = lambda o, f, dirs: am.node_pairs_chunked(
+            m, o, f, g.node_obs, g.valid, chunk, dirs, cfg.association_max_pixels
+        )
         start = nodes(s.obs, m.obs_features(s.obs), ("to",))
         return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
 

@@ -97,8 +97,24 @@ def node_pairs(m, obs, feats, node_obs, directions):
     return [tuple(per_world(x) for x in r) for r in out]
 
 
-def node_pairs_chunked(m, obs, feats, node_obs, valid, chunk, directions):
-    """`node_pairs` that skips the node slots no world uses. valid: bool [N, M]; chunk: C.
+def effective_chunk(n, slots, chunk, n_directions, image_hw, max_pixels):
+    """The slot chunk C actually used: `chunk` (<= 0: all slots), shrunk so one chunk's encoder
+    batch, n x C x n_directions image pairs of image_hw, stays under max_pixels (<= 0: no cap).
+
+    The encoder's activations grow with the pairs in one call: at 4,096 worlds, C = 16 and
+    both directions, 131,072 pairs of 64x48 needed more than an H100's 80 GB for the paper-size
+    model (BENCHMARKS.md), where 1,024 worlds (32,768 pairs) ran. At least 1 slot.
+    """
+    c = slots if chunk <= 0 or chunk >= slots else int(chunk)
+    if max_pixels > 0:
+        per_slot = n * n_directions * image_hw[0] * image_hw[1]
+        c = min(c, max(1, int(max_pixels) // per_slot))
+    return c
+
+
+def node_pairs_chunked(m, obs, feats, node_obs, valid, chunk, directions, max_pixels=0):
+    """`node_pairs` that skips the node slots no world uses. valid: bool [N, M]; chunk: C,
+    capped by max_pixels per encoder call (effective_chunk).
 
     Association and graph expansion used to run the encoder on every (world, slot) pair, but a
     graph fills its slots as a prefix (graph.add_node takes the first free slot; nothing is
@@ -113,7 +129,8 @@ def node_pairs_chunked(m, obs, feats, node_obs, valid, chunk, directions):
     to float rounding of a different batch size); the cost is ~C / M of it per used chunk.
     """
     n, mm = node_obs.shape[:2]
-    if chunk <= 0 or chunk >= mm:
+    chunk = effective_chunk(n, mm, chunk, len(directions), obs.shape[1:3], max_pixels)
+    if chunk >= mm:
         return node_pairs(m, obs, feats, node_obs, directions)
     k = -(-mm // chunk)
     starts = np.minimum(np.arange(k) * chunk, mm - chunk)

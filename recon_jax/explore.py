@@ -76,6 +76,10 @@ class ExploreConfig:
     # and skip chunks no world has filled yet (am.node_pairs_chunked); <= 0 or >= capacity:
     # all slots in one call. Changes the cost only (results agree to float rounding).
     association_chunk: int = 16
+    # ... and fewer slots per call when N x C x directions image pairs would exceed this many
+    # pixels (am.effective_chunk): 32,768 pairs of 64x48, what 1,024 worlds at C = 16 use and
+    # an H100 ran; 4,096 worlds at C = 16 (131,072 pairs) ran out of its memory. <= 0: no cap.
+    association_max_pixels: int = 32768 * 64 * 48
     # Not in the paper: while the subgoal is an image (the goal in exploration's goal mode, a
     # graph node or the goal in navigation), take its latent afresh from p(z | o_t, o_g) at every
     # control step instead of once per subgoal: closed-loop steering at an image. The stop test
@@ -330,7 +334,14 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     n = s.obs.shape[0]
     # o_t -> every used node slot (association, the frontier's latent) and o_t -> o_g.
     nodes = lambda o, f, dirs: am.node_pairs_chunked(
-        m, o, f, s.graph.node_obs, s.graph.valid, cfg.association_chunk, dirs
+        m,
+        o,
+        f,
+        s.graph.node_obs,
+        s.graph.valid,
+        cfg.association_chunk,
+        dirs,
+        cfg.association_max_pixels,
     )
     ((n_mean, n_log_std, d_nodes),) = nodes(s.obs, feats, ("to",))
     g_mean, g_log_std, d_goal = am.encode_distance(m, s.obs, s.goal, feats)

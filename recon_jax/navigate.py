@@ -85,7 +85,14 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
     """
     m = agent.acting()
     ((_, _, d),) = am.node_pairs_chunked(
-        m, goal, None, graph.node_obs, graph.valid, cfg.association_chunk, ("from",)
+        m,
+        goal,
+        None,
+        graph.node_obs,
+        graph.valid,
+        cfg.association_chunk,
+        ("from",),
+        cfg.association_max_pixels,
     )
     v_goal, _ = jax.vmap(G.associate)(d, graph)
     n = obs.shape[0]
@@ -117,7 +124,14 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     key, k_run = jax.random.split(s.key)
     feats = m.obs_features(s.obs)
     ((_, _, d_nodes),) = am.node_pairs_chunked(
-        m, s.obs, feats, g.node_obs, g.valid, cfg.association_chunk, ("to",)
+        m,
+        s.obs,
+        feats,
+        g.node_obs,
+        g.valid,
+        cfg.association_chunk,
+        ("to",),
+        cfg.association_max_pixels,
     )
     v, _ = jax.vmap(G.associate)(d_nodes, g)
     idx = jnp.arange(cfg.path_max_len)[None]

@@ -238,6 +238,37 @@ def test_chunked_node_pairs_skip_empty_chunks_and_match_one_call():
             np.testing.assert_allclose(np.asarray(b)[v], np.asarray(a)[v], rtol=1e-6, atol=1e-5)
 
 
+def test_association_pixel_cap_shrinks_the_chunk_not_the_result():
+    hw = (48, 64)
+    # 1,024 worlds x 16 slots x 2 directions = 32,768 pairs of 64x48: exactly the default cap.
+    cap = E.ExploreConfig().association_max_pixels
+    assert am.effective_chunk(1024, 64, 16, 2, hw, cap) == 16
+    assert am.effective_chunk(4096, 64, 16, 2, hw, cap) == 4  # 131,072 pairs -> 32,768
+    assert am.effective_chunk(1024, 64, 16, 2, (120, 160), cap) == 2  # 6.25x the pixels
+    assert am.effective_chunk(10**6, 64, 16, 2, hw, cap) == 1  # never below one slot
+    assert am.effective_chunk(4, 64, 0, 2, hw, cap) == 64  # 0 = all slots, under the cap
+    assert am.effective_chunk(4096, 64, 16, 2, hw, 0) == 16  # no cap
+    # In use: 2 worlds x 7 slots, chunks of 3 asked, a cap of 2 x 2 x 2 pairs -> chunks of 2.
+    calls = []
+    m, env = CountingOracle(MCFG, calls), ToyEnv(2)
+    node_obs = jax.vmap(env.render)(
+        jax.random.uniform(jax.random.key(1), (2, 7, 3), minval=-3.0, maxval=3.0)
+    )
+    obs = env.render(jnp.array([[0.0, 0.0, 0.0], [1.0, -1.0, 2.0]]))
+    valid = jnp.arange(7)[None] < jnp.array([[5], [3]])
+    run = lambda c, px: am.node_pairs_chunked(
+        m, obs, m.obs_features(obs), node_obs, valid, c, ("to", "from"), px
+    )
+    ref = jax.block_until_ready(run(0, 0))
+    calls.clear()
+    out = jax.block_until_ready(run(3, 2 * 2 * 2 * hw[0] * hw[1]))
+    assert calls == [2 * 2 * 2] * 3  # chunks {0-1}, {2-3}, {4-5} run; {5-6} skipped
+    v = np.asarray(valid)
+    for r, o in zip(ref, out, strict=True):
+        for a, b in zip(r, o, strict=True):
+            np.testing.assert_allclose(np.asarray(b)[v], np.asarray(a)[v], rtol=1e-6, atol=1e-5)
+
+
 def _explore_unchunked_and_chunked(env, agent):
     """The same short exploration with association over all slots at once and in chunks of 3.
 
