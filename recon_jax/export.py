@@ -50,6 +50,7 @@ DEFAULT_EXPLORATION = {
     "max_linear": 1.0,  # m/s
     "max_angular": 1.0,  # rad/s
     "map_capacity": 512,  # nodes in the robot's topological map
+    "final_spin": False,  # navigate: one turn in place at the goal's node (ExploreConfig)
 }
 
 VERSION_PACKAGES = ("recon_jax", "jax", "jaxlib", "flax", "numpy", "onnx", "onnxruntime")

@@ -287,6 +287,34 @@ def test_navigate_follows_shortest_path_and_replans():
     assert nav.step(frame(64)) == (0.0, 0.0) and nav.status == "reached"  # d(o_t, o_g) = 2 < 4
 
 
+def test_final_spin_turns_once_at_the_goals_node():
+    m, _ = hand_map()
+    nav = Navigator(FakeModel(), mode="navigate", topomap=m, final_spin=True)
+    assert nav.spin_steps == 51  # 2 pi at 0.5 rad/s = 12.6 s at 4 Hz
+    nav.set_goal(frame(70))  # 10 steps past node 6: the stop test does not fire near node 6
+    nav.step(frame(1))  # node 0: a 4-node plan, no turn
+    assert nav.path == [0, 4, 5, 6] and nav._spin_left == 0
+    nav._steps_left = 0
+    first = nav.step(frame(61))  # node 6 = the goal's node: the plan is used up
+    assert nav.subgoal_kind == "goal" and first == (0.0, 0.5) and nav._spin_left == 50
+    cmds = [nav.step(frame(61)) for _ in range(50)]
+    assert cmds == [(0.0, 0.5)] * 50 and nav._spin_left == 0 and nav._steps_left == 0
+    # After the turn: the goal's latent afresh, driving (FakeModel: linear = (70 - 61) / 10).
+    lin, ang = nav.step(frame(61))
+    assert lin == pytest.approx(0.9) and ang == -0.5 and nav._spin_left == 0
+    nav._steps_left = 0
+    nav.step(frame(61))  # decided again at the goal's node: no second turn
+    assert nav._spin_left == 0
+    # The stop test still runs while turning.
+    nav2 = Navigator(FakeModel(), mode="navigate", topomap=m, final_spin=True)
+    nav2.set_goal(frame(66))
+    nav2.step(frame(59))  # node 6, d(o_t, o_g) = 7: the turn starts
+    assert nav2._spin_left == 50
+    assert nav2.step(frame(64)) == (0.0, 0.0) and nav2.status == "reached"
+    # Off by default (the export's hyperparameters have no final_spin).
+    assert not Navigator(FakeModel(), mode="navigate", topomap=m).final_spin
+
+
 class ForwardModel(FakeModel):
     """As FakeModel, but driving backwards (to a lower id) costs 3x: d(a -> b) != d(b -> a)."""
 

@@ -19,12 +19,15 @@ navigate (Alg. 2): associate o_t; if that node is not on the current plan, repla
   path (Dijkstra over edges < delta2) to the goal's node; z_w = posterior mean towards the next node
   on the path (the goal image itself once at the goal's node). A subgoal also ends early when the
   decoder's distance under z_w drops below delta1, so the robot does not idle at a passed node.
+  With final_spin (ExploreConfig.final_spin in the JAX agent) the robot first turns in place once,
+  at max_angular, when the plan reaches the goal's node: the goal photo fixes a heading too.
 In both modes the goal is checked every step, as explore.goal_test: predicted distance to o_g <
 delta1 and a latent sampled from p(z | o_t, o_g) feasible -> "reached", commands (0, 0).
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -54,6 +57,7 @@ class Navigator:
         capacity: int | None = None,
         threads: int | None = None,
         clock=time.monotonic,
+        final_spin: bool | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"Navigator: mode must be one of {MODES}, got {mode!r}")
@@ -67,6 +71,12 @@ class Navigator:
         self.delta1, self.delta2, self.eps = (float(hp[k]) for k in ("delta1", "delta2", "eps"))
         self.horizon_steps = max(1, round(float(hp["horizon_s"]) * self.rate_hz))
         self.watchdog_s = float(watchdog_s)
+        self.final_spin = bool(
+            final_spin if final_spin is not None else hp.get("final_spin", False)
+        )
+        # One full turn at max_angular, in control steps (as navigate.nav_cycle).
+        self.spin_steps = math.ceil(2 * math.pi / (self.max_angular / self.rate_hz))
+        self._spin_left, self._spun = 0, False
         self.clock = clock
         self.rng = np.random.default_rng(seed)
         shape = (self.model.height, self.model.width, 3)
@@ -97,6 +107,7 @@ class Navigator:
         self.goal = self.model.prepare(image)
         self.status = "running"
         self.path, self._steps_left = None, 0
+        self._spin_left, self._spun = 0, False
         if self.mode == "navigate":
             # From each node TO the goal, as navigate.init_nav: the goal is a destination.
             nodes = np.arange(self.map.size)
@@ -123,12 +134,18 @@ class Navigator:
             zg_mean = zg_log_std = None
         if self.status == "idle":
             self.status = "running"
-        if self._steps_left <= 0:
+        if self._steps_left <= 0 and self._spin_left == 0:
             if self.mode == "explore":
                 self._decide_explore(obs, feats, zg_mean, zg_log_std)
             else:
                 self._decide_navigate(obs, feats)
             self._steps_left = self.horizon_steps
+        if self._spin_left > 0:  # the final turn: the goal test above runs at every step
+            self._spin_left -= 1
+            if self._spin_left == 0:
+                self._steps_left = 0  # then take the goal's latent afresh
+            self._cmd = (0.0, self.max_angular)
+            return self._cmd
         mean, _ = self.model.head(self._z[None], feats)
         self._steps_left -= 1
         if self.mode == "navigate" and mean[0, 2] * self.model.distance_scale < self.delta1:
@@ -221,12 +238,16 @@ class Navigator:
         if self.path is None or v not in self.path:
             self.path = self.map.shortest_path(v, self.goal_node, self.delta2)
             self.replans += 1
+            if self.path is not None and len(self.path) > 1:
+                self._spun = False  # somewhere to go first: the final turn is due again
         if self.path is None:  # goal node unreachable on the map: head for the goal directly
             target, self.subgoal_kind, self.subgoal_node = self.goal, "direct", None
         else:
             self.path = self.path[self.path.index(v) :]
             if len(self.path) == 1:
                 target, self.subgoal_kind, self.subgoal_node = self.goal, "goal", v
+                if self.final_spin and not self._spun:
+                    self._spun, self._spin_left = True, self.spin_steps
             else:
                 nxt = self.path[1]
                 target, self.subgoal_kind, self.subgoal_node = self.map.images[nxt], "node", nxt
