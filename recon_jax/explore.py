@@ -95,6 +95,12 @@ class ExploreConfig:
     # the success radius against 28-44 % with the photo's heading), so a robot that arrives
     # from another direction drives past. One turn per arrival; costs 2 pi / max_angular s.
     final_spin: bool = False
+    # Not in the paper: "driven" plans navigation (Alg. 2) over the edges the robot drove while
+    # exploring (the temporal edges) and ignores the purely predicted ones; "all" (the paper)
+    # uses every edge. The model's distances between node images hardly follow space (node-pair
+    # Spearman 0.10 on 12 held-out graphs, experiments/graph_edges.py), so predicted edges give
+    # one-hop plans to the goal's vertex; driven edges retrace the explored route.
+    nav_edges: str = "all"
     # traced
     delta1: float = 4.0
     delta2: float = 15.0
@@ -386,7 +392,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     if cfg.temporal_edges:
         cur = jax.vmap(lambda gg, a, b: gg.dist[jnp.maximum(a, 0), jnp.maximum(b, 0)])(g, v, new)
         w = jnp.minimum(cur, steps_taken.astype(jnp.float32))
-        g = jax.vmap(G.set_edge)(g, v, new, w)
+        g = jax.vmap(lambda gg, a, b, ww: G.set_edge(gg, a, b, ww, driven=True))(g, v, new, w)
     drove = steps_taken > 0
     if not cfg.use_graph:
         drove = jnp.zeros_like(drove)  # Reactive: the graph stays the start node

@@ -42,6 +42,8 @@ class GraphState:
     counts: int32 [M]             visitation counts (0 on invalid slots).
     valid: bool [M]               slot holds a node.
     dist: float32 [M, M]          predicted-distance edge weights in steps, inf = no edge.
+    driven: bool [M, M]           the edge was driven (a temporal edge: the robot went from src
+                                  to dst in one cycle), not only predicted.
     num_nodes: int32 []           == valid.sum().
     overflow: bool []             an insert found no free slot (sticky).
     """
@@ -51,6 +53,7 @@ class GraphState:
     counts: jax.Array
     valid: jax.Array
     dist: jax.Array
+    driven: jax.Array
     num_nodes: jax.Array
     overflow: jax.Array
 
@@ -68,6 +71,7 @@ def init_graph(capacity: int, image_shape: tuple[int, int, int]) -> GraphState:
         counts=jnp.zeros((m,), jnp.int32),
         valid=jnp.zeros((m,), bool),
         dist=jnp.full((m, m), INF, jnp.float32),
+        driven=jnp.zeros((m, m), bool),
         num_nodes=jnp.zeros((), jnp.int32),
         overflow=jnp.zeros((), bool),
     )
@@ -109,6 +113,7 @@ def add_node(g: GraphState, obs, pose, dists_to_nodes, dists_from_nodes, edge_th
         counts=g.counts.at[slot].set(1),
         valid=g.valid.at[slot].set(True),
         dist=dist,
+        driven=g.driven.at[slot, :].set(False).at[:, slot].set(False),
         num_nodes=g.num_nodes + 1,
         overflow=g.overflow,
     )
@@ -117,11 +122,21 @@ def add_node(g: GraphState, obs, pose, dists_to_nodes, dists_from_nodes, edge_th
     return out, jnp.where(has_free, slot, -1).astype(jnp.int32)
 
 
-def set_edge(g: GraphState, src, dst, weight):
-    """Sets dist[src, dst] = weight (clamped >= 0) when both slots are valid and src != dst."""
+def set_edge(g: GraphState, src, dst, weight, driven=False):
+    """Sets dist[src, dst] = weight (clamped >= 0) when both slots are valid and src != dst;
+    driven marks it as an edge the robot drove (graph.driven)."""
     ok = g.valid[src] & g.valid[dst] & (src != dst) & (src >= 0) & (dst >= 0)
     w = jnp.maximum(jnp.asarray(weight, jnp.float32), 0.0)
-    return g.replace(dist=g.dist.at[src, dst].set(jnp.where(ok, w, g.dist[src, dst])))
+    mark = g.driven[src, dst] | (ok & driven)
+    return g.replace(
+        dist=g.dist.at[src, dst].set(jnp.where(ok, w, g.dist[src, dst])),
+        driven=g.driven.at[src, dst].set(mark),
+    )
+
+
+def driven_only(g: GraphState) -> GraphState:
+    """The graph with only its driven edges (planning over the robot's own traversals)."""
+    return g.replace(dist=jnp.where(g.driven, g.dist, INF))
 
 
 def associate(dists_from_obs, g: GraphState):
@@ -214,13 +229,16 @@ def shortest_path(g: GraphState, src, dst, max_len: int):
 # ---------------------------------------------------------------------------------------------
 # Host-side helpers (not jitted): invariants and .npz persistence.
 
-_FIELDS = ("node_obs", "node_pose", "counts", "valid", "dist", "num_nodes", "overflow")
+_FIELDS = (
+    "node_obs", "node_pose", "counts", "valid", "dist", "driven", "num_nodes", "overflow"
+)  # fmt: skip
 _DTYPES = {
     "node_obs": np.uint8,
     "node_pose": np.float32,
     "counts": np.int32,
     "valid": np.bool_,
     "dist": np.float32,
+    "driven": np.bool_,
     "num_nodes": np.int32,
     "overflow": np.bool_,
 }
@@ -243,6 +261,8 @@ def check_graph(g: GraphState) -> list[str]:
         problems.append("non-zero diagonal on a valid node")
     if np.any(dist[np.isfinite(dist)] < 0):
         problems.append("negative edge weight")
+    if np.any(a["driven"] & ~np.isfinite(dist)):
+        problems.append("a driven edge without a weight")
     return problems
 
 
@@ -278,6 +298,9 @@ def load_graph(path: str | Path) -> GraphState:
             f"{path}: unsupported graph format {header.get('format')!r} "
             f"version {header.get('version')!r}"
         )
+    if "driven" not in data and "dist" in data:  # written before driven edges were recorded
+        data["driven"] = np.zeros(data["dist"].shape, bool)
+        header["shapes"]["driven"] = list(data["dist"].shape)
     missing = sorted(set(_FIELDS) - set(data))
     if missing:
         raise UserError(f"{path}: graph file lacks arrays {missing}")
@@ -295,6 +318,7 @@ def load_graph(path: str | Path) -> GraphState:
         "node_pose": (*lead, m, 3),
         "counts": (*lead, m),
         "dist": (*lead, m, m),
+        "driven": (*lead, m, m),
         "num_nodes": lead,
         "overflow": lead,
     }

@@ -138,8 +138,9 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     on_path = (s.path == v[:, None]) & (idx >= s.pos[:, None]) & (idx < s.path_len[:, None])
     skip_to = jnp.argmax(on_path, axis=1).astype(jnp.int32)
     replan = ~jnp.any(on_path, axis=1)
+    g_plan = jax.vmap(G.driven_only)(g) if cfg.nav_edges == "driven" else g
     new_path, new_len, _ = jax.vmap(lambda gg, a, b: G.shortest_path(gg, a, b, cfg.path_max_len))(
-        g, v, s.v_goal
+        g_plan, v, s.v_goal
     )
     path = jnp.where(replan[:, None], new_path, s.path)
     path_len = jnp.minimum(jnp.where(replan, new_len, s.path_len), cfg.path_max_len)

@@ -190,6 +190,32 @@ def test_save_load_round_trip(tmp_path):
     assert G.check_graph(h) == []
 
 
+def test_driven_edges_are_recorded_saved_and_planned_over(tmp_path):
+    g = _random_graph(5, 6)
+    g = set_edge(g, 0, 4, 7.0, True)
+    g = set_edge(g, 4, 5, 3.0, True)
+    g = set_edge(g, 1, 2, 2.0)  # predicted only
+    g = set_edge(g, 0, 9, 1.0, True)  # slot 9 is empty: refused, not marked
+    d = np.asarray(g.driven)
+    assert d[0, 4] and d[4, 5] and not d[1, 2] and not d[0, 9] and d.sum() == 2
+    assert G.check_graph(g) == []
+    only = G.driven_only(g)
+    w = np.asarray(only.dist)
+    assert w[0, 4] == 7.0 and w[4, 5] == 3.0 and np.isinf(w).sum() == M * M - 2
+    path, length, ok = G.shortest_path(only, 0, 5, 8)
+    assert bool(ok) and np.asarray(path)[: int(length)].tolist() == [0, 4, 5]
+    # A new node in a slot starts with no driven edges; persistence keeps the marks.
+    f = tmp_path / "graph.npz"
+    G.save_graph(f, g)
+    np.testing.assert_array_equal(np.asarray(G.load_graph(f).driven), d)
+    # A file written before driven edges were recorded loads with none.
+    with np.load(f) as z:
+        data = {k: z[k] for k in z.files if k != "driven"}
+    old = tmp_path / "old.npz"
+    np.savez(old, **data)
+    assert not np.asarray(G.load_graph(old).driven).any()
+
+
 def test_load_bad_files(tmp_path):
     with pytest.raises(UserError, match="not found"):
         G.load_graph(tmp_path / "missing.npz")

@@ -165,3 +165,25 @@ def test_final_spin_finds_the_goal_photos_heading():
     end = spun.trajectories[0][-1]
     assert np.hypot(end[0], end[1] + 0.3) < 0.02  # turned in place
     assert abs(np.mod(end[2] + math.pi / 2 + math.pi, 2 * math.pi) - math.pi) < 0.75
+
+
+def test_driven_edges_plan_the_explored_route():
+    # Nodes on the x axis at 0, 3 and 6 m; exploration drove 0 -> 1 -> 2 (driven edges of 12
+    # steps each) and predicted 0 -> 2 at 15 steps. Over all edges the plan is the one hop
+    # [0, 2]; over driven edges only it retraces the route [0, 1, 2].
+    env = ToyEnv(1)
+    agent = am.split_model(OracleModel(MCFG))
+    graph = _graph(env, [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [6.0, 0.0, 0.0]], {(0, 2): 15.0})
+    for a, b in ((0, 1), (1, 2)):
+        graph = jax.vmap(lambda g, a=a, b=b: G.set_edge(g, a, b, 12.0, driven=True))(graph)
+    start, goal = np.zeros((1, 3), np.float32), np.array([[6.5, 0.0, 0.0]], np.float32)
+    plans = {}
+    for edges in ("all", "driven"):
+        seen = []
+        log = lambda c, s, out, seen=seen: seen.append(
+            np.asarray(s.path[0, : int(s.path_len[0])]).tolist()
+        )
+        cfg = dataclasses.replace(CFG, nav_time_limit_s=CFG.horizon_s, nav_edges=edges)
+        N.run_navigation(env, agent, graph, cfg, jax.random.key(0), start, goal, log=log)
+        plans[edges] = seen[0]
+    assert plans == {"all": [0, 2], "driven": [0, 1, 2]}

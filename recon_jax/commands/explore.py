@@ -53,6 +53,10 @@ def add_parser(subparsers) -> None:
         help="navigation: turn in place once at the end of the plan, stop test on (default: off)",
     )  # fmt: skip
     p.add_argument(
+        "--nav-edges", choices=("all", "driven"), default="all",
+        help="navigation plans over all edges (paper) or only those driven while exploring",
+    )  # fmt: skip
+    p.add_argument(
         "--delta1", type=float, default=None,
         help="stop / subgoal-reached threshold, predicted steps (default 4, paper)",
     )  # fmt: skip
@@ -223,6 +227,7 @@ def run(args: argparse.Namespace) -> int:
         finetune=not args.no_finetune,
         goal_servo=args.goal_servo,
         final_spin=args.final_spin,
+        nav_edges=args.nav_edges,
         **overrides,
     )
     cfg = dataclasses.replace(
