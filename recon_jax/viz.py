@@ -40,6 +40,19 @@ def graph_segments(graph) -> tuple[np.ndarray, np.ndarray]:
     return pose[valid], np.stack([pose[ii], pose[jj]], axis=1).reshape(-1, 2, 2)
 
 
+def driven_segments(graph) -> np.ndarray:
+    """Segments [E, 2, 2] of the edges the robot drove (GraphState.driven), one per pair."""
+    driven = getattr(graph, "driven", None)
+    if driven is None:
+        return np.zeros((0, 2, 2))
+    valid = np.asarray(graph.valid, bool)
+    pose = np.asarray(graph.node_pose)[:, :2]
+    d = np.asarray(driven, bool)
+    d = (d | d.T) & valid[:, None] & valid[None, :]
+    ii, jj = np.nonzero(np.triu(d, k=1))
+    return np.stack([pose[ii], pose[jj]], axis=1).reshape(-1, 2, 2)
+
+
 def _zoom(ax, points, margin=3.0, size_m=None):
     """Square view around all points [K, 2] with `margin` metres, inside the map."""
     lo, hi = points.min(0) - margin, points.max(0) + margin
@@ -69,6 +82,12 @@ def plot_episode(ax, worlds, i, *, explore_traj=None, nav_traj=None, graph=None,
             nodes[:, 0], nodes[:, 1], "o", ms=4, mfc="white", mec=GRAPH_COLOR, zorder=4,
             label=f"graph ({len(nodes)} nodes, {len(segs)} edges)",
         )  # fmt: skip
+        driven = driven_segments(graph)
+        if len(driven):  # the edges the robot drove: the explored route as a graph
+            ax.add_collection(
+                LineCollection(driven, colors="black", linewidths=1.4, alpha=0.8, zorder=3)
+            )
+            ax.plot([], [], "-", color="black", lw=1.4, label=f"driven edges ({len(driven)})")
         pts.append(nodes)
     # Navigation dashed on top of a wider exploration line: where they coincide (Alg. 2
     # retracing the explored route) both stay visible.

@@ -97,6 +97,12 @@ def test_graph_nodes_record_the_route(open_ground_run):
     for p in nodes[1:]:
         assert np.min(np.hypot(*(tr - p).T)) < 1e-5
     assert len(segs) >= len(nodes) - 1  # at least the temporal edges chain the nodes
+    # Those temporal edges are the driven ones: each cycle that added a node drove to it, so
+    # every node but the start has a driven edge into it, from a node inserted before it.
+    d = np.asarray(g.driven)
+    n = len(nodes)
+    assert all(d[:j, j].any() for j in range(1, n)) and not d[n:].any() and not d[:, n:].any()
+    assert len(viz.driven_segments(g)) >= n - 1
 
 
 def test_t_star_window_equals_full_map_in_open_ground(open_ground_run):
