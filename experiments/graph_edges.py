@@ -13,7 +13,7 @@ steps). Against the true distance between the node positions it reports:
   - the median prediction per true-distance bin;
   - AUC of "near" pairs (< 3 m) against "far" ones (> 6 m), and the share of far pairs that
     would become edges (predicted < --edge-threshold, 20 steps by default as in ExploreConfig).
-OUT (optional --out FILE) gets the numbers as JSON. 2-core CPU: ~10 s a checkpoint for 12 graphs.
+OUT (optional --out FILE) gets the numbers as JSON. 2-core CPU: 13 s for 3 checkpoints x 12 graphs.
 """
 
 from __future__ import annotations
@@ -46,6 +46,9 @@ def load_graphs(run: Path):
     return out
 
 
+PAIR_BATCH = 512  # pairs per encoder call: one compiled shape for every graph
+
+
 def pair_distances(checkpoint: str, graphs):
     """(predicted steps, true metres, heading difference rad) over all ordered node pairs i != j
     of all graphs."""
@@ -57,13 +60,19 @@ def pair_distances(checkpoint: str, graphs):
     model, _ = load_model(checkpoint)
     m = am.split_model(model).acting()
     score = jax.jit(lambda o, g: am.encode_distance(m, o, g, m.obs_features(o))[2])
-    pred, true, turn = [], [], []
+    obs_a, obs_b, true, turn = [], [], [], []
     for _, obs, pose in graphs:
-        n = len(obs)
-        i, j = np.nonzero(~np.eye(n, dtype=bool))
-        pred.append(np.asarray(score(obs[i], obs[j])))
+        i, j = np.nonzero(~np.eye(len(obs), dtype=bool))
+        obs_a.append(obs[i])
+        obs_b.append(obs[j])
         true.append(np.hypot(*(pose[i, :2] - pose[j, :2]).T))
         turn.append(np.abs(np.mod(pose[j, 2] - pose[i, 2] + np.pi, 2 * np.pi) - np.pi))
+    obs_a, obs_b = np.concatenate(obs_a), np.concatenate(obs_b)
+    pred = []
+    for k in range(0, len(obs_a), PAIR_BATCH):  # the last batch padded to the same shape
+        a, b = obs_a[k : k + PAIR_BATCH], obs_b[k : k + PAIR_BATCH]
+        pad = ((0, PAIR_BATCH - len(a)),) + ((0, 0),) * 3
+        pred.append(np.asarray(score(np.pad(a, pad), np.pad(b, pad)))[: len(a)])
     return np.concatenate(pred), np.concatenate(true), np.concatenate(turn)
 
 

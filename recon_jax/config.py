@@ -79,7 +79,8 @@ class TrainConfig:
     # other files are mostly other worlds, so the model learns "another world is far" but not
     # "another place in this world is far": measured on 12 explored held-out worlds, the
     # predicted node-to-node distances of the graph ranked with the true distances at Spearman
-    # 0.07 (docs/RESULTS.md), so plans were noise. 0 = all negatives from other files.
+    # 0.10 (experiments/graph_edges.py, docs/RESULTS.md 1d), so plans were noise. 0 = all
+    # negatives from other files.
     same_file_negatives: float = 0.0
     same_file_min_gap: int = 40
     same_file_min_m: float = 4.0

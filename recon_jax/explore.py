@@ -249,6 +249,15 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
     return ExploreState(env_state, obs, goal, pose, g, buf, jnp.zeros(n, bool), zeros, key)
 
 
+def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions):
+    """am.node_pairs_chunked between obs [N, ...] and every used slot of graph [N, ...], in the
+    configured chunks (association_chunk, capped by association_max_pixels)."""
+    return am.node_pairs_chunked(
+        m, obs, feats, graph.node_obs, graph.valid, cfg.association_chunk, directions,
+        cfg.association_max_pixels,
+    )  # fmt: skip
+
+
 def goal_test(mean, log_std, d_goal, key, p: ExploreParams):
     """From p(z | o_t, o_g) and d bar: (sampled goal latent [N, L], feasible [N], arrived [N]).
 
@@ -339,16 +348,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     feats = m.obs_features(s.obs)
     n = s.obs.shape[0]
     # o_t -> every used node slot (association, the frontier's latent) and o_t -> o_g.
-    nodes = lambda o, f, dirs: am.node_pairs_chunked(
-        m,
-        o,
-        f,
-        s.graph.node_obs,
-        s.graph.valid,
-        cfg.association_chunk,
-        dirs,
-        cfg.association_max_pixels,
-    )
+    nodes = lambda o, f, dirs: graph_pairs(cfg, m, o, f, s.graph, dirs)
     ((n_mean, n_log_std, d_nodes),) = nodes(s.obs, feats, ("to",))
     g_mean, g_log_std, d_goal = am.encode_distance(m, s.obs, s.goal, feats)
     # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.

@@ -84,16 +84,7 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
     a node 8 m from the goal over the one exploration added 0.75 m from it).
     """
     m = agent.acting()
-    ((_, _, d),) = am.node_pairs_chunked(
-        m,
-        goal,
-        None,
-        graph.node_obs,
-        graph.valid,
-        cfg.association_chunk,
-        ("from",),
-        cfg.association_max_pixels,
-    )
+    ((_, _, d),) = E.graph_pairs(cfg, m, goal, None, graph, ("from",))
     v_goal, _ = jax.vmap(G.associate)(d, graph)
     n = obs.shape[0]
     zeros = jnp.zeros((n,), jnp.int32)
@@ -123,16 +114,7 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     g = s.graph
     key, k_run = jax.random.split(s.key)
     feats = m.obs_features(s.obs)
-    ((_, _, d_nodes),) = am.node_pairs_chunked(
-        m,
-        s.obs,
-        feats,
-        g.node_obs,
-        g.valid,
-        cfg.association_chunk,
-        ("to",),
-        cfg.association_max_pixels,
-    )
+    ((_, _, d_nodes),) = E.graph_pairs(cfg, m, s.obs, feats, g, ("to",))
     v, _ = jax.vmap(G.associate)(d_nodes, g)
     idx = jnp.arange(cfg.path_max_len)[None]
     on_path = (s.path == v[:, None]) & (idx >= s.pos[:, None]) & (idx < s.path_len[:, None])
@@ -182,9 +164,9 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
             fresh = fresh | (spinning & (spin == 0))
         z = mean2 if cfg.goal_servo else jnp.where((fresh | switch)[:, None], mean2, z)
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
-        if cfg.final_spin:
-            turn = jnp.stack([jnp.zeros_like(action[:, 0]), jnp.full_like(action[:, 1], 1.0)], -1)
-            action = jnp.where(spinning[:, None], turn * p.max_angular, action)
+        if cfg.final_spin:  # turn in place: (0, max_angular)
+            turn = jnp.array([0.0, 1.0], action.dtype) * p.max_angular
+            action = jnp.where(spinning[:, None], turn, action)
         action, bs = E.backup_override(cfg, bs, hit, action, k)
         action = jnp.where(alive[:, None], action, 0.0)
         env_state, obs, info = env.step(env_state, action)

@@ -181,8 +181,11 @@ class ReconSource:
         self.use_cache = use_cache
         self.negative_fraction = float(negative_fraction)
         self.negative_distance = float(negative_distance)
-        share, gap, min_m = float(same_file_negatives), int(same_file_min_gap), same_file_min_m
-        self.same_file = (share, gap, float(min_m))
+        self.same_file = (
+            float(same_file_negatives),
+            int(same_file_min_gap),
+            float(same_file_min_m),
+        )
         self.positions = [f.positions for f in files]
         # Each file's usable steps (inside its segments), for same-file negatives.
         self.file_frames = [
@@ -275,15 +278,14 @@ class ReconSource:
         file_id, start = int(self.seg_file[seg]), int(self.seg_start[seg])
         neg = relabel.negative_goal(self.seed, draw, seg, self.seg_len, self.negative_fraction)
         share, gap, min_m = self.same_file
+        own = None  # a same-file goal step; None keeps the other-file negative (or a positive)
         if neg is not None and relabel.is_same_file_negative(self.seed, draw, share):
-            g_own = relabel.same_file_negative(
+            own = relabel.same_file_negative(
                 self.seed, draw, start + t, self.file_frames[file_id],
                 self.positions[file_id], gap, min_m,
             )  # fmt: skip
-            if g_own is not None:  # else keep the other-file negative
-                neg = ("own", g_own)
-        if neg is not None and neg[0] == "own":
-            frames = self._frames(file_id, (start + t, neg[1]))
+        if own is not None:
+            frames = self._frames(file_id, (start + t, own))
         elif neg is None:
             frames = self._frames(file_id, (start + t, start + g))
         else:  # o_g from another segment (possibly of the same file): one read per file
