@@ -55,6 +55,23 @@ def _timed(fn, *args, repeats):
     return first, (time.perf_counter() - t0) / max(1, repeats)
 
 
+def _memory(compiled, state, n):
+    """Bytes of the exploration state (graph, buffer, sim) and of the cycle's XLA temporaries,
+    in total and per world: what sets the largest world count per GPU."""
+    import jax
+
+    state_bytes = sum(getattr(x, "nbytes", 0) for x in jax.tree.leaves(state))
+    out = {"state_bytes": int(state_bytes)}
+    try:
+        m = compiled.memory_analysis()
+        out["cycle_temp_bytes"] = int(m.temp_size_in_bytes)
+        out["cycle_argument_bytes"] = int(m.argument_size_in_bytes)
+    except Exception:  # not every backend reports buffer sizes
+        return out
+    out["bytes_per_world"] = (state_bytes + out["cycle_temp_bytes"]) / n
+    return out
+
+
 def measure(n, size, args):
     import jax
     import jax.numpy as jnp
@@ -87,12 +104,18 @@ def measure(n, size, args):
     key = jax.random.key(0)
     env_state, obs, goal = E.start_episode(env, key, ep.starts, ep.goals)
     s = E.init_state(cfg, env_state, obs, goal, jnp.asarray(ep.starts), key)
-    cycle = jax.jit(lambda a, p, s: E.cycle(env, cfg, a, p, s))
-    t_first_cycle, _ = _timed(cycle, agent, p, s, repeats=0)
-    s, _ = cycle(agent, p, s)  # one node more, a segment in the buffer
+    t0 = time.perf_counter()
+    # Compiled ahead of time so XLA's buffer sizes come from the executable that is timed.
+    cycle = jax.jit(lambda a, p, s: E.cycle(env, cfg, a, p, s)).lower(agent, p, s).compile()
+    s, _ = jax.block_until_ready(cycle(agent, p, s))  # one node more, a segment in the buffer
+    t_first_cycle = time.perf_counter() - t0
     r = args.repeats
     res = {"worlds": n, "size": f"{size[0]}x{size[1]}", "capacity": cfg.capacity,
-           "horizon": cfg.horizon, "compile_cycle_s": t_first_cycle}  # fmt: skip
+           "horizon": cfg.horizon, "compile_cycle_s": t_first_cycle,
+           "association_chunk_used": am.effective_chunk(
+               n, cfg.capacity, cfg.association_chunk, 2, (size[1], size[0]),
+               cfg.association_max_pixels)}  # fmt: skip
+    res.update(_memory(cycle, s, n))
 
     step = jax.jit(env.step)
     res["step"] = _timed(step, s.env, jnp.full((n, 2), 0.5), repeats=r)[1]
@@ -122,6 +145,7 @@ def measure(n, size, args):
     m_slots = cfg.capacity
     fills = {"early": s.graph.valid, "half": jnp.arange(m_slots) < m_slots // 2,
              "full": jnp.ones(m_slots, bool)}  # fmt: skip
+    fills = {k: v for k, v in fills.items() if k in args.fills}
     res["assoc_by_chunk"] = {}
     for c in args.chunks:
         fn = jax.jit(lambda a, s, c=c: assoc(a, s, c))
@@ -162,8 +186,14 @@ def main() -> int:
         "association with (0 = all slots in one call); the first one is used by the cycle",
     )  # fmt: skip
     ap.add_argument("--assoc-only", action="store_true", help="time the association only")
+    ap.add_argument(
+        "--fills", default="early,half,full", help="graph fills to time association at "
+        "(early, half, full); fewer compile faster",
+    )  # fmt: skip
+    ap.add_argument("--out", help="write the rows as JSON here (after every configuration)")
     args = ap.parse_args()
     args.chunks = [int(t) for t in args.association_chunk.split(",")]
+    args.fills = args.fills.split(",")
 
     import jax
 
@@ -187,22 +217,39 @@ def main() -> int:
             if r is None:
                 continue
             rows.append(r)
+            if args.out:
+                _write_rows(args.out, d, rows)
             if args.assoc_only:
                 continue
             times = "".join(f"{1e3 * r[c]:>9.1f}" for c in cols)
             print(
                 f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
-                f"{r['steps_per_s_ft']:>11.0f}   (cycle compile {r['compile_cycle_s']:.0f} s)",
+                f"{r['steps_per_s_ft']:>11.0f}   (cycle compile {r['compile_cycle_s']:.0f} s, "
+                f"chunk C = {r['association_chunk_used']}, "
+                f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world)",
                 flush=True,
             )
     print_association(rows, args)
     return 0
 
 
+def _write_rows(path, device, rows) -> None:
+    import json
+
+    import jax
+
+    def plain(r):  # (chunk, fill) keys -> "C=16 early"
+        t = r.get("assoc_by_chunk", {})
+        return dict(r, assoc_by_chunk={f"C={c} {f}": v for (c, f), v in t.items()})
+
+    doc = {"device": device.device_kind, "jax": jax.__version__, "rows": [plain(r) for r in rows]}
+    Path(path).write_text(json.dumps(doc, indent=1))
+
+
 def print_association(rows, args) -> None:
     """Association ms per cycle for each chunk size and fill, with the ratio to C = 0 (the
     first chunk size when 0 was not timed)."""
-    fills = ("early", "half", "full")
+    fills = args.fills
     ref = 0 if 0 in args.chunks else args.chunks[0]
     print(f"\nassociation per cycle (ms), chunk C (0 = one call over all M = {args.capacity}) "
           f"by fill; ratio = time / time at C = {ref}")  # fmt: skip

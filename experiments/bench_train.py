@@ -24,7 +24,9 @@ import platform
 import time
 
 
-def bench_step(model_cfg, batch, bf16, steps, warmup):
+def bench_step(model_cfg, batch, bf16, steps, warmup, depthwise="auto"):
+    """depthwise: RECON_DEPTHWISE for this configuration (auto | conv | shift); the model reads
+    it when the step is traced, so each configuration compiles its own choice."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -32,9 +34,10 @@ def bench_step(model_cfg, batch, bf16, steps, warmup):
     from recon_jax import train_state as ts
     from recon_jax.config import TrainConfig
 
+    os.environ["RECON_DEPTHWISE"] = depthwise
     train_cfg = TrainConfig(batch_size=batch, bf16=bf16)
     mesh = ts.data_mesh()
-    step = ts.make_train_step(train_cfg, mesh)
+    jitted = ts.make_train_step(train_cfg, mesh)
     state = ts.replicate_state(ts.init_train_state(model_cfg, train_cfg), mesh)
     rng = np.random.default_rng(0)
     h, w, _ = model_cfg.image_shape
@@ -48,6 +51,11 @@ def bench_step(model_cfg, batch, bf16, steps, warmup):
     beta = jnp.float32(1.0)
     trace = []  # every step's metrics, kept on the device (no sync inside the timed loop)
     t0 = time.perf_counter()
+    # Compiled once, ahead of time, so XLA's own counts of the optimized program (FLOPs, bytes
+    # accessed, buffer sizes) come with the same executable that is timed.
+    step = jitted.lower(state, data, beta).compile()
+    compile_s = time.perf_counter() - t0
+    cost, memory = _program_stats(step)
     for _ in range(warmup):
         state, metrics = step(state, data, beta)
         trace.append(metrics)
@@ -65,13 +73,72 @@ def bench_step(model_cfg, batch, bf16, steps, warmup):
     return {
         "batch_size": batch,
         "dtype": "bf16" if bf16 else "f32",
+        "depthwise": depthwise,
         "step_s": per_step,
         "samples_per_s": batch / per_step,
         "warmup_s": first,
+        "compile_s": compile_s,
+        "xla_flops": cost.get("flops"),
+        "xla_bytes_accessed": cost.get("bytes accessed"),
+        "achieved_tflops": _per_s(cost.get("flops"), per_step, 1e12),
+        "achieved_tb_per_s": _per_s(cost.get("bytes accessed"), per_step, 1e12),
+        **memory,
         "loss": float(metrics["loss"]),
         "first_nonfinite_step": bad[0] if bad else None,
         "trace": trace,
     }
+
+
+def _per_s(amount, seconds, unit):
+    return None if amount is None else amount / seconds / unit
+
+
+def _program_stats(compiled):
+    """(XLA cost analysis dict, {buffer sizes in bytes}) of a compiled executable. The cost
+    analysis is XLA's static estimate over the optimized HLO: FLOPs of every op (convolutions
+    and dots dominate) and the bytes each fusion reads and writes, so bytes / step time is the
+    bandwidth the program would need if nothing stayed in cache."""
+    try:
+        cost = compiled.cost_analysis()
+        cost = (cost[0] if cost else {}) if isinstance(cost, (list, tuple)) else dict(cost or {})
+    except Exception:  # not every backend implements it
+        cost = {}
+    memory = {}
+    try:
+        m = compiled.memory_analysis()
+        for name in ("argument", "output", "temp", "alias", "generated_code"):
+            memory[f"{name}_bytes"] = int(getattr(m, f"{name}_size_in_bytes"))
+    except Exception:
+        pass
+    return cost, memory
+
+
+def measure_ceilings():
+    """Device-to-device copy bandwidth (bytes read + written) and a large matmul's FLOP/s, bf16
+    and f32, on this device: the two roofs the train step is compared against."""
+    import jax
+    import jax.numpy as jnp
+
+    def timed(fn, *args, reps=10):
+        jax.block_until_ready(fn(*args))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        return (time.perf_counter() - t0) / reps
+
+    on_cpu = jax.default_backend() == "cpu"
+    n_copy = (1 << 24) if on_cpu else (1 << 30)  # 64 MiB / 4 GiB of float32
+    x = jax.random.normal(jax.random.key(0), (n_copy,), jnp.float32)
+    t = timed(jax.jit(lambda a: a * 1.0001), x)
+    out = {"copy_tb_per_s": 2 * 4 * n_copy / t / 1e12}
+    n = 1024 if on_cpu else 8192
+    for name, dt in (("bf16", jnp.bfloat16), ("f32", jnp.float32)):
+        a = jax.random.normal(jax.random.key(1), (n, n), dt)
+        b = jax.random.normal(jax.random.key(2), (n, n), dt)
+        t = timed(jax.jit(lambda a, b: a @ b), a, b)
+        out[f"matmul_{name}_tflops"] = 2 * n**3 / t / 1e12
+    return out
 
 
 def bench_pipeline(data_dir, model_cfg, batch, num_workers, batches):
@@ -112,6 +179,17 @@ def main(argv=None):
     p.add_argument("--pipeline-batches", type=int, default=20)
     p.add_argument("--out", help="write results JSON here")
     p.add_argument("--torch", action="store_true", help="also run the PyTorch reference (CUDA)")
+    p.add_argument(
+        "--torch-modes", default="default",
+        help="torch.compile modes for the reference, e.g. default,reduce-overhead (CUDA graphs); "
+        "the fastest is the reference the ratio is taken against",
+    )  # fmt: skip
+    p.add_argument(
+        "--depthwise", default="auto",
+        help="comma-separated RECON_DEPTHWISE choices to time: auto | conv (grouped conv, "
+        "cuDNN on GPU) | shift (sum of shifted slices)",
+    )  # fmt: skip
+    p.add_argument("--ceilings", action="store_true", help="also measure copy and matmul roofs")
     args = p.parse_args(argv)
 
     import jax
@@ -146,28 +224,63 @@ def main(argv=None):
             with open(args.out, "w") as f:
                 json.dump(results, f, indent=2)
 
+    if args.ceilings:
+        results["ceilings"] = measure_ceilings()
+        c = results["ceilings"]
+        mm = f"{c['matmul_bf16_tflops']:.0f} / f32 {c['matmul_f32_tflops']:.0f}"
+        print(f"ceilings: copy {c['copy_tb_per_s']:.2f} TB/s, matmul bf16 {mm} TFLOP/s")
+        save()
     for dtype in args.dtypes.split(","):
         for batch in (int(b) for b in args.batch_sizes.split(",")):
-            r = bench_step(model_cfg, batch, dtype == "bf16", args.steps, args.warmup)
-            results["train_step"].append(r)
-            save()
-            print(
-                f"train {r['dtype']:4s} batch {batch:5d}: {r['samples_per_s']:10.1f} samples/s "
-                f"({1e3 * r['step_s']:.2f} ms/step, warm-up {r['warmup_s']:.1f} s)"
-            )
+            group = []
+            for depthwise in args.depthwise.split(","):
+                r = bench_step(
+                    model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise
+                )
+                results["train_step"].append(r)
+                group.append(r)
+                save()
+                bad = r["first_nonfinite_step"]
+                roof = ""
+                if r["achieved_tflops"] is not None:
+                    roof = (f", XLA counts {r['achieved_tflops']:.3g} TFLOP/s "
+                            f"{r['achieved_tb_per_s']:.3g} TB/s")  # fmt: skip
+                print(
+                    f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:5s}: "
+                    f"{r['samples_per_s']:10.1f} samples/s ({1e3 * r['step_s']:.2f} ms/step, "
+                    f"compile {r['compile_s']:.1f} s{roof}); loss {r['loss']:.3g}"
+                    + (f", NON-FINITE from step {bad}" if bad is not None else ""),
+                    flush=True,
+                )
             if args.torch:
                 import sys
 
                 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
                 import torch_reference
 
-                t = torch_reference.benchmark(
-                    batch, h, w, width=args.width, bf16=dtype == "bf16", steps=args.steps
-                )
-                r["torch_samples_per_s"] = t
-                r["jax_over_torch"] = r["samples_per_s"] / t
-                print(f"      torch {dtype:4s} batch {batch:5d}: {t:10.1f} samples/s "
-                      f"-> JAX/PyTorch = {r['jax_over_torch']:.2f}x")  # fmt: skip
+                torch_runs = {}
+                for mode in args.torch_modes.split(","):
+                    try:
+                        torch_runs[mode] = torch_reference.benchmark(
+                            batch, h, w, width=args.width, bf16=dtype == "bf16",
+                            steps=args.steps, mode=None if mode == "default" else mode,
+                        )  # fmt: skip
+                    except Exception as e:  # a mode that fails to compile is recorded, not fatal
+                        torch_runs[mode] = None
+                        print(f"      torch mode {mode} failed: {type(e).__name__}: {e}")
+                    if torch_runs[mode]:
+                        print(f"      torch {dtype:4s} batch {batch:5d} mode {mode}: "
+                              f"{torch_runs[mode]:10.1f} samples/s", flush=True)  # fmt: skip
+                ok = {m: t for m, t in torch_runs.items() if t}
+                if ok:
+                    best = max(ok, key=ok.get)
+                    for r in group:
+                        r["torch_samples_per_s_by_mode"] = torch_runs
+                        r["torch_samples_per_s"] = ok[best]
+                        r["torch_mode"] = best
+                        r["jax_over_torch"] = r["samples_per_s"] / ok[best]
+                        print(f"      JAX depthwise {r['depthwise']} / PyTorch ({best}) = "
+                              f"{r['jax_over_torch']:.2f}x")  # fmt: skip
                 save()
     if args.data:
         batch = int(args.batch_sizes.split(",")[0])

@@ -72,8 +72,13 @@ def recon_loss(model, obs, goal, y, noise, beta=1.0):
     return (nll + beta * kl).mean()
 
 
-def benchmark(batch, height, width_px, width=1.0, bf16=True, steps=20, warmup=5, device="cuda"):
-    """Samples/s of the compiled train step on random data already on the device."""
+def benchmark(
+    batch, height, width_px, width=1.0, bf16=True, steps=20, warmup=5, device="cuda", mode=None
+):
+    """Samples/s of the compiled train step on random data already on the device.
+
+    mode: torch.compile mode; "reduce-overhead" replays the step as a CUDA graph, which removes
+    the per-kernel launch cost that bounds a small-batch step of ~60 conv layers."""
     torch.backends.cudnn.benchmark = True
     torch.backends.cuda.matmul.allow_tf32 = True
     torch.backends.cudnn.allow_tf32 = True
@@ -98,13 +103,20 @@ def benchmark(batch, height, width_px, width=1.0, bf16=True, steps=20, warmup=5,
         opt.step()
         return loss
 
-    step = torch.compile(step)
+    step = torch.compile(step, mode=mode)
+    mark = getattr(getattr(torch, "compiler", None), "cudagraph_mark_step_begin", None)
+
+    def run():
+        if mark is not None and mode == "reduce-overhead":
+            mark()  # a new iteration: earlier graph outputs may be overwritten
+        return step(obs_u8, goal_u8, y)
+
     for _ in range(warmup):
-        step(obs_u8, goal_u8, y)
+        run()
     torch.cuda.synchronize()
     t0 = time.perf_counter()
     for _ in range(steps):
-        loss = step(obs_u8, goal_u8, y)
+        loss = run()
     torch.cuda.synchronize()
     dt = (time.perf_counter() - t0) / steps
     assert torch.isfinite(loss).item()

@@ -1,5 +1,7 @@
 """Grain pipeline: labels against the files, determinism, resume, host sharding, cache, workers."""
 
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -152,6 +154,24 @@ def test_cache_gives_identical_batches(data_dir, tmp_path):
     for x, y in zip(plain, cached, strict=True):
         for k in x:
             np.testing.assert_array_equal(x[k], y[k])
+
+
+def test_cache_in_worker_processes_writes_the_same_arrays(data_dir, tmp_path):
+    import shutil
+
+    serial, parallel = tmp_path / "serial", tmp_path / "parallel"
+    shutil.copytree(data_dir, serial)
+    shutil.copytree(data_dir, parallel)
+    assert cache.write_cache(serial, HW) == (8, [])
+    assert cache.write_cache(parallel, HW, workers=2) == (8, [])
+    src, _ = pipeline.build_source(serial, MC, TC)
+    for path, steps in zip(src.paths, src.num_steps, strict=True):
+        rel = Path(path).relative_to(serial)
+        a = cache.open_cache(serial, path, int(steps), HW)
+        b = cache.open_cache(parallel, parallel / rel, int(steps), HW)
+        assert a is not None and b is not None
+        np.testing.assert_array_equal(a, b)
+        assert a[..., 0].std() > 0  # real frames, not zeros
 
 
 def test_worker_process_gives_the_same_batches(data_dir):

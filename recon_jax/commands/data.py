@@ -24,6 +24,13 @@ def add_parser(subparsers) -> None:
     c = sub.add_parser("cache", help="pre-decode frames at the model resolution (.npy per file)")
     c.add_argument("dir")
     c.add_argument("--image-size", default="160x120", help="WxH (default 160x120)")
+    c.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="decode in this many processes (default: in this one)",
+    )
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=run, data_func=_cache)
 
     r = sub.add_parser("import-rosbag", help="convert a ROS1/ROS2 bag to a RECON-layout file")
@@ -93,7 +100,9 @@ def _cache(args) -> int:
 
     if not Path(args.dir).is_dir():
         raise UserError(f"{args.dir}: no such data directory")
-    written, skipped = write_cache(args.dir, (h, w))
+    written, skipped = write_cache(
+        args.dir, (h, w), workers=args.workers, progress=not args.no_progress
+    )
     print(f"cached {written} file(s) at {w}x{h}; skipped {len(skipped)}")
     for f, r in skipped:
         print(f"  skipped {f}: {r}")

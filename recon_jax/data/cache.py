@@ -91,16 +91,54 @@ def write_file_cache(
     return out
 
 
-def write_cache(data_dir: str | Path, image_hw: tuple[int, int]) -> tuple[int, list]:
-    """Caches every good file under data_dir; returns (files written, [(file, reason)] skipped)."""
-    written, skipped = 0, []
-    for file in recon_h5.list_files(data_dir):
-        try:
-            index = recon_h5.index_file(file, check_images=False)
-            if open_cache(data_dir, file, index.num_steps, image_hw) is None:
-                write_file_cache(data_dir, file, image_hw, index.segments)
-            written += 1
-        except recon_h5.BadFileError as e:
-            log.warning("%s: skipped: %s", file, e)
-            skipped.append((str(file), str(e)))
-    return written, skipped
+def _cache_one(data_dir, file, image_hw) -> str | None:
+    """Caches one file unless a valid cache exists; returns the reason it was skipped, or None."""
+    try:
+        index = recon_h5.index_file(file, check_images=False)
+        if open_cache(data_dir, file, index.num_steps, image_hw) is None:
+            write_file_cache(data_dir, file, image_hw, index.segments)
+    except recon_h5.BadFileError as e:
+        return str(e)
+    return None
+
+
+def write_cache(
+    data_dir: str | Path, image_hw: tuple[int, int], workers: int = 0, progress: bool = False
+) -> tuple[int, list]:
+    """Caches every good file under data_dir; returns (files written, [(file, reason)] skipped).
+
+    workers > 1 decodes files in that many processes (spawned, so a parent that imported JAX is
+    safe); decoding is per file and CPU-bound, so it scales with cores. The files written are
+    the same either way. progress: a tqdm bar over files.
+    """
+    files = recon_h5.list_files(data_dir)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(files), desc="cache", unit="file")
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_cache_one, data_dir, f, image_hw) for f in files]
+            reasons = []
+            for fut in futures:
+                reasons.append(fut.result())
+                if bar is not None:
+                    bar.update(1)
+    else:
+        reasons = []
+        for f in files:
+            reasons.append(_cache_one(data_dir, f, image_hw))
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    skipped = []
+    for file, reason in zip(files, reasons, strict=True):
+        if reason is not None:
+            log.warning("%s: skipped: %s", file, reason)
+            skipped.append((str(file), reason))
+    return len(files) - len(skipped), skipped
