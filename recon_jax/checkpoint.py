@@ -258,3 +258,16 @@ def save_model_only(model, cfg: ModelConfig, directory: str | Path) -> Path:
         ),
     )
     return directory
+
+
+def save_agent(agent, cfg: ModelConfig, directory: str | Path, *, overwrite: bool = False) -> Path:
+    """save_model_only for a split AgentModel (e.g. the weights exploration fine-tuned), so
+    `recon navigate`, the export and the experiments can load it like any checkpoint.
+
+    overwrite: replace an existing directory (a rerun of the command that wrote it)."""
+    import shutil
+
+    directory = Path(directory)
+    if overwrite and directory.exists():
+        shutil.rmtree(directory)
+    return save_model_only(nnx.merge(agent.gd_eval, agent.params, agent.rest), cfg, directory)

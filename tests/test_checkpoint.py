@@ -53,6 +53,29 @@ def test_save_model_only_round_trip(model_dir):
     assert loaded.decoder_net.layers[0].bn.use_running_average  # eval mode
 
 
+def test_save_agent_round_trip_and_overwrite(model_dir, tmp_path):
+    """A split agent whose params moved (as fine-tuning moves them) saves and loads exactly."""
+    from recon_jax import agent_model as am
+
+    _, original = model_dir
+    agent = am.split_model(original)
+    agent = agent.replace(params=jax.tree.map(lambda x: x + 0.5, agent.params))
+    path = tmp_path / "finetuned"
+    ckpt.save_agent(agent, MODEL, path)
+    with pytest.raises(ValueError):  # orbax refuses to overwrite unless asked
+        ckpt.save_agent(agent, MODEL, path)
+    ckpt.save_agent(agent, MODEL, path, overwrite=True)
+    loaded, cfg = ckpt.load_model(path)
+    assert cfg == MODEL
+    want = leaves(agent.params)
+    got = leaves(nnx.state(loaded, nnx.Param))
+    for a, b in zip(want, got, strict=True):
+        np.testing.assert_array_equal(a, b)
+    stats = leaves(nnx.state(original, nnx.BatchStat))
+    for a, b in zip(stats, leaves(nnx.state(loaded, nnx.BatchStat)), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_train_state_and_iterator_round_trip(tmp_path):
     tcfg = TrainConfig(batch_size=2, seed=5)
     state = ts.init_train_state(MODEL, tcfg)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 
 def add_world_args(p, *, split_default="heldout") -> None:
@@ -255,6 +256,12 @@ def run(args: argparse.Namespace) -> int:
         "cycles": ex.cycles,
         "finetune_rounds": len(ex.finetune_losses),
     }
+    if ex.finetune_losses:  # the weights navigation used: keep them for `recon navigate`
+        from recon_jax.checkpoint import save_agent
+
+        extra["finetuned_checkpoint"] = str(
+            save_agent(ex.agent, mcfg, Path(args.out) / "finetuned", overwrite=True)
+        )
     title = f"RECON exploration, {spec.split} worlds (seed {spec.seed})"
     if shard is not None:
         extra.update(shard=args.shard, shard_worlds=only, shard_argv=sharded.strip_flags(args.argv))
