@@ -176,34 +176,60 @@ def policy_action(m, z, feats, max_linear, max_angular):
 # Fine-tuning on the collected segments (Alg. 1 line "Step L for gamma epochs").
 
 
-def sample_batch(buffer, key, batch_size):
+def sample_batch(buffer, key, batch_size, negative_fraction=0.0, negative_distance=40.0):
     """Relabelled (o_t, o_H, a_t, H - t) samples from a SegmentBuffer of all worlds.
 
     Segments are drawn with probability proportional to their length, then t uniformly in
     [0, length), so every stored step is equally likely. The goal is the segment's endpoint
     frame, the distance label its length minus t (paper: D_w = (o_t, o_H, a_t, H - t)).
+
+    negative_fraction (not in the paper; static): that share of samples instead takes its goal
+    from ANOTHER segment of the same world (any frame of it), labelled `negative_distance` steps
+    with no action target ("negative": True), as `recon train --same-file-negatives` does
+    offline. Segments alone only ever show goals under H steps away, so fine-tuning on them
+    teaches that every place of the world is near. A world with one segment so far gets none.
     """
     frames, actions, length = buffer.frames, buffer.actions, buffer.length
     n, s = length.shape
-    k_seg, k_t = jax.random.split(key)
+    k_seg, k_t, k_neg, k_oseg, k_ot = jax.random.split(key, 5)
     flat_len = length.reshape(-1).astype(jnp.float32)
     idx = jax.random.categorical(k_seg, jnp.log(flat_len), shape=(batch_size,))
     w, g = idx // s, idx % s
     seg_len = length[w, g]
     t = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * seg_len).astype(jnp.int32)
     t = jnp.minimum(t, seg_len - 1)
-    return {
+    batch = {
         "obs": frames[w, g, t],
         "goal": frames[w, g, seg_len],
         "action": actions[w, g, t],
         "distance": (seg_len - t).astype(jnp.float32),
     }
+    if not negative_fraction > 0:
+        return batch
+    # Another non-empty segment of the same world, uniformly, then a frame 0..length of it.
+    other = (length[w] > 0) & (jnp.arange(s)[None, :] != g[:, None])  # [B, S]
+    g2 = jax.random.categorical(k_oseg, jnp.where(other, 0.0, -jnp.inf))
+    len2 = length[w, g2]
+    t2 = jnp.floor(jax.random.uniform(k_ot, (batch_size,)) * (len2 + 1)).astype(jnp.int32)
+    neg = (jax.random.uniform(k_neg, (batch_size,)) < negative_fraction) & other.any(-1)
+    pick = lambda a, b: jnp.where(neg.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+    batch["goal"] = pick(frames[w, g2, jnp.minimum(t2, len2)], batch["goal"])
+    batch["distance"] = jnp.where(neg, jnp.float32(negative_distance), batch["distance"])
+    batch["negative"] = neg
+    return batch
 
 
-def make_finetune(optimizer: optax.GradientTransformation, *, batch_size: int, chunk: int):
+def make_finetune(
+    optimizer: optax.GradientTransformation,
+    *,
+    batch_size: int,
+    chunk: int,
+    negative_fraction: float = 0.0,
+    negative_distance: float = 40.0,
+):
     """A jitted `chunk`-step Adam loop on Eq. 2: (agent, opt_state, buffer, key, beta) ->
     (agent, opt_state, mean loss). Weights are shared across worlds: every step's batch mixes the
-    data of all worlds (one model for the whole sweep)."""
+    data of all worlds (one model for the whole sweep). negative_*: see sample_batch."""
 
     def loss_fn(params, rest, gd, batch, key, beta):
         # copy=True: fresh Variables at this trace level, so train-mode BatchNorm may update them.
@@ -217,7 +243,7 @@ def make_finetune(optimizer: optax.GradientTransformation, *, batch_size: int, c
         def step(carry, k):
             params, rest, opt = carry
             k_batch, k_loss = jax.random.split(k)
-            batch = sample_batch(buffer, k_batch, batch_size)
+            batch = sample_batch(buffer, k_batch, batch_size, negative_fraction, negative_distance)
             (loss, rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(
                 params, rest, agent.gd_train, batch, k_loss, beta
             )

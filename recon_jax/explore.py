@@ -398,7 +398,13 @@ def run_exploration(
     if cfg.finetune:
         optimizer = optax.adam(cfg.learning_rate)
         opt_state = optimizer.init(agent.params)
-        ft = am.make_finetune(optimizer, batch_size=cfg.finetune_batch, chunk=cfg.finetune_chunk)
+        ft = am.make_finetune(
+            optimizer,
+            batch_size=cfg.finetune_batch,
+            chunk=cfg.finetune_chunk,
+            negative_fraction=cfg.finetune_negative_fraction,
+            negative_distance=cfg.finetune_negative_distance,
+        )
     pieces = [[np.asarray(start_poses[i])[None]] for i in range(obs.shape[0])]
     losses, c = [], 0
     was_done = np.zeros(len(pieces), bool)

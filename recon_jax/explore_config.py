@@ -91,9 +91,18 @@ class ExploreConfig:
     edge_threshold: float = 20.0  # = TrainConfig.max_horizon: longer predictions extrapolate
     max_linear: float = 1.0  # m/s, robot limits used to clip the decoder's action
     max_angular: float = 1.0  # rad/s
-    beta: float = 1.0
+    # KL weight of fine-tuning. The paper's is 1, but it must match the beta the checkpoint was
+    # pretrained with (the shipped models: 0.01): at beta 1 the KL term pulls a beta-0.01
+    # posterior onto the prior within a few rounds (measured, RESULTS.md 1e).
+    beta: float = 0.01
     # fine-tuning (Eq. 2 on the collected data, weights shared across worlds)
     finetune: bool = True
+    # Not in the paper: this share of each fine-tuning batch pairs o_t with a frame of another
+    # segment of the same world, labelled finetune_negative_distance steps (am.sample_batch).
+    # Without it fine-tuning sees only goals under H steps away and learns that every place is
+    # near (measured, RESULTS.md 1e). 0 = the paper's rule.
+    finetune_negative_fraction: float = 0.25
+    finetune_negative_distance: float = 40.0  # = TrainConfig.negative_distance
     finetune_epochs: int = 10  # gamma
     finetune_every: int = 1  # cycles between fine-tuning rounds
     finetune_batch: int = 64

@@ -70,6 +70,41 @@ def test_sample_batch_relabels_segment_endpoints():
     np.testing.assert_allclose(freq, [4 / 9, 2 / 9, 3 / 9], atol=0.07)
 
 
+def test_sample_batch_negatives_come_from_another_segment_of_the_same_world():
+    h = 4
+    frames = np.zeros((2, 3, h + 1, 2, 2, 3), np.uint8)
+    for w in range(2):
+        for s in range(3):
+            for t in range(h + 1):
+                frames[w, s, t] = 10 * (3 * w + s) + t
+    actions = np.ones((2, 3, h, 2), np.float32)
+    length = np.array([[4, 0, 0], [2, 3, 4]], np.int32)  # world 0: one segment, no negatives
+    buf = E.SegmentBuffer(
+        jnp.asarray(frames), jnp.asarray(actions), jnp.asarray(length), jnp.zeros(2), jnp.zeros(2)
+    )
+    sample = jax.jit(am.sample_batch, static_argnums=(2, 3, 4))
+    b = sample(buf, jax.random.key(5), 2000, 0.5, 40.0)
+    obs = np.asarray(b["obs"])[:, 0, 0, 0].astype(int)
+    goal = np.asarray(b["goal"])[:, 0, 0, 0].astype(int)
+    neg = np.asarray(b["negative"])
+    seg, gseg, gt = obs // 10, goal // 10, goal % 10
+    world, gworld = seg // 3, gseg // 3
+    assert not neg[world == 0].any()  # world 0 has no other segment
+    assert abs(neg[world == 1].mean() - 0.5) < 0.05
+    np.testing.assert_array_equal(gworld[neg], world[neg])  # the same world ...
+    assert (gseg[neg] != seg[neg]).all()  # ... another segment of it
+    assert (gt[neg] <= length.reshape(-1)[gseg[neg]]).all()  # a stored frame of it
+    np.testing.assert_array_equal(np.asarray(b["distance"])[neg], 40.0)
+    # The positives are unchanged: segment endpoints, H - t.
+    pos = ~neg
+    seg_len = length.reshape(-1)[seg[pos]]
+    np.testing.assert_array_equal(goal[pos], 10 * seg[pos] + seg_len)
+    np.testing.assert_array_equal(np.asarray(b["distance"])[pos], seg_len - obs[pos] % 10)
+    # Without negatives the batch has no flag and equals the paper's relabelling.
+    b0 = sample(buf, jax.random.key(5), 64, 0.0, 40.0)
+    assert "negative" not in b0
+
+
 @pytest.fixture(scope="module")
 def oracle_setup():
     env = ToyEnv(2)

@@ -42,6 +42,16 @@ def add_parser(subparsers) -> None:
     p.add_argument("--nav-max-minutes", type=float, default=5.0, help="navigation time limit")
     p.add_argument("--no-finetune", action="store_true", help="no fine-tuning while exploring")
     p.add_argument(
+        "--finetune-beta", type=float, default=None,
+        help="KL weight of fine-tuning (default 0.01, the shipped models' pretraining beta; "
+        "the paper: 1)",
+    )  # fmt: skip
+    p.add_argument(
+        "--finetune-negatives", type=float, default=None,
+        help="share of fine-tuning samples whose goal is another segment of the same world, "
+        "labelled far (default 0.25; 0 = the paper's rule)",
+    )  # fmt: skip
+    p.add_argument(
         "--feasible-max-steps", type=float, default=None,
         help="goal also infeasible when predicted >= this many steps away (default: off, paper)",
     )  # fmt: skip
@@ -215,8 +225,17 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and not (math.isfinite(value) and value > 0):
             flag = "--" + name.replace("_", "-")
             raise UserError(f"{flag}: must be a finite number > 0 steps, got {value}")
+    for flag, value in (("--finetune-beta", args.finetune_beta),
+                        ("--finetune-negatives", args.finetune_negatives)):  # fmt: skip
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise UserError(f"{flag}: must be a finite number >= 0, got {value}")
+    if args.finetune_negatives is not None and args.finetune_negatives > 1:
+        raise UserError(f"--finetune-negatives: a share in [0, 1], got {args.finetune_negatives}")
+    finetune = {"beta": args.finetune_beta, "finetune_negative_fraction": args.finetune_negatives}
     overrides = {
-        k: v for k, v in {**thresholds, "feasible_max_steps": fmax}.items() if v is not None
+        k: v
+        for k, v in {**thresholds, "feasible_max_steps": fmax, **finetune}.items()
+        if v is not None
     }
     con = console()
     con.print(f"building {spec.num_worlds} worlds ({spec.split}) and the env ...")
