@@ -206,6 +206,11 @@ def main(argv=None):
     from recon_jax.models.goal_model import LatentGoalModel
 
     n_params = count_params(nnx.eval_shape(lambda: LatentGoalModel(model_cfg, rngs=nnx.Rngs(0))))
+    from recon_jax.models.mobilenet import multiply_adds
+
+    # Analytic FLOPs of one training sample: forward of both MobileNets (encoder on the
+    # 6-channel pair, decoder on o_t) x 3 (backward = input and weight gradients).
+    flop_per_sample = 3 * 2 * sum(multiply_adds(c, h, w, args.width) for c in (6, 3))
     results = {
         "device_kind": kind,
         "device_count": jax.device_count(),
@@ -215,6 +220,7 @@ def main(argv=None):
         "image_size": args.image_size,
         "width": args.width,
         "params": n_params,
+        "train_gflop_per_sample": flop_per_sample / 1e9,
         "train_step": [],
         "pipeline": [],
     }
@@ -248,7 +254,8 @@ def main(argv=None):
                 print(
                     f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:5s}: "
                     f"{r['samples_per_s']:10.1f} samples/s ({1e3 * r['step_s']:.2f} ms/step, "
-                    f"compile {r['compile_s']:.1f} s{roof}); loss {r['loss']:.3g}"
+                    f"compile {r['compile_s']:.1f} s, {r['analytic_tflops']:.3g} TFLOP/s{roof}); "
+                    f"loss {r['loss']:.3g}"
                     + (f", NON-FINITE from step {bad}" if bad is not None else ""),
                     flush=True,
                 )

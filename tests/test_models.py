@@ -58,3 +58,44 @@ def test_prior_logpdf_matches_scipy():
     z = jax.random.normal(jax.random.key(1), (5, 64))
     ref = multivariate_normal(mean=jnp.zeros(64), cov=jnp.eye(64)).logpdf(z)
     assert jnp.allclose(prior_logpdf(z), ref, atol=1e-3)
+
+
+def _grouped_conv(x, kernel, stride):
+    return jax.lax.conv_general_dilated(
+        x, kernel, (stride, stride), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        feature_group_count=x.shape[-1],
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("hw,stride", [((7, 9), 1), ((7, 9), 2), ((8, 8), 2), ((6, 5), 1)])
+def test_shifted_depthwise_equals_the_grouped_conv(hw, stride):
+    kx, kk = jax.random.split(jax.random.key(0))
+    x = jax.random.normal(kx, (2, *hw, 5))
+    kernel = jax.random.normal(kk, (3, 3, 1, 5))
+    want = _grouped_conv(x, kernel, stride)
+    got = mobilenet.shifted_depthwise(x, kernel, stride)
+    assert got.shape == want.shape
+    assert float(jnp.max(jnp.abs(got - want))) < 1e-5
+
+
+@pytest.mark.parametrize("mode", ["conv", "shift", "conv32"])
+def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
+    layer = mobilenet.ConvBN(8, 8, 3, 2, groups=8, rngs=nnx.Rngs(1))
+    x = jax.random.normal(jax.random.key(2), (2, 9, 11, 8))
+    monkeypatch.setenv("RECON_DEPTHWISE", "conv")
+    want = layer(x)
+    monkeypatch.setenv("RECON_DEPTHWISE", mode)
+    assert mobilenet.depthwise_mode() == mode
+    assert float(jnp.max(jnp.abs(layer(x) - want))) < 1e-5
+    # bf16 compute: conv32 runs the grouped conv in float32, the output stays bfloat16.
+    low = mobilenet.ConvBN(8, 8, 3, 2, groups=8, rngs=nnx.Rngs(1), dtype=jnp.bfloat16)
+    y = low(x)
+    assert y.dtype == jnp.bfloat16
+    assert float(jnp.max(jnp.abs(y.astype(jnp.float32) - want))) < 0.1
+
+
+def test_multiply_adds_match_the_mobilenet_paper():
+    # Howard et al. 2017, Table 8: 1.0 MobileNet-224 has 569M mult-adds, of which its 1024 x 1000
+    # classifier is 1.02M; at width 0.25, 41M (the classifier there: 0.26M).
+    assert abs(mobilenet.multiply_adds(3, 224, 224) - (569e6 - 1.024e6)) < 2e6
+    assert abs(mobilenet.multiply_adds(3, 224, 224, 0.25) - (41e6 - 0.256e6)) < 1e6

@@ -10,7 +10,10 @@ slow: fwd+bwd of one 3x3 depthwise layer at batch 64 took 160-470 ms as a groupe
 CI-sized CPU; same result within 1e-4). So on the CPU backend the depthwise layers compute that
 sum from the very same `nnx.Conv` kernel; on GPU/TPU they call the grouped conv (cuDNN).
 Parameters, checkpoints and the ONNX export are identical either way. RECON_DEPTHWISE=conv|shift
-overrides the choice (benchmarks).
+overrides the choice (benchmarks); RECON_DEPTHWISE=conv32 runs the grouped conv in float32 whatever
+the compute dtype. Why: on an H100 (cuDNN, jax 0.11.2) a bf16 train step with the grouped conv
+turns NaN at its third step, while the same step with shifted slices stays finite
+(docs/BENCHMARKS.md); conv32 keeps cuDNN's kernel but not its bf16 path.
 """
 
 from __future__ import annotations
@@ -46,11 +49,30 @@ def scaled(channels: int, width: float) -> int:
     return max(8, int(channels * width + 4) // 8 * 8)
 
 
-def _use_shifted_depthwise() -> bool:
+def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1.0) -> int:
+    """Multiply-adds of one forward pass of the conv layers (SAME padding, ceil(n / stride)).
+
+    The analytic count: XLA's cost analysis misses cuDNN convolutions on GPU (custom calls) and
+    over-counts grouped-convolution gradients on CPU. Batch norm, ReLU6 and the pool are
+    elementwise and not counted. At 224x224x3, width 1: 567.7M, the MobileNet paper's 569M
+    (which adds the 1M of its 1000-way classifier)."""
+    c = scaled(STEM_CHANNELS, width)
+    h, w = -(-height // 2), -(-width_px // 2)
+    total = h * w * c * 9 * in_channels
+    for cout_full, stride in MOBILENET_V1_BLOCKS:
+        cout = scaled(cout_full, width)
+        h, w = -(-h // stride), -(-w // stride)
+        total += h * w * c * 9 + h * w * c * cout  # depthwise 3x3, pointwise 1x1
+        c = cout
+    return total
+
+
+def depthwise_mode() -> str:
+    """ "shift" | "conv" | "conv32": RECON_DEPTHWISE, or by backend ("auto": shift on CPU)."""
     choice = os.environ.get("RECON_DEPTHWISE", "auto")
-    if choice in ("conv", "shift"):
-        return choice == "shift"
-    return jax.default_backend() == "cpu"
+    if choice in ("conv", "shift", "conv32"):
+        return choice
+    return "shift" if jax.default_backend() == "cpu" else "conv"
 
 
 def shifted_depthwise(x, kernel, stride: int):
@@ -102,8 +124,18 @@ class ConvBN(nnx.Module):
 
     def __call__(self, x):
         conv = self.conv
-        if conv.feature_group_count > 1 and _use_shifted_depthwise():
+        mode = depthwise_mode() if conv.feature_group_count > 1 else "conv"
+        if mode == "shift":
             y = shifted_depthwise(x.astype(conv.dtype), conv.kernel[...], conv.strides[0])
+        elif mode == "conv32":
+            y = lax.conv_general_dilated(
+                x.astype(jnp.float32),
+                conv.kernel[...].astype(jnp.float32),
+                conv.strides,
+                "SAME",
+                dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                feature_group_count=conv.feature_group_count,
+            ).astype(conv.dtype or x.dtype)
         else:
             y = conv(x)
         return jax.nn.relu6(self.bn(y))
