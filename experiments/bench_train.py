@@ -243,6 +243,7 @@ def main(argv=None):
                 r = bench_step(
                     model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise
                 )
+                r["analytic_tflops"] = r["samples_per_s"] * flop_per_sample / 1e12
                 results["train_step"].append(r)
                 group.append(r)
                 save()
