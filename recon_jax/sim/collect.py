@@ -28,6 +28,7 @@ import datetime as dt
 import io
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -297,25 +298,32 @@ def collect(
         run = jax.jit(rollout_fn(env, chunk_steps, walk))
         reset = jax.jit(env.reset)
         bar = _progress(len(todo) * n, progress, "collect")
-        for k in todo:
-            state = reset(jax.random.key(0), jnp.asarray(chunk_starts(worlds, seed, k)))
-            _, rec = run(state, world_keys(worlds, seed, k))
-            rec = jax.device_get(rec)
-            length = min(chunk_steps, steps - k * chunk_steps)
-            rec = {a: b[:length] for a, b in rec.items()}
-            for i in range(n):
-                if not names[k][i].exists():
-                    meta = {
-                        "family": worlds.family[i],
-                        "split": worlds.split,
-                        "seed": seed,
-                        "world_index": int(worlds.index[i]),
-                        "chunk": k,
-                        "control_hz": cfg.control_hz,
-                        "simulated": True,
-                    }
-                    write_file(names[k][i], rec, i, meta)
-                bar.update(1)
+        with ThreadPoolExecutor(max(1, min(16, os.cpu_count() or 1))) as pool:
+            for k in todo:
+                state = reset(jax.random.key(0), jnp.asarray(chunk_starts(worlds, seed, k)))
+                _, rec = run(state, world_keys(worlds, seed, k))
+                rec = jax.device_get(rec)
+                length = min(chunk_steps, steps - k * chunk_steps)
+                rec = {a: b[:length] for a, b in rec.items()}
+
+                def write(i, k=k, rec=rec):
+                    if not names[k][i].exists():
+                        meta = {
+                            "family": worlds.family[i],
+                            "split": worlds.split,
+                            "seed": seed,
+                            "world_index": int(worlds.index[i]),
+                            "chunk": k,
+                            "control_hz": cfg.control_hz,
+                            "simulated": True,
+                        }
+                        write_file(names[k][i], rec, i, meta)
+
+                # Threads: Pillow's JPEG encoder releases the GIL (the bulk of the host time; h5py
+                # serialises its own calls), and each file is a function of (rec, i) alone, so the
+                # files are the same in any order.
+                for _ in pool.map(write, range(n)):
+                    bar.update(1)
         bar.close()
     return [p for row in names for p in row]
 
