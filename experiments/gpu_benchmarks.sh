@@ -13,6 +13,11 @@
 # bf16nan     the bf16 batch-128 NaN of BENCHMARKS.md: loss and grad norm per step
 # traindiag   batch 128 bf16 with cuDNN's grouped conv against shifted slices for the depthwise
 #             layers, XLA's FLOP/byte counts, copy/matmul ceilings, PyTorch default and CUDA graphs
+# conv32      bf16 with the depthwise grouped conv in float32 (the NaN's candidate fix), batch
+#             128 and 512, beside f32
+# cmdbuf      the same step with XLA command buffers (CUDA graphs) over convolutions and custom
+#             calls too: the launch-bound batch-128 step is what CUDA graphs sped up 3.1x in
+#             PyTorch (BENCHMARKS.md run 4). Not yet run: XLA may reject a flag value.
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -39,6 +44,9 @@ for section in "$@"; do
     explore4k) run explore4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --fills early --out "$OUT/explore4k.json" ;;
     train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
     traindiag) run traindiag python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv,shift --ceilings --torch --torch-modes default,reduce-overhead --out "$OUT/traindiag.json" ;;
+    conv32) run conv32 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --out "$OUT/conv32.json" ;;
+    cmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes f32,bf16 --depthwise conv,conv32 --out "$OUT/cmdbuf.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
