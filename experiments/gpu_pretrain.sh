@@ -9,7 +9,8 @@
 # Needs MuJoCo, MJX, Warp and Grain importable (device image: ../shared/tools/device-wheels,
 # then PYTHONPATH=/tmp/site:$PWD). Defaults: 1,024 training-split worlds of 60 m, 480 commands
 # each in 4 files of 120 (491,520 frames at 64x48), seed 21 (not used by any shipped model's
-# data), trained on from INIT (the shipped CPU model) with experiments/configs/gpu_stage3.json.
+# data), trained on from INIT (the stage-2 CPU model) with experiments/configs/gpu_stage3.json:
+# the recipe of the shipped data/pretrained (data/README.md).
 # DEADLINE (default 560 s) shortens training so the whole script ends by then.
 # Rerunning with the same DATA skips the collection and cache (both resumable) and resumes
 # training from WORK's last checkpoint.
@@ -23,7 +24,7 @@ SEED=${SEED:-21}
 TRAIN_S=${TRAIN_S:-300}
 DEADLINE=${DEADLINE:-560}  # seconds from the start: training is cut short to end the call in time
 CONFIG=${CONFIG:-experiments/configs/gpu_stage3.json}
-INIT=${INIT:-data/pretrained}
+INIT=${INIT:-data/pretrained_stage2}
 mkdir -p "$OUT"
 LOG="$OUT/pretrain.log"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
