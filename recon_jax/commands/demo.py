@@ -1,7 +1,7 @@
 """`recon demo`: the main job on an embedded default, what `make demo` runs.
 
 1. The shipped pretrained model (data/pretrained, trained by the project's own pipeline: see
-   data/pretrained/README.md) explores a few held-out simulated worlds (Alg. 1) and navigates back
+   data/README.md) explores a few held-out simulated worlds (Alg. 1) and navigates back
    to their goals with the graph it built (Alg. 2): `recon explore` with small settings.
 2. The model is exported for the robot (`recon export`: ONNX + metadata, parity-checked).
 3. The shim (recon_jax.robot, no JAX) scores one goal photo of the run, to show the export works.
