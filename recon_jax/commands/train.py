@@ -50,7 +50,11 @@ def add_parser(subparsers):
         help="weight of the action log-likelihood terms (default 1, the paper's Eq. 2)",
     )
     p.add_argument("--seed", type=int, help="init / sampling / data seed (default 0)")
-    p.add_argument("--bf16", action="store_true", default=None, help="bfloat16 compute")
+    p.add_argument(
+        "--bf16", action="store_true", default=None,
+        help="bfloat16 compute. On an H100 the default depthwise grouped conv goes NaN in bf16; "
+        "RECON_DEPTHWISE=shift is finite but slower (docs/BENCHMARKS.md)",
+    )  # fmt: skip
     p.add_argument(
         "--no-bottleneck",
         action="store_true",
