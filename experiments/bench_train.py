@@ -129,9 +129,17 @@ def measure_ceilings():
 
     on_cpu = jax.default_backend() == "cpu"
     n_copy = (1 << 24) if on_cpu else (1 << 30)  # 64 MiB / 4 GiB of float32
-    x = jax.random.normal(jax.random.key(0), (n_copy,), jnp.float32)
-    t = timed(jax.jit(lambda a: a * 1.0001), x)
-    out = {"copy_tb_per_s": 2 * 4 * n_copy / t / 1e12}
+    # Donated and chained, so each call reuses its input's buffer: an undonated copy allocates a
+    # fresh 4 GiB output per call, which measured allocation, not bandwidth (0.55 TB/s on an
+    # H100, BENCHMARKS.md run 4).
+    scale = jax.jit(lambda a: a * 1.0001, donate_argnums=0)
+    x = jax.block_until_ready(scale(jax.random.normal(jax.random.key(0), (n_copy,), jnp.float32)))
+    reps = 10
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        x = scale(x)
+    jax.block_until_ready(x)
+    out = {"copy_tb_per_s": 2 * 4 * n_copy * reps / (time.perf_counter() - t0) / 1e12}
     n = 1024 if on_cpu else 8192
     for name, dt in (("bf16", jnp.bfloat16), ("f32", jnp.float32)):
         a = jax.random.normal(jax.random.key(1), (n, n), dt)
