@@ -24,9 +24,13 @@ import platform
 import time
 
 
-def bench_step(model_cfg, batch, bf16, steps, warmup, depthwise="auto"):
-    """depthwise: RECON_DEPTHWISE for this configuration (auto | conv | shift); the model reads
-    it when the step is traced, so each configuration compiles its own choice."""
+def bench_step(
+    model_cfg, batch, bf16, steps, warmup, depthwise="auto", pointwise="conv", profile_steps=0
+):
+    """depthwise / pointwise: RECON_DEPTHWISE (auto | conv | shift | conv32) and RECON_POINTWISE
+    (conv | dot) for this configuration; the model reads them when the step is traced, so each
+    configuration compiles its own choice. profile_steps > 0: after the timing, trace that many
+    more steps with jax.profiler and summarize the device's kernels (trace_summary.py)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -35,6 +39,7 @@ def bench_step(model_cfg, batch, bf16, steps, warmup, depthwise="auto"):
     from recon_jax.config import TrainConfig
 
     os.environ["RECON_DEPTHWISE"] = depthwise
+    os.environ["RECON_POINTWISE"] = pointwise
     train_cfg = TrainConfig(batch_size=batch, bf16=bf16)
     mesh = ts.data_mesh()
     jitted = ts.make_train_step(train_cfg, mesh)
@@ -67,6 +72,24 @@ def bench_step(model_cfg, batch, bf16, steps, warmup, depthwise="auto"):
         trace.append(metrics)
     jax.block_until_ready((state, metrics))
     per_step = (time.perf_counter() - t0) / steps
+    profile = None
+    if profile_steps:
+        import tempfile
+
+        import trace_summary
+
+        try:  # a profiler failure (e.g. no CUPTI) is recorded; the timing above is kept
+            with tempfile.TemporaryDirectory() as log_dir:
+                with jax.profiler.trace(log_dir):
+                    t1 = time.perf_counter()
+                    for _ in range(profile_steps):
+                        state, metrics = step(state, data, beta)
+                    jax.block_until_ready((state, metrics))
+                    traced_s = time.perf_counter() - t1
+                xspace = trace_summary.load(log_dir)
+                profile = trace_summary.summarize(xspace, profile_steps, traced_s)
+        except Exception as e:
+            profile = {"error": f"{type(e).__name__}: {e}", "device_planes": 0}
     # Per-step scalars, to see when and in which term a non-finite value first appears.
     trace = {k: [float(m[k]) for m in trace] for k in trace[0] if np.ndim(trace[0][k]) == 0}
     bad = [i for i, v in enumerate(trace.get("loss", [])) if not np.isfinite(v)]
@@ -74,6 +97,7 @@ def bench_step(model_cfg, batch, bf16, steps, warmup, depthwise="auto"):
         "batch_size": batch,
         "dtype": "bf16" if bf16 else "f32",
         "depthwise": depthwise,
+        "pointwise": pointwise,
         "step_s": per_step,
         "samples_per_s": batch / per_step,
         "warmup_s": first,
@@ -86,6 +110,7 @@ def bench_step(model_cfg, batch, bf16, steps, warmup, depthwise="auto"):
         "loss": float(metrics["loss"]),
         "first_nonfinite_step": bad[0] if bad else None,
         "trace": trace,
+        "profile": profile,
     }
 
 
@@ -197,6 +222,14 @@ def main(argv=None):
         help="comma-separated RECON_DEPTHWISE choices to time: auto | conv (grouped conv, "
         "cuDNN on GPU) | shift (sum of shifted slices)",
     )  # fmt: skip
+    p.add_argument(
+        "--pointwise", default="conv",
+        help="comma-separated RECON_POINTWISE choices: conv | dot (1x1 convs as matmuls)",
+    )  # fmt: skip
+    p.add_argument(
+        "--profile-steps", type=int, default=0,
+        help="trace this many extra steps per configuration and print where device time goes",
+    )  # fmt: skip
     p.add_argument("--ceilings", action="store_true", help="also measure copy and matmul roofs")
     args = p.parse_args(argv)
 
@@ -247,10 +280,14 @@ def main(argv=None):
     for dtype in args.dtypes.split(","):
         for batch in (int(b) for b in args.batch_sizes.split(",")):
             group = []
-            for depthwise in args.depthwise.split(","):
+            variants = [
+                (d, pw) for d in args.depthwise.split(",") for pw in args.pointwise.split(",")
+            ]
+            for depthwise, pointwise in variants:
                 r = bench_step(
-                    model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise
-                )
+                    model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise,
+                    pointwise, args.profile_steps,
+                )  # fmt: skip
                 r["analytic_tflops"] = r["samples_per_s"] * flop_per_sample / 1e12
                 results["train_step"].append(r)
                 group.append(r)
@@ -261,13 +298,18 @@ def main(argv=None):
                     roof = (f", XLA counts {r['achieved_tflops']:.3g} TFLOP/s "
                             f"{r['achieved_tb_per_s']:.3g} TB/s")  # fmt: skip
                 print(
-                    f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:5s}: "
+                    f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:6s} "
+                    f"pointwise {pointwise:4s}: "
                     f"{r['samples_per_s']:10.1f} samples/s ({1e3 * r['step_s']:.2f} ms/step, "
                     f"compile {r['compile_s']:.1f} s, {r['analytic_tflops']:.3g} TFLOP/s{roof}); "
                     f"loss {r['loss']:.3g}"
                     + (f", NON-FINITE from step {bad}" if bad is not None else ""),
                     flush=True,
                 )
+                if r["profile"] is not None:
+                    import trace_summary
+
+                    print(trace_summary.format_summary(r["profile"]), flush=True)
             if args.torch:
                 import sys
 
@@ -295,7 +337,7 @@ def main(argv=None):
                         r["torch_samples_per_s"] = ok[best]
                         r["torch_mode"] = best
                         r["jax_over_torch"] = r["samples_per_s"] / ok[best]
-                        print(f"      JAX depthwise {r['depthwise']} / PyTorch ({best}) = "
+                        print(f"      JAX {r['depthwise']}/{r['pointwise']} / PyTorch ({best}) = "
                               f"{r['jax_over_torch']:.2f}x")  # fmt: skip
                 save()
     if args.data:

@@ -15,6 +15,8 @@
 #             layers, XLA's FLOP/byte counts, copy/matmul ceilings, PyTorch default and CUDA graphs
 # conv32      bf16 with the depthwise grouped conv in float32 (the NaN's candidate fix), batch
 #             128 and 512, beside f32
+# kernels     bf16 with conv32 depthwise layers, pointwise as cuDNN conv and as dot (GEMM),
+#             batch 128 and 512, each with a 5-step profile by kernel (trace_summary.py)
 # cmdbuf      the same step with XLA command buffers (CUDA graphs) over convolutions and custom
 #             calls too: the launch-bound batch-128 step is what CUDA graphs sped up 3.1x in
 #             PyTorch (BENCHMARKS.md run 4). Not yet run: XLA may reject a flag value.
@@ -45,8 +47,11 @@ for section in "$@"; do
     train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
     traindiag) run traindiag python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv,shift --ceilings --torch --torch-modes default,reduce-overhead --out "$OUT/traindiag.json" ;;
     conv32) run conv32 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --out "$OUT/conv32.json" ;;
+    kernels) run kernels python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/kernels.json" ;;
     cmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
-        run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes f32,bf16 --depthwise conv,conv32 --out "$OUT/cmdbuf.json" ;;
+        run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/cmdbuf.json" ;;
+    nocmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
+        run nocmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise dot --out "$OUT/nocmdbuf.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac

@@ -25,6 +25,7 @@ import graph_edges  # noqa: E402
 import nonstationary  # noqa: E402
 import table1  # noqa: E402
 import table2  # noqa: E402
+import trace_summary  # noqa: E402
 
 from recon_jax import baselines as B  # noqa: E402
 from recon_jax.errors import UserError  # noqa: E402
@@ -277,3 +278,45 @@ def test_graph_edge_report_by_hand():
     assert r["far_pairs_as_edges"] == pytest.approx(2 / 3)  # 12 and 18 < 20
     assert r["near_pairs_as_edges"] == pytest.approx(0.5)
     assert r["by_true_distance"]["1.5-3 m"] == {"pairs": 1, "median_steps": 30.0}
+
+
+def test_trace_summary_by_hand():
+    from jax.profiler import ProfileData
+
+    # Two steps. Stream 1: a 2 us cuDNN conv at t=0 and a 1 us fusion at t=5 us; stream 2: a
+    # 1.5 us GEMM at t=1 us (inside the conv's interval from 1 to 2 us). The "XLA Ops" line
+    # repeats kernels by HLO op and must not be counted. Kernel time 4.5 us / 2 steps; busy =
+    # [0, 2.5) + [5, 6) = 3.5 us / 2 steps; wall 10 us / 2 steps.
+    space = """
+    planes { name: "/device:GPU:0"
+      lines { id: 1 name: "Stream #13(Compute)" timestamp_ns: 0
+        events { metadata_id: 1 offset_ps: 0 duration_ps: 2000000 }
+        events { metadata_id: 2 offset_ps: 5000000 duration_ps: 1000000 } }
+      lines { id: 2 name: "Stream #14(Compute)" timestamp_ns: 0
+        events { metadata_id: 3 offset_ps: 1000000 duration_ps: 1500000 } }
+      lines { id: 3 name: "XLA Ops" timestamp_ns: 0
+        events { metadata_id: 4 offset_ps: 0 duration_ps: 9000000 } }
+      event_metadata { key: 1 value { id: 1 name: "sm90_xmma_fprop_implicit_gemm_conv" } }
+      event_metadata { key: 2 value { id: 2 name: "loop_add_fusion" } }
+      event_metadata { key: 3 value { id: 3 name: "sm90_xmma_gemm_bf16bf16" } }
+      event_metadata { key: 4 value { id: 4 name: "custom-call.3" } }
+    }
+    planes { name: "/host:CPU" }
+    """
+    s = trace_summary.summarize(ProfileData.from_text_proto(space), steps=2, wall_s=10e-6)
+    assert s["device_planes"] == 1
+    assert s["kernels_per_step"] == 1.5
+    assert s["kernel_ms_per_step"] == pytest.approx(0.00225)
+    assert s["busy_ms_per_step"] == pytest.approx(0.00175)
+    assert s["wall_ms_per_step"] == pytest.approx(0.005)
+    assert s["busy_fraction"] == pytest.approx(0.35)
+    assert s["by_class_ms_per_step"] == pytest.approx(
+        {"convolution": 0.001, "fusion": 0.0005, "gemm": 0.00075}
+    )
+    top = s["top_kernels"]
+    assert [k["name"] for k in top] == [
+        "sm90_xmma_fprop_implicit_gemm_conv", "sm90_xmma_gemm_bf16bf16", "loop_add_fusion"
+    ]  # fmt: skip
+    assert [k["share"] for k in top] == pytest.approx([2 / 4.5, 1.5 / 4.5, 1 / 4.5])
+    assert trace_summary.kernel_class("memcpy32_post") == "copy"
+    assert "35%" in trace_summary.format_summary(s)

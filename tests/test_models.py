@@ -94,6 +94,30 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     assert float(jnp.max(jnp.abs(y.astype(jnp.float32) - want))) < 0.1
 
 
+def test_pointwise_as_dot_computes_the_same_layer(monkeypatch):
+    layer = mobilenet.ConvBN(6, 10, 1, 1, rngs=nnx.Rngs(3))
+    x = jax.random.normal(jax.random.key(4), (2, 5, 7, 6))
+    monkeypatch.setenv("RECON_POINTWISE", "conv")
+    want = layer(x)
+    monkeypatch.setenv("RECON_POINTWISE", "dot")
+    got = layer(x)
+    assert got.shape == want.shape == (2, 5, 7, 10)
+    assert float(jnp.max(jnp.abs(got - want))) < 1e-5
+    layer.eval()  # (no batch-statistics update while tracing)
+    program = str(jax.make_jaxpr(lambda v: layer(v))(x))
+    assert "dot_general" in program and "conv_general" not in program
+    # Strided or 3x3 layers keep the convolution whatever the setting.
+    stem = mobilenet.ConvBN(3, 4, 3, 2, rngs=nnx.Rngs(5))
+    x3 = x[..., :3]
+    monkeypatch.setenv("RECON_POINTWISE", "conv")
+    ref = stem(x3)
+    monkeypatch.setenv("RECON_POINTWISE", "dot")
+    assert float(jnp.max(jnp.abs(stem(x3) - ref))) == 0.0
+    monkeypatch.setenv("RECON_POINTWISE", "gemm")
+    with pytest.raises(ValueError, match="RECON_POINTWISE"):
+        mobilenet.pointwise_mode()
+
+
 def test_multiply_adds_match_the_mobilenet_paper():
     # Howard et al. 2017, Table 8: 1.0 MobileNet-224 has 569M mult-adds, of which its 1024 x 1000
     # classifier is 1.02M; at width 0.25, 41M (the classifier there: 0.26M).

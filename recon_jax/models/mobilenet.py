@@ -75,6 +75,18 @@ def depthwise_mode() -> str:
     return "shift" if jax.default_backend() == "cpu" else "conv"
 
 
+def pointwise_mode() -> str:
+    """ "conv" | "dot": RECON_POINTWISE (default conv). "dot" computes the 1x1 convolutions as
+    a matmul over pixels from the same nnx.Conv kernel. Why: on the GPU XLA hands convolutions
+    to cuDNN as custom calls, which break its command buffers (CUDA graphs), while dots become
+    cuBLAS or Triton GEMMs that XLA can capture and fuse with their neighbours; the batch-128
+    train step is launch-bound (BENCHMARKS.md run 4)."""
+    choice = os.environ.get("RECON_POINTWISE", "conv")
+    if choice not in ("conv", "dot"):
+        raise ValueError(f"RECON_POINTWISE must be conv or dot, not {choice!r}")
+    return choice
+
+
 def shifted_depthwise(x, kernel, stride: int):
     """3x3 (any k) depthwise conv with SAME padding as a sum of strided slices.
 
@@ -124,8 +136,16 @@ class ConvBN(nnx.Module):
 
     def __call__(self, x):
         conv = self.conv
-        mode = depthwise_mode() if conv.feature_group_count > 1 else "conv"
-        if mode == "shift":
+        if conv.feature_group_count > 1:
+            mode = depthwise_mode()
+        elif conv.kernel_size == (1, 1) and conv.strides == (1, 1):
+            mode = "dot" if pointwise_mode() == "dot" else "conv"
+        else:
+            mode = "conv"
+        if mode == "dot":
+            dtype = conv.dtype or x.dtype
+            y = jnp.dot(x.astype(dtype), conv.kernel[0, 0].astype(dtype))
+        elif mode == "shift":
             y = shifted_depthwise(x.astype(conv.dtype), conv.kernel[...], conv.strides[0])
         elif mode == "conv32":
             y = lax.conv_general_dilated(
