@@ -32,6 +32,7 @@ N x S x (H + 1) x frame (buffer).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -99,6 +100,7 @@ def measure(n, size, args):
     cfg = ep.explore_config(
         capacity=args.capacity, horizon_s=args.horizon_s, buffer_segments=args.buffer_segments,
         finetune_batch=args.finetune_batch, finetune_chunk=1, association_chunk=args.chunks[0],
+        association_dtype=args.association_dtype,
     )  # fmt: skip
     p = cfg.params()
     key = jax.random.key(0)
@@ -111,6 +113,7 @@ def measure(n, size, args):
     t_first_cycle = time.perf_counter() - t0
     r = args.repeats
     res = {"worlds": n, "size": f"{size[0]}x{size[1]}", "capacity": cfg.capacity,
+           "association_dtype": cfg.association_dtype,
            "horizon": cfg.horizon, "compile_cycle_s": t_first_cycle,
            "association_chunk_used": am.effective_chunk(
                n, cfg.capacity, cfg.association_chunk, 2, (size[1], size[0]),
@@ -135,10 +138,8 @@ def measure(n, size, args):
 
     def assoc(a, s, chunk):  # the association / expansion work of explore.cycle, no env
         m = a.acting()
-        g = s.graph
-        nodes = lambda o, f, dirs: am.node_pairs_chunked(
-            m, o, f, g.node_obs, g.valid, chunk, dirs, cfg.association_max_pixels
-        )
+        cfg_c = dataclasses.replace(cfg, association_chunk=chunk)
+        nodes = lambda o, f, dirs: E.graph_pairs(cfg_c, m, o, f, s.graph, dirs)
         start = nodes(s.obs, m.obs_features(s.obs), ("to",))
         return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
 
@@ -185,6 +186,10 @@ def main() -> int:
         "--association-chunk", default="16", help="comma-separated slot chunk sizes C to time "
         "association with (0 = all slots in one call); the first one is used by the cycle",
     )  # fmt: skip
+    ap.add_argument(
+        "--association-dtype", default="float32", choices=("float32", "bfloat16"),
+        help="compute dtype of association and graph expansion (ExploreConfig)",
+    )  # fmt: skip
     ap.add_argument("--assoc-only", action="store_true", help="time the association only")
     ap.add_argument(
         "--fills", default="early,half,full", help="graph fills to time association at "
@@ -225,7 +230,7 @@ def main() -> int:
             print(
                 f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
                 f"{r['steps_per_s_ft']:>11.0f}   (cycle compile {r['compile_cycle_s']:.0f} s, "
-                f"chunk C = {r['association_chunk_used']}, "
+                f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
                 f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world)",
                 flush=True,
             )

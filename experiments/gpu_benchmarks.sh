@@ -8,6 +8,7 @@
 # sim         env steps/s with the camera, 1k/4k/16k worlds, 64x48 and 160x120   (~4 min, H100)
 # explore64   exploration loop with its time split, 256/1024/4096 worlds, 64x48
 # explore160  the same at 160x120, 1024/256 worlds, association timed at the early fill only
+# explore160bf16 / explore64bf16   the same with association in bfloat16 (ExploreConfig.association_dtype)
 # explore4k   64x48 at 4,096 worlds (association chunk capped by association_max_pixels)
 # train       train step at the paper config, JAX vs the PyTorch reference, bf16 and f32
 # bf16nan     the bf16 batch-128 NaN of BENCHMARKS.md: loss and grad norm per step
@@ -43,6 +44,8 @@ for section in "$@"; do
     sim16k) run sim16k python -u experiments/bench_sim.py --worlds 4096,16384 --sizes 64x48,160x120 --steps 32 ;;
     explore64) run explore64 python -u experiments/bench_explore.py --worlds 256,1024,4096 --image-size 64x48 ;;
     explore160) run explore160 python -u experiments/bench_explore.py --worlds 1024,256 --image-size 160x120 --fills early --out "$OUT/explore160.json" ;;
+    explore160bf16) run explore160bf16 python -u experiments/bench_explore.py --worlds 1024,256 --image-size 160x120 --fills early --association-dtype bfloat16 --out "$OUT/explore160bf16.json" ;;
+    explore64bf16) run explore64bf16 python -u experiments/bench_explore.py --worlds 1024 --image-size 64x48 --fills early --association-dtype bfloat16 --out "$OUT/explore64bf16.json" ;;
     explore4k) run explore4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --fills early --out "$OUT/explore4k.json" ;;
     train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
     traindiag) run traindiag python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv,shift --ceilings --torch --torch-modes default,reduce-overhead --out "$OUT/traindiag.json" ;;

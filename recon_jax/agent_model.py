@@ -47,6 +47,20 @@ def split_model(model: nnx.Module) -> AgentModel:
     return AgentModel(gd_eval=gd_eval, gd_train=gd_train, params=params, rest=rest)
 
 
+def with_compute_dtype(m, dtype):
+    """A copy of the NNX goal model m whose layers compute in dtype (bfloat16 for association):
+    the same parameters and statistics, cast per call by each layer; outputs stay float32 (the
+    model casts its heads' outputs). Call inside jit: the copy is made while tracing. A model
+    that is not an nnx.Module (a hand-built oracle) is returned as it is."""
+    if not isinstance(m, nnx.Module) or jnp.dtype(dtype) == jnp.dtype(getattr(m, "dtype", None)):
+        return m
+    copy = nnx.merge(*nnx.split(m))  # a new object: m itself keeps its dtype for the policy
+    for _, module in nnx.iter_graph(copy):
+        if isinstance(module, nnx.Module) and hasattr(module, "dtype"):
+            module.dtype = dtype
+    return copy
+
+
 def encode_distance(m, obs, goal, feats):
     """obs, goal: [B, H, W, 3]; feats: [B, F] decoder features of obs.
 

@@ -97,7 +97,10 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
 
 def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions):
     """am.node_pairs_chunked between obs [N, ...] and every used slot of graph [N, ...], in the
-    configured chunks (association_chunk, capped by association_max_pixels)."""
+    configured chunks (association_chunk, capped by association_max_pixels), computed in
+    association_dtype."""
+    if cfg.association_dtype != "float32":
+        m = am.with_compute_dtype(m, jnp.dtype(cfg.association_dtype))
     return am.node_pairs_chunked(
         m, obs, feats, graph.node_obs, graph.valid, cfg.association_chunk, directions,
         cfg.association_max_pixels,

@@ -57,6 +57,11 @@ class ExploreConfig:
     # pixels (am.effective_chunk): 32,768 pairs of 64x48, what 1,024 worlds at C = 16 use and
     # an H100 ran; 4,096 worlds at C = 16 (131,072 pairs) ran out of its memory. <= 0: no cap.
     association_max_pixels: int = 32768 * 64 * 48
+    # Compute dtype of association and graph expansion (the encoder over o_t x every node):
+    # "bfloat16" halves the activations' bytes and uses the GPU's bf16 tensor cores; the
+    # parameters stay float32 and the distances come back as float32. Its error against
+    # float32 is measured in tests/test_explore.py and by bench_explore --association-dtype.
+    association_dtype: str = "float32"
     # Not in the paper: while the subgoal is an image (the goal in exploration's goal mode, a
     # graph node or the goal in navigation), take its latent afresh from p(z | o_t, o_g) at every
     # control step instead of once per subgoal: closed-loop steering at an image. The stop test
@@ -111,6 +116,12 @@ class ExploreConfig:
         100  # cap per round: gamma epochs of a growing buffer grow without bound
     )
     learning_rate: float = 1e-4
+
+    def __post_init__(self):
+        if self.association_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"association_dtype must be float32 or bfloat16, not {self.association_dtype!r}"
+            )
 
     @property
     def horizon(self) -> int:

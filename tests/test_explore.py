@@ -399,3 +399,49 @@ def test_goal_servo_re_encodes_the_goal_latent_every_step():
     # (~1.6 s at 1 rad/s) and drives the rest of the cycle.
     assert ends[False] == pytest.approx(3.0, abs=0.05)
     assert ends[True] < 2.2
+
+
+def test_bfloat16_association_stays_within_its_tolerance():
+    """association_dtype="bfloat16" on the shipped model: the same associated nodes, distances
+    within 10% + 0.25 steps of float32 and posterior means within 0.25 (the stated tolerance;
+    measured here: up to 0.8 steps at 10 steps, 0.1 at 3.5, against the stop threshold
+    delta1 = 4), float32 outputs."""
+    from pathlib import Path
+
+    from recon_jax.checkpoint import load_model
+
+    model, mcfg = load_model(Path(__file__).resolve().parents[1] / "data" / "pretrained")
+    agent = am.split_model(model)
+    env = ToyEnv(3)
+    key_nodes, key_obs = jax.random.split(jax.random.key(7))
+    graph = jax.vmap(lambda _: G.init_graph(6, mcfg.image_shape))(jnp.arange(3))
+    poses = jax.random.uniform(key_nodes, (3, 6, 3), minval=-4.0, maxval=4.0)
+    graph = graph.replace(
+        node_obs=jax.vmap(env.render)(poses),
+        valid=jnp.arange(6)[None] < jnp.array([[6], [4], [1]]),
+    )
+    obs = env.render(jax.random.uniform(key_obs, (3, 3), minval=-4.0, maxval=4.0))
+
+    def pairs(dtype):
+        cfg = dataclasses.replace(CFG, association_dtype=dtype, association_chunk=0)
+        run = lambda a, o, g: E.graph_pairs(cfg, a.acting(), o, a.acting().obs_features(o), g,
+                                            ("to", "from"))  # fmt: skip
+        return jax.jit(run)(agent, obs, graph), jax.make_jaxpr(run)(agent, obs, graph)
+
+    (ref, program32), (low, program16) = pairs("float32"), pairs("bfloat16")
+    assert "bf16" in str(program16) and "bf16" not in str(program32)
+    valid = np.asarray(graph.valid)
+    for (mu32, _, d32), (mu16, _, d16) in zip(ref, low, strict=True):
+        assert d16.dtype == jnp.float32 and mu16.dtype == jnp.float32
+        d32, d16 = np.asarray(d32)[valid], np.asarray(d16)[valid]
+        assert np.all(np.isfinite(d16))
+        assert np.all(np.abs(d16 - d32) <= 0.1 * np.abs(d32) + 0.25), (d32, d16)
+        err = np.abs(np.asarray(mu16) - np.asarray(mu32))[valid]
+        # Posterior means: norms ~2.5 here; measured error up to 0.15 per component.
+        assert err.max() < 0.25
+    # The associated vertex (nearest valid node) is the same in every world.
+    to32, to16 = np.asarray(ref[0][2]), np.asarray(low[0][2])
+    masked = lambda d: np.where(valid, d, np.inf).argmin(axis=1)
+    assert (masked(to16) == masked(to32)).all()
+    with pytest.raises(ValueError, match="association_dtype"):
+        E.ExploreConfig(association_dtype="float16")

@@ -35,7 +35,7 @@ def add_parser(subparsers):
     p.add_argument("--delta1", default="4")
     p.add_argument("--delta2", default="15")
     p.add_argument("--eps", default="0.01")
-    p.add_argument("--beta", default="1")
+    p.add_argument("--beta", default="0.01", help="fine-tuning KL weight (ExploreConfig.beta)")
     p.add_argument("--horizon-s", default="5")
     p.add_argument("--methods", default="recon")
     p.add_argument("--time-limit-s", type=float, default=1200.0)
