@@ -116,6 +116,13 @@ def save_episode_map(path, worlds, i, *, goal_image, explore_traj=None, nav_traj
     ax_goal.imshow(np.asarray(goal_image))
     ax_goal.set_title("goal image")
     ax_goal.axis("off")
+    # The legend goes under the goal image, where it cannot hide the start or goal markers
+    # (in the map's corner it covered them when the route ran there).
+    handles, labels = ax_map.get_legend_handles_labels()
+    ax_map.get_legend().remove()
+    ax_goal.legend(
+        handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.03), fontsize=8, ncol=2
+    )
     if result is not None:
         parts = [f"success {result['success']}"]
         for key, name in (("exploration_time_s", "explore"), ("navigation_time_s", "navigate")):
