@@ -426,10 +426,11 @@ def test_bfloat16_association_stays_within_its_tolerance():
         cfg = dataclasses.replace(CFG, association_dtype=dtype, association_chunk=0)
         run = lambda a, o, g: E.graph_pairs(cfg, a.acting(), o, a.acting().obs_features(o), g,
                                             ("to", "from"))  # fmt: skip
-        return jax.jit(run)(agent, obs, graph), jax.make_jaxpr(run)(agent, obs, graph)
+        lowered = jax.jit(run).lower(agent, obs, graph)  # traced once: program text and run
+        return lowered.compile()(agent, obs, graph), lowered.as_text()
 
     (ref, program32), (low, program16) = pairs("float32"), pairs("bfloat16")
-    assert "bf16" in str(program16) and "bf16" not in str(program32)
+    assert "bf16" in program16 and "bf16" not in program32
     valid = np.asarray(graph.valid)
     for (mu32, _, d32), (mu16, _, d16) in zip(ref, low, strict=True):
         assert d16.dtype == jnp.float32 and mu16.dtype == jnp.float32
