@@ -52,7 +52,7 @@ def with_compute_dtype(m, dtype):
     the same parameters and statistics, cast per call by each layer; outputs stay float32 (the
     model casts its heads' outputs). Call inside jit: the copy is made while tracing. A model
     that is not an nnx.Module (a hand-built oracle) is returned as it is."""
-    if not isinstance(m, nnx.Module) or jnp.dtype(dtype) == jnp.dtype(getattr(m, "dtype", None)):
+    if not isinstance(m, nnx.Module) or getattr(m, "dtype", None) == jnp.dtype(dtype):
         return m
     copy = nnx.merge(*nnx.split(m))  # a new object: m itself keeps its dtype for the policy
     for _, module in nnx.iter_graph(copy):

@@ -99,8 +99,7 @@ def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directio
     """am.node_pairs_chunked between obs [N, ...] and every used slot of graph [N, ...], in the
     configured chunks (association_chunk, capped by association_max_pixels), computed in
     association_dtype."""
-    if cfg.association_dtype != "float32":
-        m = am.with_compute_dtype(m, jnp.dtype(cfg.association_dtype))
+    m = am.with_compute_dtype(m, cfg.association_dtype)  # m itself if already in that dtype
     return am.node_pairs_chunked(
         m, obs, feats, graph.node_obs, graph.valid, cfg.association_chunk, directions,
         cfg.association_max_pixels,

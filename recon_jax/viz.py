@@ -64,8 +64,11 @@ def _zoom(ax, points, margin=3.0, size_m=None):
     ax.set_ylim(c[1] - half, c[1] + half)
 
 
-def plot_episode(ax, worlds, i, *, explore_traj=None, nav_traj=None, graph=None, zoom=True):
-    """World i's map with the runs and graph on top (metres). Returns ax."""
+def plot_episode(
+    ax, worlds, i, *, explore_traj=None, nav_traj=None, graph=None, zoom=True, legend=True
+):
+    """World i's map with the runs and graph on top (metres). legend=False leaves the legend
+    to the caller (ax.get_legend_handles_labels()). Returns ax."""
     from matplotlib.collections import LineCollection
 
     from recon_jax.sim.render_tools import plot_world_map
@@ -101,7 +104,8 @@ def plot_episode(ax, worlds, i, *, explore_traj=None, nav_traj=None, graph=None,
         pts.append(tr[:, :2])
     if zoom:
         _zoom(ax, np.concatenate(pts), size_m=worlds.size_m)
-    ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+    if legend:
+        ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
     return ax
 
 
@@ -112,14 +116,15 @@ def save_episode_map(path, worlds, i, *, goal_image, explore_traj=None, nav_traj
     plt, (fig, (ax_map, ax_goal)) = _figure(
         1, 2, figsize=(11, 6), dpi=110, gridspec_kw={"width_ratios": [2, 1]}
     )
-    plot_episode(ax_map, worlds, i, explore_traj=explore_traj, nav_traj=nav_traj, graph=graph)
+    plot_episode(
+        ax_map, worlds, i, explore_traj=explore_traj, nav_traj=nav_traj, graph=graph, legend=False
+    )
     ax_goal.imshow(np.asarray(goal_image))
     ax_goal.set_title("goal image")
     ax_goal.axis("off")
     # The legend goes under the goal image, where it cannot hide the start or goal markers
     # (in the map's corner it covered them when the route ran there).
     handles, labels = ax_map.get_legend_handles_labels()
-    ax_map.get_legend().remove()
     ax_goal.legend(
         handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.03), fontsize=8, ncol=2
     )

@@ -42,19 +42,26 @@ def test_prior_tail_prob_matches_chi2():
     assert float(am.prior_tail_prob(2 * jnp.ones(64))) < 1e-2
 
 
+def _numbered_buffer(actions, length):
+    """A SegmentBuffer of N worlds x S segments, horizon H (from actions [N, S, H, 2]) whose
+    frames carry their own address: pixel value = 10 * global segment id + time index."""
+    n, s, h = actions.shape[:3]
+    frames = np.zeros((n, s, h + 1, 2, 2, 3), np.uint8)
+    for w in range(n):
+        for g in range(s):
+            for t in range(h + 1):
+                frames[w, g, t] = 10 * (s * w + g) + t
+    return E.SegmentBuffer(
+        jnp.asarray(frames), jnp.asarray(actions), jnp.asarray(length), jnp.zeros(n), jnp.zeros(n)
+    )
+
+
 def test_sample_batch_relabels_segment_endpoints():
     # Two worlds x two segments, horizon 4; frame value = 10 * segment id + time index.
     h = 4
-    frames = np.zeros((2, 2, h + 1, 2, 2, 3), np.uint8)
-    for w in range(2):
-        for s in range(2):
-            for t in range(h + 1):
-                frames[w, s, t] = 10 * (2 * w + s) + t
     actions = np.arange(2 * 2 * h * 2, dtype=np.float32).reshape(2, 2, h, 2)
     length = np.array([[4, 0], [2, 3]], np.int32)  # segment (0, 1) empty
-    buf = E.SegmentBuffer(
-        jnp.asarray(frames), jnp.asarray(actions), jnp.asarray(length), jnp.zeros(2), jnp.zeros(2)
-    )
+    buf = _numbered_buffer(actions, length)
     b = jax.jit(am.sample_batch, static_argnums=2)(buf, jax.random.key(3), 512)
     obs = np.asarray(b["obs"])[:, 0, 0, 0].astype(int)
     goal = np.asarray(b["goal"])[:, 0, 0, 0].astype(int)
@@ -72,16 +79,9 @@ def test_sample_batch_relabels_segment_endpoints():
 
 def test_sample_batch_negatives_come_from_another_segment_of_the_same_world():
     h = 4
-    frames = np.zeros((2, 3, h + 1, 2, 2, 3), np.uint8)
-    for w in range(2):
-        for s in range(3):
-            for t in range(h + 1):
-                frames[w, s, t] = 10 * (3 * w + s) + t
     actions = np.ones((2, 3, h, 2), np.float32)
     length = np.array([[4, 0, 0], [2, 3, 4]], np.int32)  # world 0: one segment, no negatives
-    buf = E.SegmentBuffer(
-        jnp.asarray(frames), jnp.asarray(actions), jnp.asarray(length), jnp.zeros(2), jnp.zeros(2)
-    )
+    buf = _numbered_buffer(actions, length)
     sample = jax.jit(am.sample_batch, static_argnums=(2, 3, 4))
     b = sample(buf, jax.random.key(5), 2000, 0.5, 40.0)
     obs = np.asarray(b["obs"])[:, 0, 0, 0].astype(int)

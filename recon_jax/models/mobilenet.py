@@ -139,7 +139,7 @@ class ConvBN(nnx.Module):
         if conv.feature_group_count > 1:
             mode = depthwise_mode()
         elif conv.kernel_size == (1, 1) and conv.strides == (1, 1):
-            mode = "dot" if pointwise_mode() == "dot" else "conv"
+            mode = pointwise_mode()
         else:
             mode = "conv"
         if mode == "dot":
