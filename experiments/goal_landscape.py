@@ -68,6 +68,7 @@ def main() -> int:
     p.add_argument("--radius", type=float, default=8.0, help="grid radius around the goal (m)")
     p.add_argument("--spacing", type=float, default=1.0, help="grid spacing (m)")
     p.add_argument("--delta1", type=float, default=4.0, help="stop threshold (steps)")
+    p.add_argument("--eps", type=float, default=1e-2, help="feasibility threshold on r(z)")
     p.add_argument("--batch", type=int, default=64, help="frames rendered per call")
     args = p.parse_args()
 
@@ -89,12 +90,14 @@ def main() -> int:
     goal_imgs = render_at(ep.env, goals)
 
     @jax.jit
-    def score(obs, goal):
+    def score(obs, goal, key):
         m = agent.acting()
         feats = m.obs_features(obs)
-        mean, _, d = am.encode_distance(m, obs, goal, feats)
+        mean, log_std, d = am.encode_distance(m, obs, goal, feats)
         dec, _ = m.decode_features(mean, feats)
-        return d, dec[:, 0], dec[:, 1]
+        # Alg. 1's feasibility r(z) > eps on a sampled latent, as the agent tests it
+        z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        return d, dec[:, 0], dec[:, 1], am.prior_tail_prob(z)
 
     # One env holding `batch` copies of every world renders `batch` poses of each world per
     # call: one compile for the whole run (a start_episode function is compiled per env).
@@ -107,6 +110,7 @@ def main() -> int:
         for i in range(n)
     ]
     res = [{"goal_heading": [], "facing_goal": []} for _ in range(n)]
+    key = jax.random.key(args.seed)
     for a in range(0, max(len(xy) for xy, _, _ in grids), bsz):
         chunk = []  # per world: (poses facing the goal's heading, poses facing the goal, count)
         for xy, yaw_goal, yaw_face in grids:
@@ -122,8 +126,9 @@ def main() -> int:
             rows = slice(i * bsz, (i + 1) * bsz)
             gimg = np.repeat(goal_imgs[i : i + 1], bsz, 0)
             for name, frames in (("goal_heading", fg[rows]), ("facing_goal", ff[rows])):
-                d, v, w = (np.asarray(x)[:k] for x in score(jnp.asarray(frames), gimg))
-                res[i][name].append(np.stack([d, v, w], -1))
+                key, sub = jax.random.split(key)
+                d, v, w, tail = (np.asarray(x)[:k] for x in score(jnp.asarray(frames), gimg, sub))
+                res[i][name].append(np.stack([d, v, w, tail], -1))
 
     report, pooled = {"checkpoint": args.checkpoint, "worlds": []}, []
     for i, (xy, yaw_goal, yaw_face) in enumerate(grids):
@@ -132,7 +137,9 @@ def main() -> int:
         bearing = wrap(yaw_face - yaw_goal)  # where the goal lies seen from the goal heading
         rec = {"world": i, "family": ep.worlds.family[i], "points": len(xy)}
         for name, arr in r.items():
-            rec[name] = distance_stats(arr[:, 0], true, args.delta1, per_world=True)
+            rec[name] = distance_stats(
+                arr[:, 0], true, args.delta1, per_world=True, tail=arr[:, 3], eps=args.eps
+            )
         rec["turns_towards_goal"] = turns_towards(r["goal_heading"][:, 2], bearing)
         rec["v_facing_goal"] = float(np.mean(r["facing_goal"][:, 1]))
         report["worlds"].append(rec)
@@ -144,7 +151,8 @@ def main() -> int:
     bearing = np.concatenate([b for _, b, _ in pooled])
     summary = {
         name: distance_stats(
-            np.concatenate([r[name][:, 0] for _, _, r in pooled]), true, args.delta1
+            np.concatenate([r[name][:, 0] for _, _, r in pooled]), true, args.delta1,
+            tail=np.concatenate([r[name][:, 3] for _, _, r in pooled]), eps=args.eps,
         )  # fmt: skip
         for name in ("goal_heading", "facing_goal")
     }
@@ -158,9 +166,11 @@ def main() -> int:
     return 0
 
 
-def distance_stats(d, true, delta1, per_world=False) -> dict:
+def distance_stats(d, true, delta1, per_world=False, tail=None, eps=1e-2) -> dict:
     """Spearman of predicted d vs true distance (m) and how often d < delta1 fires within the
-    success radius and beyond 3 m; per world also the mean predictions there."""
+    success radius and beyond 3 m; per world also the mean predictions there. With `tail` (the
+    prior tail probability of a sampled goal latent) also how often the latent is feasible
+    (tail > eps) and how often the agent's whole stop test (feasible and d < delta1) fires."""
     from scipy.stats import spearmanr
 
     near, far = true <= SUCCESS_RADIUS_M, true > 3.0
@@ -170,6 +180,14 @@ def distance_stats(d, true, delta1, per_world=False) -> dict:
         "stop_near": mean_or_none(d[near] < delta1),
         "stop_beyond_3m": float(np.mean(d[far] < delta1)),
     }
+    if tail is not None:
+        feasible, stop = tail > eps, (tail > eps) & (d < delta1)
+        out.update(
+            feasible_near=mean_or_none(feasible[near]),
+            feasible_beyond_3m=float(np.mean(feasible[far])),
+            agent_stop_near=mean_or_none(stop[near]),
+            agent_stop_beyond_3m=float(np.mean(stop[far])),
+        )
     if per_world:
         out.update(d_near=mean_or_none(d[near]), d_beyond_3m=float(np.mean(d[far])))
     return out

@@ -221,6 +221,8 @@ def json_ready(result: dict) -> tuple[dict, dict]:
     arrays of ARRAY_KEYS) of one result."""
 
     def plain(v):
+        if v is None:  # a measure with no value (first_within_radius_s of a far run)
+            return None
         if isinstance(v, bool | np.bool_):
             return bool(v)
         if isinstance(v, int | np.integer):

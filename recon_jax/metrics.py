@@ -10,6 +10,8 @@ Definitions (paper Sec. 5 and reference/recon-family.md section 4):
   short of the goal as a success.
 - SCT_i = S_i * T*_i / max(C_i, T*_i), with T* from planner.plan_time on the true map, C_i the
   completion time (capped at the time limit on failure; a failure scores 0 anyway). In [0, 1].
+- Closest approach: the least ground-truth distance to the goal over a run, and when it first
+  came within the success radius: tells a goal passed unrecognised from one never approached.
 - Area covered: the area of grid cells whose centre lies within `radius` of the trajectory
   polyline (the segments between recorded poses, not only the poses themselves).
 """
@@ -37,6 +39,21 @@ def first_reach_step(positions, goal_xy, radius=SUCCESS_RADIUS_M):
     p = np.asarray(positions, np.float64)[:, :2]
     hit = np.hypot(p[:, 0] - goal_xy[0], p[:, 1] - goal_xy[1]) < radius
     return int(np.argmax(hit)) if hit.any() else -1
+
+
+def closest_approach(positions, goal_xy, dt, radius=SUCCESS_RADIUS_M) -> dict:
+    """How near a run came to the goal, whatever the agent believed: the least distance (m) of
+    any pose to the goal, and the simulated time (s) of the first pose within `radius` (None if
+    none). A run that passed within the radius without stopping failed at recognising the goal,
+    not at reaching it. positions: [T, >=2], pose k at time k * dt.
+    """
+    p = np.asarray(positions, np.float64)[:, :2]
+    d = np.hypot(p[:, 0] - goal_xy[0], p[:, 1] - goal_xy[1])
+    first = first_reach_step(p, goal_xy, radius)
+    return {
+        "closest_approach_m": float(d.min()),
+        "first_within_radius_s": None if first < 0 else first * float(dt),
+    }
 
 
 def sct(success, completion_time, t_star) -> float:

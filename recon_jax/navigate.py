@@ -337,6 +337,7 @@ def episode_result(
         "exploration_time_s": me["time_s"],
         "explore_sct": me["sct"],
         "believed_at_goal": bool(ex.stopped[i]),
+        **metrics.closest_approach(ex.trajectories[i], goal_pose[:2], cfg.dt),
         "graph_nodes": int(g_i.num_nodes),
         "overflow": bool(g_i.overflow),
         "area_covered_m2": metrics.area_covered(

@@ -21,6 +21,7 @@ sys.path.insert(0, str(REPO / "experiments"))
 import common  # noqa: E402
 import coverage  # noqa: E402
 import eval_distance  # noqa: E402
+import goal_landscape  # noqa: E402
 import graph_edges  # noqa: E402
 import nonstationary  # noqa: E402
 import table1  # noqa: E402
@@ -260,6 +261,20 @@ def test_stop_test_report_by_hand():
     # delta1 = 4: near {1, 4.5, 2}: 2 of 3 stop; 4-8 {3, 9}: 1 of 2; 9+ {3.5}: 1; far 3.9: 1 of 4
     assert r["4"] == pytest.approx({"d_le_3": 2 / 3, "d_4_8": 0.5, "d_ge_9": 1.0, "far": 0.25})
     assert r["7"] == pytest.approx({"d_le_3": 1.0, "d_4_8": 0.5, "d_ge_9": 1.0, "far": 0.5})
+
+
+def test_goal_landscape_stop_test_by_hand():
+    # 3 poses within the success radius, 2 beyond 3 m (1 between, counted in neither).
+    true = np.array([0.5, 1.0, 1.4, 2.0, 4.0, 8.0])
+    d = np.array([2.0, 3.0, 9.0, 1.0, 3.5, 20.0])  # fires near at 0 and 1, beyond 3 m at 4
+    tail = np.array([0.5, 0.001, 0.5, 0.5, 0.5, 0.5])  # pose 1's latent is infeasible
+    s = goal_landscape.distance_stats(d, true, 4.0, per_world=True, tail=tail, eps=1e-2)
+    assert s["stop_near"] == pytest.approx(2 / 3) and s["stop_beyond_3m"] == 0.5
+    assert s["feasible_near"] == pytest.approx(2 / 3) and s["feasible_beyond_3m"] == 1.0
+    assert s["agent_stop_near"] == pytest.approx(1 / 3) and s["agent_stop_beyond_3m"] == 0.5
+    assert s["d_near"] == pytest.approx(14 / 3) and s["d_beyond_3m"] == pytest.approx(11.75)
+    # ranks of d 2 3 5 1 4 6 against 1..6: sum of squared differences 16, 1 - 6 * 16 / 210
+    assert s["spearman"] == pytest.approx(19 / 35)
 
 
 def test_graph_edge_report_by_hand():

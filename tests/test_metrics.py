@@ -115,6 +115,15 @@ def test_episode_metrics_success_and_failure():
     assert metrics.first_reach_step(pos, (9.0, 0.0)) == -1
 
 
+def test_closest_approach_by_hand():
+    # Passes (3, 1) at 1 m from the goal (3, 0) at t = 0.5 s, then drives away.
+    pos = np.array([[0.0, 1.0], [1.5, 1.0], [3.0, 1.0], [6.0, 1.0]])
+    c = metrics.closest_approach(pos, (3.0, 0.0), dt=0.25)
+    assert c == {"closest_approach_m": pytest.approx(1.0), "first_within_radius_s": 0.5}
+    far = metrics.closest_approach(pos, (3.0, 4.0), dt=0.25, radius=1.5)
+    assert far == {"closest_approach_m": pytest.approx(3.0), "first_within_radius_s": None}
+
+
 def test_area_covered_disc_and_stripe():
     shape, origin = (100, 100), (0.0, 0.0)
     # One point at a cell centre, radius 5 cells: lattice points with i^2 + j^2 <= 25 -> 81 cells.

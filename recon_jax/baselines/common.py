@@ -35,6 +35,8 @@ RESULT_KEYS = (
     "sct",
     "explore_sct",
     "believed_at_goal",
+    "closest_approach_m",
+    "first_within_radius_s",
     "graph_nodes",
     "overflow",
     "area_covered_m2",
@@ -135,6 +137,7 @@ def score_episodes(
                 "sct": mn["sct"],
                 "explore_sct": me["sct"],
                 "believed_at_goal": bool(believed[i]),
+                **metrics.closest_approach(explore_traj[i], goal_poses[i, :2], cfg.dt),
                 "graph_nodes": 0 if g_i is None else int(g_i.num_nodes),
                 "overflow": False if g_i is None else bool(g_i.overflow),
                 "area_covered_m2": metrics.area_covered(

@@ -159,7 +159,10 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
     cols = [("world", "world", "{}"), ("family", "family", "{}"),
             ("goal_distance_m", "goal (m)", "{:.1f}"), ("success", "success", "{}")]  # fmt: skip
     if explore:
-        cols += [("exploration_time_s", "explore (s)", "{:.1f}"),
+        # found: stopped at the goal while exploring; closest: how near exploration came to it
+        cols += [("explore_success", "found", "{}"),
+                 ("exploration_time_s", "explore (s)", "{:.1f}"),
+                 ("closest_approach_m", "closest (m)", "{:.1f}"),
                  ("graph_nodes", "nodes", "{}")]  # fmt: skip
     cols += [("navigation_time_s", "navigate (s)", "{:.1f}"), ("sct", "SCT", "{:.2f}"),
              ("t_star_s", "T* (s)", "{:.1f}")]  # fmt: skip
@@ -175,7 +178,7 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
     for k, _, f in cols[2:]:
         vals = [float(r[k]) for r in rows if r.get(k) is not None]
         # a success rate, not a bool; a mean node count, not an int
-        f = "{:.2f}" if k == "success" else ("{:.1f}" if f == "{}" else f)
+        f = "{:.2f}" if k in ("success", "explore_success") else ("{:.1f}" if f == "{}" else f)
         mean[k] = fmt(f, float(np.mean(vals))) if vals else "-"
     table.add_section()
     table.add_row(f"mean ({len(rows)})", "", *(mean[k] for k, _, _ in cols[2:]), style="bold")
