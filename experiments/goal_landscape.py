@@ -151,8 +151,11 @@ def main() -> int:
     bearing = np.concatenate([b for _, b, _ in pooled])
     summary = {
         name: distance_stats(
-            np.concatenate([r[name][:, 0] for _, _, r in pooled]), true, args.delta1,
-            tail=np.concatenate([r[name][:, 3] for _, _, r in pooled]), eps=args.eps,
+            np.concatenate([r[name][:, 0] for _, _, r in pooled]),
+            true,
+            args.delta1,
+            tail=np.concatenate([r[name][:, 3] for _, _, r in pooled]),
+            eps=args.eps,
         )  # fmt: skip
         for name in ("goal_heading", "facing_goal")
     }
