@@ -1,6 +1,7 @@
 """`recon sweep` grid bookkeeping: groups (traced points batched), keys, resume file, plot."""
 
 import json
+import math
 
 import pytest
 
@@ -10,7 +11,7 @@ from recon_jax.errors import UserError
 
 def test_groups_batch_traced_points_and_split_static_ones():
     grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01, 0.1, 1.0],
-            "beta": [1.0], "horizon_s": [2.0, 5.0]}  # fmt: skip
+            "feasible_max_steps": [math.inf], "beta": [1.0], "horizon_s": [2.0, 5.0]}  # fmt: skip
     gs = S.groups(["recon", "ecr"], grid)
     # One batched run per (method, beta, H); each holds every (delta1, delta2, eps) point.
     assert len(gs) == 2 * 1 * 2
@@ -20,7 +21,11 @@ def test_groups_batch_traced_points_and_split_static_ones():
     keys = {S.point_key(m, p) for m, _, pts in gs for p in pts}
     assert len(keys) == 2 * 2 * 6  # all distinct
     assert S.point_key("recon", gs[0][2][0]) == (
-        "method=recon,delta1=2,delta2=15,eps=0.01,beta=1,horizon_s=2"
+        "method=recon,delta1=2,delta2=15,eps=0.01,feasible_max_steps=inf,beta=1,horizon_s=2"
+    )
+    # sweep.json stores an infinite setting as null; the key is the same either way.
+    assert S.point_key("recon", {**gs[0][2][0], "feasible_max_steps": None}) == S.point_key(
+        "recon", gs[0][2][0]
     )
 
 
@@ -45,13 +50,16 @@ def test_mean_and_plot(tmp_path):
     m = S.mean_row(rows)
     assert m == {"success": 0.5, "sct": 0.25, "exploration_time_s": 20.0,
                  "navigation_time_s": 3.0, "explore_success": 0.5}  # fmt: skip
-    grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01], "beta": [1.0],
-            "horizon_s": [5.0]}  # fmt: skip
+    # Two swept settings, one of them with an infinite value (stored as null).
+    grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01],
+            "feasible_max_steps": [10.0, math.inf], "beta": [1.0], "horizon_s": [5.0]}  # fmt: skip
     pts = {}
     for d1 in (2.0, 4.0):
-        p = {"method": "recon", "delta1": d1, "delta2": 15.0, "eps": 0.01, "beta": 1.0,
-             "horizon_s": 5.0, "mean": m}  # fmt: skip
-        pts[S.point_key("recon", p)] = p
+        for fmax in (10.0, None):
+            p = {"method": "recon", "delta1": d1, "delta2": 15.0, "eps": 0.01,
+                 "feasible_max_steps": fmax, "beta": 1.0, "horizon_s": 5.0, "mean": m}  # fmt: skip
+            pts[S.point_key("recon", p)] = p
+    assert len(pts) == 4
     S.plot({"points": pts}, grid, tmp_path / "sweep.png")
     assert (tmp_path / "sweep.png").stat().st_size > 1000
     json.dumps(pts)  # JSON-ready

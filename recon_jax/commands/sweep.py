@@ -1,11 +1,11 @@
 """`recon sweep`: a grid of exploration settings x methods over batched sim worlds.
 
-Vectorisation: delta1, delta2 and eps are TRACED (ExploreParams): every grid point of them gets
-its own copy of the worlds in ONE batched env (per-world [N] params), so a whole (method, beta,
-H) group runs as one compiled program. beta is traced too but fine-tuning shares one model
-across the batch, so each beta is its own run (no recompile). H (horizon_s) sets array shapes
-(static): each value recompiles. Grid points batched together also share the fine-tuned
-weights, as worlds already do.
+Vectorisation: delta1, delta2, eps and feasible_max_steps are TRACED (ExploreParams): every
+grid point of them gets its own copy of the worlds in ONE batched env (per-world [N] params), so
+a whole (method, beta, H) group runs as one compiled program. beta is traced too but
+fine-tuning shares one model across the batch, so each beta is its own run (no recompile).
+H (horizon_s) sets array shapes (static): each value recompiles. Grid points batched together
+also share the fine-tuned weights, as worlds already do.
 
 Output: OUT/sweep.json ({"points": {key: {...settings, "results": [...], "mean": {...}}}}) and
 OUT/sweep.png (success / SCT / exploration time against each swept parameter). Resumable: a
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 from pathlib import Path
 
@@ -35,6 +36,10 @@ def add_parser(subparsers):
     p.add_argument("--delta1", default="4")
     p.add_argument("--delta2", default="15")
     p.add_argument("--eps", default="0.01")
+    p.add_argument(
+        "--feasible-max-steps", default="inf",
+        help="goal also infeasible when predicted >= this many steps away (inf: off, the paper)",
+    )  # fmt: skip
     p.add_argument("--beta", default="0.01", help="fine-tuning KL weight (ExploreConfig.beta)")
     p.add_argument("--horizon-s", default="5")
     p.add_argument("--methods", default="recon")
@@ -45,9 +50,16 @@ def add_parser(subparsers):
     return p
 
 
-TRACED = ("delta1", "delta2", "eps")
+TRACED = ("delta1", "delta2", "eps", "feasible_max_steps")
 OUTER = ("beta", "horizon_s")
-METRICS = ("success", "sct", "exploration_time_s", "navigation_time_s", "explore_success")
+METRICS = (
+    "success",
+    "sct",
+    "exploration_time_s",
+    "navigation_time_s",
+    "explore_success",
+    "closest_approach_m",
+)
 
 
 def floats(text: str, flag: str) -> list[float]:
@@ -63,7 +75,17 @@ def floats(text: str, flag: str) -> list[float]:
 
 
 def point_key(method: str, setting: dict) -> str:
-    return ",".join([f"method={method}"] + [f"{k}={setting[k]:g}" for k in TRACED + OUTER])
+    return ",".join([f"method={method}"] + [f"{k}={_value(setting[k]):g}" for k in TRACED + OUTER])
+
+
+def _value(v) -> float:
+    """A setting as a float: sweep.json stores an infinite setting (feasible_max_steps off) as
+    null, since JSON has no infinity."""
+    return math.inf if v is None else float(v)
+
+
+def _stored(v: float):
+    return v if math.isfinite(v) else None
 
 
 def groups(methods, grid: dict[str, list[float]]):
@@ -102,7 +124,7 @@ def save(path: Path, data: dict) -> None:
 def mean_row(rows: list[dict]) -> dict:
     import numpy as np
 
-    return {k: float(np.mean([float(r[k]) for r in rows])) for k in METRICS}
+    return {k: float(np.mean([float(r[k]) for r in rows])) for k in METRICS if k in rows[0]}
 
 
 def plot(data: dict, grid: dict, path: Path) -> None:
@@ -116,12 +138,17 @@ def plot(data: dict, grid: dict, path: Path) -> None:
     pts = list(data["points"].values())
     for j, k in enumerate(swept):
         for method in sorted({p["method"] for p in pts}):
-            mine = sorted((p for p in pts if p["method"] == method), key=lambda p: p[k])
+            mine = sorted((p for p in pts if p["method"] == method), key=lambda p: _value(p[k]))
+            xs = sorted({_value(p[k]) for p in mine})
+            # An infinite setting (a test switched off) has no place on a number line: then
+            # the values are evenly spaced and labelled.
+            at = xs if all(map(math.isfinite, xs)) else list(range(len(xs)))
             for i, metric in enumerate(("success", "sct", "exploration_time_s")):
-                xs = sorted({p[k] for p in mine})
-                ys = [sum(p["mean"][metric] for p in mine if p[k] == x)
-                      / sum(1 for p in mine if p[k] == x) for x in xs]  # fmt: skip
-                axes[i, j].plot(xs, ys, "o-", label=method)
+                ys = [sum(p["mean"][metric] for p in mine if _value(p[k]) == x)
+                      / sum(1 for p in mine if _value(p[k]) == x) for x in xs]  # fmt: skip
+                axes[i, j].plot(at, ys, "o-", label=method)
+                if at is not xs:
+                    axes[i, j].set_xticks(at, [f"{x:g}" for x in xs])
                 axes[i, j].set_xlabel(k)
                 axes[i, j].set_ylabel(metric)
     axes[0, 0].legend()
@@ -145,6 +172,8 @@ def run(args) -> int:
 
     methods = B.parse_methods(args.methods)
     grid = {k: floats(getattr(args, k), k.replace("_", "-")) for k in TRACED + OUTER}
+    if any(not v > 0 for v in grid["feasible_max_steps"]):
+        raise UserError(f"--feasible-max-steps: must be > 0 steps, got {args.feasible_max_steps}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "sweep.json"
@@ -184,7 +213,8 @@ def run(args) -> int:
             rows = [B.summary_row(r) for r in res_all[j * args.worlds : (j + 1) * args.worlds]]
             rows = [{kk: (v.item() if isinstance(v, np.generic) else v) for kk, v in r.items()}
                     for r in rows]  # fmt: skip
-            data["points"][k] = {"method": method.name, **s, "results": rows,
+            stored = {kk: _stored(v) for kk, v in s.items()}
+            data["points"][k] = {"method": method.name, **stored, "results": rows,
                                  "mean": mean_row(rows)}  # fmt: skip
             print(k, data["points"][k]["mean"])
         save(path, data)
