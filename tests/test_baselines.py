@@ -72,9 +72,10 @@ def all_results(setup):
     rng = np.random.default_rng(1)
     cal = [np.asarray(env.render(jnp.asarray(rng.uniform(-4, 4, (16, 3)), jnp.float32)))
            for _ in range(2)]  # fmt: skip
-    log = []
+    log, progress = [], []
     for name, m in METHODS.items():
         opts = {
+            "progress": lambda phase, c, s, out, name=name: progress.append((name, phase, c)),
             "ans": ans.ANSConfig(resolution=0.5, max_range=6.0),
             "ppo": ppo.PPOConfig(rollout_steps=4, epochs=2, minibatches=2, hidden=16),
             "calibration": cal,
@@ -82,7 +83,7 @@ def all_results(setup):
         }
         out[name] = m.run(env, agents[m.bottleneck], CFG, jax.random.key(0), STARTS, GOALS, maps,
                           options=opts)  # fmt: skip
-    out["_ppo_log"] = log
+    out["_ppo_log"], out["_progress"] = log, progress
     return out
 
 
@@ -94,6 +95,12 @@ def test_every_method_yields_the_same_sane_result_dicts(setup, all_results):
     # PPO trained (both RL methods log one update per rollout) with finite losses and rewards.
     log = all_results.pop("_ppo_log")
     assert len(log) >= 2 and all(np.isfinite([e["loss"], e["reward"]]).all() for e in log)
+    # The graph methods report every cycle of both phases to options["progress"].
+    progress = all_results.pop("_progress")
+    for name in ("recon", "ecr", "ving", "reactive", "vanilla_sampling"):
+        for phase, cycles in (("explore", CFG.max_cycles), ("navigate", CFG.nav_max_cycles)):
+            seen = [c for n, ph, c in progress if n == name and ph == phase]
+            assert seen and seen == list(range(1, len(seen) + 1)) and len(seen) <= cycles
     for name, results in all_results.items():
         assert len(results) == 2
         for r in results:

@@ -9,7 +9,9 @@ over the same batched env (recon_jax.sim.env.BatchedEnv or a stand-in with its i
 the same ExploreConfig time limits and control rate, and the same scoring (`score_episodes`),
 so that Table 1 compares like with like. The result keys are exactly those of
 navigate.run_episodes (plus "method"); methods without a topological graph report
-graph_nodes = 0 and graph = None.
+graph_nodes = 0 and graph = None. options may hold "worlds" and "families" (labels for the
+results), "progress" (episodes.progress_log: the graph methods report their cycles to it) and
+method-specific entries (ppo: "log", a list that collects its training updates).
 """
 
 from __future__ import annotations

@@ -33,11 +33,23 @@ from recon_jax import navigate as N
 from recon_jax.baselines.common import score_episodes
 
 
+def _phase_log(options, phase):
+    """options["progress"](phase, cycle, state, outputs) (episodes.progress_log), bound to a
+    phase."""
+    log = options.get("progress")
+    return None if log is None else (lambda *a: log(phase, *a))
+
+
 def _episode(name, env, agent, cfg, key, starts, goals, maps, params, options):
     options = options or {}
     k_exp, k_nav = jax.random.split(key)
-    ex = E.run_exploration(env, agent, cfg, k_exp, starts, goals, params=params)
-    nav = N.run_navigation(env, ex.agent, ex.state.graph, cfg, k_nav, starts, goals, params=params)
+    ex = E.run_exploration(
+        env, agent, cfg, k_exp, starts, goals, params=params, log=_phase_log(options, "explore")
+    )
+    nav = N.run_navigation(
+        env, ex.agent, ex.state.graph, cfg, k_nav, starts, goals, params=params,
+        log=_phase_log(options, "navigate"),
+    )  # fmt: skip
     return score_episodes(
         cfg, name, starts, goals, maps, ex.trajectories, ex.steps, nav.trajectories, nav.steps,
         graphs=ex.state.graph, believed=ex.stopped, worlds=options.get("worlds"),
@@ -64,9 +76,14 @@ def run_reactive(env, agent, cfg, key, starts, goals, maps, *, params=None, opti
     # capacity 1: the start node only (never read; keeps the per-cycle encoder batch small).
     cfg = dataclasses.replace(cfg, use_graph=False, capacity=1)
     k_exp, k_nav = jax.random.split(key)
-    ex = E.run_exploration(env, agent, cfg, k_exp, starts, goals, params=params)
+    ex = E.run_exploration(
+        env, agent, cfg, k_exp, starts, goals, params=params, log=_phase_log(options, "explore")
+    )
     nav_cfg = dataclasses.replace(cfg, time_limit_s=cfg.nav_time_limit_s, finetune=False)
-    nav = E.run_exploration(env, ex.agent, nav_cfg, k_nav, starts, goals, params=params)
+    nav = E.run_exploration(
+        env, ex.agent, nav_cfg, k_nav, starts, goals, params=params,
+        log=_phase_log(options, "navigate"),
+    )  # fmt: skip
     return score_episodes(
         cfg, "reactive", starts, goals, maps, ex.trajectories, ex.steps, nav.trajectories,
         nav.steps, believed=ex.stopped, worlds=options.get("worlds"),

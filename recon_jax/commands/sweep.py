@@ -165,6 +165,7 @@ def run(args) -> int:
     from recon_jax import agent_model as am
     from recon_jax import baselines as B
     from recon_jax import checkpoint as ckpt
+    from recon_jax import episodes
     from recon_jax.errors import UserError
     from recon_jax.explore import ExploreConfig
     from recon_jax.sim import scenes
@@ -206,7 +207,9 @@ def run(args) -> int:
                                      finetune=not args.no_finetune)  # fmt: skip
         vals = {k: jnp.asarray([s[k] for s in pts], jnp.float32) for k in TRACED}
         params = cfg.params().replace(**{k: jnp.repeat(v, args.worlds) for k, v in vals.items()})
-        opts = {"worlds": list(rep.index), "families": list(rep.family)}
+        print(f"{method.name} {outer}: {len(pts)} settings x {args.worlds} worlds", flush=True)
+        log = episodes.progress_log(cfg, rep.num_worlds, lambda line: print(line, flush=True), 10.0)
+        opts = {"worlds": list(rep.index), "families": list(rep.family), "progress": log}
         res_all = method.run(env, agents[method.bottleneck], cfg, jax.random.key(args.seed),
                              rep.start, rep.goal, maps, params=params, options=opts)  # fmt: skip
         for j, (k, s) in enumerate(zip(keys, pts, strict=True)):
