@@ -8,9 +8,9 @@ H (horizon_s) sets array shapes (static): each value recompiles. Grid points bat
 also share the fine-tuned weights, as worlds already do.
 
 Output: OUT/sweep.json ({"points": {key: {...settings, "results": [...], "mean": {...}}}}) and
-OUT/sweep.png (success / SCT / exploration time against each swept parameter). Resumable: a
-group whose points are all in sweep.json is skipped; the file is rewritten atomically after
-every group.
+OUT/sweep.png (goals found while exploring, navigation success, SCT and exploration time
+against each swept parameter). Resumable: a group whose points are all in sweep.json is
+skipped; the file is rewritten atomically after every group.
 """
 
 from __future__ import annotations
@@ -134,7 +134,8 @@ def plot(data: dict, grid: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     swept = [k for k in TRACED + OUTER if len(grid[k]) > 1] or ["delta1"]
-    fig, axes = plt.subplots(3, len(swept), figsize=(4 * len(swept), 9), squeeze=False)
+    shown = ("explore_success", "success", "sct", "exploration_time_s")
+    fig, axes = plt.subplots(len(shown), len(swept), figsize=(4 * len(swept), 11), squeeze=False)
     pts = list(data["points"].values())
     for j, k in enumerate(swept):
         for method in sorted({p["method"] for p in pts}):
@@ -143,7 +144,7 @@ def plot(data: dict, grid: dict, path: Path) -> None:
             # An infinite setting (a test switched off) has no place on a number line: then
             # the values are evenly spaced and labelled.
             at = xs if all(map(math.isfinite, xs)) else list(range(len(xs)))
-            for i, metric in enumerate(("success", "sct", "exploration_time_s")):
+            for i, metric in enumerate(shown):
                 ys = [sum(p["mean"][metric] for p in mine if _value(p[k]) == x)
                       / sum(1 for p in mine if _value(p[k]) == x) for x in xs]  # fmt: skip
                 axes[i, j].plot(at, ys, "o-", label=method)
