@@ -57,6 +57,11 @@ def add_run_args(p, *, worlds: int, explore: bool = True, minutes: float = 30.0)
         )  # fmt: skip
         p.add_argument("--nav-max-minutes", type=float, default=5.0, help="navigation limit")
         p.add_argument("--no-finetune", action="store_true", help="no fine-tuning (Eq. 2)")
+        p.add_argument(
+            "--feasible-max-steps", type=float, default=math.inf,
+            help="goal also infeasible when predicted >= this many steps away "
+            "(ExploreConfig.feasible_max_steps; default inf: off, the paper's test alone)",
+        )  # fmt: skip
 
 
 def check_run_args(args) -> None:
@@ -67,6 +72,9 @@ def check_run_args(args) -> None:
     h = args.horizon_s
     if not (math.isfinite(h) and 0 < h <= 60):
         raise UserError(f"--horizon-s: must be in (0, 60] s, got {h}")
+    fmax = getattr(args, "feasible_max_steps", math.inf)
+    if not fmax > 0:
+        raise UserError(f"--feasible-max-steps: must be > 0 steps, got {fmax}")
     for flag in ("max_minutes", "nav_max_minutes"):
         v = getattr(args, flag, None)
         if v is not None and not (math.isfinite(v) and v * 60 >= h):
@@ -219,9 +227,18 @@ def explore_config(ep, args, **overrides):
         time_limit_s=60.0 * args.max_minutes,
         nav_time_limit_s=60.0 * args.nav_max_minutes,
         finetune=not args.no_finetune,
+        feasible_max_steps=getattr(args, "feasible_max_steps", math.inf),
         **overrides,
     )
     return dataclasses.replace(cfg, capacity=cfg.max_cycles + 1)
+
+
+def explore_settings(args) -> dict:
+    """The exploration flags a chunk's results depend on beyond the common ones, for its
+    settings record: feasible_max_steps only when set (JSON has no infinity, and chunks written
+    before the flag existed ran with it off)."""
+    fmax = getattr(args, "feasible_max_steps", math.inf)
+    return {"feasible_max_steps": fmax} if math.isfinite(fmax) else {}
 
 
 def load_agent(checkpoint):
@@ -397,7 +414,7 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
         "split": args.split, "family": args.family, "seed": args.seed, "size_m": size_m,
         "horizon_s": args.horizon_s, "max_minutes": args.max_minutes,
         "nav_max_minutes": args.nav_max_minutes, "finetune": not args.no_finetune,
-        "worlds_per_chunk": args.worlds,
+        "worlds_per_chunk": args.worlds, **explore_settings(args),
     }  # fmt: skip
     store = ChunkStore(args.out, settings)
     chunks = chunk_ranges(args.goals, args.worlds)

@@ -41,6 +41,7 @@ from common import (
     device_line,
     entry,
     explore_config,
+    explore_settings,
     load_agent,
     mmss,
     pyplot,
@@ -230,7 +231,8 @@ def main(argv=None) -> int:
                 "goal_distance": args.goal_distance, "horizon_s": args.horizon_s,
                 "max_minutes": args.max_minutes, "nav_max_minutes": args.nav_max_minutes,
                 "finetune": not args.no_finetune, "worlds_per_chunk": args.worlds,
-                "conditions": conditions, "condition_seed": args.condition_seed}  # fmt: skip
+                "conditions": conditions, "condition_seed": args.condition_seed,
+                **explore_settings(args)}  # fmt: skip
     store = ChunkStore(args.out, settings)
     chunks = chunk_ranges(args.num_worlds, args.worlds)
     t_start = time.monotonic()

@@ -111,6 +111,7 @@ def test_table1_outputs_resume_and_settings_check(ckpt, tmp_path, monkeypatch, c
 
     def fake_ecr(env, agent, cfg, key, starts, goals, maps, *, params=None, options=None):
         calls.append(options["worlds"])
+        assert cfg.feasible_max_steps == math.inf  # the flag's default: the paper's test alone
         return [{**r, "method": "ecr"} for r in rows]
 
     monkeypatch.setitem(B.METHODS, "ecr", dataclasses.replace(B.METHODS["ecr"], run=fake_ecr))
@@ -128,6 +129,10 @@ def test_table1_outputs_resume_and_settings_check(ckpt, tmp_path, monkeypatch, c
     # Other flags than the chunks were run with: refused, naming the file and the flag.
     with pytest.raises(UserError, match=r"recon_d10_c000.json: ran with max_minutes=0.1"):
         table1.main([*argv, "--methods", "recon", "--max-minutes", "0.2"])
+    with pytest.raises(UserError, match=r"ran with feasible_max_steps=None, now .*=12.0"):
+        table1.main([*argv, "--methods", "recon", "--feasible-max-steps", "12"])
+    with pytest.raises(UserError, match="--feasible-max-steps: must be > 0"):
+        table1.main([*argv, "--methods", "recon", "--feasible-max-steps", "0"])
     chunk.write_text("{")
     with pytest.raises(UserError, match="unreadable chunk"):
         table1.main([*argv, "--methods", "recon"])
