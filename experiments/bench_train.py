@@ -25,12 +25,13 @@ import time
 
 
 def bench_step(
-    model_cfg, batch, bf16, steps, warmup, depthwise="auto", pointwise="conv", profile_steps=0
+    model_cfg, batch, bf16, steps, warmup, depthwise="auto", pointwise="auto", profile_steps=0
 ):
     """depthwise / pointwise: RECON_DEPTHWISE (auto | conv | shift | conv32) and RECON_POINTWISE
-    (conv | dot) for this configuration; the model reads them when the step is traced, so each
-    configuration compiles its own choice. profile_steps > 0: after the timing, trace that many
-    more steps with jax.profiler and summarize the device's kernels (trace_summary.py)."""
+    (auto | conv | dot) for this configuration; the model reads them when the step is traced,
+    so each configuration compiles its own choice. profile_steps > 0: after the timing, trace
+    that many more steps with jax.profiler and summarize the device's kernels
+    (trace_summary.py)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -219,12 +220,14 @@ def main(argv=None):
     )  # fmt: skip
     p.add_argument(
         "--depthwise", default="auto",
-        help="comma-separated RECON_DEPTHWISE choices to time: auto | conv (grouped conv, "
-        "cuDNN on GPU) | shift (sum of shifted slices)",
+        help="comma-separated RECON_DEPTHWISE choices to time: auto (shift on CPU; elsewhere "
+        "conv, conv32 in bf16) | conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in "
+        "float32) | shift (sum of shifted slices)",
     )  # fmt: skip
     p.add_argument(
-        "--pointwise", default="conv",
-        help="comma-separated RECON_POINTWISE choices: conv | dot (1x1 convs as matmuls)",
+        "--pointwise", default="auto",
+        help="comma-separated RECON_POINTWISE choices: auto (conv on CPU, dot elsewhere) | conv "
+        "| dot (1x1 convs as matmuls)",
     )  # fmt: skip
     p.add_argument(
         "--profile-steps", type=int, default=0,

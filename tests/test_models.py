@@ -94,6 +94,22 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     assert float(jnp.max(jnp.abs(y.astype(jnp.float32) - want))) < 0.1
 
 
+def test_auto_modes_by_backend_and_dtype(monkeypatch):
+    # The measured defaults (module doc): shifted slices and cuDNN-free 1x1 convs on CPU; on
+    # the GPU the grouped conv, in float32 under 16-bit compute, and 1x1 convs as matmuls.
+    monkeypatch.delenv("RECON_DEPTHWISE", raising=False)
+    monkeypatch.delenv("RECON_POINTWISE", raising=False)
+    assert mobilenet.depthwise_mode(jnp.bfloat16) == "shift"
+    assert mobilenet.pointwise_mode() == "conv"
+    monkeypatch.setattr(mobilenet.jax, "default_backend", lambda: "gpu")
+    assert mobilenet.depthwise_mode(jnp.float32) == "conv"
+    assert mobilenet.depthwise_mode(jnp.bfloat16) == "conv32"
+    assert mobilenet.depthwise_mode(jnp.float16) == "conv32"
+    assert mobilenet.pointwise_mode() == "dot"
+    monkeypatch.setenv("RECON_DEPTHWISE", "conv")
+    assert mobilenet.depthwise_mode(jnp.bfloat16) == "conv"  # the override wins
+
+
 def test_pointwise_as_dot_computes_the_same_layer(monkeypatch):
     layer = mobilenet.ConvBN(6, 10, 1, 1, rngs=nnx.Rngs(3))
     x = jax.random.normal(jax.random.key(4), (2, 5, 7, 6))

@@ -52,8 +52,8 @@ def add_parser(subparsers):
     p.add_argument("--seed", type=int, help="init / sampling / data seed (default 0)")
     p.add_argument(
         "--bf16", action="store_true", default=None,
-        help="bfloat16 compute. On an H100 the default depthwise grouped conv goes NaN in bf16; "
-        "RECON_DEPTHWISE=shift is finite but slower (docs/BENCHMARKS.md)",
+        help="bfloat16 compute (the depthwise convolutions stay float32 on the GPU, where "
+        "cuDNN's bf16 grouped conv goes NaN: docs/BENCHMARKS.md)",
     )  # fmt: skip
     p.add_argument(
         "--no-bottleneck",

@@ -9,11 +9,16 @@ slow: fwd+bwd of one 3x3 depthwise layer at batch 64 took 160-470 ms as a groupe
 14-71 ms as the sum of 9 shifted, strided slices times the kernel taps (measured on the 2-core
 CI-sized CPU; same result within 1e-4). So on the CPU backend the depthwise layers compute that
 sum from the very same `nnx.Conv` kernel; on GPU/TPU they call the grouped conv (cuDNN).
-Parameters, checkpoints and the ONNX export are identical either way. RECON_DEPTHWISE=conv|shift
-overrides the choice (benchmarks); RECON_DEPTHWISE=conv32 runs the grouped conv in float32 whatever
-the compute dtype. Why: on an H100 (cuDNN, jax 0.11.2) a bf16 train step with the grouped conv
-turns NaN at its third step, while the same step with shifted slices stays finite
-(docs/BENCHMARKS.md); conv32 keeps cuDNN's kernel but not its bf16 path.
+Parameters, checkpoints and the ONNX export are identical either way.
+
+Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.2):
+- Depthwise in bf16 runs the grouped conv in float32 ("conv32"): cuDNN's bf16 grouped conv
+  turns the train step NaN at its third step; conv32 trains finitely (loss 28.5 -> 2.6 in 22
+  steps) at 8.5k samples/s at batch 128. In float32 the grouped conv runs as it is ("conv").
+- Pointwise (1x1, stride 1) convolutions run as matmuls ("dot"): as fast as cuDNN's 1x1 conv
+  without command buffers and 1.43x faster with them (XLA captures GEMMs in its CUDA graphs,
+  not cuDNN's custom calls).
+RECON_DEPTHWISE=conv|shift|conv32 and RECON_POINTWISE=conv|dot override these (benchmarks).
 """
 
 from __future__ import annotations
@@ -67,23 +72,27 @@ def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1
     return total
 
 
-def depthwise_mode() -> str:
-    """ "shift" | "conv" | "conv32": RECON_DEPTHWISE, or by backend ("auto": shift on CPU)."""
+def depthwise_mode(dtype=jnp.float32) -> str:
+    """ "shift" | "conv" | "conv32": RECON_DEPTHWISE, else ("auto") by backend and compute
+    dtype: shift on CPU; elsewhere conv32 for 16-bit compute, conv for float32 (module doc)."""
     choice = os.environ.get("RECON_DEPTHWISE", "auto")
     if choice in ("conv", "shift", "conv32"):
         return choice
-    return "shift" if jax.default_backend() == "cpu" else "conv"
+    if jax.default_backend() == "cpu":
+        return "shift"
+    return "conv32" if jnp.dtype(dtype).itemsize < 4 else "conv"
 
 
 def pointwise_mode() -> str:
-    """ "conv" | "dot": RECON_POINTWISE (default conv). "dot" computes the 1x1 convolutions as
-    a matmul over pixels from the same nnx.Conv kernel. Why: on the GPU XLA hands convolutions
-    to cuDNN as custom calls, which break its command buffers (CUDA graphs), while dots become
-    cuBLAS or Triton GEMMs that XLA can capture and fuse with their neighbours; the batch-128
-    train step is launch-bound (BENCHMARKS.md run 4)."""
-    choice = os.environ.get("RECON_POINTWISE", "conv")
+    """ "conv" | "dot": RECON_POINTWISE, else ("auto") conv on CPU and dot elsewhere. "dot"
+    computes the 1x1 convolutions as a matmul over pixels from the same nnx.Conv kernel. Why: on
+    the GPU XLA hands convolutions to cuDNN as custom calls, which its command buffers (CUDA
+    graphs) do not capture, while dots become GEMMs that they do (module doc)."""
+    choice = os.environ.get("RECON_POINTWISE", "auto")
+    if choice == "auto":
+        return "conv" if jax.default_backend() == "cpu" else "dot"
     if choice not in ("conv", "dot"):
-        raise ValueError(f"RECON_POINTWISE must be conv or dot, not {choice!r}")
+        raise ValueError(f"RECON_POINTWISE must be auto, conv or dot, not {choice!r}")
     return choice
 
 
@@ -137,7 +146,7 @@ class ConvBN(nnx.Module):
     def __call__(self, x):
         conv = self.conv
         if conv.feature_group_count > 1:
-            mode = depthwise_mode()
+            mode = depthwise_mode(conv.dtype or x.dtype)
         elif conv.kernel_size == (1, 1) and conv.strides == (1, 1):
             mode = pointwise_mode()
         else:
