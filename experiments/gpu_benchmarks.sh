@@ -19,8 +19,9 @@
 # kernels     bf16 with conv32 depthwise layers, pointwise as cuDNN conv and as dot (GEMM),
 #             batch 128 and 512, each with a 5-step profile by kernel (trace_summary.py)
 # cmdbuf      the same step with XLA command buffers (CUDA graphs) over convolutions and custom
-#             calls too: the launch-bound batch-128 step is what CUDA graphs sped up 3.1x in
-#             PyTorch (BENCHMARKS.md run 4). Not yet run: XLA may reject a flag value.
+#             calls too (BENCHMARKS.md run 5: +13% with the 1x1 convs as matmuls)
+# vstorch     the default bf16 step with command buffers beside the PyTorch reference with CUDA
+#             graphs, in one run: the ratio, side by side
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -55,6 +56,8 @@ for section in "$@"; do
         run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/cmdbuf.json" ;;
     nocmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
         run nocmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise dot --out "$OUT/nocmdbuf.json" ;;
+    vstorch) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        run vstorch python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/vstorch.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
