@@ -21,7 +21,10 @@ def test_groups_batch_traced_points_and_split_static_ones():
     keys = {S.point_key(m, p) for m, _, pts in gs for p in pts}
     assert len(keys) == 2 * 2 * 6  # all distinct
     assert S.point_key("recon", gs[0][2][0]) == (
-        "method=recon,delta1=2,delta2=15,eps=0.01,feasible_max_steps=inf,beta=1,horizon_s=2"
+        "method=recon,delta1=2,delta2=15,eps=0.01,beta=1,horizon_s=2"
+    )  # feasible_max_steps off (inf): the key of the sweeps from before it existed
+    assert S.point_key("recon", {**gs[0][2][0], "feasible_max_steps": 15.0}) == (
+        "method=recon,delta1=2,delta2=15,eps=0.01,feasible_max_steps=15,beta=1,horizon_s=2"
     )
     # sweep.json stores an infinite setting as null; the key is the same either way.
     assert S.point_key("recon", {**gs[0][2][0], "feasible_max_steps": None}) == S.point_key(

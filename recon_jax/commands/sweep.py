@@ -75,7 +75,11 @@ def floats(text: str, flag: str) -> list[float]:
 
 
 def point_key(method: str, setting: dict) -> str:
-    return ",".join([f"method={method}"] + [f"{k}={_value(setting[k]):g}" for k in TRACED + OUTER])
+    # feasible_max_steps appears only when set, so sweep.json files written before it existed
+    # (when it was always off) resume with the same keys.
+    parts = [f"{k}={_value(setting[k]):g}" for k in TRACED + OUTER
+             if not (k == "feasible_max_steps" and _value(setting[k]) == math.inf)]  # fmt: skip
+    return ",".join([f"method={method}", *parts])
 
 
 def _value(v) -> float:
