@@ -49,10 +49,10 @@ def closest_approach(positions, goal_xy, dt, radius=SUCCESS_RADIUS_M) -> dict:
     """
     p = np.asarray(positions, np.float64)[:, :2]
     d = np.hypot(p[:, 0] - goal_xy[0], p[:, 1] - goal_xy[1])
-    first = first_reach_step(p, goal_xy, radius)
+    hit = d < radius  # first_reach_step's test, on the distances already at hand
     return {
         "closest_approach_m": float(d.min()),
-        "first_within_radius_s": None if first < 0 else first * float(dt),
+        "first_within_radius_s": int(np.argmax(hit)) * float(dt) if hit.any() else None,
     }
 
 
