@@ -25,10 +25,19 @@ import time
 
 
 def bench_step(
-    model_cfg, batch, bf16, steps, warmup, depthwise="auto", pointwise="auto", profile_steps=0
+    model_cfg,
+    batch,
+    bf16,
+    steps,
+    warmup,
+    depthwise="auto",
+    pointwise="auto",
+    profile_steps=0,
+    batchnorm="auto",
 ):
-    """depthwise / pointwise: RECON_DEPTHWISE (auto | conv | shift | conv32) and RECON_POINTWISE
-    (auto | conv | dot) for this configuration; the model reads them when the step is traced,
+    """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32),
+    RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused) for this
+    configuration; the model reads them when the step is traced,
     so each configuration compiles its own choice. profile_steps > 0: after the timing, trace
     that many more steps with jax.profiler and summarize the device's kernels
     (trace_summary.py)."""
@@ -41,6 +50,7 @@ def bench_step(
 
     os.environ["RECON_DEPTHWISE"] = depthwise
     os.environ["RECON_POINTWISE"] = pointwise
+    os.environ["RECON_BATCHNORM"] = batchnorm
     train_cfg = TrainConfig(batch_size=batch, bf16=bf16)
     mesh = ts.data_mesh()
     jitted = ts.make_train_step(train_cfg, mesh)
@@ -99,6 +109,7 @@ def bench_step(
         "dtype": "bf16" if bf16 else "f32",
         "depthwise": depthwise,
         "pointwise": pointwise,
+        "batchnorm": batchnorm,
         "step_s": per_step,
         "samples_per_s": batch / per_step,
         "warmup_s": first,
@@ -230,6 +241,11 @@ def main(argv=None):
         "| dot (1x1 convs as matmuls)",
     )  # fmt: skip
     p.add_argument(
+        "--batchnorm", default="auto",
+        help="comma-separated RECON_BATCHNORM choices: auto (flax) | flax (nnx.BatchNorm + "
+        "relu6, autodiff) | fused (recon_jax/models/fused_bn.py: hand-written gradient)",
+    )  # fmt: skip
+    p.add_argument(
         "--profile-steps", type=int, default=0,
         help="trace this many extra steps per configuration and print where device time goes",
     )  # fmt: skip
@@ -284,12 +300,15 @@ def main(argv=None):
         for batch in (int(b) for b in args.batch_sizes.split(",")):
             group = []
             variants = [
-                (d, pw) for d in args.depthwise.split(",") for pw in args.pointwise.split(",")
+                (d, pw, bn)
+                for d in args.depthwise.split(",")
+                for pw in args.pointwise.split(",")
+                for bn in args.batchnorm.split(",")
             ]
-            for depthwise, pointwise in variants:
+            for depthwise, pointwise, batchnorm in variants:
                 r = bench_step(
                     model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise,
-                    pointwise, args.profile_steps,
+                    pointwise, args.profile_steps, batchnorm,
                 )  # fmt: skip
                 r["analytic_tflops"] = r["samples_per_s"] * flop_per_sample / 1e12
                 results["train_step"].append(r)
@@ -302,7 +321,7 @@ def main(argv=None):
                             f"{r['achieved_tb_per_s']:.3g} TB/s")  # fmt: skip
                 print(
                     f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:6s} "
-                    f"pointwise {pointwise:4s}: "
+                    f"pointwise {pointwise:4s} bn {batchnorm:5s}: "
                     f"{r['samples_per_s']:10.1f} samples/s ({1e3 * r['step_s']:.2f} ms/step, "
                     f"compile {r['compile_s']:.1f} s, {r['analytic_tflops']:.3g} TFLOP/s{roof}); "
                     f"loss {r['loss']:.3g}"
@@ -340,7 +359,8 @@ def main(argv=None):
                         r["torch_samples_per_s"] = ok[best]
                         r["torch_mode"] = best
                         r["jax_over_torch"] = r["samples_per_s"] / ok[best]
-                        print(f"      JAX {r['depthwise']}/{r['pointwise']} / PyTorch ({best}) = "
+                        name = f"{r['depthwise']}/{r['pointwise']}/{r['batchnorm']}"
+                        print(f"      JAX {name} / PyTorch ({best}) = "
                               f"{r['jax_over_torch']:.2f}x")  # fmt: skip
                 save()
     if args.data:

@@ -21,7 +21,9 @@
 # cmdbuf      the same step with XLA command buffers (CUDA graphs) over convolutions and custom
 #             calls too (BENCHMARKS.md run 5: +13% with the 1x1 convs as matmuls)
 # vstorch     the default bf16 step with command buffers beside the PyTorch reference with CUDA
-#             graphs, in one run: the ratio, side by side
+#             graphs, in one run: the ratio, side by side (BatchNorm flax and fused)
+# bn          BatchNorm + ReLU6 by autodiff (flax) against the hand-written gradient
+#             (recon_jax/models/fused_bn.py), bf16 and f32, batch 128 and 512, with profiles
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -57,7 +59,8 @@ for section in "$@"; do
     nocmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
         run nocmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise dot --out "$OUT/nocmdbuf.json" ;;
     vstorch) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
-        run vstorch python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/vstorch.json" ;;
+        run vstorch python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --batchnorm flax,fused --torch --torch-modes reduce-overhead --out "$OUT/vstorch.json" ;;
+    bn) run bn python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16,f32 --batchnorm flax,fused --profile-steps 3 --out "$OUT/bn.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac

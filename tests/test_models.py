@@ -139,3 +139,75 @@ def test_multiply_adds_match_the_mobilenet_paper():
     # classifier is 1.02M; at width 0.25, 41M (the classifier there: 0.26M).
     assert abs(mobilenet.multiply_adds(3, 224, 224) - (569e6 - 1.024e6)) < 2e6
     assert abs(mobilenet.multiply_adds(3, 224, 224, 0.25) - (41e6 - 0.256e6)) < 1e6
+
+
+def _flax_bn_relu6(x, scale, bias):
+    """The reference: flax's BatchNorm (batch statistics) + ReLU6, differentiated by JAX."""
+    bn = nnx.BatchNorm(x.shape[-1], momentum=0.9, epsilon=1e-5, rngs=nnx.Rngs(0))
+    bn.scale[...], bn.bias[...] = scale, bias
+    return jax.nn.relu6(bn(x))
+
+
+def test_fused_batchnorm_matches_flax_values_and_gradients():
+    from recon_jax.models.fused_bn import batchnorm_relu6
+
+    kx, ks, kb, kw = jax.random.split(jax.random.key(7), 4)
+    # Offsets and a wide scale put many units in both clipped regions of ReLU6 (z < 0, z > 6).
+    x = 3.0 + 2.0 * jax.random.normal(kx, (4, 5, 6, 16))
+    scale = 4.0 * jax.random.normal(ks, (16,))
+    bias = 3.0 * jax.random.normal(kb, (16,))
+    w = jax.random.normal(kw, x.shape)  # a random cotangent: loss = sum(out * w)
+    out, mean, var = batchnorm_relu6(x, scale, bias)
+    want = _flax_bn_relu6(x, scale, bias)
+    assert 0.1 < float(jnp.mean(want == 0.0)) < 0.6 and float(jnp.mean(want == 6.0)) > 0.05
+    assert float(jnp.max(jnp.abs(out - want))) < 1e-4
+    assert jnp.allclose(mean, x.mean((0, 1, 2)), atol=1e-5)
+    assert jnp.allclose(var, x.var((0, 1, 2)), rtol=1e-4)
+
+    def loss(f):
+        return lambda x, s, b: jnp.sum(f(x, s, b) * w)
+
+    got = jax.grad(loss(lambda *a: batchnorm_relu6(*a)[0]), argnums=(0, 1, 2))(x, scale, bias)
+    ref = jax.grad(loss(_flax_bn_relu6), argnums=(0, 1, 2))(x, scale, bias)
+    for g, r in zip(got, ref, strict=True):
+        assert g.shape == r.shape
+        assert float(jnp.max(jnp.abs(g - r))) < 1e-4 * (1.0 + float(jnp.max(jnp.abs(r))))
+    # bfloat16 activations: output and input gradient in bfloat16, statistics in float32.
+    x16 = x.astype(jnp.bfloat16)
+    out16, mean16, _ = batchnorm_relu6(x16, scale, bias)
+    assert out16.dtype == jnp.bfloat16 and mean16.dtype == jnp.float32
+    # Against flax on the same bfloat16 input: only the output's rounding (6 x 2^-8) differs.
+    want16 = _flax_bn_relu6(x16, scale, bias)
+    assert float(jnp.max(jnp.abs(out16.astype(jnp.float32) - want16))) <= 6.0 / 256
+    g16 = jax.grad(loss(lambda *a: batchnorm_relu6(*a)[0].astype(jnp.float32)))(
+        x.astype(jnp.bfloat16), scale, bias
+    )
+    assert g16.dtype == jnp.bfloat16
+
+
+def test_fused_batchnorm_layer_trains_like_flax(monkeypatch):
+    # The same ConvBN layer, both modes: same output, same running statistics after an update,
+    # same parameter gradients through the conv; eval mode ignores the setting.
+    x = jax.random.normal(jax.random.key(8), (3, 7, 9, 6))
+    grads, stats, outs = {}, {}, {}
+    for mode in ("flax", "fused"):
+        monkeypatch.setenv("RECON_BATCHNORM", mode)
+        layer = mobilenet.ConvBN(6, 12, 3, 2, rngs=nnx.Rngs(9))
+        graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
+
+        def loss(p, rest=rest, graphdef=graphdef):
+            m = nnx.merge(graphdef, p, rest, copy=True)
+            y = m(x)
+            return jnp.sum(y * jnp.cos(y)), (y, nnx.state(m, nnx.BatchStat))
+
+        (_, (outs[mode], stats[mode])), grads[mode] = jax.value_and_grad(loss, has_aux=True)(params)
+    assert float(jnp.max(jnp.abs(outs["fused"] - outs["flax"]))) < 1e-5
+    for a, b in zip(jax.tree.leaves(stats["fused"]), jax.tree.leaves(stats["flax"]), strict=True):
+        assert float(jnp.max(jnp.abs(a - b))) < 1e-5
+    for a, b in zip(jax.tree.leaves(grads["fused"]), jax.tree.leaves(grads["flax"]), strict=True):
+        assert float(jnp.max(jnp.abs(a - b))) < 1e-4 * (1.0 + float(jnp.max(jnp.abs(b))))
+    monkeypatch.setenv("RECON_BATCHNORM", "fast")
+    from recon_jax.models.fused_bn import batchnorm_mode
+
+    with pytest.raises(ValueError, match="RECON_BATCHNORM"):
+        batchnorm_mode()

@@ -30,6 +30,8 @@ import jax.numpy as jnp
 from flax import nnx
 from jax import lax
 
+from recon_jax.models.fused_bn import batchnorm_mode, batchnorm_relu6
+
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
 MOBILENET_V1_BLOCKS = (
     (64, 1),
@@ -167,7 +169,13 @@ class ConvBN(nnx.Module):
             ).astype(conv.dtype or x.dtype)
         else:
             y = conv(x)
-        return jax.nn.relu6(self.bn(y))
+        bn = self.bn
+        if bn.use_running_average or batchnorm_mode() == "flax":
+            return jax.nn.relu6(bn(y))
+        out, mean, var = batchnorm_relu6(y, bn.scale[...], bn.bias[...], bn.epsilon)
+        bn.mean[...] = bn.momentum * bn.mean[...] + (1 - bn.momentum) * mean
+        bn.var[...] = bn.momentum * bn.var[...] + (1 - bn.momentum) * var
+        return out
 
 
 class MobileNetV1(nnx.Module):

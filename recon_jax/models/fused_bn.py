@@ -1,0 +1,106 @@
+"""Training-mode BatchNorm + ReLU6 with a hand-written gradient (issue #7).
+
+What it replaces: `relu6(nnx.BatchNorm(x))` with batch statistics, differentiated by JAX. On an
+H100 the train step's reductions (which we read as BatchNorm's, forward and backward) took 4.46 ms
+of 11.9 ms of kernel time at batch 128 (docs/BENCHMARKS.md run 5), more than the convolutions.
+Autodiff through mean/var produces one reduction per statistic and per use, and keeps the
+float32 normalised activations alive for the backward pass.
+
+This version computes the same function with the textbook BatchNorm gradient:
+
+  forward   mean, E[x^2] in one pass over x (flax's `use_fast_variance` formula, var clipped at
+            0), out = clip(xhat * scale + bias, 0, 6) with xhat = (x - mean) * rsqrt(var + eps)
+  backward  dz = g * (0 < z < 6); dbias = sum(dz); dscale = sum(dz * xhat) in one pass over
+            (g, x); dx = scale * rstd / m * (m * dz - dbias - xhat * dscale) in a second
+            elementwise pass. Only x (in its own dtype) and per-channel vectors are saved:
+            xhat and z are recomputed, inside the fusions that need them.
+
+The batch mean and variance are returned for the running-average update and are not
+differentiable (their cotangents are ignored; flax also stops their gradient). Results match
+flax's BatchNorm + ReLU6 to float rounding (tests/test_models.py): parameters, checkpoints and
+the ONNX export do not change. Inference (running averages) keeps flax's path.
+RECON_BATCHNORM=flax|fused picks it; "auto" is "flax" (docs/BENCHMARKS.md says what the
+fused form measured).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+
+
+def batchnorm_mode() -> str:
+    """ "flax" | "fused": RECON_BATCHNORM, else ("auto") flax (module doc)."""
+    choice = os.environ.get("RECON_BATCHNORM", "auto")
+    if choice == "auto":
+        return "flax"
+    if choice not in ("flax", "fused"):
+        raise ValueError(f"RECON_BATCHNORM must be auto, flax or fused, not {choice!r}")
+    return choice
+
+
+def _axes(x):
+    return tuple(range(x.ndim - 1))  # NHWC (or [B, C]): statistics over all but channels
+
+
+def _stats(x):
+    x32 = x.astype(jnp.float32)
+    axes = _axes(x)
+    mean = jnp.mean(x32, axes)
+    mean_sq = jnp.mean(jnp.square(x32), axes)
+    return mean, jnp.maximum(0.0, mean_sq - jnp.square(mean))
+
+
+def _forward(x, scale, bias, epsilon):
+    mean, var = _stats(x)
+    rstd = jax.lax.rsqrt(var + epsilon)
+    z = (x.astype(jnp.float32) - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(
+        jnp.float32
+    )
+    out = jnp.clip(z, 0.0, 6.0).astype(x.dtype)
+    return out, mean, var, rstd
+
+
+@jax.custom_vjp
+def _bn_relu6(x, scale, bias, epsilon):
+    out, mean, var, _ = _forward(x, scale, bias, epsilon)
+    return out, mean, var
+
+
+def _bn_relu6_fwd(x, scale, bias, epsilon):
+    out, mean, var, rstd = _forward(x, scale, bias, epsilon)
+    return (out, mean, var), (x, mean, rstd, scale, bias, epsilon)
+
+
+def _bn_relu6_bwd(res, cotangents):
+    x, mean, rstd, scale, bias, epsilon = res
+    g = cotangents[0].astype(jnp.float32)  # mean/var cotangents: not differentiable (doc)
+    axes = _axes(x)
+    count = x.size // x.shape[-1]
+    scale32 = scale.astype(jnp.float32)
+    xhat = (x.astype(jnp.float32) - mean) * rstd
+    z = xhat * scale32 + bias.astype(jnp.float32)
+    dz = jnp.where((z > 0.0) & (z < 6.0), g, 0.0)
+    dbias = jnp.sum(dz, axes)
+    dscale = jnp.sum(dz * xhat, axes)
+    dx = (scale32 * rstd / count) * (count * dz - dbias - xhat * dscale)
+    return (
+        dx.astype(x.dtype),
+        dscale.astype(scale.dtype),
+        dbias.astype(bias.dtype),
+        jnp.zeros_like(epsilon),
+    )
+
+
+_bn_relu6.defvjp(_bn_relu6_fwd, _bn_relu6_bwd)
+
+
+def batchnorm_relu6(x, scale, bias, epsilon: float = 1e-5):
+    """relu6(batch_norm(x)) with batch statistics over all axes but the last.
+
+    x: [..., C] any float dtype; scale, bias: [C]. Returns (out [..., C] in x's dtype, batch
+    mean [C] float32, biased batch variance [C] float32); the statistics carry no gradient."""
+    out, mean, var = _bn_relu6(x, scale, bias, jnp.asarray(epsilon, jnp.float32))
+    return out, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(var)
