@@ -348,3 +348,14 @@ def test_opening_a_deterministic_models_bottleneck(tmp_path):
     np.testing.assert_allclose(mean, z_det, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(log_std, np.full((3, MODEL.latent_dim), np.log(0.1)), rtol=1e-6)
     np.testing.assert_allclose(opened.decode(mean, obs)[0], det.decode(z_det, obs)[0], rtol=1e-5)
+
+
+def test_train_command_adds_gpu_command_buffers_unless_told_not_to():
+    from recon_jax.commands.train import COMMAND_BUFFER_FLAGS, with_command_buffers
+
+    assert with_command_buffers({}) == " ".join(COMMAND_BUFFER_FLAGS)
+    mine = "--xla_dump_to=/tmp/d"
+    assert with_command_buffers({"XLA_FLAGS": mine}) == " ".join([mine, *COMMAND_BUFFER_FLAGS])
+    # The user's own command-buffer setting wins, and RECON_COMMAND_BUFFERS=0 opts out.
+    assert with_command_buffers({"XLA_FLAGS": "--xla_gpu_enable_command_buffer="}) is None
+    assert with_command_buffers({"RECON_COMMAND_BUFFERS": "0"}) is None

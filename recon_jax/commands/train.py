@@ -195,11 +195,33 @@ def _maybe_init_distributed():
         )
 
 
+# XLA command buffers (CUDA graphs) over fusions, GEMMs and cuDNN/custom calls, for graphs of
+# any size: +13% samples/s for the paper config at batch 128 bf16 on an H100, neutral at batch
+# 512 (docs/BENCHMARKS.md run 5). XLA_FLAGS are read when the backend starts, so `recon train`
+# adds them before its first JAX call; CPU ignores them.
+COMMAND_BUFFER_FLAGS = (
+    "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN",
+    "--xla_gpu_graph_min_graph_size=1",
+)
+
+
+def with_command_buffers(environ) -> str | None:
+    """XLA_FLAGS with COMMAND_BUFFER_FLAGS added, or None to leave them as they are: when the
+    user's XLA_FLAGS already set command buffers, or RECON_COMMAND_BUFFERS=0."""
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("RECON_COMMAND_BUFFERS", "1") == "0" or "xla_gpu_enable_command_buffer" in flags:
+        return None
+    return " ".join([flags, *COMMAND_BUFFER_FLAGS]).strip()
+
+
 def run(args) -> int:
     from recon_jax.errors import UserError
 
     if not Path(args.data).is_dir():
         raise UserError(f"--data {args.data}: not a directory")
+    flags = with_command_buffers(os.environ)
+    if flags is not None:
+        os.environ["XLA_FLAGS"] = flags
     _maybe_init_distributed()
     from recon_jax import train as train_lib
 

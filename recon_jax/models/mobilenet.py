@@ -19,6 +19,8 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   without command buffers and 1.43x faster with them (XLA captures GEMMs in its CUDA graphs,
   not cuDNN's custom calls).
 RECON_DEPTHWISE=conv|shift|conv32 and RECON_POINTWISE=conv|dot override these (benchmarks).
+BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
+a hand-written gradient with the same results (fused_bn.py).
 """
 
 from __future__ import annotations
