@@ -146,6 +146,7 @@ def measure(n, size, args):
     m_slots = cfg.capacity
     fills = {"early": s.graph.valid, "half": jnp.arange(m_slots) < m_slots // 2,
              "full": jnp.ones(m_slots, bool)}  # fmt: skip
+    fills_all = fills
     fills = {k: v for k, v in fills.items() if k in args.fills}
     res["assoc_by_chunk"] = {}
     for c in args.chunks:
@@ -163,9 +164,14 @@ def measure(n, size, args):
         ft, agent, opt.init(agent.params), s.buffer, key, jnp.float32(1.0), repeats=r
     )[1]
     res["cycle"] = _timed(cycle, agent, p, s, repeats=r)[1]
+    # The same compiled cycle with half the graph's slots in use: association, the part that
+    # grows with the map, at a mid-run size instead of the 2 nodes of the first cycle.
+    half = s.replace(graph=s.graph.replace(valid=jnp.broadcast_to(fills_all["half"], (n, m_slots))))
+    res["cycle_half"] = _timed(cycle, agent, p, half, repeats=r)[1]
     h = cfg.horizon
     res["sum"] = h * (res["step"] + res["policy"] + res["goal"]) + res["assoc"]
     res["steps_per_s"] = n * h / res["cycle"]
+    res["steps_per_s_half"] = n * h / res["cycle_half"]
     res["steps_per_s_ft"] = n * h / (res["cycle"] + args.finetune_steps * res["finetune"])
     return res
 
@@ -214,11 +220,20 @@ def main() -> int:
         "goal per control step, assoc / cycle / sum per cycle, finetune per Adam step)"
     )
     print(f"{'worlds':>6} {'size':>8}" + "".join(f"{c:>9}" for c in cols)
-          + f"{'steps/s':>10}{'steps/s ft':>11}")  # fmt: skip
+          + f"{'steps/s':>10}{'half':>8}{'steps/s ft':>11}")  # fmt: skip
     rows = []
     for size in sizes:
         for n in counts:
-            r = measure(n, size, args)
+            try:
+                r = measure(n, size, args)
+            except Exception as e:  # out of GPU memory: recorded, the next size still runs
+                if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
+                    raise
+                print(f"{n:>6} {size[0]}x{size[1]}: out of memory ({str(e).splitlines()[0][:160]})")
+                rows.append({"worlds": n, "size": f"{size[0]}x{size[1]}", "error": "out of memory"})
+                if args.out:
+                    _write_rows(args.out, d, rows)
+                continue
             if r is None:
                 continue
             rows.append(r)
@@ -229,7 +244,8 @@ def main() -> int:
             times = "".join(f"{1e3 * r[c]:>9.1f}" for c in cols)
             print(
                 f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
-                f"{r['steps_per_s_ft']:>11.0f}   (cycle compile {r['compile_cycle_s']:.0f} s, "
+                f"{r['steps_per_s_half']:>8.0f}{r['steps_per_s_ft']:>11.0f}   "
+                f"(cycle compile {r['compile_cycle_s']:.0f} s, "
                 f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
                 f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world)",
                 flush=True,
@@ -261,6 +277,8 @@ def print_association(rows, args) -> None:
     print(f"{'worlds':>6} {'size':>8} {'C':>4}" + "".join(f"{f:>9}" for f in fills)
           + "".join(f"{'x ' + f:>10}" for f in fills))  # fmt: skip
     for r in rows:
+        if "error" in r:
+            continue
         t = r["assoc_by_chunk"]
         for c in args.chunks:
             ms = "".join(f"{1e3 * t[c, f]:>9.1f}" for f in fills)
