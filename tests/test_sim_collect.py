@@ -11,6 +11,7 @@ from pathlib import Path
 
 import h5py
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -166,10 +167,33 @@ def test_walk_is_time_correlated_and_batch_independent():
     np.testing.assert_allclose(np.asarray(a2[0]), c[0, 0], atol=1e-6)
 
 
+def test_spin_targets_turn_in_place_and_leave_the_default_walk_alone():
+    keys = jax.random.split(jax.random.key(3), 64)
+    plain = collect._draw_target(keys, 1.5, 2.0, collect.WalkConfig())
+    zero = collect._draw_target(keys, 1.5, 2.0, collect.WalkConfig(spin_share=0.0))
+    np.testing.assert_array_equal(np.asarray(plain), np.asarray(zero))
+    cfg = collect.WalkConfig(spin_share=0.5, spin_frac=0.7)
+    t = np.asarray(collect._draw_target(keys, 1.5, 2.0, cfg))
+    spin = t[:, 0] == 0.0
+    # About half the targets are spins at +-1.4 rad/s in both directions; the others are the
+    # default walk's targets, unchanged (their own draws are not consumed by the spin's).
+    assert 20 <= spin.sum() <= 44
+    np.testing.assert_allclose(np.abs(t[spin, 1]), 1.4, rtol=1e-6)
+    assert (t[spin, 1] > 0).any() and (t[spin, 1] < 0).any()
+    np.testing.assert_array_equal(t[~spin], np.asarray(plain)[~spin])
+    # Driven by the walk, a world under a spin target stays in place while its heading turns.
+    ws = collect.WalkState(command=jnp.asarray(t), target=jnp.asarray(t))
+    a, _ = collect.walk_step(ws, jax.random.split(jax.random.key(4), 64), 1.5, 2.0, cfg)
+    a = np.asarray(a)
+    # (a world may re-draw its target this step, p = 0.15, and start driving again)
+    assert np.mean(a[spin, 0] < 0.2) > 0.7 and np.mean(np.abs(a[spin, 1]) > 0.8) > 0.7
+
+
 @pytest.mark.parametrize(
     "argv, msg",
     [
         (["--steps", "1"], "--steps"),
+        (["--steps", "10", "--spin-share", "2"], "--spin-share"),
         (["--steps", "10", "--worlds", "0"], "--worlds"),
         (["--steps", "10", "--image-size", "64by48"], "--image-size"),
         (["--steps", "10", "--split", "test"], "--split"),
@@ -198,3 +222,7 @@ def test_resume_with_other_settings_is_refused(tmp_path):
         C._check_same_collection(tmp_path / "collection.json", other)
     with pytest.raises(UserError, match=r"image_size"):
         C._check_same_collection(tmp_path / "collection.json", dict(base, image_size=[32, 32]))
+    # A manifest written before spin_share existed is the default walk: resuming it passes.
+    old_walk = {k: v for k, v in base["walk"].items() if not k.startswith("spin")}
+    (tmp_path / "collection.json").write_text(json.dumps(dict(base, walk=old_walk, sessions={})))
+    C._check_same_collection(tmp_path / "collection.json", dict(base, sessions={}))

@@ -25,6 +25,11 @@ def add_parser(subparsers) -> None:
         "--turn-frac", type=float, default=0.7,
         help="random-walk turn targets up to this fraction of the max turn rate (default 0.7)",
     )  # fmt: skip
+    p.add_argument(
+        "--spin-share", type=float, default=0.0,
+        help="share of random-walk targets that turn in place (0.7 x max turn rate): one "
+        "place seen under many headings (default 0: the walk of earlier collections)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -54,6 +59,8 @@ def check_args(args: argparse.Namespace) -> tuple[int, int]:
         raise UserError(f"--seed: must be >= 0, got {args.seed}")
     if not 0 <= args.turn_frac <= 1:
         raise UserError(f"--turn-frac: must be in [0, 1], got {args.turn_frac}")
+    if not 0 <= args.spin_share <= 1:
+        raise UserError(f"--spin-share: must be in [0, 1], got {args.spin_share}")
     return _image_size(args.image_size)
 
 
@@ -73,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         image_size=size,
         progress=not args.no_progress,
-        walk=WalkConfig(angular_frac=args.turn_frac),
+        walk=WalkConfig(angular_frac=args.turn_frac, spin_share=args.spin_share),
     )
     print(f"{len(paths)} files in {args.out}")
     return 0

@@ -46,7 +46,11 @@ BASE_DATE = dt.datetime(2030, 1, 1)
 class WalkConfig:
     """Time-correlated random walk. theta: OU pull per command towards the target; sigma_*:
     OU noise per command; targets: linear ~ U(linear_range) * max_linear, angular ~
-    U(-1, 1) * angular_frac * max_angular."""
+    U(-1, 1) * angular_frac * max_angular. spin_share: the share of targets that are a turn in
+    place instead (linear 0, angular +-spin_frac * max_angular, held like any target): frames
+    of one place under many headings, which a walk that always drives forward never records
+    (RESULTS.md 1c: the model recognises a goal only facing about the photo's heading). 0, the
+    default, draws exactly the walk of earlier collections."""
 
     switch_prob: float = 0.15
     theta: float = 0.35
@@ -54,6 +58,8 @@ class WalkConfig:
     sigma_angular: float = 0.15
     linear_range: tuple[float, float] = (0.3, 0.9)
     angular_frac: float = 0.7
+    spin_share: float = 0.0
+    spin_frac: float = 0.7
 
 
 @struct.dataclass
@@ -77,6 +83,12 @@ def _draw_target(keys, max_linear, max_angular, cfg):
         k1, k2 = jax.random.split(k)
         v = jax.random.uniform(k1, minval=lo, maxval=hi) * max_linear
         w = jax.random.uniform(k2, minval=-1.0, maxval=1.0) * cfg.angular_frac * max_angular
+        if cfg.spin_share > 0:  # its own stream (fold_in), so k1 and k2 draw as before
+            k3, k4 = jax.random.split(jax.random.fold_in(k, 3))
+            spin = jax.random.bernoulli(k3, cfg.spin_share)
+            side = jnp.where(jax.random.bernoulli(k4), 1.0, -1.0)
+            v = jnp.where(spin, 0.0, v)
+            w = jnp.where(spin, side * cfg.spin_frac * max_angular, w)
         return jnp.stack([v, w])
 
     return jax.vmap(one)(keys)
@@ -235,6 +247,8 @@ def _check_same_collection(path: Path, manifest: dict) -> None:
     if "walk" in manifest and "walk" not in old:
         keys.append("walk")  # made before the walk was recorded: default walk
         old = dict(old, walk=dataclasses.asdict(WalkConfig()))
+    if "walk" in old:  # fields added since (spin_share, spin_frac) had their defaults
+        old = dict(old, walk={**dataclasses.asdict(WalkConfig()), **old["walk"]})
     changed = [k for k in keys if json.loads(json.dumps(manifest[k])) != old[k]]
     if changed:
         from recon_jax.errors import UserError
