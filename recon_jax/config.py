@@ -84,6 +84,16 @@ class TrainConfig:
     same_file_negatives: float = 0.0
     same_file_min_gap: int = 40
     same_file_min_m: float = 4.0
+    # Revisit positives (not in the paper): this share of the positive examples takes its goal
+    # from the example's own file at a step >= revisit_min_gap steps away whose odometry is
+    # within revisit_max_m of o_t's (the same place, usually under another heading), labelled
+    # by the straight drive there (metres / revisit_m_per_step; 0.375 = 1.5 m/s at 4 Hz) with
+    # no action target. Temporal labels alone teach that a goal is near only when seen from
+    # about the heading it was taken at (docs/RESULTS.md 1f). 0 = the paper's relabelling.
+    revisit_positives: float = 0.0
+    revisit_min_gap: int = 3
+    revisit_max_m: float = 1.0
+    revisit_m_per_step: float = 0.375
     # Weight of the action terms of the log-likelihood (1 = the paper's Eq. 2). With a
     # bottleneck the latent carries what pays most per nat: on simulated random-walk data that is
     # the distance, and the decoder's angular velocity then ignores the goal (it turned towards

@@ -230,3 +230,37 @@ def test_same_file_negatives_take_far_frames_of_the_examples_own_file(data_dir, 
     # 14-step files, fewer usable steps where collisions cut them: from a middle step few
     # frames are >= 6 steps away and 8 tries can miss; most negatives still come from the file.
     assert own >= 12 and other < own / 2
+
+
+def test_revisit_positives_pair_the_same_place_without_an_action_target(data_dir, reference):
+    tc = TrainConfig(
+        batch_size=8, max_horizon=4, val_fraction=0.3, revisit_positives=1.0,
+        revisit_min_gap=3, revisit_max_m=1.0, revisit_m_per_step=0.375,
+    )  # fmt: skip
+    positions = {}
+    for path in recon_h5.list_files(data_dir):
+        with h5py.File(path, "r", locking=False) as f:
+            positions[str(path)] = np.asarray(f["jackal/position"][:, :2], np.float32)
+    it = pipeline.build_iterator(data_dir, MC, tc, seed=0)
+    revisits = plain = 0
+    for batch in take(it, 6):
+        for i in range(tc.batch_size):
+            path, t, frames, (a, e), _ = reference[tuple(batch["action"][i].tolist())]
+            if not batch["negative"][i]:  # no revisit for this step: the usual positive
+                plain += 1
+                np.testing.assert_array_equal(
+                    batch["goal"][i], frames[t + int(batch["distance"][i])]
+                )
+                continue
+            revisits += 1
+            pos = positions[path]
+            # The goal is a frame >= 3 steps away, within 1 m, labelled metres / 0.375.
+            match = [
+                s for s in range(len(frames))
+                if abs(s - t) >= 3 and np.array_equal(batch["goal"][i], frames[s])
+                and np.hypot(*(pos[s] - pos[t])) <= 1.0 + 1e-6
+            ]  # fmt: skip
+            assert match
+            want = [np.hypot(*(pos[s] - pos[t])) / 0.375 for s in match]
+            assert min(abs(batch["distance"][i] - w) for w in want) < 1e-4
+    assert revisits > 0 and revisits + plain == 48

@@ -149,3 +149,28 @@ def test_same_file_negatives_are_far_in_time_and_space():
     share = np.mean([relabel.is_same_file_negative(2, d, 0.25) for d in range(20_000)])
     assert abs(share - 0.25) < 0.013  # Binomial sd 0.003
     assert not any(relabel.is_same_file_negative(2, d, 0.0) for d in range(100))
+
+
+def test_revisit_goals_are_the_same_place_at_another_time():
+    # A path that comes back: steps 0-9 out along x, 10-19 back; positions 0.5 m apart.
+    x = np.concatenate([np.arange(10), np.arange(9, -1, -1)]) * 0.5
+    positions = np.stack([x, np.zeros_like(x)], 1).astype(np.float32)
+    frames = np.arange(20)
+    seen = set()
+    for draw in range(400):
+        got = relabel.revisit_goal(3, draw, 4, frames, positions, 1.0, 3, 1.0)
+        assert got is not None  # share 1: every draw is a revisit when one exists
+        g, metres = got
+        # By hand: the steps >= 3 away from t = 4 (x = 2.0) within 1 m are 13-17 on the way
+        # back (x = 3.0 ... 1.0); steps 1 and 7 are 1.5 m away, step 6 is 1 m away at gap 2.
+        assert g in (13, 14, 15, 16, 17) and metres == pytest.approx(abs(x[g] - 2.0))
+        assert got == relabel.revisit_goal(3, draw, 4, frames, positions, 1.0, 3, 1.0)
+        seen.add(g)
+    assert seen == {13, 14, 15, 16, 17}  # uniform over the candidates: all are drawn
+    share = np.mean([relabel.revisit_goal(1, d, 4, frames, positions, 0.3, 3, 1.0) is not None
+                     for d in range(5000)])  # fmt: skip
+    assert 0.27 < share < 0.33
+    # No candidate, no positions or share 0: None.
+    assert relabel.revisit_goal(0, 1, 0, frames[:4], positions, 1.0, 3, 1.0) is None
+    assert relabel.revisit_goal(0, 1, 4, frames, None, 1.0, 3, 1.0) is None
+    assert relabel.revisit_goal(0, 1, 4, frames, positions, 0.0, 3, 1.0) is None

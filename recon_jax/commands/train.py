@@ -40,6 +40,12 @@ def add_parser(subparsers):
         "(with odometry) >= 4 m away (default 0)",
     )
     p.add_argument(
+        "--revisit-positives",
+        type=float,
+        help="share of positives whose goal is the same place (<= 1 m) at another time of the "
+        "file, labelled by the drive there, no action target (default 0)",
+    )
+    p.add_argument(
         "--variance-warmup-steps",
         type=int,
         help="hold the decoder log-std at 0 for the first N steps (default 0)",
@@ -123,6 +129,7 @@ def resolve_configs(args):
             "kl_free_nats": args.kl_free_nats,
             "negative_fraction": args.negative_fraction,
             "same_file_negatives": args.same_file_negatives,
+            "revisit_positives": args.revisit_positives,
             "action_weight": args.action_weight,
         }.items()
         if v is not None
@@ -165,6 +172,13 @@ def resolve_configs(args):
         raise UserError(
             f"--same-file-negatives {train_cfg.same_file_negatives}: must be in [0, 1] "
             f"(same_file_min_gap {train_cfg.same_file_min_gap} >= 1)"
+        )
+    if not 0 <= train_cfg.revisit_positives <= 1 or not (
+        train_cfg.revisit_max_m > 0 and train_cfg.revisit_m_per_step > 0
+    ):
+        raise UserError(
+            f"--revisit-positives {train_cfg.revisit_positives}: must be in [0, 1] (revisit_max_m "
+            f"{train_cfg.revisit_max_m} and revisit_m_per_step {train_cfg.revisit_m_per_step} > 0)"
         )
     if not (train_cfg.action_weight > 0 and math.isfinite(train_cfg.action_weight)):
         raise UserError(f"--action-weight {train_cfg.action_weight}: must be a finite number > 0")

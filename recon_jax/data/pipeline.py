@@ -165,7 +165,9 @@ class ReconSource:
         same_file_negatives: float = 0.0,
         same_file_min_gap: int = 40,
         same_file_min_m: float = 4.0,
+        revisit=(0.0, 3, 1.0, 0.375),
     ):
+        """revisit: (share, min_gap, max_m, m_per_step) of TrainConfig.revisit_*."""
         self.data_dir = str(data_dir)
         self.paths = [f.path for f in files]
         self.num_steps = np.array([f.num_steps for f in files], np.int64)
@@ -187,6 +189,7 @@ class ReconSource:
             float(same_file_min_m),
         )
         self.positions = [f.positions for f in files]
+        self.revisit = (float(revisit[0]), int(revisit[1]), float(revisit[2]), float(revisit[3]))
         # Each file's usable steps (inside its segments), for same-file negatives.
         self.file_frames = [
             np.concatenate([np.arange(a, b) for a, b in f.segments]).astype(np.int64) for f in files
@@ -284,7 +287,16 @@ class ReconSource:
                 self.seed, draw, start + t, self.file_frames[file_id],
                 self.positions[file_id], gap, min_m,
             )  # fmt: skip
-        if own is not None:
+        back = None  # a revisit positive: (goal step, metres), TrainConfig.revisit_*
+        if neg is None:
+            r_share, r_gap, r_max_m, _ = self.revisit
+            back = relabel.revisit_goal(
+                self.seed, draw, start + t, self.file_frames[file_id], self.positions[file_id],
+                r_share, r_gap, r_max_m,
+            )  # fmt: skip
+        if back is not None:
+            frames = self._frames(file_id, (start + t, back[0]))
+        elif own is not None:
             frames = self._frames(file_id, (start + t, own))
         elif neg is None:
             frames = self._frames(file_id, (start + t, start + g))
@@ -298,12 +310,19 @@ class ReconSource:
         if isinstance(frames, tuple):
             return frames
         obs, goal = frames
+        if back is not None:  # the drive there: no recorded action leads to it
+            distance, no_action = back[1] / self.revisit[3], True
+        elif neg is None:
+            distance, no_action = g - t, False
+        else:
+            distance, no_action = self.negative_distance, True
         return {
             "obs": obs,
             "goal": goal,
             "action": self.commands[file_id][start + t].astype(np.float32),
-            "distance": np.float32(g - t if neg is None else self.negative_distance),
-            "negative": np.bool_(neg is not None),
+            "distance": np.float32(distance),
+            # "negative" = no action target (losses.target_weights): negatives and revisits
+            "negative": np.bool_(no_action),
         }
 
 
@@ -357,6 +376,12 @@ def build_source(
         same_file_negatives=train_cfg.same_file_negatives,
         same_file_min_gap=train_cfg.same_file_min_gap,
         same_file_min_m=train_cfg.same_file_min_m,
+        revisit=(
+            train_cfg.revisit_positives,
+            train_cfg.revisit_min_gap,
+            train_cfg.revisit_max_m,
+            train_cfg.revisit_m_per_step,
+        ),
     )
     return source, summary
 

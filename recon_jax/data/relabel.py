@@ -143,3 +143,30 @@ def same_file_negative(seed: int, draw: int, t: int, frames, positions, min_gap:
             continue
         return g
     return None
+
+
+_REVISIT_SALT = 0x5EE_A6A1
+
+
+def revisit_goal(
+    seed: int, draw: int, t: int, frames, positions, share: float, min_gap: int, max_m: float
+):
+    """(goal step, metres) of a revisit positive for step t, or None (a pure function).
+
+    With probability `share` (hash of seed, draw) the goal is drawn uniformly from the file's
+    usable steps g with |g - t| >= min_gap whose position is within max_m of step t's: the
+    robot at the same place at another time, often facing elsewhere (a turn in place, or a
+    path crossed again). None without positions or when no such step exists."""
+    if share <= 0.0 or positions is None:
+        return None
+    h = splitmix64(np.uint64((seed ^ _REVISIT_SALT) & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(draw))
+    if float(h >> np.uint64(11)) / float(1 << 53) >= share:
+        return None
+    frames = np.asarray(frames, np.int64)
+    metres = np.hypot(*(positions[frames] - positions[t]).T)
+    ok = (np.abs(frames - t) >= min_gap) & (metres <= max_m)
+    if not ok.any():
+        return None
+    k = int(splitmix64(h) % np.uint64(int(ok.sum())))
+    g = int(frames[ok][k])
+    return g, float(metres[ok][k])
