@@ -144,9 +144,8 @@ def measure(n, size, args):
         return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
 
     m_slots = cfg.capacity
-    fills = {"early": s.graph.valid, "half": jnp.arange(m_slots) < m_slots // 2,
-             "full": jnp.ones(m_slots, bool)}  # fmt: skip
-    fills_all = fills
+    half_fill = jnp.arange(m_slots) < m_slots // 2
+    fills = {"early": s.graph.valid, "half": half_fill, "full": jnp.ones(m_slots, bool)}
     fills = {k: v for k, v in fills.items() if k in args.fills}
     res["assoc_by_chunk"] = {}
     for c in args.chunks:
@@ -166,7 +165,7 @@ def measure(n, size, args):
     res["cycle"] = _timed(cycle, agent, p, s, repeats=r)[1]
     # The same compiled cycle with half the graph's slots in use: association, the part that
     # grows with the map, at a mid-run size instead of the 2 nodes of the first cycle.
-    half = s.replace(graph=s.graph.replace(valid=jnp.broadcast_to(fills_all["half"], (n, m_slots))))
+    half = s.replace(graph=s.graph.replace(valid=jnp.broadcast_to(half_fill, (n, m_slots))))
     res["cycle_half"] = _timed(cycle, agent, p, half, repeats=r)[1]
     h = cfg.horizon
     res["sum"] = h * (res["step"] + res["policy"] + res["goal"]) + res["assoc"]

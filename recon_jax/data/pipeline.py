@@ -287,9 +287,9 @@ class ReconSource:
                 self.seed, draw, start + t, self.file_frames[file_id],
                 self.positions[file_id], gap, min_m,
             )  # fmt: skip
+        r_share, r_gap, r_max_m, r_m_per_step = self.revisit
         back = None  # a revisit positive: (goal step, metres), TrainConfig.revisit_*
         if neg is None:
-            r_share, r_gap, r_max_m, _ = self.revisit
             back = relabel.revisit_goal(
                 self.seed, draw, start + t, self.file_frames[file_id], self.positions[file_id],
                 r_share, r_gap, r_max_m,
@@ -311,7 +311,7 @@ class ReconSource:
             return frames
         obs, goal = frames
         if back is not None:  # the drive there: no recorded action leads to it
-            distance, no_action = back[1] / self.revisit[3], True
+            distance, no_action = back[1] / r_m_per_step, True
         elif neg is None:
             distance, no_action = g - t, False
         else:
