@@ -15,6 +15,10 @@ agent uses it (encoder mean, decoder mean). Reported per world and pooled:
     turns towards the goal (sign of the bearing, for goals 20-90 degrees off the heading, as
     in training pairs, whose goals lie ahead), and the mean
     predicted linear velocity when facing the goal.
+With --scan-headings K, every point is also seen at K evenly spaced headings: what a turn in
+place there would see. Per ring of true distance (within the success radius, 1.5-3 m, 3-6 m) it
+reports how often some heading passes the stop test (a turn there stops) and how often a single
+heading has d < T for the --triggers thresholds (how often a passing robot would start a turn).
 Pictures (OUT/world_<i>.png): both distance maps over the true occupancy, start and goal marked,
 the goal photo beside them. OUT/landscape.json has the numbers. 2-core CPU: 23 s for 4 worlds.
 
@@ -70,7 +74,17 @@ def main() -> int:
     p.add_argument("--delta1", type=float, default=4.0, help="stop threshold (steps)")
     p.add_argument("--eps", type=float, default=1e-2, help="feasibility threshold on r(z)")
     p.add_argument("--batch", type=int, default=64, help="frames rendered per call")
+    p.add_argument(
+        "--scan-headings",
+        type=int,
+        default=0,
+        help="also score K evenly spaced headings per point (a turn in place)",
+    )
+    p.add_argument(
+        "--triggers", default="6,8,10,12", help="thresholds T (steps) for the scan's trigger rates"
+    )
     args = p.parse_args()
+    args.triggers = [float(t) for t in args.triggers.split(",")]
 
     import jax
     import jax.numpy as jnp
@@ -109,26 +123,44 @@ def main() -> int:
         grid_poses(goals[i], ep.occupancy[i], ep.origin, ep.resolution, args.radius, args.spacing)
         for i in range(n)
     ]
-    res = [{"goal_heading": [], "facing_goal": []} for _ in range(n)]
+    # Headings scored at every grid point: the goal photo's, facing the goal, and with
+    # --scan-headings K also K headings evenly spaced (what a turn in place there sees).
+    scan_names = [f"scan{k}" for k in range(args.scan_headings)]
+    heading_names = ["goal_heading", "facing_goal", *scan_names]
+
+    def yaws(name, yaw_goal, yaw_face):
+        if name == "goal_heading":
+            return yaw_goal
+        if name == "facing_goal":
+            return yaw_face
+        k = int(name[4:])
+        return wrap(yaw_goal + 2 * np.pi * k / args.scan_headings)
+
+    res = [{name: [] for name in heading_names} for _ in range(n)]
     key = jax.random.key(args.seed)
+    pairs = [heading_names[j : j + 2] for j in range(0, len(heading_names), 2)]
     for a in range(0, max(len(xy) for xy, _, _ in grids), bsz):
-        chunk = []  # per world: (poses facing the goal's heading, poses facing the goal, count)
-        for xy, yaw_goal, yaw_face in grids:
-            sl = slice(min(a, len(xy) - 1), a + bsz)  # a world with fewer poses repeats its last
-            k = len(xy[a : a + bsz])
-            pad = lambda v: np.concatenate([v, np.repeat(v[-1:], bsz - len(v), 0)])
-            chunk.append((pad(np.c_[xy[sl], yaw_goal[sl]]), pad(np.c_[xy[sl], yaw_face[sl]]), k))
-        fg, ff = render_at(copies, np.concatenate([c[0] for c in chunk]),
-                           np.concatenate([c[1] for c in chunk]))  # fmt: skip
-        for i, (_, _, k) in enumerate(chunk):
-            if k == 0:
-                continue
-            rows = slice(i * bsz, (i + 1) * bsz)
-            gimg = np.repeat(goal_imgs[i : i + 1], bsz, 0)
-            for name, frames in (("goal_heading", fg[rows]), ("facing_goal", ff[rows])):
-                key, sub = jax.random.split(key)
-                d, v, w, tail = (np.asarray(x)[:k] for x in score(jnp.asarray(frames), gimg, sub))
-                res[i][name].append(np.stack([d, v, w, tail], -1))
+        for names in pairs:  # two headings per render call
+            chunk = []  # per world: (poses of the first heading, of the second, count)
+            for xy, yaw_goal, yaw_face in grids:
+                sl = slice(min(a, len(xy) - 1), a + bsz)  # a world with fewer poses repeats
+                k = len(xy[a : a + bsz])
+                pad = lambda v: np.concatenate([v, np.repeat(v[-1:], bsz - len(v), 0)])
+                pz = [pad(np.c_[xy[sl], yaws(nm, yaw_goal, yaw_face)[sl]]) for nm in names]
+                chunk.append((pz[0], pz[-1], k))
+            fa, fb = render_at(copies, np.concatenate([c[0] for c in chunk]),
+                               np.concatenate([c[1] for c in chunk]))  # fmt: skip
+            for i, (_, _, k) in enumerate(chunk):
+                if k == 0:
+                    continue
+                rows = slice(i * bsz, (i + 1) * bsz)
+                gimg = np.repeat(goal_imgs[i : i + 1], bsz, 0)
+                for name, frames in zip(names, (fa[rows], fb[rows])[: len(names)], strict=True):
+                    key, sub = jax.random.split(key)
+                    d, v, w, tail = (
+                        np.asarray(x)[:k] for x in score(jnp.asarray(frames), gimg, sub)
+                    )
+                    res[i][name].append(np.stack([d, v, w, tail], -1))
 
     report, pooled = {"checkpoint": args.checkpoint, "worlds": []}, []
     for i, (xy, yaw_goal, yaw_face) in enumerate(grids):
@@ -136,7 +168,8 @@ def main() -> int:
         true = np.linalg.norm(xy - goals[i][:2], axis=-1)
         bearing = wrap(yaw_face - yaw_goal)  # where the goal lies seen from the goal heading
         rec = {"world": i, "family": ep.worlds.family[i], "points": len(xy)}
-        for name, arr in r.items():
+        for name in ("goal_heading", "facing_goal"):
+            arr = r[name]
             rec[name] = distance_stats(
                 arr[:, 0], true, args.delta1, per_world=True, tail=arr[:, 3], eps=args.eps
             )
@@ -161,6 +194,11 @@ def main() -> int:
     }
     w = np.concatenate([r["goal_heading"][:, 2] for _, _, r in pooled])
     summary["turns_towards_goal"] = turns_towards(w, bearing)
+    if scan_names:
+        dists = np.stack([np.concatenate([r[nm][:, 0] for _, _, r in pooled]) for nm in scan_names])
+        tails = np.stack([np.concatenate([r[nm][:, 3] for _, _, r in pooled]) for nm in scan_names])
+        summary["scan"] = scan_stats(dists, tails, true, args.delta1, args.eps, args.triggers)
+        say("landscape", f"scan ({args.scan_headings} headings): {json.dumps(summary['scan'])}")
     report["pooled"] = summary
     report["wall_s"] = round(time.monotonic() - t0, 1)
     (out_dir / "landscape.json").write_text(json.dumps(report, indent=1))
@@ -193,6 +231,30 @@ def distance_stats(d, true, delta1, per_world=False, tail=None, eps=1e-2) -> dic
         )
     if per_world:
         out.update(d_near=mean_or_none(d[near]), d_beyond_3m=float(np.mean(d[far])))
+    return out
+
+
+def scan_stats(d, tail, true, delta1, eps, triggers) -> dict:
+    """What a turn in place would do, from d and tail [K, P] at K headings of P grid points
+    with true distance [P] to the goal (m), per ring of true distance:
+      - scan_stops: at how many points some heading passes the agent's stop test (feasible
+        and d < delta1): a turn there stops (a success within the radius, a false stop out);
+      - trigger_<T>: how often d < T at a single heading (each of the K an arrival heading):
+        the chance that a robot passing with that heading would start a turn at threshold T.
+    """
+    r = SUCCESS_RADIUS_M
+    rings = {"0-1.5m": true <= r, "1.5-3m": (true > r) & (true <= 3.0),
+             "3-6m": (true > 3.0) & (true <= 6.0), "beyond_6m": true > 6.0}  # fmt: skip
+    stop = (tail > eps) & (d < delta1)
+    out = {}
+    for ring, m in rings.items():
+        if not m.any():
+            continue
+        rec = {"points": int(m.sum()), "scan_stops": float(np.mean(stop[:, m].any(0)))}
+        rec["heading_stops"] = float(np.mean(stop[:, m]))
+        for t in triggers:
+            rec[f"trigger_{t:g}"] = float(np.mean(d[:, m] < t))
+        out[ring] = rec
     return out
 
 

@@ -103,12 +103,37 @@ def node_pairs(m, obs, feats, node_obs, directions):
     """
     n, mm = node_obs.shape[:2]
     flat = node_obs.reshape(n * mm, *obs.shape[1:])
+    if is_late_fusion(m):
+        return _node_pairs_late(m, obs, feats, flat, n, mm, directions)
     rep = _per_slot(obs, mm)
     pairs = {"to": lambda: (rep, flat, _per_slot(feats, mm)),
              "from": lambda: (flat, rep, m.obs_features(flat))}  # fmt: skip
     out = encode_distance_many(m, [pairs[d]() for d in directions])
     per_world = lambda x: x.reshape(n, mm, *x.shape[1:])
     return [tuple(per_world(x) for x in r) for r in out]
+
+
+def is_late_fusion(m) -> bool:
+    """Whether m's encoder sees each frame on its own (ModelConfig.encoder_fusion "late")."""
+    return getattr(m.cfg, "encoder_fusion", "early") == "late" and hasattr(m, "frame_features")
+
+
+def _node_pairs_late(m, obs, feats, flat, n, mm, directions):
+    """node_pairs for a late-fusion encoder: each frame's encoder features once (N + N * M
+    MobileNet passes on single frames, where early fusion runs N * M on stacked pairs per
+    direction); only the dense heads see the pairs."""
+    f_obs = _per_slot(m.frame_features(obs), mm)
+    f_nodes = m.frame_features(flat)
+    pairs = {"to": lambda: (f_obs, f_nodes, _per_slot(feats, mm)),
+             "from": lambda: (f_nodes, f_obs, m.obs_features(flat))}  # fmt: skip
+    chosen = [pairs[d]() for d in directions]
+    cat = lambda i: jnp.concatenate([pr[i] for pr in chosen], axis=0)
+    mean, log_std = m.encode_frame_features(cat(0), cat(1))
+    dec, _ = m.decode_features(mean, cat(2))
+    d = distance_steps(m.cfg, dec)
+    per_world = lambda x: x.reshape(len(directions), n, mm, *x.shape[1:])
+    mean, log_std, d = per_world(mean), per_world(log_std), per_world(d)
+    return [(mean[i], log_std[i], d[i]) for i in range(len(directions))]
 
 
 def effective_chunk(n, slots, chunk, n_directions, image_hw, max_pixels):

@@ -22,6 +22,13 @@ class ModelConfig:
     width: MobileNet width multiplier (1.0 -> 1024-d features, as in the paper).
     latent_dim: size of z (64 in the paper).
     bottleneck: False gives the "Vanilla Sampling" ablation (deterministic z, no KL term).
+    encoder_fusion: how the encoder sees the two frames. "early" (the paper): stacked on
+    channels into one MobileNet, which compares them pixel by pixel from the first layer.
+    "late" (not in the paper; Siamese, as in place-recognition models): one shared MobileNet
+    per frame, then the dense head on [f_obs, f_goal, f_obs * f_goal]. Why offered: the
+    early-fusion model recognises a goal only from within about 15 degrees of the photo's
+    heading (RESULTS.md 1f), and a late-fusion encoder's per-frame features can be computed
+    once per graph node instead of once per (frame, node) pair.
     """
 
     image_width: int = 160
@@ -32,6 +39,13 @@ class ModelConfig:
     # Distances are predicted in steps; the decoder predicts d / distance_scale so the three
     # outputs have similar magnitude. Labels and predictions are converted at the boundary.
     distance_scale: float = 10.0
+    encoder_fusion: str = "early"
+
+    def __post_init__(self):
+        if self.encoder_fusion not in ("early", "late"):
+            raise UserError(
+                f"model.encoder_fusion must be 'early' or 'late', not {self.encoder_fusion!r}"
+            )
 
     @property
     def image_shape(self) -> tuple[int, int, int]:

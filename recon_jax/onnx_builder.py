@@ -177,14 +177,23 @@ def build_graphs(model, opset: int, uint8: bool, log_std_bounds) -> dict[str, on
     graphs = {}
 
     g = GraphBuilder()
+    late = getattr(cfg, "encoder_fusion", "early") == "late"
+    # Early fusion (the paper): frames stacked on channels. Late: stacked on the batch axis
+    # through the one MobileNet (its weights emitted once), split back, head on [f_o, f_g,
+    # f_o * f_g] as LatentGoalModel.encode_frame_features.
     both = g.node(
         "Concat",
         [emit_normalize(g, "obs", uint8), emit_normalize(g, "goal", uint8)],
         "stack",
-        axis=3,
+        axis=0 if late else 3,
     )
     x = g.node("Transpose", [both], "nchw", perm=[0, 3, 1, 2])
-    h = emit_dense(g, model.encoder_head, emit_mobilenet(g, model.encoder_net, x, hgt, wid))
+    f = emit_mobilenet(g, model.encoder_net, x, hgt, wid)
+    if late:
+        f_obs, f_goal = g.node("Split", [f], "frame_features", n_out=2, axis=0)
+        prod = g.node("Mul", [f_obs, f_goal], "product")
+        f = g.node("Concat", [f_obs, f_goal, prod], "pair_features", axis=1)
+    h = emit_dense(g, model.encoder_head, f)
     mean, log_std = emit_gaussian_head(g, h, dim, log_std_bounds, cfg.bottleneck)
     g.rename(mean, "mean"), g.rename(log_std, "log_std")
     ins = [image_input("obs", hgt, wid, uint8), image_input("goal", hgt, wid, uint8)]

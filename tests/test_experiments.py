@@ -282,6 +282,26 @@ def test_goal_landscape_stop_test_by_hand():
     assert s["spearman"] == pytest.approx(19 / 35)
 
 
+def test_goal_landscape_scan_by_hand():
+    # 2 headings x 4 points: 2 within 1.5 m, 1 at 2 m, 1 at 4 m.
+    true = np.array([0.5, 1.2, 2.0, 4.0])
+    d = np.array(
+        [
+            [2.0, 9.0, 5.0, 3.0],  # heading 0: stop test at points 0 and 3
+            [7.0, 3.0, 11.0, 30.0],
+        ]
+    )  # heading 1: at point 1 (its latent infeasible)
+    tail = np.array([[0.5, 0.5, 0.5, 0.5], [0.5, 0.001, 0.5, 0.5]])
+    s = goal_landscape.scan_stats(d, tail, true, 4.0, 1e-2, triggers=(6.0, 10.0))
+    near, mid, far = s["0-1.5m"], s["1.5-3m"], s["3-6m"]
+    assert near["points"] == 2 and near["scan_stops"] == 0.5 and near["heading_stops"] == 0.25
+    assert near["trigger_6"] == 0.5 and near["trigger_10"] == 1.0  # 2, 3 of 2, 9, 7, 3
+    assert mid == {"points": 1, "scan_stops": 0.0, "heading_stops": 0.0,
+                   "trigger_6": 0.5, "trigger_10": 0.5}  # fmt: skip
+    assert far["scan_stops"] == 1.0 and far["trigger_6"] == 0.5
+    assert "beyond_6m" not in s
+
+
 def test_graph_edge_report_by_hand():
     # Six node pairs: true 1, 2, 5, 7, 8, 12 m; the first four with matching headings.
     true = np.array([1.0, 2.0, 5.0, 7.0, 8.0, 12.0])

@@ -35,6 +35,19 @@ def randomize_batchnorm(model, seed=0):
     return model
 
 
+def calibrate_batchnorm(model, frames, nets=("encoder_net", "decoder_net")):
+    """Running stats of `nets` = the batch statistics of `frames` (one train-mode pass at
+    momentum 0), so their eval-mode activations are O(1) and depend on the input: a random
+    27-layer MobileNet otherwise gives the same features for every frame."""
+    for layer in (layer for net in nets for layer in getattr(model, net).layers):
+        layer.bn.momentum = 0.0
+    model.train()
+    model.encode(frames, frames[::-1])
+    model.obs_features(frames)
+    model.eval()
+    return model
+
+
 def smooth_frames(n, cfg, seed=1):
     """Real-looking frames: smooth colour gradients with a horizon, not uniform noise."""
     rng = np.random.default_rng(seed)
@@ -203,3 +216,26 @@ def test_cli_exports_a_checkpoint(model, tmp_path, capsys):
     rc = cli_main(["export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "out2")])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.splitlines()) == 1 and not (tmp_path / "out2").exists()
+
+
+def test_late_fusion_encoder_exports_with_parity(tmp_path):
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.25, encoder_fusion="late")
+    # The encoder calibrated (outputs O(1) that differ across pairs); the decoder as the
+    # module's fixture (its features O(1e-2), inside the 1e-4 parity tolerance).
+    m = randomize_batchnorm(LatentGoalModel(cfg, rngs=nnx.Rngs(4)), seed=2)
+    m = calibrate_batchnorm(m, smooth_frames(16, cfg, 3), nets=("encoder_net",))
+    export.export_model(m, cfg, tmp_path, parity_frames=smooth_frames(2, cfg))
+    enc = onnx.load(str(tmp_path / "encoder.onnx"))
+    ops = onnx_builder.count_ops(enc)
+    # Split: the frames after the one shared trunk, and the head into mean and log-std.
+    assert ops["Split"] == 2 and ops["Mul"] >= 1
+    # One trunk's weights: as many Conv nodes as the early-fusion encoder has.
+    assert ops["Conv"] == len(m.encoder_net.layers)
+    rng = np.random.default_rng(6)
+    obs = rng.integers(0, 256, (3, *cfg.image_shape), dtype=np.uint8)
+    goal = smooth_frames(3, cfg, seed=8)
+    got = ort_session(tmp_path / "encoder.onnx").run(None, {"obs": obs, "goal": goal})
+    want = m.encode(jnp.asarray(obs), jnp.asarray(goal))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, np.asarray(w), atol=1e-4, rtol=0)
+    assert np.ptp(got[0], axis=0).max() > 0.1  # the pairs differ

@@ -1,9 +1,11 @@
 """The latent goal model of RECON (paper Sec. 4.1 and appendix Table "Architectural Details").
 
 Encoder p_phi(z | o_t, o_g): both frames stacked on channels -> MobileNet -> dense -> mean and
-log-std of a diagonal Gaussian over z (64-d). Decoder q_theta(a, d | z, o_t): its own MobileNet on
-o_t -> features, concatenated with z -> dense -> mean and log-std of a 3-d Gaussian over
-(linear velocity, angular velocity, distance / distance_scale). Prior r(z) = N(0, I).
+log-std of a diagonal Gaussian over z (64-d). With ModelConfig.encoder_fusion "late" (not in the
+paper) each frame goes through the same MobileNet and the dense head sees [f_t, f_g, f_t * f_g].
+Decoder q_theta(a, d | z, o_t): its own MobileNet on o_t -> features, concatenated with
+z -> dense -> mean and log-std of a 3-d Gaussian over (linear velocity, angular velocity,
+distance / distance_scale). Prior r(z) = N(0, I).
 
 Images enter as uint8 [B, H, W, 3] (or float in [0, 1]); the model scales them to [-1, 1].
 """
@@ -37,9 +39,11 @@ class LatentGoalModel(nnx.Module):
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs, dtype=jnp.float32):
         self.cfg = cfg
         self.dtype = dtype
-        self.encoder_net = MobileNetV1(6, cfg.width, rngs=rngs, dtype=dtype)
+        late = cfg.encoder_fusion == "late"
+        self.encoder_net = MobileNetV1(3 if late else 6, cfg.width, rngs=rngs, dtype=dtype)
         out = 2 * cfg.latent_dim if cfg.bottleneck else cfg.latent_dim
-        self.encoder_head = nnx.Linear(self.encoder_net.features, out, dtype=dtype, rngs=rngs)
+        head_in = self.encoder_net.features * (3 if late else 1)
+        self.encoder_head = nnx.Linear(head_in, out, dtype=dtype, rngs=rngs)
         self.decoder_net = MobileNetV1(3, cfg.width, rngs=rngs, dtype=dtype)
         self.decoder_head = nnx.Linear(
             self.decoder_net.features + cfg.latent_dim, 6, dtype=dtype, rngs=rngs
@@ -50,8 +54,26 @@ class LatentGoalModel(nnx.Module):
 
         Without the bottleneck log_std is -inf-like (a constant LOG_STD_MIN) and z = mean.
         """
+        if self.cfg.encoder_fusion == "late":
+            # One trunk call over both frames: one batch, one set of batch statistics.
+            both = self.frame_features(jnp.concatenate([obs, goal], axis=0))
+            return self.encode_frame_features(*jnp.split(both, 2, axis=0))
         x = jnp.concatenate([to_unit_float(obs, self.dtype), to_unit_float(goal, self.dtype)], -1)
-        h = self.encoder_head(self.encoder_net(x)).astype(jnp.float32)
+        return self._posterior(self.encoder_head(self.encoder_net(x)))
+
+    def frame_features(self, images):
+        """Late fusion only: the encoder's MobileNet on single frames [B, H, W, 3] -> [B, F].
+        A frame's features serve every pair it is in (as o_t or as o_g)."""
+        return self.encoder_net(to_unit_float(images, self.dtype))
+
+    def encode_frame_features(self, f_obs, f_goal):
+        """Late fusion only: p_phi(z | o_t, o_g) from frame_features of both. [B, F] each."""
+        return self._posterior(
+            self.encoder_head(jnp.concatenate([f_obs, f_goal, f_obs * f_goal], -1))
+        )
+
+    def _posterior(self, h):
+        h = h.astype(jnp.float32)
         if not self.cfg.bottleneck:
             return h, jnp.full_like(h, LOG_STD_MIN)
         mean, log_std = jnp.split(h, 2, axis=-1)
