@@ -73,7 +73,7 @@ def _memory(compiled, state, n):
     return out
 
 
-def measure(n, size, args):
+def measure(n, size, args, fusion="early"):
     import jax
     import jax.numpy as jnp
     import optax
@@ -92,7 +92,9 @@ def measure(n, size, args):
         if (mcfg.image_width, mcfg.image_height) != size:
             return None  # the checkpoint fixes the resolution
     else:
-        mcfg = ModelConfig(image_width=size[0], image_height=size[1], width=args.width)
+        mcfg = ModelConfig(
+            image_width=size[0], image_height=size[1], width=args.width, encoder_fusion=fusion
+        )
         model = LatentGoalModel(mcfg, rngs=nnx.Rngs(0))
     agent = am.split_model(model)
     ep = episodes.build_episodes(episodes.EpisodeSpec(n, split="train", seed=0), size)
@@ -114,7 +116,8 @@ def measure(n, size, args):
     r = args.repeats
     res = {"worlds": n, "size": f"{size[0]}x{size[1]}", "capacity": cfg.capacity,
            "association_dtype": cfg.association_dtype,
-           "horizon": cfg.horizon, "compile_cycle_s": t_first_cycle,
+           "encoder_fusion": mcfg.encoder_fusion, "horizon": cfg.horizon,
+           "compile_cycle_s": t_first_cycle,
            "association_chunk_used": am.effective_chunk(
                n, cfg.capacity, cfg.association_chunk, 2, (size[1], size[0]),
                cfg.association_max_pixels)}  # fmt: skip
@@ -200,6 +203,10 @@ def main() -> int:
         "--fills", default="early,half,full", help="graph fills to time association at "
         "(early, half, full); fewer compile faster",
     )  # fmt: skip
+    ap.add_argument(
+        "--encoder-fusion", default="early", help="comma-separated ModelConfig.encoder_fusion "
+        "values of the random model (early = the paper's stacked frames, late = Siamese)",
+    )  # fmt: skip
     ap.add_argument("--out", help="write the rows as JSON here (after every configuration)")
     args = ap.parse_args()
     args.chunks = [int(t) for t in args.association_chunk.split(",")]
@@ -221,34 +228,37 @@ def main() -> int:
     print(f"{'worlds':>6} {'size':>8}" + "".join(f"{c:>9}" for c in cols)
           + f"{'steps/s':>10}{'half':>8}{'steps/s ft':>11}")  # fmt: skip
     rows = []
-    for size in sizes:
-        for n in counts:
-            try:
-                r = measure(n, size, args)
-            except Exception as e:  # out of GPU memory: recorded, the next size still runs
-                if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
-                    raise
-                print(f"{n:>6} {size[0]}x{size[1]}: out of memory ({str(e).splitlines()[0][:160]})")
-                rows.append({"worlds": n, "size": f"{size[0]}x{size[1]}", "error": "out of memory"})
-                if args.out:
-                    _write_rows(args.out, d, rows)
-                continue
-            if r is None:
-                continue
-            rows.append(r)
+    fusions = args.encoder_fusion.split(",")
+    if args.checkpoint:
+        fusions = fusions[:1]  # the checkpoint fixes it
+    for size, n, fusion in ((sz, c, f) for sz in sizes for c in counts for f in fusions):
+        try:
+            r = measure(n, size, args, fusion)
+        except Exception as e:  # out of GPU memory: recorded, the next size still runs
+            if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
+                raise
+            print(f"{n:>6} {size[0]}x{size[1]}: out of memory ({str(e).splitlines()[0][:160]})")
+            rows.append({"worlds": n, "size": f"{size[0]}x{size[1]}", "error": "out of memory"})
             if args.out:
                 _write_rows(args.out, d, rows)
-            if args.assoc_only:
-                continue
-            times = "".join(f"{1e3 * r[c]:>9.1f}" for c in cols)
-            print(
-                f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
-                f"{r['steps_per_s_half']:>8.0f}{r['steps_per_s_ft']:>11.0f}   "
-                f"(cycle compile {r['compile_cycle_s']:.0f} s, "
-                f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
-                f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world)",
-                flush=True,
-            )
+            continue
+        if r is None:
+            continue
+        rows.append(r)
+        if args.out:
+            _write_rows(args.out, d, rows)
+        if args.assoc_only:
+            continue
+        times = "".join(f"{1e3 * r[c]:>9.1f}" for c in cols)
+        print(
+            f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
+            f"{r['steps_per_s_half']:>8.0f}{r['steps_per_s_ft']:>11.0f}   "
+            f"(cycle compile {r['compile_cycle_s']:.0f} s, "
+            f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
+            f"{r['encoder_fusion']} fusion, "
+            f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world)",
+            flush=True,
+        )
     print_association(rows, args)
     return 0
 
@@ -273,7 +283,7 @@ def print_association(rows, args) -> None:
     ref = 0 if 0 in args.chunks else args.chunks[0]
     print(f"\nassociation per cycle (ms), chunk C (0 = one call over all M = {args.capacity}) "
           f"by fill; ratio = time / time at C = {ref}")  # fmt: skip
-    print(f"{'worlds':>6} {'size':>8} {'C':>4}" + "".join(f"{f:>9}" for f in fills)
+    print(f"{'worlds':>6} {'size':>8} {'fusion':>7} {'C':>4}" + "".join(f"{f:>9}" for f in fills)
           + "".join(f"{'x ' + f:>10}" for f in fills))  # fmt: skip
     for r in rows:
         if "error" in r:
@@ -282,7 +292,8 @@ def print_association(rows, args) -> None:
         for c in args.chunks:
             ms = "".join(f"{1e3 * t[c, f]:>9.1f}" for f in fills)
             ratio = "".join(f"{t[c, f] / t[ref, f]:>10.2f}" for f in fills)
-            print(f"{r['worlds']:>6} {r['size']:>8} {c:>4}{ms}{ratio}", flush=True)
+            fusion = r["encoder_fusion"]
+            print(f"{r['worlds']:>6} {r['size']:>8} {fusion:>7} {c:>4}{ms}{ratio}", flush=True)
 
 
 if __name__ == "__main__":
