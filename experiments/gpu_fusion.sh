@@ -1,0 +1,63 @@
+#!/bin/bash
+# Early against late encoder fusion (ModelConfig.encoder_fusion), trained from scratch on the
+# same data for the same steps on one GPU, in one call that ends by itself: collect WORLDS
+# training worlds with turns in place (--spin-share 0.3, so one place is seen under many
+# headings), cache, then `recon train` with experiments/configs/fusion_{early,late}.json (no
+# bottleneck, Adam 1e-3, batch 256, revisit positives 0.3, STEPS steps each), and both
+# inference checkpoints + logs packed into $OUT/fusion_gpu.tar.gz. Score them afterwards with
+#   python experiments/goal_landscape.py --checkpoint fusion_gpu/<early|late> --worlds 12 \
+#       --split heldout --goal-distance 6 --radius 6 --scan-headings 12 --out runs/landscape
+#
+#   OUT=out WORLDS=384 bash experiments/gpu_fusion.sh
+#
+# Needs MuJoCo, MJX, Warp and Grain (device image: ../shared/tools/device-wheels, then
+# PYTHONPATH=/tmp/site:$PWD). Rerunning with the same DATA and WORK resumes: collection and
+# cache skip what exists, training resumes from each run's last checkpoint. DEADLINE (default
+# 560 s from the start) cuts training short so the call ends in time; each model gets half of
+# what is left after collection.
+set -u
+OUT=${OUT:-gpu_fusion_out}
+DATA=${DATA:-/tmp/gpu_spin}
+WORK=${WORK:-/tmp/gpu_fusion}
+WORLDS=${WORLDS:-384}
+SEED=${SEED:-41}
+STEPS=${STEPS:-3000}
+DEADLINE=${DEADLINE:-560}
+mkdir -p "$OUT"
+LOG="$OUT/fusion.log"
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+T0=$(date +%s)
+stage() { echo "== $1 at $(( $(date +%s) - T0 )) s, $(date -u +%T)" | tee -a "$LOG"; }
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$LOG"
+recon() { python -m recon_jax.cli "$@" 2>&1 | grep -v -i "warn\|module .* load on device"; }
+
+stage "collect $WORLDS worlds x 480 commands, spin share 0.3"
+recon collect --out "$DATA" --worlds "$WORLDS" --steps 480 --chunk-steps 120 --image-size 64x48 \
+  --split train --seed "$SEED" --size-m 60 --spin-share 0.3 --no-progress | tail -3 | tee -a "$LOG"
+stage "cache"
+recon data cache "$DATA" --image-size 64x48 --workers "$(nproc)" --no-progress | tail -2 | tee -a "$LOG"
+PK=/tmp/fusion_gpu
+mkdir -p "$PK"
+for FUSION in early late; do
+  LEFT=$(( DEADLINE - ($(date +%s) - T0) - 40 ))
+  [ "$FUSION" = early ] && LEFT=$(( LEFT / 2 ))
+  [ "$LEFT" -lt 30 ] && { stage "no time left to train $FUSION"; break; }
+  stage "train $FUSION for at most $LEFT s ($STEPS steps)"
+  CFG=/tmp/fusion_$FUSION.json
+  python -c "import json,sys; c=json.load(open('experiments/configs/fusion_$FUSION.json')); \
+c['train']['steps']=$STEPS; json.dump(c, open('$CFG','w'))"
+  timeout -s TERM "$LEFT" python -m recon_jax.cli train --data "$DATA" --workdir "$WORK/$FUSION" \
+    --config "$CFG" --no-progress > "$OUT/train_$FUSION.log" 2>&1
+  echo "train $FUSION rc=$?" | tee -a "$LOG"
+  grep -v -i "warn" "$OUT/train_$FUSION.log" | tail -2 | tee -a "$LOG"
+  mkdir -p "$PK/$FUSION"
+  cp "$WORK/$FUSION/metrics.csv" "$CFG" "$PK/$FUSION/" 2>/dev/null
+  JAX_PLATFORMS=cpu python -c "
+from recon_jax.checkpoint import load_model, save_model_only
+m, c = load_model('$WORK/$FUSION'); save_model_only(m, c, '$PK/$FUSION/model')" 2>&1 \
+    | grep -v -i warn | tail -1
+done
+cp "$DATA/collection.json" "$PK/" 2>/dev/null
+tar czf "$OUT/fusion_gpu.tar.gz" -C /tmp fusion_gpu
+stage "done"
+ls -la "$OUT"
