@@ -126,14 +126,80 @@ def _node_pairs_late(m, obs, feats, flat, n, mm, directions):
     f_nodes = m.frame_features(flat)
     pairs = {"to": lambda: (f_obs, f_nodes, _per_slot(feats, mm)),
              "from": lambda: (f_nodes, f_obs, m.obs_features(flat))}  # fmt: skip
-    chosen = [pairs[d]() for d in directions]
+    return _pair_heads(m, [pairs[d]() for d in directions], n, mm)
+
+
+@struct.dataclass
+class NodeFeatures:
+    """Per-frame features of every graph slot, for a late-fusion encoder (is_late_fusion):
+    with them association and graph expansion run only the dense heads per (frame, node) pair.
+
+    enc: float32 [N, M, F_enc]  frame_features (the encoder's MobileNet) of each node image.
+    dec: float32 [N, M, F_dec]  obs_features (the decoder's MobileNet) of each node image.
+    Slots without a node hold whatever was there (the graph ops mask by valid). Valid only for
+    the weights they were computed with: recompute after fine-tuning (node_features).
+    """
+
+    enc: jax.Array
+    dec: jax.Array
+
+
+def node_features(m, node_obs, valid, chunk=16) -> NodeFeatures:
+    """NodeFeatures of node_obs [N, M, H, W, 3], in chunks of `chunk` slots; chunks in which no
+    world has a valid slot (valid: bool [N, M]) are skipped and read 0."""
+    n, mm = node_obs.shape[:2]
+    c = mm if chunk <= 0 or chunk >= mm else int(chunk)
+    k = -(-mm // c)
+    starts = np.minimum(np.arange(k) * c, mm - c)
+
+    def one(start):
+        take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c, axis=1)
+        flat = take(node_obs).reshape(n * c, *node_obs.shape[2:])
+        run = lambda: (m.frame_features(flat), m.obs_features(flat))
+        absent = lambda: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(run))
+        enc, dec = jax.lax.cond(jnp.any(take(valid)), run, absent)
+        return enc.reshape(n, c, -1).astype(jnp.float32), dec.reshape(n, c, -1).astype(jnp.float32)
+
+    enc, dec = jax.lax.map(one, jnp.asarray(starts, jnp.int32))  # [K, N, C, F]
+    of = np.minimum(np.arange(mm) // c, k - 1)
+    at = np.arange(mm) - starts[of]
+    slots = lambda x: jnp.moveaxis(x[of, :, at], 0, 1)  # slot j from its chunk -> [N, M, F]
+    return NodeFeatures(enc=slots(enc), dec=slots(dec))
+
+
+def set_node_features(nf: NodeFeatures, slot, enc, dec, write) -> NodeFeatures:
+    """nf with slot [N] of each world set to enc [N, F_enc] / dec [N, F_dec] where write [N]
+    (and slot >= 0: graph.add_node's -1 on overflow writes nothing)."""
+    ok = write & (slot >= 0)
+    idx = jnp.maximum(slot, 0)
+    rows = jnp.arange(nf.enc.shape[0])
+    put = lambda a, v: a.at[rows, idx].set(jnp.where(ok[:, None], v.astype(a.dtype), a[rows, idx]))
+    return NodeFeatures(enc=put(nf.enc, enc), dec=put(nf.dec, dec))
+
+
+def node_pairs_cached(m, f_obs, feats, nf: NodeFeatures, directions):
+    """node_pairs from per-frame features: f_obs [N, F_enc] (frame_features of obs), feats
+    [N, F_dec] (obs_features of obs), nf the nodes'. No MobileNet runs: only the encoder's and
+    the decoder's dense heads over N x M pairs per direction. Same outputs as node_pairs."""
+    n, mm = nf.enc.shape[:2]
+    flat = lambda x: x.reshape(n * mm, x.shape[-1])
+    f_rep = _per_slot(f_obs, mm)
+    pairs = {"to": lambda: (f_rep, flat(nf.enc), _per_slot(feats, mm)),
+             "from": lambda: (flat(nf.enc), f_rep, flat(nf.dec))}  # fmt: skip
+    return _pair_heads(m, [pairs[d]() for d in directions], n, mm)
+
+
+def _pair_heads(m, chosen, n, mm):
+    """Encoder head + decoder head on (f_o_t, f_o_g, decoder features of o_t) triples, one call
+    for all directions. Returns one (mean, log_std, d bar) per direction, [N, M, ...]."""
     cat = lambda i: jnp.concatenate([pr[i] for pr in chosen], axis=0)
     mean, log_std = m.encode_frame_features(cat(0), cat(1))
     dec, _ = m.decode_features(mean, cat(2))
     d = distance_steps(m.cfg, dec)
-    per_world = lambda x: x.reshape(len(directions), n, mm, *x.shape[1:])
+    k = len(chosen)
+    per_world = lambda x: x.reshape(k, n, mm, *x.shape[1:])
     mean, log_std, d = per_world(mean), per_world(log_std), per_world(d)
-    return [(mean[i], log_std[i], d[i]) for i in range(len(directions))]
+    return [(mean[i], log_std[i], d[i]) for i in range(k)]
 
 
 def effective_chunk(n, slots, chunk, n_directions, image_hw, max_pixels):

@@ -63,7 +63,8 @@ class ExploreState:
     env: the env's state; obs, goal: uint8 [N, h, w, 3]; pose: float32 [N, 3] ground truth
     (metrics only); graph: GraphState [N, ...]; buffer: SegmentBuffer; done: bool [N] (the agent
     believes it reached the goal); steps: int32 [N] control steps driven before stopping;
-    key: PRNG key.
+    key: PRNG key; node_feats: am.NodeFeatures of the graph's nodes for a late-fusion model
+    (with_node_features), or None: association then runs the MobileNets on every pair.
     """
 
     env: Any
@@ -75,6 +76,19 @@ class ExploreState:
     done: jax.Array
     steps: jax.Array
     key: jax.Array
+    node_feats: am.NodeFeatures | None = None
+
+
+def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState) -> ExploreState:
+    """s with node_feats computed for every valid node by agent's current weights, when its
+    model is late-fusion (am.is_late_fusion); s unchanged otherwise. Call after init_state and
+    after each fine-tuning round (features are only valid for the weights that made them)."""
+    m = agent.acting()
+    if not am.is_late_fusion(m):
+        return s
+    m = am.with_compute_dtype(m, cfg.association_dtype)
+    nf = am.node_features(m, s.graph.node_obs, s.graph.valid, cfg.association_chunk)
+    return s.replace(node_feats=nf)
 
 
 def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreState:
@@ -196,7 +210,14 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     feats = m.obs_features(s.obs)
     n = s.obs.shape[0]
     # o_t -> every used node slot (association, the frontier's latent) and o_t -> o_g.
-    nodes = lambda o, f, dirs: graph_pairs(cfg, m, o, f, s.graph, dirs)
+    cached = s.node_feats is not None
+    if cached:  # late fusion: only the dense heads per (frame, node) pair
+        m_assoc = am.with_compute_dtype(m, cfg.association_dtype)
+        nodes = lambda o, f, dirs: am.node_pairs_cached(
+            m_assoc, m_assoc.frame_features(o), f, s.node_feats, dirs
+        )
+    else:
+        nodes = lambda o, f, dirs: graph_pairs(cfg, m, o, f, s.graph, dirs)
     ((n_mean, n_log_std, d_nodes),) = nodes(s.obs, feats, ("to",))
     g_mean, g_log_std, d_goal = am.encode_distance(m, s.obs, s.goal, feats)
     # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.
@@ -231,7 +252,8 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     pose_h = jnp.where((steps_taken > 0)[:, None], poses[:, -1], s.pose)
     # AssociateToVertex(o_H), count += 1; ExpandGraph(o_H) in worlds that drove this cycle.
     # One pass over the used slots for both directions: o_H -> node j, node j -> o_H.
-    (_, _, d_h_nodes), (_, _, d_nodes_h) = nodes(obs_h, m.obs_features(obs_h), ("to", "from"))
+    feats_h = m.obs_features(obs_h)
+    (_, _, d_h_nodes), (_, _, d_nodes_h) = nodes(obs_h, feats_h, ("to", "from"))
     v_h, _ = jax.vmap(G.associate)(d_h_nodes, s.graph)
     g = jax.vmap(G.increment_count)(s.graph, v_h)
     g, new = jax.vmap(G.add_node)(
@@ -245,6 +267,10 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     if not cfg.use_graph:
         drove = jnp.zeros_like(drove)  # Reactive: the graph stays the start node
     g = jax.tree.map(lambda a, b: jnp.where(_bcast(drove, a), a, b), g, s.graph)
+    node_feats = s.node_feats
+    if cached:  # the new node's features, where it was added
+        enc_h = m_assoc.frame_features(obs_h)
+        node_feats = am.set_node_features(node_feats, new, enc_h, feats_h, drove)
     buffer = _store(s.buffer, frames, actions, seg_len, drove & (seg_len > 0))
     new_state = ExploreState(
         env=env_state,
@@ -256,6 +282,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         done=s.done | arrived | (active & ~alive),
         steps=s.steps + steps_taken,
         key=key,
+        node_feats=node_feats,
     )
     out = {"poses": poses, "moving": moving, "mode": mode, "d_goal": d_goal, "feasible": feasible}
     return new_state, out
@@ -394,6 +421,9 @@ def run_exploration(
     env_state, obs, goal = start_episode(env, k_reset, start_poses, goal_poses)
     check_resolution(obs, agent)
     s = init_state(cfg, env_state, obs, goal, start_poses, k_run)
+    late = am.is_late_fusion(agent.acting())
+    refresh = jax.jit(lambda a, s: with_node_features(cfg, a, s)) if late else (lambda a, s: s)
+    s = refresh(agent, s)
     step_fn = env_jit(
         env, ("cycle", cfg), lambda: jax.jit(lambda a, p, s: cycle(env, cfg, a, p, s))
     )
@@ -433,6 +463,7 @@ def run_exploration(
                 k_ft, k = jax.random.split(k_ft)
                 agent, opt_state, loss = ft(agent, opt_state, s.buffer, k, jnp.float32(cfg.beta))
                 losses.append(float(loss))
+            s = refresh(agent, s)  # the nodes' features under the fine-tuned weights
     return ExploreRun(
         state=s,
         agent=agent,

@@ -446,3 +446,53 @@ def test_bfloat16_association_stays_within_its_tolerance():
     assert (masked(to16) == masked(to32)).all()
     with pytest.raises(ValueError, match="association_dtype"):
         E.ExploreConfig(association_dtype="float16")
+
+
+class LateOracle(OracleModel):
+    """OracleModel as a late-fusion model: its 'frame features' are the decoded poses and its
+    encoder head reads the goal's, so it encodes exactly as OracleModel does."""
+
+    def frame_features(self, images):
+        return decode_pose(images)
+
+    def encode_frame_features(self, f_obs, f_goal):
+        mean = jnp.zeros((f_obs.shape[0], self.cfg.latent_dim)).at[:, :2].set(f_goal[:, :2] / 10)
+        return mean, jnp.full_like(mean, -9.0)
+
+    def encode(self, obs, goal):
+        return self.encode_frame_features(self.frame_features(obs), self.frame_features(goal))
+
+
+def test_cached_node_features_give_the_same_exploration():
+    """A late-fusion model explores with the nodes' features cached (association runs only the
+    heads); the same model without the cache (early-fusion path) explores identically, and the
+    cache at the end holds every valid node's features."""
+    late_cfg = dataclasses.replace(MCFG, encoder_fusion="late")
+    env = ToyEnv(2)
+    plain, late = am.split_model(OracleModel(MCFG)), am.split_model(LateOracle(late_cfg))
+    assert not am.is_late_fusion(plain.acting()) and am.is_late_fusion(late.acting())
+    full, _ = _explore_unchunked_and_chunked(env, plain)
+    cached, chunked_cached = _explore_unchunked_and_chunked(env, late)
+    assert full.state.node_feats is None and cached.state.node_feats is not None
+    _assert_same_exploration(full, cached)
+    _assert_same_exploration(full, chunked_cached)
+    g = cached.state.graph
+    want = am.node_features(late.acting(), g.node_obs, g.valid)
+    v = np.asarray(g.valid)
+    nf = cached.state.node_feats
+    for got, ref in ((nf.enc, want.enc), (nf.dec, want.dec)):
+        np.testing.assert_allclose(np.asarray(got)[v], np.asarray(ref)[v], atol=1e-6)
+    # The node poses the cache holds are the graph's node poses (decode_pose is exact to 1 cm).
+    np.testing.assert_allclose(
+        np.asarray(nf.enc)[v][:, :2], np.asarray(g.node_pose)[v][:, :2], atol=0.02
+    )
+
+
+def test_set_node_features_writes_only_where_asked():
+    nf = am.NodeFeatures(enc=jnp.zeros((3, 4, 2)), dec=jnp.zeros((3, 4, 1)))
+    slot, write = jnp.array([1, -1, 3]), jnp.array([True, True, False])
+    out = am.set_node_features(nf, slot, jnp.ones((3, 2)), jnp.full((3, 1), 2.0), write)
+    enc, dec = np.asarray(out.enc), np.asarray(out.dec)
+    assert (enc[0, 1] == 1).all() and dec[0, 1, 0] == 2  # written
+    assert not enc[1].any() and not enc[2].any()  # overflow (-1) and write=False: untouched
+    assert enc.sum() == 2 and dec.sum() == 2
