@@ -12,7 +12,9 @@ after a warm-up, block_until_ready):
   goal      encoder o_t -> o_g + distance head, N pairs (the per-step stop test)
   assoc     the per-cycle graph work: encoder o_t -> every used node slot (N x M pairs at
             most), node features and o_H <-> every used node (2 x N x M pairs at most):
-            AssociateToVertex / ExpandGraph, in chunks of the first --association-chunk slots
+            AssociateToVertex / ExpandGraph, in chunks of the first --association-chunk slots;
+            with --encoder-fusion late the nodes' features are cached (explore.cycle does the
+            same), so only o_t's own MobileNet passes and the dense heads over the pairs run
   finetune  one fine-tuning step (Adam on Eq. 2, --finetune-batch samples from the buffer)
   cycle     the full jitted cycle (H steps + association + graph update), no fine-tuning
 Derived: steps/s = N * H / cycle; "sum" = H * (step + policy + goal) + assoc, to compare
@@ -108,6 +110,7 @@ def measure(n, size, args, fusion="early"):
     key = jax.random.key(0)
     env_state, obs, goal = E.start_episode(env, key, ep.starts, ep.goals)
     s = E.init_state(cfg, env_state, obs, goal, jnp.asarray(ep.starts), key)
+    s = E.with_node_features(cfg, agent, s)  # late fusion: the nodes' features cached
     t0 = time.perf_counter()
     # Compiled ahead of time so XLA's buffer sizes come from the executable that is timed.
     cycle = jax.jit(lambda a, p, s: E.cycle(env, cfg, a, p, s)).lower(agent, p, s).compile()
@@ -143,6 +146,11 @@ def measure(n, size, args, fusion="early"):
         m = a.acting()
         cfg_c = dataclasses.replace(cfg, association_chunk=chunk)
         nodes = lambda o, f, dirs: E.graph_pairs(cfg_c, m, o, f, s.graph, dirs)
+        if s.node_feats is not None:  # as explore.cycle: heads only, plus o_t's own features
+            m_a = am.with_compute_dtype(m, cfg.association_dtype)
+            nodes = lambda o, f, dirs: am.node_pairs_cached(
+                m_a, m_a.frame_features(o), f, s.node_feats, dirs
+            )
         start = nodes(s.obs, m.obs_features(s.obs), ("to",))
         return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
 
