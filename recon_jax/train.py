@@ -134,14 +134,16 @@ def _check_resume_config(workdir: Path, step: int, model_cfg: ModelConfig):
 
 def _check_init_config(checkpoint_dir, model_cfg: ModelConfig) -> None:
     """UserError unless checkpoint_dir (--init-from) holds a model of exactly model_cfg, or the
-    same model without the bottleneck (a deterministic model whose bottleneck is opened)."""
+    same model without the bottleneck (a deterministic model whose bottleneck is opened), or
+    an early-fusion one for a late-fusion model (_late_from_early), or both."""
     saved, _ = ckpt.read_configs(ckpt.resolve_step_dir(checkpoint_dir))
     diff = {
         f.name: (getattr(saved, f.name), getattr(model_cfg, f.name))
         for f in dataclasses.fields(model_cfg)
         if getattr(saved, f.name) != getattr(model_cfg, f.name)
     }
-    if diff == {"bottleneck": (False, True)}:
+    allowed = {"bottleneck": (False, True), "encoder_fusion": ("early", "late")}
+    if diff and all(allowed.get(k) == v for k, v in diff.items()):
         return
     if diff:
         raise UserError(
@@ -169,6 +171,23 @@ def _open_bottleneck(params, latent_dim: int):
     return params
 
 
+def _late_from_early(params, batch_stats, fresh):
+    """An early-fusion model's weights for a late-fusion one: the late encoder's single-frame
+    MobileNet starts as a copy of the checkpoint's DECODER MobileNet (the only trained trunk
+    that sees one frame), its pair head from `fresh` (the new state's own init: its input is
+    [f_o, f_g, f_o * f_g], which the early head never saw); the decoder is kept. Pure dicts
+    in and out (nnx.State.to_pure_dict)."""
+    import copy
+
+    params, batch_stats = copy.copy(params), copy.copy(batch_stats)
+    # Copies, not the same arrays: a train step donates its state, and one buffer may not be
+    # donated twice.
+    params["encoder_net"] = jax.tree.map(jnp.copy, params["decoder_net"])
+    batch_stats["encoder_net"] = jax.tree.map(jnp.copy, batch_stats["decoder_net"])
+    params["encoder_head"] = fresh["encoder_head"]
+    return params, batch_stats
+
+
 def _with_weights_of(state, checkpoint_dir, model_cfg: ModelConfig):
     """state with the params and batch stats of checkpoint_dir, cast to state's dtypes. The
     optimizer state is init_train_state's own: fresh for these params' shapes. A deterministic
@@ -177,7 +196,15 @@ def _with_weights_of(state, checkpoint_dir, model_cfg: ModelConfig):
 
     model, saved_cfg = ckpt.load_model(checkpoint_dir)
     _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    if model_cfg.bottleneck and not saved_cfg.bottleneck:
+    to_late = model_cfg.encoder_fusion == "late" and saved_cfg.encoder_fusion == "early"
+    if to_late:
+        pure, stats = _late_from_early(
+            params.to_pure_dict(), batch_stats.to_pure_dict(), state.params.to_pure_dict()
+        )
+        params, batch_stats = jax.tree.map(jnp.asarray, (state.params, state.batch_stats))
+        nnx.replace_by_pure_dict(params, pure)
+        nnx.replace_by_pure_dict(batch_stats, stats)
+    if model_cfg.bottleneck and not saved_cfg.bottleneck and not to_late:  # (a fresh late head)
         params = _open_bottleneck(params, model_cfg.latent_dim)
     params, batch_stats = jax.tree.map(
         lambda new, old: jnp.asarray(new, old.dtype),

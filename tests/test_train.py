@@ -360,6 +360,42 @@ def test_opening_a_deterministic_models_bottleneck(tmp_path):
     np.testing.assert_allclose(opened.decode(mean, obs)[0], det.decode(z_det, obs)[0], rtol=1e-5)
 
 
+def test_late_fusion_starts_from_an_early_models_decoder_trunk(tmp_path):
+    # An early-fusion (deterministic) checkpoint starts a late-fusion bottleneck model: the
+    # late encoder's trunk is the checkpoint's decoder trunk (params and statistics), the
+    # decoder is kept, the pair head is the new state's own init.
+    from flax import nnx
+
+    from recon_jax.models.goal_model import LatentGoalModel
+
+    early_cfg = dataclasses.replace(MODEL, bottleneck=False)
+    src = LatentGoalModel(early_cfg, rngs=nnx.Rngs(5))
+    stem_bn = src.decoder_net.layers[0].bn
+    stem_bn.mean.set_value(jnp.full_like(stem_bn.mean[...], 0.3))  # statistics travel too
+    ckpt.save_model_only(src, early_cfg, tmp_path / "early")
+    late_cfg = dataclasses.replace(MODEL, encoder_fusion="late")
+    train_lib._check_init_config(tmp_path / "early", late_cfg)  # allowed
+    state = train_lib.ts.init_train_state(late_cfg, TrainConfig())
+    head0 = jax.device_get(state.params["encoder_head"]["kernel"][...])
+    state = train_lib._with_weights_of(state, tmp_path / "early", late_cfg)
+    late = nnx.merge(state.graphdef, state.params, state.batch_stats)
+    get = lambda v: jax.device_get(v[...])
+    same = lambda a, b: np.testing.assert_array_equal(get(a), get(b))
+    for mine, theirs in zip(late.encoder_net.layers, src.decoder_net.layers, strict=True):
+        same(mine.conv.kernel, theirs.conv.kernel)
+        same(mine.bn.mean, theirs.bn.mean)
+    same(late.decoder_head.kernel, src.decoder_head.kernel)
+    same(late.decoder_net.layers[3].conv.kernel, src.decoder_net.layers[3].conv.kernel)
+    np.testing.assert_array_equal(jax.device_get(late.encoder_head.kernel[...]), head0)
+    # Copies: the train step donates its state, and one buffer cannot be donated twice.
+    ptr = lambda net: state.params[net]["layers"][0]["conv"]["kernel"][...].unsafe_buffer_pointer()
+    assert ptr("encoder_net") != ptr("decoder_net")
+    # The other way round is refused.
+    ckpt.save_model_only(late, late_cfg, tmp_path / "late")
+    with pytest.raises(UserError, match="encoder_fusion"):
+        train_lib._check_init_config(tmp_path / "late", MODEL)
+
+
 def test_train_command_adds_gpu_command_buffers_unless_told_not_to():
     from recon_jax.commands.train import COMMAND_BUFFER_FLAGS, with_command_buffers
 
