@@ -22,6 +22,9 @@
 #             calls too (BENCHMARKS.md run 5: +13% with the 1x1 convs as matmuls)
 # vstorch     the default bf16 step with command buffers beside the PyTorch reference with CUDA
 #             graphs, in one run: the ratio, side by side (BatchNorm flax and fused)
+# assoc       association per cycle, the paper's early fusion against a late-fusion encoder with
+#             cached node features, 1,024 worlds at 64x48 and 256 at 160x120 (JAX only, no MuJoCo)
+# explorefusion  the whole exploration loop, early and late fusion side by side, 1,024 worlds
 # bn          BatchNorm + ReLU6 by autodiff (flax) against the hand-written gradient
 #             (recon_jax/models/fused_bn.py), bf16 and f32, batch 128 and 512, with profiles
 set -u
@@ -61,6 +64,9 @@ for section in "$@"; do
     vstorch) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run vstorch python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --batchnorm flax,fused --torch --torch-modes reduce-overhead --out "$OUT/vstorch.json" ;;
     bn) run bn python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16,f32 --batchnorm flax,fused --profile-steps 3 --out "$OUT/bn.json" ;;
+    assoc) run assoc python -u experiments/bench_association.py --worlds 1024 --image-size 64x48 --out "$OUT/assoc64.json" &&
+        run assoc python -u experiments/bench_association.py --worlds 256 --image-size 160x120 --out "$OUT/assoc160.json" ;;
+    explorefusion) run explorefusion python -u experiments/bench_explore.py --worlds 1024 --image-size 64x48 --fills early,half --encoder-fusion early,late --out "$OUT/explorefusion.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
