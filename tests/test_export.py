@@ -42,8 +42,7 @@ def calibrate_batchnorm(model, frames, nets=("encoder_net", "decoder_net")):
     for layer in (layer for net in nets for layer in getattr(model, net).layers):
         layer.bn.momentum = 0.0
     model.train()
-    model.encode(frames, frames[::-1])
-    model.obs_features(frames)
+    nnx.jit(lambda m, f: (m.encode(f, f[::-1]), m.obs_features(f)))(model, frames)
     model.eval()
     return model
 

@@ -222,8 +222,34 @@ def late_model():
     return calibrate_batchnorm(LatentGoalModel(cfg, rngs=nnx.Rngs(3)), smooth_frames(16, cfg, 3))
 
 
-def test_late_fusion_is_one_shared_trunk_and_a_pair_head(late_model):
-    m = late_model
+@pytest.fixture(scope="module")
+def late_outputs(late_model):
+    """Everything the late-fusion tests compare, from ONE jitted call (eager MobileNet calls
+    cost seconds each on CPU): encode, its parts, and node_pairs against pairwise encoding."""
+    from recon_jax import agent_model as am
+
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, (4, 48, 64, 3), dtype=np.uint8)
+    nodes = rng.integers(0, 256, (4, 5, 48, 64, 3), dtype=np.uint8)
+
+    @nnx.jit
+    def run(m, obs, nodes):
+        goal = obs[::-1]
+        out = {"encode": m.encode(obs, goal), "one": m.encode(obs[1:2], goal[1:2])[0]}
+        f_o, f_g = m.frame_features(obs), m.frame_features(goal)
+        out["head"] = m.encoder_head(jnp.concatenate([f_o, f_g, f_o * f_g], -1))
+        out["pairs"] = am.node_pairs(m, obs, m.obs_features(obs), nodes, ("to", "from"))
+        rep = jnp.repeat(obs, 5, axis=0)  # world w's obs once per node, as the nodes flattened
+        flat = nodes.reshape(20, 48, 64, 3)
+        out["to"] = am.encode_distance(m, rep, flat, m.obs_features(rep))
+        out["from"] = am.encode_distance(m, flat, rep, m.obs_features(flat))
+        return out
+
+    return jax.device_get(run(late_model, obs, nodes))
+
+
+def test_late_fusion_is_one_shared_trunk_and_a_pair_head(late_model, late_outputs):
+    m, out = late_model, late_outputs
     # The trunk sees 3-channel frames; the head [f_o, f_g, f_o * f_g] -> 2 L.
     f = m.encoder_net.features
     assert m.encoder_head.kernel.value.shape == (3 * f, 2 * m.cfg.latent_dim)
@@ -232,42 +258,26 @@ def test_late_fusion_is_one_shared_trunk_and_a_pair_head(late_model):
     # Parameters: the stem conv loses 3 input channels (9 x 3 x 8 weights), the head gains 2 F.
     stem = mobilenet.scaled(32, 0.25)
     assert count_params(m) - count_params(early) == 2 * f * 2 * 64 - 9 * 3 * stem
-    key = jax.random.key(0)
-    obs = jax.random.randint(key, (4, 48, 64, 3), 0, 256).astype(jnp.uint8)
-    goal = obs[::-1]
-    mean, log_std = m.encode(obs, goal)
+    mean, log_std = out["encode"]
     # encode == the head on each frame's own features, computed separately.
-    f_o, f_g = m.frame_features(obs), m.frame_features(goal)
-    want = m.encoder_head(jnp.concatenate([f_o, f_g, f_o * f_g], -1))
+    want = out["head"]
     np.testing.assert_allclose(mean, want[:, :64], atol=2e-4)
-    np.testing.assert_allclose(log_std, jnp.clip(want[:, 64:], -7, 3), atol=2e-4)
+    np.testing.assert_allclose(log_std, np.clip(want[:, 64:], -7, 3), atol=2e-4)
     # A pair's encoding does not depend on the rest of the batch (eval mode).
-    one, _ = m.encode(obs[1:2], goal[1:2])
-    np.testing.assert_allclose(one[0], mean[1], atol=2e-4)
-    assert np.ptp(np.asarray(mean), axis=0).max() > 0.1  # the pairs differ
+    np.testing.assert_allclose(out["one"][0], mean[1], atol=2e-4)
+    assert np.ptp(mean, axis=0).max() > 0.1  # the pairs differ
 
 
-def test_late_fusion_node_pairs_match_pairwise_encoding(late_model):
-    from recon_jax import agent_model as am
-
-    m = late_model
-    rng = np.random.default_rng(0)
-    obs = rng.integers(0, 256, (3, 48, 64, 3), dtype=np.uint8)
-    nodes = rng.integers(0, 256, (3, 5, 48, 64, 3), dtype=np.uint8)
-    (mu_to, _, d_to), (mu_from, _, d_from) = am.node_pairs(
-        m, obs, m.obs_features(obs), nodes, ("to", "from")
-    )
-    assert mu_to.shape == (3, 5, 64) and d_from.shape == (3, 5)
+def test_late_fusion_node_pairs_match_pairwise_encoding(late_outputs):
+    (mu_to, _, d_to), (mu_from, _, d_from) = late_outputs["pairs"]
+    assert mu_to.shape == (4, 5, 64) and d_from.shape == (4, 5)
     # Values O(1): other batch sizes round differently in float32 (measured up to 4e-5).
-    for w in range(3):
-        rep = np.repeat(obs[w : w + 1], 5, 0)
-        mean, _, d = am.encode_distance(m, rep, nodes[w], m.obs_features(rep))
-        np.testing.assert_allclose(mu_to[w], mean, atol=2e-4)
-        np.testing.assert_allclose(d_to[w], d, atol=2e-3)
-        mean, _, d = am.encode_distance(m, nodes[w], rep, m.obs_features(nodes[w]))
-        np.testing.assert_allclose(mu_from[w], mean, atol=2e-4)
-        np.testing.assert_allclose(d_from[w], d, atol=2e-3)
-    assert np.ptp(np.asarray(d_to)) > 0.1  # distances differ across pairs
+    ref_to, ref_from = late_outputs["to"], late_outputs["from"]
+    np.testing.assert_allclose(mu_to.reshape(20, 64), ref_to[0], atol=2e-4)
+    np.testing.assert_allclose(d_to.reshape(20), ref_to[2], atol=2e-3)
+    np.testing.assert_allclose(mu_from.reshape(20, 64), ref_from[0], atol=2e-4)
+    np.testing.assert_allclose(d_from.reshape(20), ref_from[2], atol=2e-3)
+    assert np.ptp(d_to) > 0.1  # distances differ across pairs
 
 
 def test_unknown_fusion_is_a_user_error():
