@@ -14,7 +14,9 @@
 # PYTHONPATH=/tmp/site:$PWD). Rerunning with the same DATA and WORK resumes: collection and
 # cache skip what exists, training resumes from each run's last checkpoint. DEADLINE (default
 # 560 s from the start) cuts training short so the call ends in time; each model gets half of
-# what is left after collection.
+# what is left after collection. Not yet run on a GPU; checked end to end on the 2-core CPU with
+# `WORLDS=4 STEPS=10 DEADLINE=900` (183 s: collection 50 s, each training ~65 s, both
+# checkpoints loadable from the tarball).
 set -u
 OUT=${OUT:-gpu_fusion_out}
 DATA=${DATA:-/tmp/gpu_spin}
