@@ -145,12 +145,7 @@ def measure(n, size, args, fusion="early"):
     def assoc(a, s, chunk):  # the association / expansion work of explore.cycle, no env
         m = a.acting()
         cfg_c = dataclasses.replace(cfg, association_chunk=chunk)
-        nodes = lambda o, f, dirs: E.graph_pairs(cfg_c, m, o, f, s.graph, dirs)
-        if s.node_feats is not None:  # as explore.cycle: heads only, plus o_t's own features
-            m_a = am.with_compute_dtype(m, cfg.association_dtype)
-            nodes = lambda o, f, dirs: am.node_pairs_cached(
-                m_a, m_a.frame_features(o), f, s.node_feats, dirs
-            )
+        nodes = E.node_scorer(cfg_c, m, s)  # as explore.cycle: cached for late fusion
         start = nodes(s.obs, m.obs_features(s.obs), ("to",))
         return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
 

@@ -115,18 +115,17 @@ def node_pairs(m, obs, feats, node_obs, directions):
 
 def is_late_fusion(m) -> bool:
     """Whether m's encoder sees each frame on its own (ModelConfig.encoder_fusion "late")."""
-    return getattr(m.cfg, "encoder_fusion", "early") == "late" and hasattr(m, "frame_features")
+    return m.cfg.encoder_fusion == "late"
 
 
 def _node_pairs_late(m, obs, feats, flat, n, mm, directions):
     """node_pairs for a late-fusion encoder: each frame's encoder features once (N + N * M
     MobileNet passes on single frames, where early fusion runs N * M on stacked pairs per
-    direction); only the dense heads see the pairs."""
-    f_obs = _per_slot(m.frame_features(obs), mm)
-    f_nodes = m.frame_features(flat)
-    pairs = {"to": lambda: (f_obs, f_nodes, _per_slot(feats, mm)),
-             "from": lambda: (f_nodes, f_obs, m.obs_features(flat))}  # fmt: skip
-    return _pair_heads(m, [pairs[d]() for d in directions], n, mm)
+    direction), then node_pairs_cached; the decoder's features of the nodes only for "from"."""
+    per_slot = lambda x: x.reshape(n, mm, -1)
+    dec = per_slot(m.obs_features(flat)) if "from" in directions else jnp.zeros((n, mm, 0))
+    nf = NodeFeatures(enc=per_slot(m.frame_features(flat)), dec=dec)
+    return node_pairs_cached(m, m.frame_features(obs), feats, nf, directions)
 
 
 @struct.dataclass
@@ -149,22 +148,15 @@ def node_features(m, node_obs, valid, chunk=16) -> NodeFeatures:
     world has a valid slot (valid: bool [N, M]) are skipped and read 0."""
     n, mm = node_obs.shape[:2]
     c = mm if chunk <= 0 or chunk >= mm else int(chunk)
-    k = -(-mm // c)
-    starts = np.minimum(np.arange(k) * c, mm - c)
 
-    def one(start):
-        take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c, axis=1)
+    def run(take):
         flat = take(node_obs).reshape(n * c, *node_obs.shape[2:])
-        run = lambda: (m.frame_features(flat), m.obs_features(flat))
-        absent = lambda: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(run))
-        enc, dec = jax.lax.cond(jnp.any(take(valid)), run, absent)
-        return enc.reshape(n, c, -1).astype(jnp.float32), dec.reshape(n, c, -1).astype(jnp.float32)
+        per_slot = lambda x: x.reshape(n, c, -1).astype(jnp.float32)
+        enc, dec = m.frame_features(flat), m.obs_features(flat)
+        return NodeFeatures(enc=per_slot(enc), dec=per_slot(dec))
 
-    enc, dec = jax.lax.map(one, jnp.asarray(starts, jnp.int32))  # [K, N, C, F]
-    of = np.minimum(np.arange(mm) // c, k - 1)
-    at = np.arange(mm) - starts[of]
-    slots = lambda x: jnp.moveaxis(x[of, :, at], 0, 1)  # slot j from its chunk -> [N, M, F]
-    return NodeFeatures(enc=slots(enc), dec=slots(dec))
+    zeros = lambda shapes: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    return _over_used_chunks(run, zeros, valid, c)
 
 
 def set_node_features(nf: NodeFeatures, slot, enc, dec, write) -> NodeFeatures:
@@ -237,17 +229,28 @@ def node_pairs_chunked(m, obs, feats, node_obs, valid, chunk, directions, max_pi
     chunk = effective_chunk(n, mm, chunk, len(directions), obs.shape[1:3], max_pixels)
     if chunk >= mm:
         return node_pairs(m, obs, feats, node_obs, directions)
+    run = lambda take: node_pairs(m, obs, feats, take(node_obs), directions)
+    absent = lambda shapes: [
+        (jnp.zeros(mu.shape, mu.dtype), jnp.zeros(ls.shape, ls.dtype), jnp.full(d.shape, jnp.inf))
+        for mu, ls, d in shapes
+    ]
+    return _over_used_chunks(run, absent, valid, chunk)
+
+
+def _over_used_chunks(run, absent, valid, chunk):
+    """The M slots of valid [N, M] cut into K = ceil(M / C) chunks of C (the last starts at
+    M - C, overlapping the one before), run(take) on each in turn (lax.map; take slices a
+    chunk's slots from any [N, M, ...] array), absent(shapes) instead where no world has a
+    valid slot (lax.cond on a scalar: a real branch unless vmapped). run returns a pytree of
+    [N, C, ...] leaves; the result has [N, M, ...] leaves, slot j from its chunk."""
+    mm = valid.shape[1]
     k = -(-mm // chunk)
     starts = np.minimum(np.arange(k) * chunk, mm - chunk)
 
     def one(start):
         take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, chunk, axis=1)
-        run = lambda: node_pairs(m, obs, feats, take(node_obs), directions)
-        absent = lambda: [
-            (jnp.zeros_like(mu), jnp.zeros_like(ls), jnp.full_like(d, jnp.inf))
-            for mu, ls, d in jax.eval_shape(run)
-        ]
-        return jax.lax.cond(jnp.any(take(valid)), run, absent)
+        shapes = jax.eval_shape(lambda: run(take))
+        return jax.lax.cond(jnp.any(take(valid)), lambda: run(take), lambda: absent(shapes))
 
     out = jax.lax.map(one, jnp.asarray(starts, jnp.int32))  # leaves [K, N, C, ...]
     # Slot j from its chunk (static indices): the last chunk holds the slots past (K - 1) * C.

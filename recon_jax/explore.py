@@ -91,6 +91,22 @@ def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState
     return s.replace(node_feats=nf)
 
 
+def node_scorer(cfg: ExploreConfig, m, s: ExploreState):
+    """score(o, feats, directions, f_enc=None): node_pairs of frames o [N, ...] (feats: their
+    decoder features) against s's graph nodes, as association and ExpandGraph use them. With
+    s.node_feats (late fusion) only the dense heads run, on o's frame features f_enc (computed
+    when None); otherwise graph_pairs runs the MobileNets on every used pair."""
+    if s.node_feats is None:
+        return lambda o, feats, dirs, f_enc=None: graph_pairs(cfg, m, o, feats, s.graph, dirs)
+    m = am.with_compute_dtype(m, cfg.association_dtype)
+
+    def score(o, feats, dirs, f_enc=None):
+        f_enc = m.frame_features(o) if f_enc is None else f_enc
+        return am.node_pairs_cached(m, f_enc, feats, s.node_feats, dirs)
+
+    return score
+
+
 def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreState:
     """Graph with the start observation as node 0, empty buffer."""
     n, h, w, _ = obs.shape
@@ -210,14 +226,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     feats = m.obs_features(s.obs)
     n = s.obs.shape[0]
     # o_t -> every used node slot (association, the frontier's latent) and o_t -> o_g.
-    cached = s.node_feats is not None
-    if cached:  # late fusion: only the dense heads per (frame, node) pair
-        m_assoc = am.with_compute_dtype(m, cfg.association_dtype)
-        nodes = lambda o, f, dirs: am.node_pairs_cached(
-            m_assoc, m_assoc.frame_features(o), f, s.node_feats, dirs
-        )
-    else:
-        nodes = lambda o, f, dirs: graph_pairs(cfg, m, o, f, s.graph, dirs)
+    nodes = node_scorer(cfg, m, s)
     ((n_mean, n_log_std, d_nodes),) = nodes(s.obs, feats, ("to",))
     g_mean, g_log_std, d_goal = am.encode_distance(m, s.obs, s.goal, feats)
     # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.
@@ -253,7 +262,10 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     # AssociateToVertex(o_H), count += 1; ExpandGraph(o_H) in worlds that drove this cycle.
     # One pass over the used slots for both directions: o_H -> node j, node j -> o_H.
     feats_h = m.obs_features(obs_h)
-    (_, _, d_h_nodes), (_, _, d_nodes_h) = nodes(obs_h, feats_h, ("to", "from"))
+    cached = s.node_feats is not None  # late fusion: o_H's frame features, once for both uses
+    m_assoc = am.with_compute_dtype(m, cfg.association_dtype)
+    enc_h = m_assoc.frame_features(obs_h) if cached else None
+    (_, _, d_h_nodes), (_, _, d_nodes_h) = nodes(obs_h, feats_h, ("to", "from"), enc_h)
     v_h, _ = jax.vmap(G.associate)(d_h_nodes, s.graph)
     g = jax.vmap(G.increment_count)(s.graph, v_h)
     g, new = jax.vmap(G.add_node)(
@@ -269,7 +281,6 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     g = jax.tree.map(lambda a, b: jnp.where(_bcast(drove, a), a, b), g, s.graph)
     node_feats = s.node_feats
     if cached:  # the new node's features, where it was added
-        enc_h = m_assoc.frame_features(obs_h)
         node_feats = am.set_node_features(node_feats, new, enc_h, feats_h, drove)
     buffer = _store(s.buffer, frames, actions, seg_len, drove & (seg_len > 0))
     new_state = ExploreState(

@@ -177,7 +177,7 @@ def build_graphs(model, opset: int, uint8: bool, log_std_bounds) -> dict[str, on
     graphs = {}
 
     g = GraphBuilder()
-    late = getattr(cfg, "encoder_fusion", "early") == "late"
+    late = cfg.encoder_fusion == "late"
     # Early fusion (the paper): frames stacked on channels. Late: stacked on the batch axis
     # through the one MobileNet (its weights emitted once), split back, head on [f_o, f_g,
     # f_o * f_g] as LatentGoalModel.encode_frame_features.
