@@ -25,7 +25,8 @@ class ModelConfig:
     encoder_fusion: how the encoder sees the two frames. "early" (the paper): stacked on
     channels into one MobileNet, which compares them pixel by pixel from the first layer.
     "late" (not in the paper; Siamese, as in place-recognition models): one shared MobileNet
-    per frame, then the dense head on [f_obs, f_goal, f_obs * f_goal]. Why offered: the
+    per frame, then a pair head (models.goal_model.PairHead: layer norm, then a hidden layer
+    on [n_obs, n_goal, n_obs * n_goal, |n_obs - n_goal|]). Why offered: the
     early-fusion model recognises a goal only from within about 15 degrees of the photo's
     heading (RESULTS.md 1f), and a late-fusion encoder's per-frame features can be computed
     once per graph node instead of once per (frame, node) pair.

@@ -126,6 +126,31 @@ def emit_dense(g: GraphBuilder, linear, x: str) -> str:
     return g.node("Gemm", [x, g.const("dense_w", kernel), g.const("dense_b", bias)], "dense")
 
 
+def emit_layer_norm(g: GraphBuilder, norm, x: str) -> str:
+    """nnx.LayerNorm over the last axis of [B, F], from opset-13 ops (LayerNormalization needs
+    17): the means are MatMuls with a 1/F column, so the graph stays valid at every opset."""
+    feats = int(norm.scale.get_value().shape[0])
+    avg = g.const("avg", np.full((feats, 1), 1.0 / feats, np.float32))
+    centred = g.node("Sub", [x, g.node("MatMul", [x, avg], "mean")], "centred")
+    var = g.node("MatMul", [g.node("Mul", [centred, centred], "sq"), avg], "var")
+    eps = g.const("eps", np.float32(norm.epsilon))
+    std = g.node("Sqrt", [g.node("Add", [var, eps], "var_eps")], "std")
+    scale = np.asarray(norm.scale.get_value(), np.float32)
+    bias = np.asarray(norm.bias.get_value(), np.float32)
+    y = g.node("Mul", [g.node("Div", [centred, std], "normed"), g.const("ln_scale", scale)])
+    return g.node("Add", [y, g.const("ln_bias", bias)], "layer_norm")
+
+
+def emit_pair_head(g: GraphBuilder, head, f_obs: str, f_goal: str) -> str:
+    """models.goal_model.PairHead."""
+    n_obs, n_goal = emit_layer_norm(g, head.norm, f_obs), emit_layer_norm(g, head.norm, f_goal)
+    prod = g.node("Mul", [n_obs, n_goal], "product")
+    diff = g.node("Abs", [g.node("Sub", [n_obs, n_goal], "diff")], "abs_diff")
+    pair = g.node("Concat", [n_obs, n_goal, prod, diff], "pair_features", axis=1)
+    hidden = g.node("Relu", [emit_dense(g, head.hidden, pair)], "hidden")
+    return emit_dense(g, head.out, hidden)
+
+
 def emit_gaussian_head(g: GraphBuilder, h: str, dim: int, log_std_bounds, split: bool) -> tuple:
     """[B, 2*dim] -> (mean, clipped log_std); without split, log_std is the constant lower bound."""
     lo, hi = (np.float32(v) for v in log_std_bounds)
@@ -179,8 +204,8 @@ def build_graphs(model, opset: int, uint8: bool, log_std_bounds) -> dict[str, on
     g = GraphBuilder()
     late = cfg.encoder_fusion == "late"
     # Early fusion (the paper): frames stacked on channels. Late: stacked on the batch axis
-    # through the one MobileNet (its weights emitted once), split back, head on [f_o, f_g,
-    # f_o * f_g] as LatentGoalModel.encode_frame_features.
+    # through the one MobileNet (its weights emitted once), split back, then the PairHead as
+    # LatentGoalModel.encode_frame_features.
     both = g.node(
         "Concat",
         [emit_normalize(g, "obs", uint8), emit_normalize(g, "goal", uint8)],
@@ -191,9 +216,9 @@ def build_graphs(model, opset: int, uint8: bool, log_std_bounds) -> dict[str, on
     f = emit_mobilenet(g, model.encoder_net, x, hgt, wid)
     if late:
         f_obs, f_goal = g.node("Split", [f], "frame_features", n_out=2, axis=0)
-        prod = g.node("Mul", [f_obs, f_goal], "product")
-        f = g.node("Concat", [f_obs, f_goal, prod], "pair_features", axis=1)
-    h = emit_dense(g, model.encoder_head, f)
+        h = emit_pair_head(g, model.encoder_head, f_obs, f_goal)
+    else:
+        h = emit_dense(g, model.encoder_head, f)
     mean, log_std = emit_gaussian_head(g, h, dim, log_std_bounds, cfg.bottleneck)
     g.rename(mean, "mean"), g.rename(log_std, "log_std")
     ins = [image_input("obs", hgt, wid, uint8), image_input("goal", hgt, wid, uint8)]

@@ -163,6 +163,7 @@ def _open_bottleneck(params, latent_dim: int):
     time on held-out pairs, against 71% for the deterministic model; RESULTS.md), so a
     deterministic model that has learned both is trained on with the KL term instead."""
     head = params["encoder_head"]
+    head = head.get("out", head)  # late fusion: the PairHead's last layer
     kernel, bias = head["kernel"].get_value(), head["bias"].get_value()
     if kernel.shape[-1] != latent_dim:
         raise UserError(f"encoder head of width {kernel.shape[-1]}, expected {latent_dim}")
@@ -174,9 +175,9 @@ def _open_bottleneck(params, latent_dim: int):
 def _late_from_early(params, batch_stats, fresh):
     """An early-fusion model's weights for a late-fusion one: the late encoder's single-frame
     MobileNet starts as a copy of the checkpoint's DECODER MobileNet (the only trained trunk
-    that sees one frame), its pair head from `fresh` (the new state's own init: its input is
-    [f_o, f_g, f_o * f_g], which the early head never saw); the decoder is kept. Pure dicts
-    in and out (nnx.State.to_pure_dict)."""
+    that sees one frame), its pair head from `fresh` (the new state's own init: a PairHead,
+    which the early model does not have); the decoder is kept. Pure dicts in and out
+    (nnx.State.to_pure_dict)."""
     import copy
 
     params, batch_stats = copy.copy(params), copy.copy(batch_stats)

@@ -236,8 +236,7 @@ def late_outputs(late_model):
     def run(m, obs, nodes):
         goal = obs[::-1]
         out = {"encode": m.encode(obs, goal), "one": m.encode(obs[1:2], goal[1:2])[0]}
-        f_o, f_g = m.frame_features(obs), m.frame_features(goal)
-        out["head"] = m.encoder_head(jnp.concatenate([f_o, f_g, f_o * f_g], -1))
+        out["f_o"], out["f_g"] = m.frame_features(obs), m.frame_features(goal)
         out["pairs"] = am.node_pairs(m, obs, m.obs_features(obs), nodes, ("to", "from"))
         rep = jnp.repeat(obs, 5, axis=0)  # world w's obs once per node, as the nodes flattened
         flat = nodes.reshape(20, 48, 64, 3)
@@ -250,17 +249,32 @@ def late_outputs(late_model):
 
 def test_late_fusion_is_one_shared_trunk_and_a_pair_head(late_model, late_outputs):
     m, out = late_model, late_outputs
-    # The trunk sees 3-channel frames; the head [f_o, f_g, f_o * f_g] -> 2 L.
-    f = m.encoder_net.features
-    assert m.encoder_head.kernel.value.shape == (3 * f, 2 * m.cfg.latent_dim)
+    # The trunk sees 3-channel frames; the pair head: layer norm (F scales, F offsets), a
+    # hidden layer 4 F -> F on [n_o, n_g, n_o * n_g, |n_o - n_g|], then F -> 2 L.
+    f, head = m.encoder_net.features, m.encoder_head
+    assert head.hidden.kernel.value.shape == (4 * f, f)
+    assert head.out.kernel.value.shape == (f, 2 * m.cfg.latent_dim)
     early = nnx.eval_shape(lambda: LatentGoalModel(
         ModelConfig(image_width=64, image_height=48, width=0.25), rngs=nnx.Rngs(0)))  # fmt: skip
-    # Parameters: the stem conv loses 3 input channels (9 x 3 x 8 weights), the head gains 2 F.
+    # Parameters: the stem conv loses 3 input channels (9 x 3 x 8 weights); the early head
+    # F -> 2 L is replaced by the pair head.
     stem = mobilenet.scaled(32, 0.25)
-    assert count_params(m) - count_params(early) == 2 * f * 2 * 64 - 9 * 3 * stem
+    assert count_params(m) - count_params(early) == 2 * f + 4 * f * f + f - 9 * 3 * stem
     mean, log_std = out["encode"]
-    # encode == the head on each frame's own features, computed separately.
-    want = out["head"]
+
+    # encode == the pair head, written out in numpy, on each frame's own features.
+    def norm(x):
+        x = x.astype(np.float64)
+        mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+        return (x - mu) / np.sqrt(var + head.norm.epsilon) * np.asarray(
+            head.norm.scale.value) + np.asarray(head.norm.bias.value)  # fmt: skip
+
+    def dense(layer, x):
+        return x @ np.asarray(layer.kernel.value, np.float64) + np.asarray(layer.bias.value)
+
+    n_o, n_g = norm(out["f_o"]), norm(out["f_g"])
+    pair = np.concatenate([n_o, n_g, n_o * n_g, np.abs(n_o - n_g)], -1)
+    want = dense(head.out, np.maximum(dense(head.hidden, pair), 0.0))
     np.testing.assert_allclose(mean, want[:, :64], atol=2e-4)
     np.testing.assert_allclose(log_std, np.clip(want[:, 64:], -7, 3), atol=2e-4)
     # A pair's encoding does not depend on the rest of the batch (eval mode).

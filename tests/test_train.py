@@ -376,7 +376,7 @@ def test_late_fusion_starts_from_an_early_models_decoder_trunk(tmp_path):
     late_cfg = dataclasses.replace(MODEL, encoder_fusion="late")
     train_lib._check_init_config(tmp_path / "early", late_cfg)  # allowed
     state = train_lib.ts.init_train_state(late_cfg, TrainConfig())
-    head0 = jax.device_get(state.params["encoder_head"]["kernel"][...])
+    head0 = jax.device_get(state.params["encoder_head"]["out"]["kernel"][...])
     state = train_lib._with_weights_of(state, tmp_path / "early", late_cfg)
     late = nnx.merge(state.graphdef, state.params, state.batch_stats)
     get = lambda v: jax.device_get(v[...])
@@ -386,7 +386,7 @@ def test_late_fusion_starts_from_an_early_models_decoder_trunk(tmp_path):
         same(mine.bn.mean, theirs.bn.mean)
     same(late.decoder_head.kernel, src.decoder_head.kernel)
     same(late.decoder_net.layers[3].conv.kernel, src.decoder_net.layers[3].conv.kernel)
-    np.testing.assert_array_equal(jax.device_get(late.encoder_head.kernel[...]), head0)
+    np.testing.assert_array_equal(jax.device_get(late.encoder_head.out.kernel[...]), head0)
     # Copies: the train step donates its state, and one buffer cannot be donated twice.
     ptr = lambda net: state.params[net]["layers"][0]["conv"]["kernel"][...].unsafe_buffer_pointer()
     assert ptr("encoder_net") != ptr("decoder_net")

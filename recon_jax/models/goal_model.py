@@ -2,7 +2,8 @@
 
 Encoder p_phi(z | o_t, o_g): both frames stacked on channels -> MobileNet -> dense -> mean and
 log-std of a diagonal Gaussian over z (64-d). With ModelConfig.encoder_fusion "late" (not in the
-paper) each frame goes through the same MobileNet and the dense head sees [f_t, f_g, f_t * f_g].
+paper) each frame goes through the same MobileNet and a pair head (PairHead) compares the two
+feature vectors.
 Decoder q_theta(a, d | z, o_t): its own MobileNet on o_t -> features, concatenated with
 z -> dense -> mean and log-std of a 3-d Gaussian over (linear velocity, angular velocity,
 distance / distance_scale). Prior r(z) = N(0, I).
@@ -33,6 +34,29 @@ def to_unit_float(images, dtype=jnp.float32):
     return images.astype(dtype) * 2.0 - 1.0
 
 
+class PairHead(nnx.Module):
+    """Late fusion's comparison of two frames' pooled features [B, F] each -> [B, out].
+
+    Each vector is layer-normalised (shared scale and offset), then a hidden ReLU layer sees
+    [n_o, n_g, n_o * n_g, |n_o - n_g|]. Why this and not one dense layer on [f_o, f_g,
+    f_o * f_g] (session 11's head): pooled MobileNet features of different frames differ by
+    about 4% of their mean (std 0.010 against 0.24, RESULTS.md 1g), so without the
+    normalisation the product and difference carry almost nothing a linear layer can read,
+    and that head learned no distances at all. The absolute difference and the hidden layer
+    let the head express "how far apart", which is not linear in the features.
+    """
+
+    def __init__(self, features: int, out: int, *, rngs: nnx.Rngs, dtype=jnp.float32):
+        self.norm = nnx.LayerNorm(features, dtype=dtype, rngs=rngs)
+        self.hidden = nnx.Linear(4 * features, features, dtype=dtype, rngs=rngs)
+        self.out = nnx.Linear(features, out, dtype=dtype, rngs=rngs)
+
+    def __call__(self, f_obs, f_goal):
+        n_obs, n_goal = self.norm(f_obs), self.norm(f_goal)
+        pair = jnp.concatenate([n_obs, n_goal, n_obs * n_goal, jnp.abs(n_obs - n_goal)], -1)
+        return self.out(jax.nn.relu(self.hidden(pair)))
+
+
 class LatentGoalModel(nnx.Module):
     """Encoder + decoder of RECON. All outputs are float32 whatever the compute dtype."""
 
@@ -42,8 +66,11 @@ class LatentGoalModel(nnx.Module):
         late = cfg.encoder_fusion == "late"
         self.encoder_net = MobileNetV1(3 if late else 6, cfg.width, rngs=rngs, dtype=dtype)
         out = 2 * cfg.latent_dim if cfg.bottleneck else cfg.latent_dim
-        head_in = self.encoder_net.features * (3 if late else 1)
-        self.encoder_head = nnx.Linear(head_in, out, dtype=dtype, rngs=rngs)
+        feats = self.encoder_net.features
+        if late:
+            self.encoder_head = PairHead(feats, out, rngs=rngs, dtype=dtype)
+        else:
+            self.encoder_head = nnx.Linear(feats, out, dtype=dtype, rngs=rngs)
         self.decoder_net = MobileNetV1(3, cfg.width, rngs=rngs, dtype=dtype)
         self.decoder_head = nnx.Linear(
             self.decoder_net.features + cfg.latent_dim, 6, dtype=dtype, rngs=rngs
@@ -68,9 +95,7 @@ class LatentGoalModel(nnx.Module):
 
     def encode_frame_features(self, f_obs, f_goal):
         """Late fusion only: p_phi(z | o_t, o_g) from frame_features of both. [B, F] each."""
-        return self._posterior(
-            self.encoder_head(jnp.concatenate([f_obs, f_goal, f_obs * f_goal], -1))
-        )
+        return self._posterior(self.encoder_head(f_obs, f_goal))
 
     def _posterior(self, h):
         h = h.astype(jnp.float32)
