@@ -14,8 +14,11 @@ the o_t features are computed once and the small head runs on the whole batch.
 The graphs are emitted by `recon_jax.onnx_builder` (hand-built with onnx.helper; its docstring says
 why that beats jax2onnx here). Before anything is written, onnxruntime and JAX run the same random
 frames (and the caller's real frames, if given) through every graph, with batch 1 and batch > 1;
-any output differing by more than PARITY_TOL raises UserError. Files are written to a temporary
-directory and moved into place only after the check passes, so out_dir never holds a broken export.
+any output outside |jax - onnx| <= PARITY_ATOL + PARITY_RTOL * |jax| (numpy.allclose's rule) raises
+UserError. The relative term is there because a layer norm (the late-fusion pair head) divides by a
+small standard deviation, which scales float32 rounding with the output's size.
+Files are written to a temporary directory and moved into place only after the check passes, so
+out_dir never holds a broken export.
 """
 
 from __future__ import annotations
@@ -34,7 +37,8 @@ import numpy as np
 from recon_jax.config import ModelConfig
 from recon_jax.errors import UserError
 
-PARITY_TOL = 1e-4
+PARITY_ATOL = 1e-4
+PARITY_RTOL = 2e-4
 DEFAULT_OPSET = 17  # TensorRT 8.x/10.x on Jetson parse opset <= 17 reliably
 FORMAT_VERSION = 1
 GRAPH_NAMES = ("encoder", "decoder", "decoder_features", "decoder_head")
@@ -124,7 +128,8 @@ def _jax_functions(model):
 
 def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> dict[str, float]:
     """Runs JAX and onnxruntime on the same inputs; max abs difference per graph (UserError if
-    any exceeds PARITY_TOL). frames: optional uint8 [N, H, W, 3] real-looking frames."""
+    any is outside PARITY_ATOL + PARITY_RTOL * |jax|).
+    frames: optional uint8 [N, H, W, 3] real-looking frames."""
     cfg = model.cfg
     rng = np.random.default_rng(seed)
     shape = cfg.image_shape
@@ -140,6 +145,8 @@ def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> d
         sets.append(frames)
     jax_run = _jax_functions(model)
     worst = dict.fromkeys(GRAPH_NAMES, 0.0)
+    # excess[name]: max over elements of |w - o| / (atol + rtol |w|); the check passes when <= 1.
+    excess = dict.fromkeys(GRAPH_NAMES, 0.0)
     for obs in sets:
         b = len(obs)
         goal = np.roll(obs, 1, axis=0) if b > 1 else rng.integers(0, 256, obs.shape, np.uint8)
@@ -155,10 +162,16 @@ def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> d
             want = jax_run(name, *feed.values())
             got = sessions[name].run(None, feed)
             for w, o in zip(want, got, strict=True):
-                worst[name] = max(worst[name], float(np.max(np.abs(w - o))))
-    bad = {k: v for k, v in worst.items() if not v <= PARITY_TOL}
+                diff = np.abs(w - o)
+                worst[name] = max(worst[name], float(np.max(diff)))
+                allowed = PARITY_ATOL + PARITY_RTOL * np.abs(w)
+                excess[name] = max(excess[name], float(np.max(diff / allowed)))
+    bad = {k: worst[k] for k, v in excess.items() if not v <= 1.0}
     if bad:
-        raise UserError(f"ONNX parity check failed: max abs difference {bad} > {PARITY_TOL}")
+        raise UserError(
+            f"ONNX parity check failed: max abs difference {bad} exceeds "
+            f"{PARITY_ATOL} + {PARITY_RTOL} * |jax output|"
+        )
     return worst
 
 
@@ -246,7 +259,7 @@ def export_model(
             "exploration": hparams,
             "checkpoint": None,
             "files": files,
-            "parity": {"tolerance": PARITY_TOL, "max_abs_diff": parity},
+            "parity": {"atol": PARITY_ATOL, "rtol": PARITY_RTOL, "max_abs_diff": parity},
             "versions": library_versions(),
         }
         if checkpoint_dir is not None:

@@ -189,6 +189,29 @@ def test_parity_failure_is_a_user_error(model, exported, monkeypatch):
         export.parity_check(model, sessions, None)
 
 
+def test_parity_allows_relative_rounding(model, exported, monkeypatch):
+    # An output scaled by (1 + 1e-4) differs by 1e-4 |x|: inside atol + rtol |x| at any size,
+    # while an absolute-only 1e-4 rule would refuse it wherever |x| > 1.
+    out, _ = exported
+    sessions = {n: ort_session(out / f"{n}.onnx") for n in export.GRAPH_NAMES}
+    real_run = sessions["decoder"].run
+
+    class Scaled:
+        def run(self, names, feed):
+            return [np.float32(1 + 1e-4) * (10 * x) for x in real_run(names, feed)]
+
+    real_jax = export._jax_functions
+
+    def jax_times_ten(m):
+        run = real_jax(m)
+        return lambda name, *a: [10 * x if name == "decoder" else x for x in run(name, *a)]
+
+    sessions["decoder"] = Scaled()
+    monkeypatch.setattr(export, "_jax_functions", jax_times_ten)
+    worst = export.parity_check(model, sessions, None)
+    assert worst["decoder"] > export.PARITY_ATOL  # the absolute rule alone would have failed
+
+
 def test_bad_inputs(model, tmp_path, capsys):
     with pytest.raises(UserError, match="unknown exploration"):
         export.export_model(model, CFG, tmp_path / "x", exploration={"delta3": 1})
