@@ -29,6 +29,9 @@ N x S x (H + 1) x frame (buffer).
 
     python experiments/bench_explore.py --worlds 4 --image-size 64x48 --width 0.25 \
         --capacity 32 --association-chunk 0,8 --repeats 2          # chunked vs one call, CPU
+
+With --cycle-only only the full cycle (first-cycle fill and half fill), the compile time and
+the memory are measured: one compile per configuration instead of seven, for short GPU calls.
 """
 
 from __future__ import annotations
@@ -125,6 +128,22 @@ def measure(n, size, args, fusion="early"):
                n, cfg.capacity, cfg.association_chunk, 2, (size[1], size[0]),
                cfg.association_max_pixels)}  # fmt: skip
     res.update(_memory(cycle, s, n))
+    m_slots = cfg.capacity
+    half_fill = jnp.arange(m_slots) < m_slots // 2
+    h = cfg.horizon
+
+    def time_cycles():  # the compiled cycle at the first cycle's fill and at half the slots
+        res["cycle"] = _timed(cycle, agent, p, s, repeats=r)[1]
+        # Association, the part that grows with the map, at a mid-run size instead of the 2
+        # nodes of the first cycle.
+        half = s.replace(graph=s.graph.replace(valid=jnp.broadcast_to(half_fill, (n, m_slots))))
+        res["cycle_half"] = _timed(cycle, agent, p, half, repeats=r)[1]
+        res["steps_per_s"] = n * h / res["cycle"]
+        res["steps_per_s_half"] = n * h / res["cycle_half"]
+
+    if args.cycle_only:  # no per-part compiles: the throughput and memory of a short GPU call
+        time_cycles()
+        return res
 
     step = jax.jit(env.step)
     res["step"] = _timed(step, s.env, jnp.full((n, 2), 0.5), repeats=r)[1]
@@ -149,8 +168,6 @@ def measure(n, size, args, fusion="early"):
         start = nodes(s.obs, m.obs_features(s.obs), ("to",))
         return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
 
-    m_slots = cfg.capacity
-    half_fill = jnp.arange(m_slots) < m_slots // 2
     fills = {"early": s.graph.valid, "half": half_fill, "full": jnp.ones(m_slots, bool)}
     fills = {k: v for k, v in fills.items() if k in args.fills}
     res["assoc_by_chunk"] = {}
@@ -168,15 +185,8 @@ def measure(n, size, args, fusion="early"):
     res["finetune"] = _timed(
         ft, agent, opt.init(agent.params), s.buffer, key, jnp.float32(1.0), repeats=r
     )[1]
-    res["cycle"] = _timed(cycle, agent, p, s, repeats=r)[1]
-    # The same compiled cycle with half the graph's slots in use: association, the part that
-    # grows with the map, at a mid-run size instead of the 2 nodes of the first cycle.
-    half = s.replace(graph=s.graph.replace(valid=jnp.broadcast_to(half_fill, (n, m_slots))))
-    res["cycle_half"] = _timed(cycle, agent, p, half, repeats=r)[1]
-    h = cfg.horizon
+    time_cycles()
     res["sum"] = h * (res["step"] + res["policy"] + res["goal"]) + res["assoc"]
-    res["steps_per_s"] = n * h / res["cycle"]
-    res["steps_per_s_half"] = n * h / res["cycle_half"]
     res["steps_per_s_ft"] = n * h / (res["cycle"] + args.finetune_steps * res["finetune"])
     return res
 
@@ -202,6 +212,10 @@ def main() -> int:
         help="compute dtype of association and graph expansion (ExploreConfig)",
     )  # fmt: skip
     ap.add_argument("--assoc-only", action="store_true", help="time the association only")
+    ap.add_argument(
+        "--cycle-only", action="store_true",
+        help="time the full cycle (and memory) only, skipping the per-part compiles",
+    )  # fmt: skip
     ap.add_argument(
         "--fills", default="early,half,full", help="graph fills to time association at "
         "(early, half, full); fewer compile faster",
@@ -252,10 +266,10 @@ def main() -> int:
             _write_rows(args.out, d, rows)
         if args.assoc_only:
             continue
-        times = "".join(f"{1e3 * r[c]:>9.1f}" for c in cols)
+        times = "".join(f"{1e3 * r.get(c, float('nan')):>9.1f}" for c in cols)
         print(
             f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
-            f"{r['steps_per_s_half']:>8.0f}{r['steps_per_s_ft']:>11.0f}   "
+            f"{r['steps_per_s_half']:>8.0f}{r.get('steps_per_s_ft', float('nan')):>11.0f}   "
             f"(cycle compile {r['compile_cycle_s']:.0f} s, "
             f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
             f"{r['encoder_fusion']} fusion, "
@@ -289,7 +303,7 @@ def print_association(rows, args) -> None:
     print(f"{'worlds':>6} {'size':>8} {'fusion':>7} {'C':>4}" + "".join(f"{f:>9}" for f in fills)
           + "".join(f"{'x ' + f:>10}" for f in fills))  # fmt: skip
     for r in rows:
-        if "error" in r:
+        if "error" in r or "assoc_by_chunk" not in r:
             continue
         t = r["assoc_by_chunk"]
         for c in args.chunks:
