@@ -19,6 +19,9 @@ With --scan-headings K, every point is also seen at K evenly spaced headings: wh
 place there would see. Per ring of true distance (within the success radius, 1.5-3 m, 3-6 m) it
 reports how often some heading passes the stop test (a turn there stops) and how often a single
 heading has d < T for the --triggers thresholds (how often a passing robot would start a turn).
+With --goal-shifts-deg A,B,... every frame is also scored against the goal photo shifted
+horizontally by each yaw angle (a 170-degree equidistant fisheye turns into a near-horizontal
+shift) and the nearest reading is kept: a virtual rotation of the goal at test time.
 Pictures (OUT/world_<i>.png): both distance maps over the true occupancy, start and goal marked,
 the goal photo beside them. OUT/landscape.json has the numbers. 2-core CPU: 23 s for 4 worlds.
 
@@ -56,6 +59,20 @@ def grid_poses(goal, occ, origin, res, radius, spacing):
     return xy, np.full(len(xy), goal[2]), facing
 
 
+def goal_shifted(goal, k):
+    """goal [B, H, W, 3] shifted k pixels to the right (left for k < 0), the edge column
+    repeated into the gap."""
+    import jax.numpy as jnp
+
+    if k == 0:
+        return goal
+    w = goal.shape[2]
+    k = max(-w + 1, min(w - 1, k))
+    if k > 0:
+        return jnp.concatenate([jnp.repeat(goal[:, :, :1], k, 2), goal[:, :, : w - k]], 2)
+    return jnp.concatenate([goal[:, :, -k:], jnp.repeat(goal[:, :, -1:], -k, 2)], 2)
+
+
 def wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
@@ -83,8 +100,14 @@ def main() -> int:
     p.add_argument(
         "--triggers", default="6,8,10,12", help="thresholds T (steps) for the scan's trigger rates"
     )
+    p.add_argument(
+        "--goal-shifts-deg", default="0", help="score each frame against the goal photo turned "
+        "by these yaw angles (a horizontal shift of the fisheye image, edge pixels repeated) "
+        "and keep the nearest: a test-time virtual rotation of the goal",
+    )  # fmt: skip
     args = p.parse_args()
     args.triggers = [float(t) for t in args.triggers.split(",")]
+    args.goal_shifts_deg = [float(t) for t in args.goal_shifts_deg.split(",")]
 
     import jax
     import jax.numpy as jnp
@@ -103,11 +126,26 @@ def main() -> int:
     goals, starts = ep.goals, ep.starts
     goal_imgs = render_at(ep.env, goals)
 
+    px_per_deg = size[0] / ep.env.cfg.fov_deg  # equidistant fisheye: x grows with the angle
+    shifts = sorted({round(a * px_per_deg) for a in args.goal_shifts_deg}, key=abs)
+    say("landscape", f"goal shifts (pixels): {shifts}")
+
     @jax.jit
     def score(obs, goal, key):
         m = agent.acting()
         feats = m.obs_features(obs)
-        mean, log_std, d = am.encode_distance(m, obs, goal, feats)
+        best = None
+        for k in shifts:  # the goal photo turned by k pixels; the nearest reading is kept
+            g = goal_shifted(goal, k)
+            mean_k, log_std_k, d_k = am.encode_distance(m, obs, g, feats)
+            if best is None:
+                mean, log_std, d = mean_k, log_std_k, d_k
+                best = True
+                continue
+            better = d_k < d
+            mean = jnp.where(better[:, None], mean_k, mean)
+            log_std = jnp.where(better[:, None], log_std_k, log_std)
+            d = jnp.minimum(d, d_k)
         dec, _ = m.decode_features(mean, feats)
         # Alg. 1's feasibility r(z) > eps on a sampled latent, as the agent tests it
         z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)

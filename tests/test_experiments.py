@@ -302,6 +302,19 @@ def test_goal_landscape_scan_by_hand():
     assert "beyond_6m" not in s
 
 
+def test_goal_landscape_goal_shift_by_hand():
+    goal = np.arange(2 * 1 * 4 * 3, dtype=np.float32).reshape(2, 1, 4, 3)  # columns 0..3
+    right = np.asarray(goal_landscape.goal_shifted(goal, 1))
+    np.testing.assert_array_equal(right[:, :, 1:], goal[:, :, :3])  # content moved right
+    np.testing.assert_array_equal(right[:, :, 0], goal[:, :, 0])  # the edge column repeated
+    left = np.asarray(goal_landscape.goal_shifted(goal, -2))
+    np.testing.assert_array_equal(left[:, :, :2], goal[:, :, 2:])
+    np.testing.assert_array_equal(left[:, :, 2], goal[:, :, 3])
+    np.testing.assert_array_equal(left[:, :, 3], goal[:, :, 3])
+    assert goal_landscape.goal_shifted(goal, 0) is goal
+    assert np.asarray(goal_landscape.goal_shifted(goal, 9)).shape == goal.shape  # clamped
+
+
 def test_graph_edge_report_by_hand():
     # Six node pairs: true 1, 2, 5, 7, 8, 12 m; the first four with matching headings.
     true = np.array([1.0, 2.0, 5.0, 7.0, 8.0, 12.0])
