@@ -10,6 +10,9 @@
 # explore160  the same at 160x120, 1024/256 worlds, association timed at the early fill only
 # explore160bf16 / explore64bf16   the same with association in bfloat16 (ExploreConfig.association_dtype)
 # explore4k   64x48 at 4,096 worlds (association chunk capped by association_max_pixels)
+# cycles      the full cycle only (bench_explore --cycle-only: one compile per size, memory per
+#             world), 256/1024/4096 worlds at 160x120, then 4,096 at 64x48: the short version
+#             of explore160 + explore4k for a machine that may be taken back
 # train       train step at the paper config, JAX vs the PyTorch reference, bf16 and f32
 # bf16nan     the bf16 batch-128 NaN of BENCHMARKS.md: loss and grad norm per step
 # traindiag   batch 128 bf16 with cuDNN's grouped conv against shifted slices for the depthwise
@@ -52,6 +55,8 @@ for section in "$@"; do
     explore160) run explore160 python -u experiments/bench_explore.py --worlds 1024,256 --image-size 160x120 --fills early --out "$OUT/explore160.json" ;;
     explore160bf16) run explore160bf16 python -u experiments/bench_explore.py --worlds 1024,256 --image-size 160x120 --fills early --association-dtype bfloat16 --out "$OUT/explore160bf16.json" ;;
     explore64bf16) run explore64bf16 python -u experiments/bench_explore.py --worlds 1024 --image-size 64x48 --fills early --association-dtype bfloat16 --out "$OUT/explore64bf16.json" ;;
+    cycles) run cycles160 python -u experiments/bench_explore.py --worlds 256,1024,4096 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles160.json"
+        run cycles4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k.json" ;;
     explore4k) run explore4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --fills early --out "$OUT/explore4k.json" ;;
     train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
     traindiag) run traindiag python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv,shift --ceilings --torch --torch-modes default,reduce-overhead --out "$OUT/traindiag.json" ;;
