@@ -24,7 +24,9 @@ Runtime: GPU: not yet run. CPU (2 cores shared with other jobs, load ~9; the sma
 above, untrained 64x48 width-0.25 checkpoint, 7 methods, vanilla skipped): 278 s wall, of
 which 24-55 s per method (mostly compilation: each method's cycle compiles once per env).
 CPU, 2 cores, the shipped model, 6 m goals, 2 + 1 minutes, 16 worlds per chunk: 113-154 s per
-method and chunk (docs/RESULTS.md section 3, session 12: 4 methods x 112 goals in 66 min).
+method and chunk (docs/RESULTS.md section 3, session 12: 4 methods x 112 goals in 66 min;
+session 13: the other 4, vanilla_sampling, infobot, ppo_rnd and ans, 154-293 s per method and
+chunk, 5,600 s).
 """
 
 from __future__ import annotations
