@@ -25,7 +25,7 @@ format: install
 # Two workers (the CI machine has 2 cores): most tests are XLA compiles on one thread, so the
 # suite runs in ~9 min instead of ~14 (measured on the 2-core machine).
 test: lint
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	$(BIN)/python -m pytest -q -n 2
 
 demo: install
 	$(BIN)/recon demo --out demo_out
