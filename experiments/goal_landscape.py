@@ -68,9 +68,9 @@ def goal_shifted(goal, k):
         return goal
     w = goal.shape[2]
     k = max(-w + 1, min(w - 1, k))
-    if k > 0:
-        return jnp.concatenate([jnp.repeat(goal[:, :, :1], k, 2), goal[:, :, : w - k]], 2)
-    return jnp.concatenate([goal[:, :, -k:], jnp.repeat(goal[:, :, -1:], -k, 2)], 2)
+    widths = ((0, 0), (0, 0), (max(k, 0), max(-k, 0)), (0, 0))
+    padded = jnp.pad(goal, widths, mode="edge")
+    return padded[:, :, :w] if k > 0 else padded[:, :, -w:]
 
 
 def wrap(a):
@@ -134,14 +134,9 @@ def main() -> int:
     def score(obs, goal, key):
         m = agent.acting()
         feats = m.obs_features(obs)
-        best = None
-        for k in shifts:  # the goal photo turned by k pixels; the nearest reading is kept
-            g = goal_shifted(goal, k)
-            mean_k, log_std_k, d_k = am.encode_distance(m, obs, g, feats)
-            if best is None:
-                mean, log_std, d = mean_k, log_std_k, d_k
-                best = True
-                continue
+        mean, log_std, d = am.encode_distance(m, obs, goal_shifted(goal, shifts[0]), feats)
+        for k in shifts[1:]:  # the goal photo turned by k pixels; the nearest reading is kept
+            mean_k, log_std_k, d_k = am.encode_distance(m, obs, goal_shifted(goal, k), feats)
             better = d_k < d
             mean = jnp.where(better[:, None], mean_k, mean)
             log_std = jnp.where(better[:, None], log_std_k, log_std)

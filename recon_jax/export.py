@@ -145,8 +145,7 @@ def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> d
         sets.append(frames)
     jax_run = _jax_functions(model)
     worst = dict.fromkeys(GRAPH_NAMES, 0.0)
-    # excess[name]: max over elements of |w - o| / (atol + rtol |w|); the check passes when <= 1.
-    excess = dict.fromkeys(GRAPH_NAMES, 0.0)
+    failed = set()  # graphs with an element outside atol + rtol |jax|
     for obs in sets:
         b = len(obs)
         goal = np.roll(obs, 1, axis=0) if b > 1 else rng.integers(0, 256, obs.shape, np.uint8)
@@ -164,9 +163,9 @@ def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> d
             for w, o in zip(want, got, strict=True):
                 diff = np.abs(w - o)
                 worst[name] = max(worst[name], float(np.max(diff)))
-                allowed = PARITY_ATOL + PARITY_RTOL * np.abs(w)
-                excess[name] = max(excess[name], float(np.max(diff / allowed)))
-    bad = {k: worst[k] for k, v in excess.items() if not v <= 1.0}
+                if not np.all(diff <= PARITY_ATOL + PARITY_RTOL * np.abs(w)):  # NaN fails too
+                    failed.add(name)
+    bad = {k: worst[k] for k in GRAPH_NAMES if k in failed}
     if bad:
         raise UserError(
             f"ONNX parity check failed: max abs difference {bad} exceeds "

@@ -261,5 +261,7 @@ def test_late_fusion_encoder_exports_with_parity(tmp_path):
     # The pair head's layer norm divides by the std of the pooled features, which scales up
     # float32 rounding of the trunk: outputs O(1) differed by up to 1.03e-4 (CI, 2-core CPU).
     for g, w in zip(got, want, strict=True):
-        np.testing.assert_allclose(g, np.asarray(w), atol=1e-4, rtol=2e-4)
+        np.testing.assert_allclose(
+            g, np.asarray(w), atol=export.PARITY_ATOL, rtol=export.PARITY_RTOL
+        )
     assert np.ptp(got[0], axis=0).max() > 0.1  # the pairs differ
