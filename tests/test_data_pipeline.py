@@ -1,5 +1,6 @@
 """Grain pipeline: labels against the files, determinism, resume, host sharding, cache, workers."""
 
+import collections
 from pathlib import Path
 
 import h5py
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from recon_jax.config import ModelConfig, TrainConfig
-from recon_jax.data import cache, pipeline, recon_h5, synthetic
+from recon_jax.data import cache, order, pipeline, recon_h5, relabel, synthetic
 
 MC = ModelConfig(image_width=64, image_height=48, width=0.25)
 TC = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3)
@@ -84,6 +85,30 @@ def test_seed_changes_order_and_goals_change_across_epochs(data_dir):
     relabel_fn = pipeline._Relabel(src, fixed_goals=False)
     goals = {int(relabel_fn(epoch * n + 3, 3)["distance"]) for epoch in range(20)}
     assert len(goals) > 1  # train goals are redrawn each epoch
+
+
+@pytest.mark.parametrize("split,host", [("train", (0, 1)), ("train", (1, 2)), ("val", (1, 2))])
+def test_batches_are_the_per_example_stream(data_dir, split, host):
+    """Batch-level relabelling yields, bit for bit, the per-example stream: example j of this
+    host's batch b is global position p = index + (b * B + j) * count, the example
+    perm_e[p mod n] of epoch e = p // n, its goal drawn from p (train) or its id (val)."""
+    index, count = host
+    tc = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3, negative_fraction=0.3,
+                     same_file_negatives=0.5)  # fmt: skip
+    src, _ = pipeline.build_source(data_dir, MC, tc, split=split, seed=3)
+    n, b = len(src), tc.batch_size // count
+    orders = order.BatchOrder(n, 3, b, index, count, reshuffle=split == "train")
+    per_example = pipeline._Relabel(src, fixed_goals=split == "val")
+    it = pipeline.build_iterator(data_dir, MC, tc, split=split, seed=3, process_index=index,
+                                 process_count=count)  # fmt: skip
+    for step in range(2 * n // b + 1):  # past two epoch boundaries
+        batch = next(it)
+        for j in range(b):
+            p = index + (step * b + j) * count
+            want = per_example(p, int(orders.permutation(p // n)[p % n]))
+            for key in want:
+                assert batch[key][j].dtype == np.asarray(want[key]).dtype
+                np.testing.assert_array_equal(batch[key][j], want[key])
 
 
 def test_val_is_a_fixed_repeating_sequence(data_dir):
@@ -217,19 +242,22 @@ def test_same_file_negatives_take_far_frames_of_the_examples_own_file(data_dir, 
         same_file_negatives=1.0, same_file_min_gap=6, same_file_min_m=0.0,
     )  # fmt: skip
     it = pipeline.build_iterator(data_dir, MC, tc, seed=0)
-    own = other = 0
-    for batch in take(it, 6):
+    usable = collections.defaultdict(set)  # each file's steps inside its segments
+    for path, t, *_ in reference.values():
+        usable[path].add(t)
+    own = expected = variance = 0.0
+    for batch in take(it, 20):
         for i in np.flatnonzero(batch["negative"]):
             path, t, frames, _, _ = reference[tuple(batch["action"][i].tolist())]
             assert batch["distance"][i] == tc.negative_distance
             far = [s for s in range(len(frames)) if abs(s - t) >= tc.same_file_min_gap]
-            if any(np.array_equal(batch["goal"][i], frames[s]) for s in far):
-                own += 1
-            else:  # no far frame found in 8 tries: the other-file negative stays
-                other += 1
-    # 14-step files, fewer usable steps where collisions cut them: from a middle step few
-    # frames are >= 6 steps away and 8 tries can miss; most negatives still come from the file.
-    assert own >= 12 and other < own / 2
+            own += any(np.array_equal(batch["goal"][i], frames[s]) for s in far)
+            # Else no far frame came up in SAME_FILE_TRIES uniform draws from the usable steps
+            # and the other-file negative stays: P(own) = 1 - (1 - far share)^tries.
+            share = np.mean([abs(s - t) >= tc.same_file_min_gap for s in usable[path]])
+            p_own = 1.0 - (1.0 - share) ** relabel.SAME_FILE_TRIES
+            expected, variance = expected + p_own, variance + p_own * (1.0 - p_own)
+    assert expected >= 40 and abs(own - expected) <= 4 * np.sqrt(variance) + 1, (own, expected)
 
 
 def test_revisit_positives_pair_the_same_place_without_an_action_target(data_dir, reference):

@@ -5,7 +5,7 @@ import collections
 import numpy as np
 import pytest
 
-from recon_jax.data import recon_h5, relabel
+from recon_jax.data import order, recon_h5, relabel
 from recon_jax.data.split import session_unit, split_sessions
 
 
@@ -48,6 +48,49 @@ def test_relabel_covers_exactly_the_admissible_pairs():
     seg, t, g = relabel.relabel(ids, draws, lengths, horizon, seed=3)
     got = set(zip(seg.tolist(), t.tolist(), g.tolist(), strict=True))
     assert got == brute_pairs(lengths, horizon)
+
+
+@pytest.mark.parametrize("seed", [0, 3, 2**63 + 5, -1])
+def test_scalar_relabeler_matches_vectorised(seed):
+    lengths, horizon = [6, 2, 9, 1, 40], 7
+    one = relabel.ScalarRelabeler(lengths, horizon, seed)
+    cum = relabel.example_offsets(lengths)
+    rng = np.random.default_rng(0)
+    ids = rng.integers(0, cum[-1], 500)
+    draws = rng.integers(0, 2**62, 500)
+    seg, t, g = relabel.relabel(ids, draws, lengths, horizon, seed)
+    got = [one(int(i), int(d)) for i, d in zip(ids, draws, strict=True)]
+    assert got == list(zip(seg.tolist(), t.tolist(), g.tolist(), strict=True))
+    assert all(isinstance(v, int) for v in got[0])
+    assert relabel._mix64(12345) == int(relabel.splitmix64(np.uint64(12345)))
+    with pytest.raises(IndexError):
+        one(int(cum[-1]), 0)
+
+
+@pytest.mark.parametrize("n,batch,count", [(10, 3, 1), (10, 4, 2), (7, 16, 1), (5, 2, 3)])
+def test_batch_order_reads_every_example_once_per_epoch(n, batch, count):
+    hosts = [order.BatchOrder(n, 5, batch, i, count) for i in range(count)]
+    steps = 4 * n // (batch * count) + 2
+    # Interleaving the hosts' batches gives the global stream, position by position.
+    stream = np.zeros(steps * batch * count, np.int64)
+    for i, h in enumerate(hosts):
+        for b in range(steps):
+            got = h[b]
+            assert got["ids"].dtype == np.int64 and got["ids"].shape == (batch,)
+            want = i + (b * batch + np.arange(batch)) * count
+            np.testing.assert_array_equal(got["positions"], want)
+            stream[got["positions"]] = got["ids"]
+    epochs = [stream[e * n : (e + 1) * n] for e in range(len(stream) // n)]
+    assert all(sorted(e.tolist()) == list(range(n)) for e in epochs)  # a permutation each
+    assert any(not np.array_equal(epochs[0], e) for e in epochs[1:])  # reshuffled
+    fixed = order.BatchOrder(n, 5, batch, reshuffle=False)
+    np.testing.assert_array_equal(fixed.permutation(0), fixed.permutation(3))
+    other_seed = order.BatchOrder(n, 6, batch)
+    assert not np.array_equal(other_seed.permutation(0), hosts[0].permutation(0))
+    # Deterministic: a fresh copy (as grain's workers get, without the cache) reads the same.
+    again = order.BatchOrder(n, 5, batch, 0, count)
+    assert hosts[0].__getstate__()["_perms"] == {}
+    np.testing.assert_array_equal(again[1]["ids"], hosts[0][1]["ids"])
 
 
 def test_goal_offset_uniform_and_deterministic():

@@ -2,10 +2,10 @@
 
     scan (validate every file, cut trajectories, split sessions)
       -> ReconSource: random access over flat example ids (relabel.py index math)
-      -> MapDataset.range(N).seed(seed).shuffle().repeat()      one global permutation per epoch
-      -> map_with_index(_Relabel)                               goal drawn from the stream index
-      -> [process_index::process_count]                         host shard after the global shuffle
-      -> batch(B, drop_remainder=True) -> to_iter_dataset -> mp_prefetch (num_workers > 0)
+      -> MapDataset.source(order.BatchOrder)    this host's batches of example ids: one global
+                                                permutation per epoch, hosts interleaved
+      -> map(_RelabelBatch)                     goals drawn from the stream position; one batch
+      -> to_iter_dataset -> mp_prefetch (num_workers > 0)
 
 Batches are numpy dicts: obs, goal uint8 [B, H, W, 3] at the model resolution, action float32
 [B, 2] (linear, angular command at t), distance float32 [B] (g - t in steps). The iterator is a
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from recon_jax.config import ModelConfig, TrainConfig
-from recon_jax.data import cache, recon_h5, relabel
+from recon_jax.data import cache, order, recon_h5, relabel
 from recon_jax.data.split import split_sessions
 from recon_jax.errors import UserError
 
@@ -198,6 +198,7 @@ class ReconSource:
             raise UserError(f"negative_fraction {negative_fraction}: must be in [0, 1)")
         if self.negative_fraction > 0 and len(self.seg_len) < 2:
             raise UserError(f"{data_dir}: negative mining needs >= 2 trajectory segments")
+        self._relabel = relabel.ScalarRelabeler(self.seg_len, self.max_horizon, self.seed)
         self._init_runtime()
 
     def _init_runtime(self):
@@ -236,10 +237,12 @@ class ReconSource:
                 arr = cache.open_cache(
                     self.data_dir, self.paths[file_id], int(self.num_steps[file_id]), self.image_hw
                 )
-            self._caches[file_id] = arr
+            # A plain ndarray view of the memmap: np.memmap's per-index subclass hooks cost
+            # more than copying a 160x120 frame.
+            self._caches[file_id] = None if arr is None else arr.view(np.ndarray)
         arr = self._caches[file_id]
-        if arr is not None:
-            return [np.array(arr[s]) for s in steps]
+        if arr is not None:  # read-only views: batching copies them once, into the batch
+            return [arr[s] for s in steps]
         import h5py
 
         with self._lock:
@@ -276,8 +279,7 @@ class ReconSource:
         raise UserError(f"{self.data_dir}: {MAX_SUBSTITUTIONS} undecodable examples in a row")
 
     def _example(self, example_id: int, draw: int):
-        seg, t, g = relabel.relabel([example_id], [draw], self.seg_len, self.max_horizon, self.seed)
-        seg, t, g = int(seg[0]), int(t[0]), int(g[0])
+        seg, t, g = self._relabel(example_id, draw)
         file_id, start = int(self.seg_file[seg]), int(self.seg_start[seg])
         neg = relabel.negative_goal(self.seed, draw, seg, self.seg_len, self.negative_fraction)
         share, gap, min_m = self.same_file
@@ -327,7 +329,8 @@ class ReconSource:
 
 
 class _Relabel:
-    """map_with_index fn: (stream index, example id) -> example; picklable (module-level class)."""
+    """(stream position, example id) -> one example: the per-example form of _RelabelBatch, which
+    the tests hold the batches to."""
 
     def __init__(self, source: ReconSource, fixed_goals: bool):
         self.source, self.fixed_goals = source, fixed_goals
@@ -335,6 +338,35 @@ class _Relabel:
     def __call__(self, index: int, example_id: int) -> dict:
         draw = example_id if self.fixed_goals else index
         return self.source.example(int(example_id), int(draw))
+
+
+class _RelabelBatch:
+    """grain map fn: {"ids", "positions"} of one host batch (order.BatchOrder) -> the batch.
+
+    Goals are drawn from the stream position (train: new goals each epoch) or from the example id
+    (validation: fixed goals). Frames are copied once, straight into the batch arrays: grain's
+    per-element map and np.stack over dicts cost more than the examples themselves.
+    """
+
+    def __init__(self, source: ReconSource, fixed_goals: bool):
+        self.source, self.fixed_goals = source, fixed_goals
+
+    def __call__(self, order: dict) -> dict:
+        ids = [int(i) for i in order["ids"]]
+        draws = ids if self.fixed_goals else [int(p) for p in order["positions"]]
+        n, (h, w) = len(ids), self.source.image_hw
+        out = {
+            "obs": np.empty((n, h, w, 3), np.uint8),
+            "goal": np.empty((n, h, w, 3), np.uint8),
+            "action": np.empty((n, 2), np.float32),
+            "distance": np.empty((n,), np.float32),
+            "negative": np.empty((n,), np.bool_),
+        }
+        for j, (example_id, draw) in enumerate(zip(ids, draws, strict=True)):
+            example = self.source.example(example_id, draw)
+            for key, arr in out.items():
+                arr[j] = example[key]
+        return out
 
 
 def build_source(
@@ -419,13 +451,9 @@ def build_iterator(
         use_cache=use_cache,
         check_images=check_images,
     )
-    n = len(source)
-    ds = grain.MapDataset.range(n).seed(seed).shuffle()
-    if split == "train":
-        ds = ds.repeat().map_with_index(_Relabel(source, fixed_goals=False))
-    else:
-        ds = ds.repeat(reseed_each_epoch=False).map_with_index(_Relabel(source, fixed_goals=True))
-    ds = ds[process_index::process_count].batch(batch, drop_remainder=True)
+    batches = order.BatchOrder(len(source), seed, batch, process_index, process_count,
+                               reshuffle=split == "train")  # fmt: skip
+    ds = grain.MapDataset.source(batches).map(_RelabelBatch(source, fixed_goals=split != "train"))
     it_ds = ds.to_iter_dataset(
         grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=max(2, read_threads))
     )

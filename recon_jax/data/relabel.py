@@ -19,6 +19,8 @@ examples per segment (cum[0] = 0).
 
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 
 _MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -82,6 +84,44 @@ def relabel(example_ids, draws, lengths, max_horizon: int, seed: int):
     seg, t = locate(example_ids, cum)
     g = t + goal_offset(seed, draws, goal_count(lengths[seg], t, max_horizon))
     return seg, t, g
+
+
+class ScalarRelabeler:
+    """`relabel` for one example at a time in plain Python ints: the input pipeline's hot path.
+
+    Same (segment, t, g) as relabel([example_id], [draw], lengths, max_horizon, seed), bit for
+    bit (tested); about 10x cheaper per call, because numpy's per-call overhead on 1-element
+    arrays (and relabel's cumsum over all segments) dominated a cached pipeline's time per
+    sample (BENCHMARKS.md, input pipeline).
+    """
+
+    def __init__(self, lengths, max_horizon: int, seed: int):
+        self.lengths = [int(v) for v in np.asarray(lengths, np.int64)]
+        self.cum = [int(v) for v in example_offsets(self.lengths)]
+        self.max_horizon = int(max_horizon)
+        self.key = _mix64(seed & _M64)
+
+    def __call__(self, example_id: int, draw: int) -> tuple[int, int, int]:
+        if not 0 <= example_id < self.cum[-1]:
+            raise IndexError(f"example id out of range [0, {self.cum[-1]})")
+        seg = bisect.bisect_right(self.cum, example_id) - 1
+        t = example_id - self.cum[seg]
+        count = min(self.max_horizon, self.lengths[seg] - 1 - t)
+        if count < 1:
+            raise ValueError("goal_offset needs count >= 1")
+        g = t + _mix64(self.key ^ (draw & _M64)) % count + 1
+        return seg, t, g
+
+
+_M64 = 0xFFFFFFFFFFFFFFFF
+
+
+def _mix64(z: int) -> int:
+    """splitmix64 on one Python int (equal to splitmix64 on uint64, tested)."""
+    z = (z + 0x9E3779B97F4A7C15) & _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
 
 
 _NEG_SALT = 0x5EED_0F_4E6A  # separates the negative-mining streams from the goal stream
