@@ -109,6 +109,16 @@ class TrainConfig:
     revisit_min_gap: int = 3
     revisit_max_m: float = 1.0
     revisit_m_per_step: float = 0.375
+    # Virtual turns of the goal photo (not in the paper): this share of the positive examples
+    # shifts o_g sideways as if the robot had turned in place by up to goal_turn_max_deg (at
+    # goal_turn_fov_deg across the image's width: the simulator's 170-degree equidistant
+    # fisheye), labelled with the turn's time added (goal_turn_deg_per_step: 2 rad/s at 4 Hz)
+    # and no action target. The simulated model recognises a goal only from within ~15 degrees
+    # of the photo's heading (docs/RESULTS.md 1g). 0 = the paper's relabelling.
+    goal_turn_share: float = 0.0
+    goal_turn_max_deg: float = 60.0
+    goal_turn_fov_deg: float = 170.0
+    goal_turn_deg_per_step: float = 28.6
     # Weight of the action terms of the log-likelihood (1 = the paper's Eq. 2). With a
     # bottleneck the latent carries what pays most per nat: on simulated random-walk data that is
     # the distance, and the decoder's angular velocity then ignores the goal (it turned towards

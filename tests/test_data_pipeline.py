@@ -292,3 +292,34 @@ def test_revisit_positives_pair_the_same_place_without_an_action_target(data_dir
             want = [np.hypot(*(pos[s] - pos[t])) / 0.375 for s in match]
             assert min(abs(batch["distance"][i] - w) for w in want) < 1e-4
     assert revisits > 0 and revisits + plain == 48
+
+
+def test_goal_turns_shift_the_goal_photo_and_add_the_turns_time(data_dir, reference):
+    tc = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3, goal_turn_share=0.5,
+                     goal_turn_max_deg=60.0)  # fmt: skip
+    src, _ = pipeline.build_source(data_dir, MC, tc, seed=2)
+    turned = 0
+    for draw in range(200):
+        ex = src.example(draw % len(src), draw)
+        path, t, frames, _, _ = reference[tuple(ex["action"].tolist())]
+        turn = relabel.goal_turn_deg(2, draw, 0.5, 60.0)
+        if turn is None:
+            assert not ex["negative"] and 1 <= ex["distance"] <= 4
+            np.testing.assert_array_equal(ex["goal"], frames[t + int(ex["distance"])])
+            continue
+        turned += 1
+        assert -60.0 <= turn <= 60.0 and ex["negative"]  # no action target
+        d = int(round(ex["distance"] - abs(turn) / tc.goal_turn_deg_per_step))
+        assert 1 <= d <= 4
+        assert ex["distance"] == pytest.approx(d + abs(turn) / 28.6, abs=1e-5)
+        k = round(turn * MC.image_width / 170.0)  # 64 px across 170 degrees
+        np.testing.assert_array_equal(ex["goal"], relabel.shift_image(frames[t + d], k))
+    assert 70 <= turned <= 130  # Binomial(200, 0.5): sd 7
+
+
+def test_shift_image_by_hand():
+    img = np.arange(2 * 4 * 1).reshape(2, 4, 1)  # rows [0 1 2 3], [4 5 6 7]
+    assert relabel.shift_image(img, 1)[..., 0].tolist() == [[0, 0, 1, 2], [4, 4, 5, 6]]
+    assert relabel.shift_image(img, -2)[..., 0].tolist() == [[2, 3, 3, 3], [6, 7, 7, 7]]
+    assert relabel.shift_image(img, 0) is img
+    assert relabel.shift_image(img, 9)[..., 0].tolist() == [[0, 0, 0, 0], [4, 4, 4, 4]]

@@ -46,6 +46,12 @@ def add_parser(subparsers):
         "file, labelled by the drive there, no action target (default 0)",
     )
     p.add_argument(
+        "--goal-turn-share",
+        type=float,
+        help="share of positives whose goal photo is shifted as if turned in place by up to "
+        "goal_turn_max_deg (default 60), the turn's time added to the label (default 0)",
+    )
+    p.add_argument(
         "--variance-warmup-steps",
         type=int,
         help="hold the decoder log-std at 0 for the first N steps (default 0)",
@@ -130,6 +136,7 @@ def resolve_configs(args):
             "negative_fraction": args.negative_fraction,
             "same_file_negatives": args.same_file_negatives,
             "revisit_positives": args.revisit_positives,
+            "goal_turn_share": args.goal_turn_share,
             "action_weight": args.action_weight,
         }.items()
         if v is not None
@@ -179,6 +186,16 @@ def resolve_configs(args):
         raise UserError(
             f"--revisit-positives {train_cfg.revisit_positives}: must be in [0, 1] (revisit_max_m "
             f"{train_cfg.revisit_max_m} and revisit_m_per_step {train_cfg.revisit_m_per_step} > 0)"
+        )
+    if not 0 <= train_cfg.goal_turn_share <= 1 or not (
+        0 <= train_cfg.goal_turn_max_deg <= 180
+        and train_cfg.goal_turn_fov_deg > 0
+        and train_cfg.goal_turn_deg_per_step > 0
+    ):
+        raise UserError(
+            f"--goal-turn-share {train_cfg.goal_turn_share}: must be in [0, 1] (goal_turn_max_deg "
+            f"{train_cfg.goal_turn_max_deg} in [0, 180], goal_turn_fov_deg and "
+            "goal_turn_deg_per_step > 0)"
         )
     if not (train_cfg.action_weight > 0 and math.isfinite(train_cfg.action_weight)):
         raise UserError(f"--action-weight {train_cfg.action_weight}: must be a finite number > 0")

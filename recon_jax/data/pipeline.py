@@ -166,8 +166,10 @@ class ReconSource:
         same_file_min_gap: int = 40,
         same_file_min_m: float = 4.0,
         revisit=(0.0, 3, 1.0, 0.375),
+        goal_turn=(0.0, 60.0, 170.0, 28.6),
     ):
-        """revisit: (share, min_gap, max_m, m_per_step) of TrainConfig.revisit_*."""
+        """revisit: (share, min_gap, max_m, m_per_step) of TrainConfig.revisit_*; goal_turn:
+        (share, max_deg, fov_deg, deg_per_step) of TrainConfig.goal_turn_*."""
         self.data_dir = str(data_dir)
         self.paths = [f.path for f in files]
         self.num_steps = np.array([f.num_steps for f in files], np.int64)
@@ -190,6 +192,7 @@ class ReconSource:
         )
         self.positions = [f.positions for f in files]
         self.revisit = (float(revisit[0]), int(revisit[1]), float(revisit[2]), float(revisit[3]))
+        self.goal_turn = tuple(float(v) for v in goal_turn)
         # Each file's usable steps (inside its segments), for same-file negatives.
         self.file_frames = [
             np.concatenate([np.arange(a, b) for a, b in f.segments]).astype(np.int64) for f in files
@@ -318,6 +321,13 @@ class ReconSource:
             distance, no_action = g - t, False
         else:
             distance, no_action = self.negative_distance, True
+        turn = None if neg is not None else relabel.goal_turn_deg(
+            self.seed, draw, self.goal_turn[0], self.goal_turn[1]
+        )  # fmt: skip
+        if turn is not None:  # the goal photo as if turned by `turn` degrees: the turn's time
+            _, _, fov_deg, deg_per_step = self.goal_turn
+            goal = relabel.shift_image(goal, round(turn * self.image_hw[1] / fov_deg))
+            distance, no_action = distance + abs(turn) / deg_per_step, True
         return {
             "obs": obs,
             "goal": goal,
@@ -413,6 +423,12 @@ def build_source(
             train_cfg.revisit_min_gap,
             train_cfg.revisit_max_m,
             train_cfg.revisit_m_per_step,
+        ),
+        goal_turn=(
+            train_cfg.goal_turn_share,
+            train_cfg.goal_turn_max_deg,
+            train_cfg.goal_turn_fov_deg,
+            train_cfg.goal_turn_deg_per_step,
         ),
     )
     return source, summary

@@ -210,3 +210,29 @@ def revisit_goal(
     k = int(splitmix64(h) % np.uint64(int(ok.sum())))
     g = int(frames[ok][k])
     return g, float(metres[ok][k])
+
+
+_TURN_SALT = 0x7A2E_60A1
+
+
+def goal_turn_deg(seed: int, draw: int, share: float, max_deg: float) -> float | None:
+    """A virtual turn of the goal photo in degrees, uniform in [-max_deg, max_deg], for this
+    share of the examples (a pure function of seed and draw), else None."""
+    if share <= 0.0 or max_deg <= 0.0:
+        return None
+    h = _mix64(_mix64((seed ^ _TURN_SALT) & _M64) ^ (draw & _M64))
+    if (h >> 11) / float(1 << 53) >= share:
+        return None
+    u = (_mix64(h) >> 11) / float(1 << 53)
+    return (2.0 * u - 1.0) * max_deg
+
+
+def shift_image(image: np.ndarray, k: int) -> np.ndarray:
+    """image [H, W, C] shifted k pixels to the right (left for k < 0), the edge column repeated
+    into the gap: what turning a fisheye camera in place does to the horizon, to first order."""
+    w = image.shape[1]
+    k = max(-w + 1, min(w - 1, int(k)))
+    if k == 0:
+        return image
+    padded = np.pad(image, ((0, 0), (max(k, 0), max(-k, 0)), (0, 0)), mode="edge")
+    return padded[:, :w] if k > 0 else padded[:, -w:]
