@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from recon_jax.config import ModelConfig, TrainConfig
-from recon_jax.data import cache, order, pipeline, recon_h5, relabel, synthetic
+from recon_jax.data import cache, order, pipeline, recon_h5, relabel, source, synthetic
 
 MC = ModelConfig(image_width=64, image_height=48, width=0.25)
 TC = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3)
@@ -82,7 +82,7 @@ def test_seed_changes_order_and_goals_change_across_epochs(data_dir):
     assert not np.array_equal(a["action"], b["action"])
     src, _ = pipeline.build_source(data_dir, MC, TC)
     n = len(src)
-    relabel_fn = pipeline._Relabel(src, fixed_goals=False)
+    relabel_fn = source._Relabel(src, fixed_goals=False)
     goals = {int(relabel_fn(epoch * n + 3, 3)["distance"]) for epoch in range(20)}
     assert len(goals) > 1  # train goals are redrawn each epoch
 
@@ -98,7 +98,7 @@ def test_batches_are_the_per_example_stream(data_dir, split, host):
     src, _ = pipeline.build_source(data_dir, MC, tc, split=split, seed=3)
     n, b = len(src), tc.batch_size // count
     orders = order.BatchOrder(n, 3, b, index, count, reshuffle=split == "train")
-    per_example = pipeline._Relabel(src, fixed_goals=split == "val")
+    per_example = source._Relabel(src, fixed_goals=split == "val")
     it = pipeline.build_iterator(data_dir, MC, tc, split=split, seed=3, process_index=index,
                                  process_count=count)  # fmt: skip
     for step in range(2 * n // b + 1):  # past two epoch boundaries
