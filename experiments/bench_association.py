@@ -7,7 +7,9 @@ Times the graph work of one cycle of Alg. 1 (explore.cycle) on random images and
 paper-size model (width 1.0 unless --width), for N worlds with M graph slots of which
 --fill are used: o_t -> every used node ("to"), then o_H <-> every used node ("to" and
 "from"), as AssociateToVertex and ExpandGraph need. Three ways, each its own jitted call
-(mean of --repeats after a warm-up, block_until_ready):
+(mean of --repeats after a warm-up, block_until_ready), each chunk capped at
+--association-max-pixels per encoder call as explore.cycle caps it (am.effective_chunk; before
+2026-12-14 this script applied no cap, so its C was --association-chunk at every size):
   early        the paper's encoder on stacked pairs, in chunks of --association-chunk slots
                that skip unused ones (am.node_pairs_chunked, the default path)
   late         a late-fusion (Siamese) model on the same path (frame features per pair call)
@@ -58,8 +60,12 @@ def measure(n, size, args) -> dict:
     node_obs = jax.random.randint(k2, (n, m_slots, h, w, 3), 0, 256).astype(jnp.uint8)
     valid = jnp.broadcast_to(jnp.arange(m_slots) < used, (n, m_slots))
     dtype = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
+    chunk = lambda dirs: am.effective_chunk(
+        n, m_slots, args.association_chunk, dirs, (h, w), args.association_max_pixels
+    )  # the slots per encoder call explore.cycle uses, for 1 and 2 directions
     row = {"worlds": n, "size": f"{w}x{h}", "capacity": m_slots, "used_slots": used,
-           "width": args.width, "dtype": args.dtype}  # fmt: skip
+           "width": args.width, "dtype": args.dtype, "chunk_to": chunk(1),
+           "chunk_to_from": chunk(2), "max_pixels": args.association_max_pixels}  # fmt: skip
     for fusion in ("early", "late"):
         cfg = ModelConfig(image_width=w, image_height=h, width=args.width, encoder_fusion=fusion)
         model = LatentGoalModel(cfg, rngs=nnx.Rngs(0), dtype=dtype)
@@ -69,8 +75,9 @@ def measure(n, size, args) -> dict:
         def pairs(state, obs, node_obs, valid, graphdef=graphdef):
             m = nnx.merge(graphdef, state)
             chunked = lambda o, dirs: am.node_pairs_chunked(
-                m, o, m.obs_features(o), node_obs, valid, args.association_chunk, dirs
-            )
+                m, o, m.obs_features(o), node_obs, valid, args.association_chunk, dirs,
+                args.association_max_pixels,
+            )  # fmt: skip
             return chunked(obs, ("to",)), chunked(obs, ("to", "from"))
 
         row[fusion] = _timed(jax.jit(pairs), state, obs, node_obs, valid, repeats=args.repeats)
@@ -79,7 +86,9 @@ def measure(n, size, args) -> dict:
 
         def fill(state, node_obs, valid, graphdef=graphdef):
             m = nnx.merge(graphdef, state)
-            return am.node_features(m, node_obs, valid, args.association_chunk)
+            return am.node_features(
+                m, node_obs, valid, args.association_chunk, args.association_max_pixels
+            )
 
         nf = jax.jit(fill)(state, node_obs, valid)
         row["late_refill"] = _timed(jax.jit(fill), state, node_obs, valid, repeats=args.repeats)
@@ -104,12 +113,23 @@ def main() -> int:
     p.add_argument("--capacity", type=int, default=64, help="graph slots M per world")
     p.add_argument("--fill", type=float, default=0.5, help="share of the M slots in use")
     p.add_argument("--association-chunk", type=int, default=16)
+    p.add_argument(
+        "--association-max-pixels",
+        type=int,
+        default=None,
+        help="cap on the image pairs' pixels per encoder call, as explore.cycle applies it "
+        "(default ExploreConfig.association_max_pixels; 0 = no cap)",
+    )
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", help="write the rows as JSON here (after every size)")
     args = p.parse_args()
 
     from recon_jax.config import parse_image_size
+    from recon_jax.explore_config import ExploreConfig
+
+    if args.association_max_pixels is None:
+        args.association_max_pixels = ExploreConfig.association_max_pixels
 
     print(f"device: {device_line()}", flush=True)
     print(
@@ -125,7 +145,9 @@ def main() -> int:
             rows.append(r)
             ms = " ".join(f"{1e3 * r[k]:>9.1f}" for k in ("early", "late", "late_cached",
                                                           "late_refill"))  # fmt: skip
-            print(f"{n:>6} {r['size']:>8} {ms} {r['early_over_late_cached']:>13.1f}", flush=True)
+            chunks = f"(C = {r['chunk_to']} / {r['chunk_to_from']} slots per call)"
+            print(f"{n:>6} {r['size']:>8} {ms} {r['early_over_late_cached']:>13.1f}   {chunks}",
+                  flush=True)  # fmt: skip
             if args.out:
                 Path(args.out).write_text(json.dumps({"device": device_line(), "rows": rows}))
     return 0

@@ -143,11 +143,12 @@ class NodeFeatures:
     dec: jax.Array
 
 
-def node_features(m, node_obs, valid, chunk=16) -> NodeFeatures:
-    """NodeFeatures of node_obs [N, M, H, W, 3], in chunks of `chunk` slots; chunks in which no
-    world has a valid slot (valid: bool [N, M]) are skipped and read 0."""
+def node_features(m, node_obs, valid, chunk=16, max_pixels=0) -> NodeFeatures:
+    """NodeFeatures of node_obs [N, M, H, W, 3], in chunks of `chunk` slots (capped by
+    max_pixels per encoder call, effective_chunk); chunks in which no world has a valid slot
+    (valid: bool [N, M]) are skipped and read 0."""
     n, mm = node_obs.shape[:2]
-    c = mm if chunk <= 0 or chunk >= mm else int(chunk)
+    c = effective_chunk(n, mm, chunk, 1, node_obs.shape[2:4], max_pixels)
 
     def run(take):
         flat = take(node_obs).reshape(n * c, *node_obs.shape[2:])

@@ -87,7 +87,9 @@ def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState
     if not am.is_late_fusion(m):
         return s
     m = am.with_compute_dtype(m, cfg.association_dtype)
-    nf = am.node_features(m, s.graph.node_obs, s.graph.valid, cfg.association_chunk)
+    nf = am.node_features(
+        m, s.graph.node_obs, s.graph.valid, cfg.association_chunk, cfg.association_max_pixels
+    )
     return s.replace(node_feats=nf)
 
 

@@ -478,6 +478,13 @@ def test_cached_node_features_give_the_same_exploration():
     _assert_same_exploration(full, chunked_cached)
     g = cached.state.graph
     want = am.node_features(late.acting(), g.node_obs, g.valid)
+    # Under a pixel cap of one slot per call (C = 1) the features are the same.
+    one_slot = g.node_obs.shape[0] * g.node_obs.shape[2] * g.node_obs.shape[3]
+    capped = am.node_features(late.acting(), g.node_obs, g.valid, 16, max_pixels=one_slot)
+    for a, b in ((capped.enc, want.enc), (capped.dec, want.dec)):
+        np.testing.assert_allclose(
+            np.asarray(a)[np.asarray(g.valid)], np.asarray(b)[np.asarray(g.valid)], atol=1e-6
+        )
     v = np.asarray(g.valid)
     nf = cached.state.node_feats
     for got, ref in ((nf.enc, want.enc), (nf.dec, want.dec)):
