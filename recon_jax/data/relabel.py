@@ -90,7 +90,7 @@ class ScalarRelabeler:
     """`relabel` for one example at a time in plain Python ints: the input pipeline's hot path.
 
     Same (segment, t, g) as relabel([example_id], [draw], lengths, max_horizon, seed), bit for
-    bit (tested); about 10x cheaper per call, because numpy's per-call overhead on 1-element
+    bit (tested); 130 -> 6 us per call under cProfile, because numpy's overhead on 1-element
     arrays (and relabel's cumsum over all segments) dominated a cached pipeline's time per
     sample (BENCHMARKS.md, input pipeline).
     """
