@@ -373,3 +373,21 @@ def test_trace_summary_by_hand():
     assert [k["share"] for k in top] == pytest.approx([2 / 4.5, 1.5 / 4.5, 1 / 4.5])
     assert trace_summary.kernel_class("memcpy32_post") == "copy"
     assert "35%" in trace_summary.format_summary(s)
+
+
+def test_bench_association_applies_the_explorers_pixel_cap(tmp_path, monkeypatch):
+    """The association benchmark encodes in the chunks explore.cycle would use: with a cap of
+    3 slots' pixels for o_t -> nodes (2 worlds x 32x32), 3 slots per call one way, 1 both ways
+    (before, it ignored the cap and ran out of GPU memory at 1,024 worlds of 160x120)."""
+    import bench_association
+
+    out = tmp_path / "assoc.json"
+    cap = 3 * 2 * 32 * 32
+    argv = ["bench_association.py", "--worlds", "2", "--image-size", "32x32", "--width", "0.25",
+            "--capacity", "8", "--repeats", "1", "--association-max-pixels", str(cap),
+            "--out", str(out)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    assert bench_association.main() == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert (row["chunk_to"], row["chunk_to_from"], row["max_pixels"]) == (3, 1, cap)
+    assert all(row[k] > 0 for k in ("early", "late", "late_cached", "late_refill"))
