@@ -23,7 +23,8 @@ import bisect
 
 import numpy as np
 
-_MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+_M64 = 0xFFFFFFFFFFFFFFFF
+_MASK64 = np.uint64(_M64)
 
 
 def examples_per_segment(lengths) -> np.ndarray:
@@ -86,6 +87,14 @@ def relabel(example_ids, draws, lengths, max_horizon: int, seed: int):
     return seg, t, g
 
 
+def _mix64(z: int) -> int:
+    """splitmix64 on one Python int (equal to splitmix64 on uint64, tested)."""
+    z = (z + 0x9E3779B97F4A7C15) & _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
+
+
 class ScalarRelabeler:
     """`relabel` for one example at a time in plain Python ints: the input pipeline's hot path.
 
@@ -111,17 +120,6 @@ class ScalarRelabeler:
             raise ValueError("goal_offset needs count >= 1")
         g = t + _mix64(self.key ^ (draw & _M64)) % count + 1
         return seg, t, g
-
-
-_M64 = 0xFFFFFFFFFFFFFFFF
-
-
-def _mix64(z: int) -> int:
-    """splitmix64 on one Python int (equal to splitmix64 on uint64, tested)."""
-    z = (z + 0x9E3779B97F4A7C15) & _M64
-    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
-    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
-    return z ^ (z >> 31)
 
 
 _NEG_SALT = 0x5EED_0F_4E6A  # separates the negative-mining streams from the goal stream

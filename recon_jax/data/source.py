@@ -55,7 +55,6 @@ class ReconSource:
         self.seg_file = np.array([s[0] for s in segs], np.int64)
         self.seg_start = np.array([s[1] for s in segs], np.int64)
         self.seg_len = np.array([s[2] - s[1] for s in segs], np.int64)
-        self.cum = relabel.example_offsets(self.seg_len)
         self.image_hw = tuple(image_hw)
         self.max_horizon = int(max_horizon)
         self.seed = int(seed)
@@ -104,7 +103,7 @@ class ReconSource:
         )
 
     def __len__(self) -> int:
-        return int(self.cum[-1])
+        return self._relabel.cum[-1]
 
     def __getitem__(self, index: int) -> dict:
         return self.example(int(index), int(index))
@@ -236,12 +235,11 @@ class _RelabelBatch:
     """
 
     def __init__(self, source: ReconSource, fixed_goals: bool):
-        self.source, self.fixed_goals = source, fixed_goals
+        self.one = _Relabel(source, fixed_goals)
 
     def __call__(self, order: dict) -> dict:
-        ids = [int(i) for i in order["ids"]]
-        draws = ids if self.fixed_goals else [int(p) for p in order["positions"]]
-        n, (h, w) = len(ids), self.source.image_hw
+        ids, positions = order["ids"], order["positions"]
+        n, (h, w) = len(ids), self.one.source.image_hw
         out = {
             "obs": np.empty((n, h, w, 3), np.uint8),
             "goal": np.empty((n, h, w, 3), np.uint8),
@@ -249,8 +247,8 @@ class _RelabelBatch:
             "distance": np.empty((n,), np.float32),
             "negative": np.empty((n,), np.bool_),
         }
-        for j, (example_id, draw) in enumerate(zip(ids, draws, strict=True)):
-            example = self.source.example(example_id, draw)
+        for j, (position, example_id) in enumerate(zip(positions, ids, strict=True)):
+            example = self.one(position, example_id)
             for key, arr in out.items():
                 arr[j] = example[key]
         return out
