@@ -34,7 +34,17 @@ from recon_jax.errors import UserError  # noqa: E402
 # Maps handed to the methods for T* and coverage: 0.5 m cells (T* on the whole 100 m map costs
 # ~0.35 s per world instead of ~1.9 s at 0.25 m; the lattice planner's T* differs by < 1%).
 MAP_RESOLUTION_M = 0.5
-METRICS = ("exploration_time_s", "navigation_time_s", "sct", "success", "explore_success")
+METRICS = ("exploration_time_s", "navigation_time_s", "sct", "success", "explore_success",
+           "found_within_20min")  # fmt: skip
+# Issue 4's target: goals found while exploring within 20 simulated minutes.
+TARGET_S = 20 * 60.0
+
+
+def with_target(row: dict) -> dict:
+    """The row plus found_within_20min (exploration reached the goal by TARGET_S)."""
+    t = row.get("exploration_time_s")
+    found = bool(row.get("explore_success")) and t is not None and t <= TARGET_S
+    return {**row, "found_within_20min": found}
 
 
 # -- flags ------------------------------------------------------------------------------------
@@ -356,6 +366,12 @@ def add_table_args(p, *, methods_default: str) -> None:
         "--goals", type=int, default=25,
         help="goals (worlds) per distance (default 25: 100 goals per method over 4 distances)",
     )  # fmt: skip
+    p.add_argument(
+        "--mix-distances", action="store_true",
+        help="put every goal distance in the same chunks (world i gets distance i %% count; "
+        "chunks of --worlds over goals x distances worlds): one env, so one compile per method "
+        "instead of one per distance and chunk; the worlds differ from the unmixed run's",
+    )  # fmt: skip
 
 
 def table_agents(args, methods):
@@ -416,13 +432,22 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
         "nav_max_minutes": args.nav_max_minutes, "finetune": not args.no_finetune,
         "worlds_per_chunk": args.worlds, **explore_settings(args),
     }  # fmt: skip
+    if args.mix_distances:  # (only then: runs made before the flag existed still resume)
+        settings["mix_distances"] = True
     store = ChunkStore(args.out, settings)
-    chunks = chunk_ranges(args.goals, args.worlds)
+    # Groups of chunks: one per distance, or one holding them all (world i at distance i % n).
+    if args.mix_distances:
+        groups = [("mix", tuple(distances))]
+        chunks = chunk_ranges(args.goals * len(distances), args.worlds)
+    else:
+        groups = [(f"d{d:g}", d) for d in distances]
+        chunks = chunk_ranges(args.goals, args.worlds)
     t_start = time.monotonic()
-    for k, d in enumerate(distances):
+    for k, (group, d) in enumerate(groups):
         for c, idx in enumerate(chunks):
-            tag = f"d={d:g} m chunk {c + 1}/{len(chunks)} (worlds {idx.start}-{idx.stop - 1})"
-            names = {m.name: f"{m.name}_d{d:g}_c{c:03d}" for m in methods}
+            what = "mixed distances" if args.mix_distances else f"d={d:g} m"
+            tag = f"{what} chunk {c + 1}/{len(chunks)} (worlds {idx.start}-{idx.stop - 1})"
+            names = {m.name: f"{m.name}_{group}_c{c:03d}" for m in methods}
             pending = [m for m in methods if store.load(names[m.name]) is None]
             if not pending:
                 say(name, f"{tag}: done, skipped")
@@ -443,7 +468,8 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
                 opts = {"worlds": list(idx), "families": list(ep.worlds.family)}
                 res = m.run(ep.env, agents[m.bottleneck], cfg, key, ep.starts, ep.goals, maps,
                             options=opts)  # fmt: skip
-                rows = [{**json_ready(r)[0], "goal_distance_arg": d} for r in res]
+                rows = [{**json_ready(r)[0], "goal_distance_arg": spec.world_goal_distance(i)}
+                        for i, r in zip(idx, res, strict=True)]  # fmt: skip
                 wall = time.monotonic() - t0
                 ckpt = args.checkpoint if m.bottleneck else args.vanilla_checkpoint
                 store.save(names[m.name], {"method": m.name, "goal_distance_arg": d, "chunk": c,
@@ -453,10 +479,10 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
                 say(name, f"{tag}: {m.name} done in {wall:.0f} s, nav success {ok:.2f}")
     rows = [
         r
-        for d in distances
+        for group, _ in groups
         for c in range(len(chunks))
         for m in methods
-        for r in store.load(f"{m.name}_d{d:g}_c{c:03d}")["rows"]
+        for r in store.load(f"{m.name}_{group}_c{c:03d}")["rows"]
     ]
     write_table_outputs(args.out, name, title, rows, [m.name for m in methods], distances,
                         paper, skipped, settings)  # fmt: skip
@@ -467,6 +493,7 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
 
 def write_table_outputs(out, name, title, rows, methods, distances, paper, skipped, settings):
     out = Path(out)
+    rows = [with_target(r) for r in rows]
     summary = {m: summarize([r for r in rows if r["method"] == m]) for m in methods}
     by_dist = {
         m: {f"{d:g}": summarize([r for r in rows if r["method"] == m
@@ -498,12 +525,14 @@ def write_table_outputs(out, name, title, rows, methods, distances, paper, skipp
             f"{fmt_ci(s['exploration_time_s'], 'time')} | {pe} | "
             f"{fmt_ci(s['navigation_time_s'], 'time')} | {pn} | {fmt_ci(s['sct'], 'frac')} | {ps} |"
         )
-    lines += ["", "Success and mean exploration time (mm:ss) per goal distance:", "",
+    lines += ["", "Per goal distance: found while exploring / found within 20 simulated minutes "
+              "/ navigation success / mean exploration time (mm:ss):", "",
               "| Method | " + " | ".join(f"{d:g} m" for d in distances) + " |",
               "|---|" + "---|" * len(distances)]  # fmt: skip
     for m in methods:
-        cells = [f"{by_dist[m][f'{d:g}']['success']['mean']:.2f} / "
-                 f"{mmss(by_dist[m][f'{d:g}']['exploration_time_s']['mean'])}"
+        cells = [" / ".join([*(f"{by_dist[m][f'{d:g}'][k]['mean']:.2f}" for k in
+                                ("explore_success", "found_within_20min", "success")),
+                              mmss(by_dist[m][f"{d:g}"]["exploration_time_s"]["mean"])])
                  for d in distances]  # fmt: skip
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     for m, why in skipped.items():

@@ -38,14 +38,20 @@ ARRAY_KEYS = ("trajectory", "nav_trajectory", "graph")
 @dataclasses.dataclass(frozen=True)
 class EpisodeSpec:
     """Which worlds (recon_jax.sim.scenes.generate_worlds arguments). family None cycles
-    through the split's families; goal_distance_m None draws U(10, 0.4 * size_m)."""
+    through the split's families; goal_distance_m None draws U(10, 0.4 * size_m), a tuple
+    cycles over the worlds (world i gets goal_distance_m[i % len])."""
 
     num_worlds: int
     family: str | None = None
     split: str = "heldout"
     seed: int = 0
-    goal_distance_m: float | None = None
+    goal_distance_m: float | tuple[float, ...] | None = None
     size_m: float = 100.0
+
+    def world_goal_distance(self, i: int) -> float | None:
+        """The goal distance argument of world i (None: drawn at random)."""
+        d = self.goal_distance_m
+        return d[i % len(d)] if isinstance(d, tuple) else d
 
     def validate(self) -> None:
         from recon_jax.sim.scenes import FAMILIES, SPLITS, TRAIN_FAMILIES
@@ -66,14 +72,14 @@ class EpisodeSpec:
             raise UserError(f"--worlds: need at least 1 world, got {self.num_worlds}")
         if self.seed < 0:
             raise UserError(f"--seed: must be >= 0, got {self.seed}")
-        if self.goal_distance_m is not None and not (
-            math.isfinite(self.goal_distance_m) and self.goal_distance_m > 0
-        ):
-            raise UserError(f"--goal-distance: must be > 0 m, got {self.goal_distance_m}")
-        if self.goal_distance_m is not None and self.goal_distance_m > 0.8 * self.size_m - 8:
-            raise UserError(
-                f"--goal-distance: {self.goal_distance_m} m does not fit a {self.size_m} m map"
-            )
+        d = self.goal_distance_m
+        if isinstance(d, tuple) and not d:
+            raise UserError("--goal-distance: no goal distance given")
+        for dist in d if isinstance(d, tuple) else () if d is None else (d,):
+            if not (math.isfinite(dist) and dist > 0):
+                raise UserError(f"--goal-distance: must be > 0 m, got {dist}")
+            if dist > 0.8 * self.size_m - 8:
+                raise UserError(f"--goal-distance: {dist} m does not fit a {self.size_m} m map")
 
 
 @dataclasses.dataclass
@@ -300,7 +306,9 @@ def world_record(ep: Episodes, i: int) -> dict:
         "split": s.split,
         "seed": s.seed,
         "family_arg": s.family,
-        "goal_distance_arg": s.goal_distance_m,
+        # One world's own distance, so the record regenerates it alone (worlds are seeded per
+        # index: the same world whether its batch cycled distances or not).
+        "goal_distance_arg": s.world_goal_distance(int(ep.worlds.index[i])),
         "size_m": s.size_m,
         "start": [float(v) for v in ep.starts[i]],
         "goal": [float(v) for v in ep.goals[i]],

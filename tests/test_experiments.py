@@ -138,6 +138,42 @@ def test_table1_outputs_resume_and_settings_check(ckpt, tmp_path, monkeypatch, c
         table1.main([*argv, "--methods", "recon"])
 
 
+def test_table1_mixed_distances_share_chunks(ckpt, tmp_path, monkeypatch):
+    # --mix-distances: 2 goals x 2 distances = 4 worlds in chunks of 3, world i at distance
+    # i % 2; each method sees its chunk's starts and goals (checked here, the simulation is
+    # faked: the real explorer runs in the test above).
+    seen = []
+
+    def fake_recon(env, agent, cfg, key, starts, goals, maps, *, params=None, options=None):
+        seen.append((options["worlds"], np.hypot(*(goals[:, :2] - starts[:, :2]).T)))
+        return [{"method": "recon", "world": w, "family": f, "exploration_time_s": 60.0 * w,
+                 "navigation_time_s": 1.0, "sct": 0.0, "success": False,
+                 "explore_success": w < 3, "goal_distance_m": 0.0}
+                for w, f in zip(options["worlds"], options["families"], strict=True)]  # fmt: skip
+
+    monkeypatch.setitem(B.METHODS, "recon", dataclasses.replace(B.METHODS["recon"], run=fake_recon))
+    out = tmp_path / "mix"
+    argv = ["--checkpoint", ckpt, "--out", str(out), "--family", "junkyard", "--methods", "recon",
+            "--goal-distances", "10,14", "--goals", "2", "--worlds", "3", "--mix-distances",
+            "--max-minutes", "25"]  # fmt: skip
+    assert table1.main(argv) == 0
+    assert [w for w, _ in seen] == [[0, 1, 2], [3]]
+    np.testing.assert_allclose(np.concatenate([d for _, d in seen]), [10, 14, 10, 14], atol=1e-3)
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == [
+        "recon_mix_c000.json", "recon_mix_c001.json"]  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert [r["goal_distance_arg"] for r in res["rows"]] == [10, 14, 10, 14]
+    assert res["settings"]["mix_distances"] is True
+    # Found at 0, 1, 2 minutes (world 3 not found): all 3 within 20 minutes.
+    by = res["by_distance"]["recon"]
+    assert by["10"]["explore_success"]["mean"] == 1.0 and by["14"]["explore_success"]["mean"] == 0.5
+    assert res["summary"]["recon"]["found_within_20min"]["mean"] == 0.75
+    assert "| recon | 1.00 / 1.00 / 0.00 / 01:00 | 0.50 / 0.50 / 0.00 / 02:00 |" in (
+        out / "table1.md").read_text()  # fmt: skip
+    seen.clear()  # a rerun reads both chunks back
+    assert table1.main(argv) == 0 and seen == []
+
+
 def test_table2_paper_numbers_and_vanilla_checks(ckpt, tmp_path, capsys):
     out = tmp_path / "t2"
     argv = ["--checkpoint", ckpt, "--out", str(out), *TABLE]

@@ -23,6 +23,20 @@ def test_deterministic_and_prefix_stable():
     _tree_equal(scenes.generate_worlds(2, seed=3), a.take([0, 1]))
 
 
+def test_cycled_goal_distances_are_the_single_distance_worlds():
+    # World i of a batch cycling (10, 20) m is the world i a batch at its own distance holds,
+    # so a mixed table chunk and a per-distance regeneration agree.
+    mixed = scenes.generate_worlds(3, family="farmland", seed=3, goal_distance_m=(10.0, 20.0))
+    at20 = scenes.generate_worlds(2, family="farmland", seed=3, goal_distance_m=20.0)
+    at10 = scenes.generate_worlds(3, family="farmland", seed=3, goal_distance_m=10.0)
+    _tree_equal(mixed.take([1]), at20.take([1]))
+    _tree_equal(mixed.take([0, 2]), at10.take([0, 2]))
+    dist = np.hypot(*(mixed.goal[:, :2] - mixed.start[:, :2]).T)
+    np.testing.assert_allclose(dist, [10.0, 20.0, 10.0], atol=1e-4)
+    with pytest.raises(UserError, match="empty tuple"):
+        scenes.generate_worlds(1, goal_distance_m=())
+
+
 def test_seeds_families_and_splits_differ():
     a = scenes.generate_worlds(1, family="forest_cabin", seed=0)
     b = scenes.generate_worlds(1, family="forest_cabin", seed=1)

@@ -257,11 +257,13 @@ def generate_worlds(
     split: str = "train",
     seed: int = 0,
     size_m: float = 100.0,
-    goal_distance_m: float | None = None,
+    goal_distance_m: float | tuple[float, ...] | None = None,
     pool: PoolSpec = PoolSpec(),
 ) -> WorldBatch:
     """Build N worlds. family=None cycles through the split's families (world i gets family
-    i % len); goal_distance_m=None draws the start-goal distance from U(10, 0.4 * size_m)."""
+    i % len); goal_distance_m=None draws the start-goal distance from U(10, 0.4 * size_m), a
+    tuple cycles like the families (world i gets goal_distance_m[i % len]): one batch, and so
+    one compiled program, can hold every goal distance of a table."""
     if split not in SPLITS:
         raise UserError(f"--split: unknown split {split!r} (choose from {', '.join(SPLITS)})")
     names = TRAIN_FAMILIES if split == "train" else FAMILIES
@@ -278,13 +280,17 @@ def generate_worlds(
     if size_m < 30.0:
         raise UserError(f"size_m: maps smaller than 30 m are not supported, got {size_m}")
     specs = {f.name: f for f in FAMILY_SPECS}
+    cycled = isinstance(goal_distance_m, tuple | list)
+    if cycled and not goal_distance_m:
+        raise UserError("goal_distance_m: an empty tuple of goal distances")
     out, fams, seeds = [], [], []
     for i in range(num_worlds):
         name = names[i % len(names)]
         ss = np.random.SeedSequence([seed, SPLITS.index(split), FAMILIES.index(name), i])
         rng = np.random.default_rng(ss)
         spec = specs[name]
-        b, start, goal = _build_world(spec, pool, rng, size_m, goal_distance_m)
+        d = goal_distance_m[i % len(goal_distance_m)] if cycled else goal_distance_m
+        b, start, goal = _build_world(spec, pool, rng, size_m, d)
         skyline(b, np.random.default_rng(ss.spawn(1)[0]))
         light = LIGHT_PRESETS["sunny"]
         ldir = np.asarray(light[0]) + rng.normal(0, 0.15, 3) * np.array([1, 1, 0])
