@@ -78,6 +78,17 @@ def _memory(compiled, state, n):
     return out
 
 
+def _device_memory():
+    """The allocator's peak and limit so far (GPU; {} where the backend keeps no stats). The
+    peak covers every size measured before in this process, so sizes run in ascending order
+    give each one's own peak."""
+    import jax
+
+    stats = jax.local_devices()[0].memory_stats() or {}
+    keys = {"peak_bytes_in_use": "device_peak_bytes", "bytes_limit": "device_limit_bytes"}
+    return {new: int(stats[k]) for k, new in keys.items() if k in stats}
+
+
 def measure(n, size, args, fusion="early"):
     import jax
     import jax.numpy as jnp
@@ -143,6 +154,7 @@ def measure(n, size, args, fusion="early"):
 
     if args.cycle_only:  # no per-part compiles: the throughput and memory of a short GPU call
         time_cycles()
+        res.update(_device_memory())
         return res
 
     step = jax.jit(env.step)
@@ -273,7 +285,13 @@ def main() -> int:
             f"(cycle compile {r['compile_cycle_s']:.0f} s, "
             f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
             f"{r['encoder_fusion']} fusion, "
-            f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world)",
+            f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world"
+            + (
+                f", device peak {r['device_peak_bytes'] / 2**30:.1f} GiB"
+                if "device_peak_bytes" in r
+                else ""
+            )
+            + ")",
             flush=True,
         )
     print_association(rows, args)

@@ -194,6 +194,16 @@ class ChunkStore:
         write_json(self.path(name), {"settings": self.settings, "payload": payload})
 
 
+def checkpoint_setting(path) -> str:
+    """The checkpoint as a chunk setting: relative to the working directory when inside it, so
+    a run resumes from a copy of the repository elsewhere (a fresh GPU machine), else absolute."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(p)
+
+
 def chunk_ranges(total: int, per_chunk: int) -> list[range]:
     """World index ranges of each chunk: [0, W), [W, 2W), ... (the last may be shorter)."""
     return [range(s, min(s + per_chunk, total)) for s in range(0, total, per_chunk)]
@@ -426,7 +436,7 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
     mcfg = agents[True].acting().cfg
     size_m = auto_size_m(args, distances)
     settings = {
-        "checkpoint": str(Path(args.checkpoint).resolve()),
+        "checkpoint": checkpoint_setting(args.checkpoint),
         "split": args.split, "family": args.family, "seed": args.seed, "size_m": size_m,
         "horizon_s": args.horizon_s, "max_minutes": args.max_minutes,
         "nav_max_minutes": args.nav_max_minutes, "finetune": not args.no_finetune,

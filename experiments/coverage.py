@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 from common import (
@@ -37,6 +36,7 @@ from common import (
     add_run_args,
     bootstrap_ci,
     check_run_args,
+    checkpoint_setting,
     chunk_episodes,
     chunk_ranges,
     device_line,
@@ -243,7 +243,7 @@ def main(argv=None) -> int:
     if not mcfg.bottleneck:
         raise UserError(f"{args.checkpoint}: needs a bottleneck model (z ~ N(0, I) prior)")
     size_m = float(args.size_m or 100.0)
-    settings = {"checkpoint": str(Path(args.checkpoint).resolve()), "split": args.split,
+    settings = {"checkpoint": checkpoint_setting(args.checkpoint), "split": args.split,
                 "family": args.family, "seed": args.seed, "size_m": size_m,
                 "horizon_s": args.horizon_s, "minutes": args.minutes, "radius": args.radius,
                 "worlds_per_chunk": args.worlds}  # fmt: skip

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 from common import (
@@ -36,6 +35,7 @@ from common import (
     add_run_args,
     bootstrap_ci,
     check_run_args,
+    checkpoint_setting,
     chunk_episodes,
     chunk_ranges,
     device_line,
@@ -226,7 +226,7 @@ def main(argv=None) -> int:
     say("nonstationary", f"device {device_line()}")
     agent, mcfg = load_agent(args.checkpoint)
     size_m = float(args.size_m or 100.0)
-    settings = {"checkpoint": str(Path(args.checkpoint).resolve()), "split": args.split,
+    settings = {"checkpoint": checkpoint_setting(args.checkpoint), "split": args.split,
                 "family": args.family, "seed": args.seed, "size_m": size_m,
                 "goal_distance": args.goal_distance, "horizon_s": args.horizon_s,
                 "max_minutes": args.max_minutes, "nav_max_minutes": args.nav_max_minutes,

@@ -1,0 +1,75 @@
+#!/bin/bash
+# Table 1 at the paper's scale on one GPU, resumable across calls that may be cut short:
+# every method of METHODS over GOALS held-out goals per distance at 10, 20, 40 and 80 m
+# (--mix-distances: all distances in one batched env, so one compile per method), 30 simulated
+# minutes of exploration, 5 of navigation, with the shipped models. Finished chunks are kept in
+# WORK/chunks (one JSON per method and chunk); a rerun with the same WORK skips them. The call
+# ends by itself before DEADLINE seconds (default 560): the method running then is cut and
+# redone next time. Everything made so far is packed into $OUT/table1_gpu.tar.gz, which
+# unpacks to table1_gpu/ (chunks, results.json, table1.md, table1_per_env.png, the log).
+#
+#   OUT=out METHODS=recon,ecr EXTRA=--no-finetune bash experiments/gpu_table1.sh
+#   # resuming on a fresh machine: WORK in the repository (tracked, or carried), e.g. the
+#   # session-15 run, which has recon, ecr and reactive:
+#   OUT=out WORK=docs/gpu_runs/table1_s15 METHODS=ving,vanilla_sampling,infobot \
+#       EXTRA=--no-finetune bash experiments/gpu_table1.sh
+#
+# Needs MuJoCo, MJX, Warp and Grain (device image: ../shared/tools/device-wheels, then
+# PYTHONPATH=/tmp/site:$PWD). EXTRA passes more table1.py flags (e.g. --no-finetune); a chunk
+# refuses to resume under other flags. Runtime on an H100 (session 15, 100 worlds, 30 + 5
+# simulated minutes, --no-finetune, the shipped 64x48 models): recon 246 s, reactive 170 s,
+# ecr 219 s per method, env build and compilation included (docs/RESULTS.md section 3c).
+# Checked end to end on the 2-core CPU with `GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25
+# METHODS=recon,reactive` (290 s).
+set -u
+OUT=${OUT:-gpu_table1_out}
+WORK=${WORK:-/tmp/table1_gpu}
+METHODS=${METHODS:-recon,ecr,ving,reactive,vanilla_sampling,infobot,ppo_rnd,ans}
+GOALS=${GOALS:-25}
+WORLDS=${WORLDS:-100}
+MINUTES=${MINUTES:-30}
+NAV=${NAV:-5}
+DEADLINE=${DEADLINE:-560}
+EXTRA=${EXTRA:-}
+mkdir -p "$OUT" "$WORK"
+LOG="$WORK/table1_gpu.log"
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+T0=$(date +%s)
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee -a "$LOG"
+echo "== $(date -u +%FT%TZ) methods $METHODS, $GOALS goals per distance, chunks of $WORLDS" \
+  | tee -a "$LOG"
+# The outputs are rebuilt from the chunks after every method, so a cut call still leaves a
+# table of what finished. One method at a time: the timeout cuts only the one running.
+IFS=, read -r -a LIST <<< "$METHODS"
+for m in "${LIST[@]}"; do
+  left=$(( DEADLINE - ($(date +%s) - T0) - 15 ))
+  if (( left < 60 )); then
+    echo "== $m: not started, $left s left" | tee -a "$LOG"
+    continue
+  fi
+  echo "== $m at $(( $(date +%s) - T0 )) s, $left s left" | tee -a "$LOG"
+  # shellcheck disable=SC2086
+  timeout -s INT "$left" python experiments/table1.py --checkpoint data/pretrained \
+    --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$m" --mix-distances \
+    --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" --nav-max-minutes "$NAV" \
+    $EXTRA 2>&1 | grep -v -i "warn\|module .* load on device" | tee -a "$LOG"
+done
+# The table over every method with chunks so far (a method never started is left out).
+CHUNKS=$(( (GOALS * 4 + WORLDS - 1) / WORLDS ))  # table1.py's 4 default goal distances
+done_methods=""
+for m in recon ecr ving reactive vanilla_sampling infobot ppo_rnd ans; do  # the paper's order
+  n=$(ls "$WORK/chunks" 2>/dev/null | grep -c "^${m}_mix_c[0-9]*\.json$")
+  (( n == CHUNKS )) && done_methods="${done_methods:+$done_methods,}$m"
+done
+if [ -n "$done_methods" ]; then
+  # shellcheck disable=SC2086
+  python experiments/table1.py --checkpoint data/pretrained \
+    --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$done_methods" \
+    --mix-distances --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" \
+    --nav-max-minutes "$NAV" $EXTRA 2>&1 | grep -v -i "warn" | tail -3 | tee -a "$LOG"
+fi
+echo "== done at $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
+rm -rf /tmp/table1_gpu_pack && mkdir -p /tmp/table1_gpu_pack
+cp -r "$WORK" /tmp/table1_gpu_pack/table1_gpu
+tar czf "$OUT/table1_gpu.tar.gz" -C /tmp/table1_gpu_pack table1_gpu
+ls -la "$OUT"
