@@ -72,6 +72,11 @@ def add_run_args(p, *, worlds: int, explore: bool = True, minutes: float = 30.0)
             help="goal also infeasible when predicted >= this many steps away "
             "(ExploreConfig.feasible_max_steps; default inf: off, the paper's test alone)",
         )  # fmt: skip
+        p.add_argument(
+            "--stop-confirm-steps", type=float, default=1.0,
+            help="exploration stops once the stop test passed this many control steps in a "
+            "row (ExploreConfig.stop_confirm_steps; default 1: the paper)",
+        )  # fmt: skip
 
 
 def check_run_args(args) -> None:
@@ -85,6 +90,9 @@ def check_run_args(args) -> None:
     fmax = getattr(args, "feasible_max_steps", math.inf)
     if not fmax > 0:
         raise UserError(f"--feasible-max-steps: must be > 0 steps, got {fmax}")
+    confirm = getattr(args, "stop_confirm_steps", 1.0)
+    if not (math.isfinite(confirm) and confirm >= 1):
+        raise UserError(f"--stop-confirm-steps: must be >= 1 step, got {confirm}")
     for flag in ("max_minutes", "nav_max_minutes"):
         v = getattr(args, flag, None)
         if v is not None and not (math.isfinite(v) and v * 60 >= h):
@@ -248,6 +256,7 @@ def explore_config(ep, args, **overrides):
         nav_time_limit_s=60.0 * args.nav_max_minutes,
         finetune=not args.no_finetune,
         feasible_max_steps=getattr(args, "feasible_max_steps", math.inf),
+        stop_confirm_steps=getattr(args, "stop_confirm_steps", 1.0),
         **overrides,
     )
     return dataclasses.replace(cfg, capacity=cfg.max_cycles + 1)
@@ -255,10 +264,12 @@ def explore_config(ep, args, **overrides):
 
 def explore_settings(args) -> dict:
     """The exploration flags a chunk's results depend on beyond the common ones, for its
-    settings record: feasible_max_steps only when set (JSON has no infinity, and chunks written
-    before the flag existed ran with it off)."""
+    settings record: feasible_max_steps and stop_confirm_steps only when set (JSON has no
+    infinity, and chunks written before the flags existed ran with their defaults)."""
     fmax = getattr(args, "feasible_max_steps", math.inf)
-    return {"feasible_max_steps": fmax} if math.isfinite(fmax) else {}
+    confirm = getattr(args, "stop_confirm_steps", 1.0)
+    out = {"feasible_max_steps": fmax} if math.isfinite(fmax) else {}
+    return {**out, "stop_confirm_steps": confirm} if confirm != 1.0 else out
 
 
 def load_agent(checkpoint):

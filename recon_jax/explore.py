@@ -63,8 +63,10 @@ class ExploreState:
     env: the env's state; obs, goal: uint8 [N, h, w, 3]; pose: float32 [N, 3] ground truth
     (metrics only); graph: GraphState [N, ...]; buffer: SegmentBuffer; done: bool [N] (the agent
     believes it reached the goal); steps: int32 [N] control steps driven before stopping;
-    key: PRNG key; node_feats: am.NodeFeatures of the graph's nodes for a late-fusion model
-    (with_node_features), or None: association then runs the MobileNets on every pair.
+    streak: int32 [N] control steps in a row, up to the last one driven, at which the stop
+    test passed (ExploreParams.stop_confirm_steps); key: PRNG key; node_feats:
+    am.NodeFeatures of the graph's nodes for a late-fusion model (with_node_features), or None:
+    association then runs the MobileNets on every pair.
     """
 
     env: Any
@@ -75,6 +77,7 @@ class ExploreState:
     buffer: SegmentBuffer
     done: jax.Array
     steps: jax.Array
+    streak: jax.Array
     key: jax.Array
     node_feats: am.NodeFeatures | None = None
 
@@ -124,7 +127,7 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
         total=jnp.zeros((n,), jnp.int32),
     )
     zeros = jnp.zeros((n,), jnp.int32)
-    return ExploreState(env_state, obs, goal, pose, g, buf, jnp.zeros(n, bool), zeros, key)
+    return ExploreState(env_state, obs, goal, pose, g, buf, jnp.zeros(n, bool), zeros, zeros, key)
 
 
 def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions):
@@ -169,29 +172,42 @@ def backup_override(cfg: ExploreConfig, bs, hit, action, key):
     return jnp.where(backing[:, None], a_bk, action), bs
 
 
-def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None, servo=None):
+def confirmed(passed, streak, p: ExploreParams):
+    """(arrived [N], streak [N]): the stop test's run of passes extended by this step's verdict
+    passed [N] (reset by a fail); arrived once the run reaches p.stop_confirm_steps."""
+    streak = jnp.where(passed, streak + 1, 0).astype(jnp.int32)
+    return streak >= p.stop_confirm_steps, streak
+
+
+def subgoal_navigate(
+    env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None, servo=None, streak=None
+):
     """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
 
     servo [N] (with cfg.goal_servo): worlds whose subgoal is the goal image itself re-encode
     their latent as the mean of p(z | o_t, o_g) at every step.
 
     active [N]: worlds still exploring; they stop (zero action) when they believe they are at
-    the goal (cfg.stop_every_step). ext: optional (actions [N, H, 2], use [N]): worlds with use
-    execute these open-loop actions instead of the policy (random action sequences).
+    the goal (cfg.stop_every_step: the stop test passed at p.stop_confirm_steps steps in a row,
+    counting on from streak [N], default zeros). ext: optional (actions [N, H, 2], use [N]):
+    worlds with use execute these open-loop actions instead of the policy (random action
+    sequences).
     Returns (env_state, obs, alive [N], seg_len [N], frames
-    [N, H + 1, ...] (o_0 .. o_H), actions [N, H, 2], poses [N, H, 3], moving [N, H]).
+    [N, H + 1, ...] (o_0 .. o_H), actions [N, H, 2], poses [N, H, 3], moving [N, H], streak [N]
+    (through o_{H-1})).
     """
     servoing = cfg.goal_servo and servo is not None
 
     def step(carry, xs):
         k, ext_t = xs
-        env_state, obs, alive, seg_ok, seg_len, bs, hit = carry
+        env_state, obs, alive, seg_ok, seg_len, bs, hit, run = carry
         feats = m.obs_features(obs)
         z_t = z
         if cfg.stop_every_step or servoing:
             g_mean, g_log_std, d_goal = am.encode_distance(m, obs, goal, feats)
             if cfg.stop_every_step:
-                _, _, arrived = goal_test(g_mean, g_log_std, d_goal, k, p)
+                _, _, passed = goal_test(g_mean, g_log_std, d_goal, k, p)
+                arrived, run = confirmed(passed, run, p)
                 alive = alive & ~arrived
             if servoing:
                 z_t = jnp.where(servo[:, None], g_mean, z)
@@ -206,19 +222,20 @@ def subgoal_navigate(env, m, cfg, p, env_state, obs, goal, z, active, key, ext=N
         seg_ok = seg_ok & alive & ~bad
         seg_len = seg_len + seg_ok.astype(jnp.int32)
         out = (obs, action, info["pose"].astype(jnp.float32), alive)
-        return (env_state, new_obs, alive, seg_ok, seg_len, bs, bad), out
+        return (env_state, new_obs, alive, seg_ok, seg_len, bs, bad, run), out
 
     n = obs.shape[0]
     z_n = jnp.zeros((n,), bool)
-    init = (env_state, obs, active, active, jnp.zeros((n,), jnp.int32), R.backup_init(n), z_n)
+    zeros = jnp.zeros((n,), jnp.int32)
+    streak = zeros if streak is None else streak
+    init = (env_state, obs, active, active, zeros, R.backup_init(n), z_n, streak)
     keys = jax.random.split(key, cfg.horizon)
     ext_seq = None if ext is None else jnp.moveaxis(ext[0], 1, 0)  # [H, N, 2]
-    (env_state, obs_h, alive, _, seg_len, _, _), (frames, actions, poses, moving) = jax.lax.scan(
-        step, init, (keys, ext_seq)
-    )
+    final, (frames, actions, poses, moving) = jax.lax.scan(step, init, (keys, ext_seq))
+    env_state, obs_h, alive, _, seg_len, _, _, streak = final
     tm = lambda x: jnp.moveaxis(x, 0, 1)  # [H, N, ...] -> [N, H, ...]
     frames = jnp.concatenate([tm(frames), obs_h[:, None]], axis=1)
-    return env_state, obs_h, alive, seg_len, frames, tm(actions), tm(poses), tm(moving)
+    return env_state, obs_h, alive, seg_len, frames, tm(actions), tm(poses), tm(moving), streak
 
 
 def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: ExploreState):
@@ -242,7 +259,10 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     take = lambda x: jnp.take_along_axis(x, nb[:, None, None], axis=1)[:, 0]
     d_nb = jnp.take_along_axis(d_nodes, nb[:, None], axis=1)[:, 0]
     # Encode the relative goal; the while-loop test "not reached goal".
-    z_goal, feasible, arrived = goal_test(g_mean, g_log_std, d_goal, k_goal, p)
+    # (Step 0 of SubgoalNavigate tests this frame again; it counts on from s.streak itself,
+    # so the frame is counted once.)
+    z_goal, feasible, passed = goal_test(g_mean, g_log_std, d_goal, k_goal, p)
+    arrived, streak_now = confirmed(passed, s.streak, p)
     active = ~s.done & ~arrived
     # Choose the subgoal latent.
     z_prior = jax.random.normal(k_prior, z_goal.shape)
@@ -256,9 +276,12 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     if cfg.subgoal_strategy == "random_actions":
         ext = (_random_actions(jax.random.fold_in(k_prior, 1), n, cfg.horizon, p), mode == 1)
     # SubgoalNavigate.
-    env_state, obs_h, alive, seg_len, frames, actions, poses, moving = subgoal_navigate(
-        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext, servo=mode == 0
-    )
+    env_state, obs_h, alive, seg_len, frames, actions, poses, moving, streak = subgoal_navigate(
+        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext, servo=mode == 0,
+        streak=s.streak,
+    )  # fmt: skip
+    if not cfg.stop_every_step:  # the cycle's own test is the only one
+        streak = streak_now
     steps_taken = jnp.sum(moving, axis=1).astype(jnp.int32)
     pose_h = jnp.where((steps_taken > 0)[:, None], poses[:, -1], s.pose)
     # AssociateToVertex(o_H), count += 1; ExpandGraph(o_H) in worlds that drove this cycle.
@@ -294,6 +317,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         buffer=buffer,
         done=s.done | arrived | (active & ~alive),
         steps=s.steps + steps_taken,
+        streak=streak,
         key=key,
         node_feats=node_feats,
     )

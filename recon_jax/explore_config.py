@@ -94,6 +94,11 @@ class ExploreConfig:
     # head separates near from far goals far better.
     feasible_max_steps: float = math.inf
     edge_threshold: float = 20.0  # = TrainConfig.max_horizon: longer predictions extrapolate
+    # Not in the paper: exploration stops only after the stop test (feasible and d < delta1)
+    # has passed at this many control steps in a row (1 = the paper: at the first pass). A
+    # false stop ends a run as a failure (27 of 100 RECON runs in the H100 Table 1, RESULTS.md
+    # 3c); a single frame that looks like the goal is a weaker sign than several in a row.
+    stop_confirm_steps: float = 1.0
     max_linear: float = 1.0  # m/s, robot limits used to clip the decoder's action
     max_angular: float = 1.0  # rad/s
     # KL weight of fine-tuning. The paper's is 1, but it must match the beta the checkpoint was
@@ -159,6 +164,7 @@ class ExploreConfig:
             eps=f(self.eps),
             feasible_max_steps=f(self.feasible_max_steps),
             edge_threshold=f(self.edge_threshold),
+            stop_confirm_steps=f(self.stop_confirm_steps),
             max_linear=f(self.max_linear),
             max_angular=f(self.max_angular),
             prior_mean=f(0.0),
@@ -180,6 +186,7 @@ class ExploreParams:
     eps: jax.Array
     feasible_max_steps: jax.Array
     edge_threshold: jax.Array
+    stop_confirm_steps: jax.Array
     max_linear: jax.Array
     max_angular: jax.Array
     # The exploration prior, [] / [L] / [N, L]: N(0, I) for RECON; the "Vanilla Sampling"

@@ -136,6 +136,37 @@ def test_goal_in_view_is_solved_quickly(oracle_setup):
     assert ex.stopped.all() and nav.stopped.all()
 
 
+def test_stop_confirmation_counts_passes_in_a_row():
+    p = E.ExploreConfig(stop_confirm_steps=3.0).params()
+    streak = jnp.zeros(2, jnp.int32)
+    seen = []
+    for passed in ([1, 1], [1, 0], [0, 1], [1, 1], [1, 1]):
+        arrived, streak = E.confirmed(jnp.asarray(passed, bool), streak, p)
+        seen.append((np.asarray(arrived).tolist(), np.asarray(streak).tolist()))
+    assert seen == [([False, False], [1, 1]), ([False, False], [2, 0]), ([False, False], [0, 1]),
+                    ([False, False], [1, 2]), ([False, True], [2, 3])]  # fmt: skip
+
+
+def test_stop_confirmation_drives_on_and_counts_across_cycles():
+    # Three copies of the goal-in-view world, per-world stop_confirm_steps 1, 3, 5 (traced: one
+    # compiled cycle). The oracle's stop test first passes after s1 steps and keeps passing as
+    # the robot drives on at 0.25 m per step, so k passes in a row end the run k - 1 steps
+    # later. The 4-step cycles put a cycle start inside the k = 5 run: counted once there
+    # (the cycle's test and SubgoalNavigate's first step see the same frame).
+    env = ToyEnv(3)
+    agent = am.split_model(OracleModel(MCFG))
+    starts = np.zeros((3, 3), np.float32)
+    goals = np.tile(np.array([[3.0, 0.0, 0.0]], np.float32), (3, 1))
+    p = CFG.params().replace(stop_confirm_steps=jnp.array([1.0, 3.0, 5.0]))
+    run = E.run_exploration(env, agent, CFG, jax.random.key(0), starts, goals, params=p)
+    s1 = int(run.steps[0])
+    assert 8 <= s1 <= 10 and run.stopped.all()
+    assert run.steps.tolist() == [s1, s1 + 2, s1 + 4]
+    final_x = [tr[-1, 0] for tr in run.trajectories]  # it drove on towards the goal
+    assert final_x[1] - final_x[0] == pytest.approx(0.5, abs=0.02)  # 2 steps of 0.25 m
+    assert final_x[2] > final_x[1] + 0.1  # (the oracle slows down within 0.5 m of it)
+
+
 def test_infeasible_goal_explores_from_frontier_and_overflow_is_flagged(oracle_setup):
     env, agent = oracle_setup
     # eps = 1 (traced: same compiled cycle): the goal is never feasible, so the agent never

@@ -11,7 +11,8 @@ from recon_jax.errors import UserError
 
 def test_groups_batch_traced_points_and_split_static_ones():
     grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01, 0.1, 1.0],
-            "feasible_max_steps": [math.inf], "beta": [1.0], "horizon_s": [2.0, 5.0]}  # fmt: skip
+            "feasible_max_steps": [math.inf], "stop_confirm_steps": [1.0], "beta": [1.0],
+            "horizon_s": [2.0, 5.0]}  # fmt: skip
     gs = S.groups(["recon", "ecr"], grid)
     # One batched run per (method, beta, H); each holds every (delta1, delta2, eps) point.
     assert len(gs) == 2 * 1 * 2
@@ -26,6 +27,9 @@ def test_groups_batch_traced_points_and_split_static_ones():
     assert S.point_key("recon", {**gs[0][2][0], "feasible_max_steps": 15.0}) == (
         "method=recon,delta1=2,delta2=15,eps=0.01,feasible_max_steps=15,beta=1,horizon_s=2"
     )
+    assert S.point_key("recon", {**gs[0][2][0], "stop_confirm_steps": 3.0}) == (
+        "method=recon,delta1=2,delta2=15,eps=0.01,stop_confirm_steps=3,beta=1,horizon_s=2"
+    )  # stop_confirm_steps 1 (the paper) is left out of the key like feasible_max_steps inf
     # sweep.json stores an infinite setting as null; the key is the same either way.
     assert S.point_key("recon", {**gs[0][2][0], "feasible_max_steps": None}) == S.point_key(
         "recon", gs[0][2][0]
@@ -53,7 +57,8 @@ def test_mean_and_plot(tmp_path):
     m = S.mean_row(rows)
     assert m == {"success": 0.5, "sct": 0.25, "exploration_time_s": 20.0,
                  "navigation_time_s": 3.0, "explore_success": 0.5}  # fmt: skip
-    # Two swept settings, one of them with an infinite value (stored as null).
+    # Two swept settings, one of them with an infinite value (stored as null); the points have
+    # no stop_confirm_steps (written before it existed): its default, 1, is assumed.
     grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01],
             "feasible_max_steps": [10.0, math.inf], "beta": [1.0], "horizon_s": [5.0]}  # fmt: skip
     pts = {}

@@ -56,6 +56,11 @@ def add_parser(subparsers) -> None:
         help="goal also infeasible when predicted >= this many steps away (default: off, paper)",
     )  # fmt: skip
     p.add_argument(
+        "--stop-confirm-steps", type=float, default=None,
+        help="stop exploring only after the stop test passed this many control steps in a row "
+        "(default 1: at the first pass, the paper)",
+    )  # fmt: skip
+    p.add_argument(
         "--goal-servo", action="store_true",
         help="re-encode an image subgoal's latent at every step (default: fixed, paper)",
     )  # fmt: skip
@@ -223,6 +228,9 @@ def run(args: argparse.Namespace) -> int:
     fmax = args.feasible_max_steps
     if fmax is not None and not fmax > 0:
         raise UserError(f"--feasible-max-steps: must be > 0 steps, got {fmax}")
+    confirm = args.stop_confirm_steps
+    if confirm is not None and not (math.isfinite(confirm) and confirm >= 1):
+        raise UserError(f"--stop-confirm-steps: must be >= 1 step, got {confirm}")
     thresholds = {"delta1": args.delta1, "edge_threshold": args.edge_threshold}
     for name, value in thresholds.items():
         if value is not None and not (math.isfinite(value) and value > 0):
@@ -237,7 +245,12 @@ def run(args: argparse.Namespace) -> int:
     finetune = {"beta": args.finetune_beta, "finetune_negative_fraction": args.finetune_negatives}
     overrides = {
         k: v
-        for k, v in {**thresholds, "feasible_max_steps": fmax, **finetune}.items()
+        for k, v in {
+            **thresholds,
+            "feasible_max_steps": fmax,
+            "stop_confirm_steps": confirm,
+            **finetune,
+        }.items()  # fmt: skip
         if v is not None
     }
     con = console()

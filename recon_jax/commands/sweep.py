@@ -1,9 +1,10 @@
 """`recon sweep`: a grid of exploration settings x methods over batched sim worlds.
 
-Vectorisation: delta1, delta2, eps and feasible_max_steps are TRACED (ExploreParams): every
-grid point of them gets its own copy of the worlds in ONE batched env (per-world [N] params), so
-a whole (method, beta, H) group runs as one compiled program. beta is traced too but
-fine-tuning shares one model across the batch, so each beta is its own run (no recompile).
+Vectorisation: delta1, delta2, eps, feasible_max_steps and stop_confirm_steps are TRACED
+(ExploreParams): every grid point of them gets its own copy of the worlds in ONE batched env
+(per-world [N] params), so a whole (method, beta, H) group runs as one compiled program. beta
+is traced too but fine-tuning shares one model across the batch, so each beta is its own run
+(no recompile).
 H (horizon_s) sets array shapes (static): each value recompiles. Grid points batched together
 also share the fine-tuned weights, as worlds already do.
 
@@ -40,6 +41,11 @@ def add_parser(subparsers):
         "--feasible-max-steps", default="inf",
         help="goal also infeasible when predicted >= this many steps away (inf: off, the paper)",
     )  # fmt: skip
+    p.add_argument(
+        "--stop-confirm-steps", default="1",
+        help="control steps in a row the stop test must pass before exploration stops "
+        "(ExploreConfig.stop_confirm_steps; 1: the paper)",
+    )  # fmt: skip
     p.add_argument("--beta", default="0.01", help="fine-tuning KL weight (ExploreConfig.beta)")
     p.add_argument("--horizon-s", default="5")
     p.add_argument("--methods", default="recon")
@@ -50,7 +56,10 @@ def add_parser(subparsers):
     return p
 
 
-TRACED = ("delta1", "delta2", "eps", "feasible_max_steps")
+TRACED = ("delta1", "delta2", "eps", "feasible_max_steps", "stop_confirm_steps")
+# Settings that appear in a point's key only away from their default, so sweep.json files
+# written before they existed resume with the same keys.
+KEY_DEFAULTS = {"feasible_max_steps": math.inf, "stop_confirm_steps": 1.0}
 OUTER = ("beta", "horizon_s")
 METRICS = (
     "success",
@@ -75,10 +84,8 @@ def floats(text: str, flag: str) -> list[float]:
 
 
 def point_key(method: str, setting: dict) -> str:
-    # feasible_max_steps appears only when set, so sweep.json files written before it existed
-    # (when it was always off) resume with the same keys.
-    parts = [f"{k}={_value(setting[k]):g}" for k in TRACED + OUTER
-             if not (k == "feasible_max_steps" and _value(setting[k]) == math.inf)]  # fmt: skip
+    parts = [f"{k}={_setting(setting, k):g}" for k in TRACED + OUTER
+             if not (k in KEY_DEFAULTS and _setting(setting, k) == KEY_DEFAULTS[k])]  # fmt: skip
     return ",".join([f"method={method}", *parts])
 
 
@@ -86,6 +93,11 @@ def _value(v) -> float:
     """A setting as a float: sweep.json stores an infinite setting (feasible_max_steps off) as
     null, since JSON has no infinity."""
     return math.inf if v is None else float(v)
+
+
+def _setting(point: dict, k: str) -> float:
+    """A stored point's setting k; a point written before k existed ran with its default."""
+    return _value(point[k]) if k in point else KEY_DEFAULTS[k]
 
 
 def _stored(v: float):
@@ -137,20 +149,20 @@ def plot(data: dict, grid: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    swept = [k for k in TRACED + OUTER if len(grid[k]) > 1] or ["delta1"]
+    swept = [k for k in TRACED + OUTER if len(grid.get(k, ())) > 1] or ["delta1"]
     shown = ("explore_success", "success", "sct", "exploration_time_s")
     fig, axes = plt.subplots(len(shown), len(swept), figsize=(4 * len(swept), 11), squeeze=False)
     pts = list(data["points"].values())
     for j, k in enumerate(swept):
         for method in sorted({p["method"] for p in pts}):
-            mine = sorted((p for p in pts if p["method"] == method), key=lambda p: _value(p[k]))
-            xs = sorted({_value(p[k]) for p in mine})
+            mine = sorted((p for p in pts if p["method"] == method), key=lambda p: _setting(p, k))
+            xs = sorted({_setting(p, k) for p in mine})
             # An infinite setting (a test switched off) has no place on a number line: then
             # the values are evenly spaced and labelled.
             at = xs if all(map(math.isfinite, xs)) else list(range(len(xs)))
             for i, metric in enumerate(shown):
-                ys = [sum(p["mean"][metric] for p in mine if _value(p[k]) == x)
-                      / sum(1 for p in mine if _value(p[k]) == x) for x in xs]  # fmt: skip
+                ys = [sum(p["mean"][metric] for p in mine if _setting(p, k) == x)
+                      / sum(1 for p in mine if _setting(p, k) == x) for x in xs]  # fmt: skip
                 axes[i, j].plot(at, ys, "o-", label=method)
                 if at is not xs:
                     axes[i, j].set_xticks(at, [f"{x:g}" for x in xs])
@@ -180,6 +192,8 @@ def run(args) -> int:
     grid = {k: floats(getattr(args, k), k.replace("_", "-")) for k in TRACED + OUTER}
     if any(not v > 0 for v in grid["feasible_max_steps"]):
         raise UserError(f"--feasible-max-steps: must be > 0 steps, got {args.feasible_max_steps}")
+    if any(not (v >= 1 and math.isfinite(v)) for v in grid["stop_confirm_steps"]):
+        raise UserError(f"--stop-confirm-steps: must be >= 1 step, got {args.stop_confirm_steps}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "sweep.json"
