@@ -119,6 +119,8 @@ def measure(n, size, args, fusion="early"):
         capacity=args.capacity, horizon_s=args.horizon_s, buffer_segments=args.buffer_segments,
         finetune_batch=args.finetune_batch, finetune_chunk=1, association_chunk=args.chunks[0],
         association_dtype=args.association_dtype,
+        **({} if args.association_max_pixels is None
+           else {"association_max_pixels": args.association_max_pixels}),
     )  # fmt: skip
     p = cfg.params()
     key = jax.random.key(0)
@@ -132,6 +134,7 @@ def measure(n, size, args, fusion="early"):
     t_first_cycle = time.perf_counter() - t0
     r = args.repeats
     res = {"worlds": n, "size": f"{size[0]}x{size[1]}", "capacity": cfg.capacity,
+           "association_max_pixels": cfg.association_max_pixels,
            "association_dtype": cfg.association_dtype,
            "encoder_fusion": mcfg.encoder_fusion, "horizon": cfg.horizon,
            "compile_cycle_s": t_first_cycle,
@@ -222,6 +225,11 @@ def main() -> int:
     ap.add_argument(
         "--association-dtype", default="float32", choices=("float32", "bfloat16"),
         help="compute dtype of association and graph expansion (ExploreConfig)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--association-max-pixels", type=int, default=None,
+        help="pixels of image pairs one association call may encode (default: ExploreConfig's; "
+        "the chunk C shrinks to fit)",
     )  # fmt: skip
     ap.add_argument("--assoc-only", action="store_true", help="time the association only")
     ap.add_argument(
