@@ -20,6 +20,7 @@ sys.path.insert(0, str(REPO / "experiments"))
 
 import common  # noqa: E402
 import coverage  # noqa: E402
+import episode_ends  # noqa: E402
 import eval_distance  # noqa: E402
 import goal_landscape  # noqa: E402
 import graph_edges  # noqa: E402
@@ -349,6 +350,35 @@ def test_goal_landscape_goal_shift_by_hand():
     np.testing.assert_array_equal(left[:, :, 3], goal[:, :, 3])
     assert goal_landscape.goal_shifted(goal, 0) is goal
     assert np.asarray(goal_landscape.goal_shifted(goal, 9)).shape == goal.shape  # clamped
+
+
+def test_episode_ends_by_hand(tmp_path):
+    def row(method, found, believed, close, d=10):
+        return {"method": method, "explore_success": found, "believed_at_goal": believed,
+                "closest_approach_m": close, "goal_distance_arg": d}  # fmt: skip
+
+    rows = [
+        row("recon", True, True, 0.4),
+        row("recon", False, True, 0.9),  # found; false stop
+        row("recon", False, False, 1.2),
+        row("recon", False, False, 2.0, 80),  # passed; near
+        row("recon", False, False, 9.0, 80),
+        row("ecr", False, True, 30.0),
+    ]  # far; false
+    assert [episode_ends.kind(r) for r in rows] == [
+        "found", "false stop", "passed", "near", "far", "false stop"]  # fmt: skip
+    rep = episode_ends.report(rows)
+    assert rep["recon"]["all"] == {"n": 5, "found": 1, "false stop": 1, "passed": 1, "near": 1,
+                                   "far": 1, "median_closest_m": 1.2}  # fmt: skip
+    assert rep["recon"]["by_distance"]["80"]["near"] == 1 and rep["ecr"]["all"]["n"] == 1
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps({"rows": rows}))
+    assert episode_ends.main(["--results", str(path), "--out", str(tmp_path / "ends.png")]) == 0
+    assert (tmp_path / "ends.png").stat().st_size > 5000
+    assert json.loads((tmp_path / "ends.json").read_text())["ecr"]["all"]["false stop"] == 1
+    path.write_text(json.dumps({"rows": [{"world": 0}]}))
+    with pytest.raises(UserError, match="results.json: rows lack closest_approach_m"):
+        episode_ends.main(["--results", str(path)])
 
 
 def test_graph_edge_report_by_hand():
