@@ -26,25 +26,9 @@ import numpy as np
 from common import pyplot
 
 from recon_jax.errors import UserError
+from recon_jax.metrics import EPISODE_ENDS as KINDS
 from recon_jax.metrics import SUCCESS_RADIUS_M as RADIUS_M
-
-NEAR_M = 3.0
-KINDS = ("found", "false stop", "passed", "near", "far")
-
-
-def kind(row: dict, radius: float = RADIUS_M) -> str:
-    """The episode's category (KINDS), from its explore_success, believed_at_goal and closest
-    approach."""
-    close = row.get("closest_approach_m")
-    if row["explore_success"]:
-        return "found"
-    if row.get("believed_at_goal"):
-        return "false stop"
-    if close is not None and close < radius:
-        return "passed"
-    if close is not None and close < NEAR_M:
-        return "near"
-    return "far"
+from recon_jax.metrics import episode_end as kind
 
 
 def summarize(rows: list[dict]) -> dict:

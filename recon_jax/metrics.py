@@ -56,6 +56,27 @@ def closest_approach(positions, goal_xy, dt, radius=SUCCESS_RADIUS_M) -> dict:
     }
 
 
+EPISODE_ENDS = ("found", "false stop", "passed", "near", "far")
+NEAR_M = 3.0
+
+
+def episode_end(row: dict, radius=SUCCESS_RADIUS_M) -> str:
+    """How an exploration ended, one of EPISODE_ENDS (exclusive, in that order): found (stopped
+    inside the radius); false stop (believed it was at the goal anywhere else: the run ends a
+    failure); passed (came within the radius, drove on); near (closest approach under NEAR_M);
+    far. row: a results.json object (explore_success, believed_at_goal, closest_approach_m)."""
+    close = row.get("closest_approach_m")
+    if row["explore_success"]:
+        return "found"
+    if row.get("believed_at_goal"):
+        return "false stop"
+    if close is not None and close < radius:
+        return "passed"
+    if close is not None and close < NEAR_M:
+        return "near"
+    return "far"
+
+
 def sct(success, completion_time, t_star) -> float:
     """Success weighted by completion time: S * T* / max(C, T*). 0 on failure or infinite T*."""
     if not success or not math.isfinite(t_star):

@@ -161,6 +161,8 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from recon_jax import metrics
+
     cols = [("world", "world", "{}"), ("family", "family", "{}"),
             ("goal_distance_m", "goal (m)", "{:.1f}"), ("success", "success", "{}")]  # fmt: skip
     if explore:
@@ -174,6 +176,9 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
     table = Table(title=title)
     for _, name, _ in cols:
         table.add_column(name, justify="right")
+    if explore:  # found / false stop / passed / near / far (metrics.episode_end)
+        cols.insert(5, ("end", "ended", "{}"))
+        rows = [{**r, "end": metrics.episode_end(r)} for r in rows]
     fmt = lambda f, v: "-" if v is None else f.format(v)  # noqa: E731
     for r in rows[:limit]:
         table.add_row(*(fmt(f, r.get(k)) for k, _, f in cols))
@@ -181,6 +186,10 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
         table.add_row(f"... {len(rows) - limit} more", *[""] * (len(cols) - 1))
     mean = {}
     for k, _, f in cols[2:]:
+        if k == "end":  # the commonest ending
+            ends = [r["end"] for r in rows]
+            mean[k] = max(metrics.EPISODE_ENDS, key=ends.count)
+            continue
         vals = [float(r[k]) for r in rows if r.get(k) is not None]
         # a success rate, not a bool; a mean node count, not an int
         f = "{:.2f}" if k in ("success", "explore_success") else ("{:.1f}" if f == "{}" else f)
