@@ -9,10 +9,11 @@ success radius; "false stop" = it believed it was at the goal anywhere else (the
 failure); "passed" = it came within the success radius at some moment (closest_approach_m)
 and drove on; "near" = closest approach within 3 m but never inside the radius; "far" = the
 rest. The categories are exclusive and cover every episode (found first, then false stop,
-passed, near, far). The picture: per method, the cumulative share of episodes whose closest
-approach to the goal is under x metres, with the success radius marked, beside the stacked
-categories. Also reads `recon explore`'s results.json (a list of rows) and `recon sweep`'s
-rows. 2-core CPU: about 2 s.
+passed, near, far). For false stops it also gives how far from the goal they were (rows with
+end_distance_m: median, and how many within 3 m, i.e. just outside the radius). The picture:
+per method, the cumulative share of episodes whose closest approach to the goal is under x
+metres, with the success radius marked, beside the stacked categories. Also reads `recon
+explore`'s results.json (a list of rows) and `recon sweep`'s rows. 2-core CPU: about 2 s.
 """
 
 from __future__ import annotations
@@ -37,8 +38,13 @@ def summarize(rows: list[dict]) -> dict:
     for r in rows:
         counts[kind(r)] += 1
     close = [r["closest_approach_m"] for r in rows if r.get("closest_approach_m") is not None]
+    # How far from the goal the false stops were (rows from before end_distance_m: None).
+    ends = [r["end_distance_m"] for r in rows
+            if kind(r) == "false stop" and r.get("end_distance_m") is not None]  # fmt: skip
     return {"n": len(rows), **counts,
-            "median_closest_m": float(np.median(close)) if close else None}  # fmt: skip
+            "median_closest_m": float(np.median(close)) if close else None,
+            "false_stop_median_m": float(np.median(ends)) if ends else None,
+            "false_stops_within_3m": sum(e < 3.0 for e in ends) if ends else None}  # fmt: skip
 
 
 def load_rows(path: Path) -> list[dict]:

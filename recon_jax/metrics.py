@@ -43,9 +43,9 @@ def first_reach_step(positions, goal_xy, radius=SUCCESS_RADIUS_M):
 
 def closest_approach(positions, goal_xy, dt, radius=SUCCESS_RADIUS_M) -> dict:
     """How near a run came to the goal, whatever the agent believed: the least distance (m) of
-    any pose to the goal, and the simulated time (s) of the first pose within `radius` (None if
-    none). A run that passed within the radius without stopping failed at recognising the goal,
-    not at reaching it. positions: [T, >=2], pose k at time k * dt.
+    any pose to the goal, the simulated time (s) of the first pose within `radius` (None if
+    none) and the last pose's distance. A run that passed within the radius without stopping
+    failed at recognising the goal, not at reaching it. positions: [T, >=2], pose k at time k * dt.
     """
     p = np.asarray(positions, np.float64)[:, :2]
     d = np.hypot(p[:, 0] - goal_xy[0], p[:, 1] - goal_xy[1])
@@ -53,6 +53,9 @@ def closest_approach(positions, goal_xy, dt, radius=SUCCESS_RADIUS_M) -> dict:
     return {
         "closest_approach_m": float(d.min()),
         "first_within_radius_s": int(np.argmax(hit)) * float(dt) if hit.any() else None,
+        # Where the run ended: for a false stop, how far from the goal the agent believed it
+        # was there (just outside the radius, or somewhere else altogether).
+        "end_distance_m": float(d[-1]),
     }
 
 

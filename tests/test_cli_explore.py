@@ -72,7 +72,7 @@ def test_explore_writes_sane_results(explored):
         for k in ("world", "family", "goal_distance_m", "success", "exploration_time_s",
                   "navigation_time_s", "sct", "graph_nodes", "explore_success", "explore_sct",
                   "t_star_s", "area_covered_m2", "overflow", "closest_approach_m",
-                  "first_within_radius_s"):  # fmt: skip
+                  "first_within_radius_s", "end_distance_m"):  # fmt: skip
             assert k in r, k
         # Closest approach: the least distance from the saved route to the saved goal.
         world_dir = explored / f"world_{r['world']}"
@@ -80,6 +80,8 @@ def test_explore_writes_sane_results(explored):
         route = np.load(world_dir / "trajectory.npy")[:, :2]
         expect = np.linalg.norm(route - goal_xy, axis=1).min()
         assert r["closest_approach_m"] == pytest.approx(expect, abs=1e-4)
+        end = np.linalg.norm(route[-1] - goal_xy)
+        assert r["end_distance_m"] == pytest.approx(end, abs=1e-4)
         assert r["closest_approach_m"] <= r["goal_distance_m"] + 1e-5
         assert isinstance(r["success"], bool) and isinstance(r["explore_success"], bool)
         assert r["goal_distance_m"] == pytest.approx(4.0, abs=1e-5)

@@ -369,7 +369,14 @@ def test_episode_ends_by_hand(tmp_path):
         "found", "false stop", "passed", "near", "far", "false stop"]  # fmt: skip
     rep = episode_ends.report(rows)
     assert rep["recon"]["all"] == {"n": 5, "found": 1, "false stop": 1, "passed": 1, "near": 1,
-                                   "far": 1, "median_closest_m": 1.2}  # fmt: skip
+                                   "far": 1, "median_closest_m": 1.2,
+                                   "false_stop_median_m": None,
+                                   "false_stops_within_3m": None}  # fmt: skip
+    rows[1]["end_distance_m"], rows[5]["end_distance_m"] = 2.0, 30.0
+    ends = episode_ends.report(rows)
+    assert ends["recon"]["all"]["false_stop_median_m"] == 2.0
+    assert ends["recon"]["all"]["false_stops_within_3m"] == 1
+    assert ends["ecr"]["all"]["false_stops_within_3m"] == 0
     assert rep["recon"]["by_distance"]["80"]["near"] == 1 and rep["ecr"]["all"]["n"] == 1
     path = tmp_path / "results.json"
     path.write_text(json.dumps({"rows": rows}))

@@ -119,9 +119,11 @@ def test_closest_approach_by_hand():
     # Passes (3, 1) at 1 m from the goal (3, 0) at t = 0.5 s, then drives away.
     pos = np.array([[0.0, 1.0], [1.5, 1.0], [3.0, 1.0], [6.0, 1.0]])
     c = metrics.closest_approach(pos, (3.0, 0.0), dt=0.25)
-    assert c == {"closest_approach_m": pytest.approx(1.0), "first_within_radius_s": 0.5}
+    assert c == {"closest_approach_m": pytest.approx(1.0), "first_within_radius_s": 0.5,
+                 "end_distance_m": pytest.approx(np.hypot(3.0, 1.0))}  # fmt: skip
     far = metrics.closest_approach(pos, (3.0, 4.0), dt=0.25, radius=1.5)
-    assert far == {"closest_approach_m": pytest.approx(3.0), "first_within_radius_s": None}
+    assert far == {"closest_approach_m": pytest.approx(3.0), "first_within_radius_s": None,
+                   "end_distance_m": pytest.approx(np.hypot(3.0, 3.0))}  # fmt: skip
 
 
 def test_area_covered_disc_and_stripe():

@@ -39,6 +39,7 @@ RESULT_KEYS = (
     "believed_at_goal",
     "closest_approach_m",
     "first_within_radius_s",
+    "end_distance_m",
     "graph_nodes",
     "overflow",
     "area_covered_m2",
