@@ -173,12 +173,12 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
                  ("graph_nodes", "nodes", "{}")]  # fmt: skip
     cols += [("navigation_time_s", "navigate (s)", "{:.1f}"), ("sct", "SCT", "{:.2f}"),
              ("t_star_s", "T* (s)", "{:.1f}")]  # fmt: skip
-    table = Table(title=title)
-    for _, name, _ in cols:
-        table.add_column(name, justify="right")
     if explore:  # found / false stop / passed / near / far (metrics.episode_end)
         cols.insert(5, ("end", "ended", "{}"))
         rows = [{**r, "end": metrics.episode_end(r)} for r in rows]
+    table = Table(title=title)
+    for _, name, _ in cols:
+        table.add_column(name, justify="right")
     fmt = lambda f, v: "-" if v is None else f.format(v)  # noqa: E731
     for r in rows[:limit]:
         table.add_row(*(fmt(f, r.get(k)) for k, _, f in cols))
@@ -186,9 +186,8 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
         table.add_row(f"... {len(rows) - limit} more", *[""] * (len(cols) - 1))
     mean = {}
     for k, _, f in cols[2:]:
-        if k == "end":  # the commonest ending
-            ends = [r["end"] for r in rows]
-            mean[k] = max(metrics.EPISODE_ENDS, key=ends.count)
+        if k == "end":  # the false stops: the endings the found column does not show
+            mean[k] = f"{sum(r['end'] == 'false stop' for r in rows)} false"
             continue
         vals = [float(r[k]) for r in rows if r.get(k) is not None]
         # a success rate, not a bool; a mean node count, not an int
