@@ -6,7 +6,8 @@
 # WORK/chunks (one JSON per method and chunk); a rerun with the same WORK skips them. The call
 # ends by itself before DEADLINE seconds (default 560): the method running then is cut and
 # redone next time. Everything made so far is packed into $OUT/table1_gpu.tar.gz, which
-# unpacks to table1_gpu/ (chunks, results.json, table1.md, table1_per_env.png, the log).
+# unpacks to table1_gpu/ (chunks, results.json, table1.md, table1_per_env.png, the log, and
+# table2/ with Table 2 once its four methods are done).
 #
 #   OUT=out METHODS=recon,ecr EXTRA=--no-finetune bash experiments/gpu_table1.sh
 #   # resuming on a fresh machine: WORK in the repository (tracked, or carried), e.g. the
@@ -20,7 +21,8 @@
 # simulated minutes, --no-finetune, the shipped 64x48 models): recon 246 s, reactive 170 s,
 # ecr 219 s per method, env build and compilation included (docs/RESULTS.md section 3c).
 # Checked end to end on the 2-core CPU with `GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25
-# METHODS=recon,reactive` (290 s).
+# METHODS=recon,reactive` (290 s), then resumed with METHODS=ecr,vanilla_sampling (383 s,
+# Table 2 built from the four methods' chunks) and with METHODS=recon (17 s: all skipped).
 set -u
 OUT=${OUT:-gpu_table1_out}
 WORK=${WORK:-/tmp/table1_gpu}
@@ -65,6 +67,23 @@ if [ -n "$done_methods" ]; then
   # shellcheck disable=SC2086
   python experiments/table1.py --checkpoint data/pretrained \
     --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$done_methods" \
+    --mix-distances --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" \
+    --nav-max-minutes "$NAV" $EXTRA 2>&1 | grep -v -i "warn" | tail -3 | tee -a "$LOG"
+fi
+# Table 2 (the ablations) is four of these methods: once all four are done, it is rebuilt from
+# copies of their chunks in WORK/table2 (table2.py's own results.json and table2.md there).
+t2=0
+for m in recon vanilla_sampling reactive ecr; do
+  [[ ",$done_methods," == *",$m,"* ]] && t2=$((t2 + 1))
+done
+if (( t2 == 4 )); then
+  mkdir -p "$WORK/table2/chunks"
+  for m in recon vanilla_sampling reactive ecr; do
+    cp "$WORK/chunks/${m}"_mix_c*.json "$WORK/table2/chunks/"
+  done
+  # shellcheck disable=SC2086
+  python experiments/table2.py --checkpoint data/pretrained \
+    --vanilla-checkpoint data/pretrained_vanilla --out "$WORK/table2" \
     --mix-distances --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" \
     --nav-max-minutes "$NAV" $EXTRA 2>&1 | grep -v -i "warn" | tail -3 | tee -a "$LOG"
 fi
