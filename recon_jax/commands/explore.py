@@ -173,7 +173,7 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
                  ("graph_nodes", "nodes", "{}")]  # fmt: skip
     cols += [("navigation_time_s", "navigate (s)", "{:.1f}"), ("sct", "SCT", "{:.2f}"),
              ("t_star_s", "T* (s)", "{:.1f}")]  # fmt: skip
-    if explore:  # found / false stop / passed / near / far (metrics.episode_end)
+    if explore and all("explore_success" in r for r in rows):  # metrics.episode_end
         cols.insert(5, ("end", "ended", "{}"))
         rows = [{**r, "end": metrics.episode_end(r)} for r in rows]
     table = Table(title=title)
