@@ -55,6 +55,12 @@ for m in "${LIST[@]}"; do
     --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$m" --mix-distances \
     --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" --nav-max-minutes "$NAV" \
     $EXTRA 2>&1 | grep -v -i "warn\|module .* load on device" | tee -a "$LOG"
+  rc=${PIPESTATUS[0]}
+  if (( rc == 124 )); then
+    echo "== $m: cut at the deadline (its unfinished chunk reruns next time)" | tee -a "$LOG"
+  elif (( rc != 0 )); then
+    echo "== $m: failed (exit $rc)" | tee -a "$LOG"
+  fi
 done
 # The table over every method with chunks so far (a method never started is left out).
 CHUNKS=$(( (GOALS * 4 + WORLDS - 1) / WORLDS ))  # table1.py's 4 default goal distances
