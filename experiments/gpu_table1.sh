@@ -36,6 +36,11 @@ EXTRA=${EXTRA:-}
 mkdir -p "$OUT" "$WORK"
 LOG="$WORK/table1_gpu.log"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+# JAX's persistent compilation cache: a method rerun on the same machine after a cut (and the
+# programs methods share) skip XLA's compile. On the 2-core CPU a rerun of recon
+# (GOALS=1 WORLDS=4 MINUTES=0.5) took 136 s against 171 s, with identical rows.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/recon_jax_cache}
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS:-1}
 T0=$(date +%s)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee -a "$LOG"
 echo "== $(date -u +%FT%TZ) methods $METHODS, $GOALS goals per distance, chunks of $WORLDS" \
