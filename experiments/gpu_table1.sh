@@ -10,6 +10,7 @@
 # table2/ with Table 2 once its four methods are done).
 #
 #   OUT=out METHODS=recon,ecr EXTRA=--no-finetune bash experiments/gpu_table1.sh
+#   OUT=out PARALLEL=3 bash experiments/gpu_table1.sh   # three methods at a time
 #   # resuming on a fresh machine: WORK in the repository (tracked, or carried), e.g. the
 #   # session-15 run, which has recon, ecr and reactive:
 #   OUT=out WORK=docs/gpu_runs/table1_s15 METHODS=ving,vanilla_sampling,infobot \
@@ -23,6 +24,9 @@
 # Checked end to end on the 2-core CPU with `GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25
 # METHODS=recon,reactive` (290 s), then resumed with METHODS=ecr,vanilla_sampling (383 s,
 # Table 2 built from the four methods' chunks) and with METHODS=recon (17 s: all skipped).
+# PARALLEL=2 on the same 2 cores, the same settings, the four methods in one call: 485 s
+# (against 673 s one at a time), Table 2 built; with DEADLINE=100 both running methods were
+# cut and reported as cut.
 set -u
 OUT=${OUT:-gpu_table1_out}
 WORK=${WORK:-/tmp/table1_gpu}
@@ -46,27 +50,44 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee
 echo "== $(date -u +%FT%TZ) methods $METHODS, $GOALS goals per distance, chunks of $WORLDS" \
   | tee -a "$LOG"
 # The outputs are rebuilt from the chunks after every method, so a cut call still leaves a
-# table of what finished. One method at a time: the timeout cuts only the one running.
+# table of what finished. PARALLEL methods run at once, each its own process with its own log
+# (WORK/logs/M.log, appended to the main log when it ends): 100 worlds leave most of the GPU
+# idle and much of a method's time is XLA compiling on the host's cores, so methods overlap
+# well. The timeout cuts only the methods still running at the deadline.
 IFS=, read -r -a LIST <<< "$METHODS"
+PARALLEL=${PARALLEL:-1}
+mkdir -p "$WORK/logs"
+run_method() {  # method, seconds left
+  local m=$1 left=$2 rc
+  # TERM, not INT: a background job of a script starts with SIGINT ignored.
+  # shellcheck disable=SC2086
+  timeout -s TERM -k 15 "$left" python experiments/table1.py --checkpoint data/pretrained \
+    --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$m" --mix-distances \
+    --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" --nav-max-minutes "$NAV" \
+    $EXTRA > "$WORK/logs/$m.log" 2>&1
+  rc=$?
+  grep -v -i "warn\|module .* load on device\|iterations limit\|Delay kernel" \
+    "$WORK/logs/$m.log" >> "$LOG"
+  if (( rc == 124 || rc == 137 )); then
+    echo "== $m: cut at the deadline (its unfinished chunk reruns next time)" | tee -a "$LOG"
+  elif (( rc != 0 )); then
+    echo "== $m: failed (exit $rc; $WORK/logs/$m.log)" | tee -a "$LOG"
+  else
+    echo "== $m: finished at $(( $(date +%s) - T0 )) s: $(grep 'done in' "$WORK/logs/$m.log" | tail -1)" \
+      | tee -a "$LOG"
+  fi
+}
 for m in "${LIST[@]}"; do
+  while (( $(jobs -rp | wc -l) >= PARALLEL )); do wait -n; done
   left=$(( DEADLINE - ($(date +%s) - T0) - 15 ))
   if (( left < 60 )); then
     echo "== $m: not started, $left s left" | tee -a "$LOG"
     continue
   fi
   echo "== $m at $(( $(date +%s) - T0 )) s, $left s left" | tee -a "$LOG"
-  # shellcheck disable=SC2086
-  timeout -s INT "$left" python experiments/table1.py --checkpoint data/pretrained \
-    --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$m" --mix-distances \
-    --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" --nav-max-minutes "$NAV" \
-    $EXTRA 2>&1 | grep -v -i "warn\|module .* load on device" | tee -a "$LOG"
-  rc=${PIPESTATUS[0]}
-  if (( rc == 124 )); then
-    echo "== $m: cut at the deadline (its unfinished chunk reruns next time)" | tee -a "$LOG"
-  elif (( rc != 0 )); then
-    echo "== $m: failed (exit $rc)" | tee -a "$LOG"
-  fi
+  run_method "$m" "$left" &
 done
+wait
 # The table over every method with chunks so far (a method never started is left out).
 CHUNKS=$(( (GOALS * 4 + WORLDS - 1) / WORLDS ))  # table1.py's 4 default goal distances
 done_methods=""
