@@ -64,7 +64,9 @@ class ExploreState:
     (metrics only); graph: GraphState [N, ...]; buffer: SegmentBuffer; done: bool [N] (the agent
     believes it reached the goal); steps: int32 [N] control steps driven before stopping;
     streak: int32 [N] control steps in a row, up to the last one driven, at which the stop
-    test passed (ExploreParams.stop_confirm_steps); key: PRNG key; node_feats:
+    test passed (ExploreParams.stop_confirm_steps); look: int32 [N] the look-around
+    (ExploreParams.look_trigger_steps): > 0 steps left of a turn in place, < 0 steps left of
+    its cool-down, 0 ready; key: PRNG key; node_feats:
     am.NodeFeatures of the graph's nodes for a late-fusion model (with_node_features), or None:
     association then runs the MobileNets on every pair.
     """
@@ -78,6 +80,7 @@ class ExploreState:
     done: jax.Array
     steps: jax.Array
     streak: jax.Array
+    look: jax.Array
     key: jax.Array
     node_feats: am.NodeFeatures | None = None
 
@@ -127,7 +130,8 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
         total=jnp.zeros((n,), jnp.int32),
     )
     zeros = jnp.zeros((n,), jnp.int32)
-    return ExploreState(env_state, obs, goal, pose, g, buf, jnp.zeros(n, bool), zeros, zeros, key)
+    done = jnp.zeros(n, bool)
+    return ExploreState(env_state, obs, goal, pose, g, buf, done, zeros, zeros, zeros, key)
 
 
 def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions):
@@ -180,7 +184,20 @@ def confirmed(passed, streak, p: ExploreParams):
 
 
 def subgoal_navigate(
-    env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None, servo=None, streak=None
+    env,
+    m,
+    cfg,
+    p,
+    env_state,
+    obs,
+    goal,
+    z,
+    active,
+    key,
+    ext=None,
+    servo=None,
+    streak=None,
+    look=None,
 ):
     """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
 
@@ -191,16 +208,20 @@ def subgoal_navigate(
     the goal (cfg.stop_every_step: the stop test passed at p.stop_confirm_steps steps in a row,
     counting on from streak [N], default zeros). ext: optional (actions [N, H, 2], use [N]):
     worlds with use execute these open-loop actions instead of the policy (random action
-    sequences).
+    sequences). look [N] (ExploreState.look, default zeros): the look-around's counter; with
+    cfg.stop_every_step, a world whose goal seems nearer than p.look_trigger_steps turns in place.
     Returns (env_state, obs, alive [N], seg_len [N], frames
     [N, H + 1, ...] (o_0 .. o_H), actions [N, H, 2], poses [N, H, 3], moving [N, H], streak [N]
-    (through o_{H-1})).
+    (through o_{H-1}), look [N]).
     """
     servoing = cfg.goal_servo and servo is not None
+    n = obs.shape[0]
+    turn_len = jnp.ceil(2 * jnp.pi / (p.max_angular * cfg.dt)).astype(jnp.int32)
+    turn = jnp.stack([jnp.zeros((n,)), jnp.broadcast_to(p.max_angular, (n,))], axis=-1)
 
     def step(carry, xs):
         k, ext_t = xs
-        env_state, obs, alive, seg_ok, seg_len, bs, hit, run = carry
+        env_state, obs, alive, seg_ok, seg_len, bs, hit, run, look = carry
         feats = m.obs_features(obs)
         z_t = z
         if cfg.stop_every_step or servoing:
@@ -214,6 +235,12 @@ def subgoal_navigate(
         action = am.policy_action(m, z_t, feats, p.max_linear, p.max_angular)
         if ext is not None:
             action = jnp.where(ext[1][:, None], ext_t, action)
+        if cfg.stop_every_step:  # the look-around: its turn needs the per-step stop test
+            look = jnp.where(alive & (look == 0) & (d_goal < p.look_trigger_steps), turn_len, look)
+            action = jnp.where((look > 0)[:, None], turn, action)
+            # turning: count down, then the cool-down (negative) counts up to 0 (ready).
+            after = jnp.where(look == 1, -cfg.look_cooldown, look - 1)
+            look = jnp.where(alive, jnp.where(look > 0, after, jnp.minimum(look + 1, 0)), look)
         action, bs = backup_override(cfg, bs, hit, action, k)
         action = jnp.where(alive[:, None], action, 0.0)
         env_state, new_obs, info = env.step(env_state, action)
@@ -222,20 +249,21 @@ def subgoal_navigate(
         seg_ok = seg_ok & alive & ~bad
         seg_len = seg_len + seg_ok.astype(jnp.int32)
         out = (obs, action, info["pose"].astype(jnp.float32), alive)
-        return (env_state, new_obs, alive, seg_ok, seg_len, bs, bad, run), out
+        return (env_state, new_obs, alive, seg_ok, seg_len, bs, bad, run, look), out
 
-    n = obs.shape[0]
     z_n = jnp.zeros((n,), bool)
     zeros = jnp.zeros((n,), jnp.int32)
     streak = zeros if streak is None else streak
-    init = (env_state, obs, active, active, zeros, R.backup_init(n), z_n, streak)
+    look = zeros if look is None else look
+    init = (env_state, obs, active, active, zeros, R.backup_init(n), z_n, streak, look)
     keys = jax.random.split(key, cfg.horizon)
     ext_seq = None if ext is None else jnp.moveaxis(ext[0], 1, 0)  # [H, N, 2]
     final, (frames, actions, poses, moving) = jax.lax.scan(step, init, (keys, ext_seq))
-    env_state, obs_h, alive, _, seg_len, _, _, streak = final
+    env_state, obs_h, alive, _, seg_len, _, _, streak, look = final
     tm = lambda x: jnp.moveaxis(x, 0, 1)  # [H, N, ...] -> [N, H, ...]
     frames = jnp.concatenate([tm(frames), obs_h[:, None]], axis=1)
-    return env_state, obs_h, alive, seg_len, frames, tm(actions), tm(poses), tm(moving), streak
+    out = (env_state, obs_h, alive, seg_len, frames, tm(actions), tm(poses), tm(moving), streak)
+    return *out, look
 
 
 def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: ExploreState):
@@ -276,9 +304,9 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     if cfg.subgoal_strategy == "random_actions":
         ext = (_random_actions(jax.random.fold_in(k_prior, 1), n, cfg.horizon, p), mode == 1)
     # SubgoalNavigate.
-    env_state, obs_h, alive, seg_len, frames, actions, poses, moving, streak = subgoal_navigate(
-        env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext, servo=mode == 0,
-        streak=s.streak,
+    env_state, obs_h, alive, seg_len, frames, actions, poses, moving, streak, look = (
+        subgoal_navigate(env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext,
+                         servo=mode == 0, streak=s.streak, look=s.look)
     )  # fmt: skip
     if not cfg.stop_every_step:  # the cycle's own test is the only one
         streak = streak_now
@@ -318,6 +346,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         done=s.done | arrived | (active & ~alive),
         steps=s.steps + steps_taken,
         streak=streak,
+        look=look,
         key=key,
         node_feats=node_feats,
     )

@@ -62,6 +62,8 @@ class ExploreConfig:
     # parameters stay float32 and the distances come back as float32. Its error against
     # float32 is measured in tests/test_explore.py and by bench_explore --association-dtype.
     association_dtype: str = "float32"
+    # After a look-around (look_trigger_steps), none for this many simulated seconds.
+    look_cooldown_s: float = 10.0
     # Not in the paper: while the subgoal is an image (the goal in exploration's goal mode, a
     # graph node or the goal in navigation), take its latent afresh from p(z | o_t, o_g) at every
     # control step instead of once per subgoal: closed-loop steering at an image. The stop test
@@ -99,6 +101,14 @@ class ExploreConfig:
     # false stop ends a run as a failure (27 of 100 RECON runs in the H100 Table 1, RESULTS.md
     # 3c); a single frame that looks like the goal is a weaker sign than several in a row.
     stop_confirm_steps: float = 1.0
+    # Not in the paper: exploration's look-around. When the goal seems near (predicted distance
+    # under this many steps) but the stop test does not pass, the robot turns in place one full
+    # turn at max_angular, running the stop test at every step, then drives on and does not
+    # look around again for look_cooldown_s. The photo is recognised from within about 15
+    # degrees of its heading only (RESULTS.md 1g), and 21 of 100 RECON runs in the H100 Table 1
+    # came within the success radius and drove past (3c). 0 = off (the paper). Measured in
+    # RESULTS.md 3d.
+    look_trigger_steps: float = 0.0
     max_linear: float = 1.0  # m/s, robot limits used to clip the decoder's action
     max_angular: float = 1.0  # rad/s
     # KL weight of fine-tuning. The paper's is 1, but it must match the beta the checkpoint was
@@ -137,6 +147,11 @@ class ExploreConfig:
         return 1.0 / self.control_hz
 
     @property
+    def look_cooldown(self) -> int:
+        """look_cooldown_s in control steps."""
+        return max(0, round(self.look_cooldown_s * self.control_hz))
+
+    @property
     def max_cycles(self) -> int:
         """Exploration cycles within the time limit (whole cycles, never past the limit; >= 1)."""
         return _whole_cycles(self.time_limit_s, self.control_hz, self.horizon)
@@ -165,6 +180,7 @@ class ExploreConfig:
             feasible_max_steps=f(self.feasible_max_steps),
             edge_threshold=f(self.edge_threshold),
             stop_confirm_steps=f(self.stop_confirm_steps),
+            look_trigger_steps=f(self.look_trigger_steps),
             max_linear=f(self.max_linear),
             max_angular=f(self.max_angular),
             prior_mean=f(0.0),
@@ -187,6 +203,7 @@ class ExploreParams:
     feasible_max_steps: jax.Array
     edge_threshold: jax.Array
     stop_confirm_steps: jax.Array
+    look_trigger_steps: jax.Array
     max_linear: jax.Array
     max_angular: jax.Array
     # The exploration prior, [] / [L] / [N, L]: N(0, I) for RECON; the "Vanilla Sampling"

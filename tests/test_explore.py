@@ -534,3 +534,50 @@ def test_set_node_features_writes_only_where_asked():
     assert (enc[0, 1] == 1).all() and dec[0, 1, 0] == 2  # written
     assert not enc[1].any() and not enc[2].any()  # overflow (-1) and write=False: untouched
     assert enc.sum() == 2 and dec.sum() == 2
+
+
+class _HeadingOracle(OracleModel):
+    """The oracle, but it recognises its goal only near the photo's heading (like the learned
+    model, RESULTS.md 1g): d = range / step + 8 steps per radian of heading error; and it does
+    not move when it stands at the goal's position (so only a look-around turns it)."""
+
+    def encode(self, obs, goal):
+        mean, log_std = super().encode(obs, goal)
+        return mean.at[:, 2].set(decode_pose(goal)[:, 2] / 10.0), log_std
+
+    def decode_features(self, z, features):
+        mean, log_std = super().decode_features(z, features)
+        rng = jnp.hypot(*(z[:, :2] * 10.0 - features[:, :2]).T)
+        err = jnp.mod(z[:, 2] * 10.0 - features[:, 2] + math.pi, 2 * math.pi) - math.pi
+        d = mean[:, 2] + 8.0 * jnp.abs(err) / self.cfg.distance_scale
+        still = (rng < 0.1)[:, None]
+        mean = jnp.stack([mean[:, 0], mean[:, 1], d], -1)
+        return jnp.where(still, mean.at[:, :2].set(0.0), mean), log_std
+
+
+def test_look_around_turns_in_place_until_the_goal_is_recognised():
+    # Three robots standing on their goal's position facing 180 degrees away from the photo's
+    # heading, where the heading oracle reads d = 8 pi = 25 steps (the stop test needs < 4, i.e.
+    # within 0.5 rad). Per-world traced settings, one compiled cycle:
+    # 0: look_trigger_steps 0 (off, the paper): it never stops;
+    # 1: trigger 30: it turns at 1 rad/s (0.25 rad per step) and stops once within 0.5 rad,
+    #    after ceil((pi - 0.5) / 0.25) = 11 steps;
+    # 2: trigger 30 and delta1 0 (the stop test never passes): a full turn of
+    #    ceil(2 pi / 0.25) = 26 steps, then 40 steps (look_cooldown_s 10 s) still, then again.
+    cfg = dataclasses.replace(CFG, capacity=24, time_limit_s=20.0)
+    env = ToyEnv(3)
+    agent = am.split_model(_HeadingOracle(MCFG))
+    starts = np.tile(np.array([[0.0, 0.0, -math.pi / 2]], np.float32), (3, 1))
+    goals = np.tile(np.array([[0.0, 0.0, math.pi / 2]], np.float32), (3, 1))
+    p = cfg.params().replace(
+        look_trigger_steps=jnp.array([0.0, 30.0, 30.0]), delta1=jnp.array([4.0, 4.0, 0.0])
+    )
+    run = E.run_exploration(env, agent, cfg, jax.random.key(0), starts, goals, params=p)
+    assert run.stopped.tolist() == [False, True, False]
+    assert int(run.steps[1]) == 11
+    yaw0, yaw1, yaw2 = (tr[:, 2] for tr in run.trajectories)
+    np.testing.assert_allclose(yaw0, -math.pi / 2, atol=1e-6)  # never turned
+    assert abs(yaw1[-1] - (-math.pi / 2 + 11 * 0.25)) < 1e-4
+    turns = np.round(np.diff(yaw2) / 0.25).astype(int)
+    assert turns[:26].tolist() == [1] * 26 and turns[26:66].tolist() == [0] * 40
+    assert turns[66:].tolist() == [1] * len(turns[66:]) and len(turns) == 80

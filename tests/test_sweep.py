@@ -30,6 +30,10 @@ def test_groups_batch_traced_points_and_split_static_ones():
     assert S.point_key("recon", {**gs[0][2][0], "stop_confirm_steps": 3.0}) == (
         "method=recon,delta1=2,delta2=15,eps=0.01,stop_confirm_steps=3,beta=1,horizon_s=2"
     )  # stop_confirm_steps 1 (the paper) is left out of the key like feasible_max_steps inf
+    assert all(p["look_trigger_steps"] == 0.0 for p in pts)  # not in the grid: its default
+    assert S.point_key("recon", {**gs[0][2][0], "look_trigger_steps": 12.0}) == (
+        "method=recon,delta1=2,delta2=15,eps=0.01,look_trigger_steps=12,beta=1,horizon_s=2"
+    )
     # sweep.json stores an infinite setting as null; the key is the same either way.
     assert S.point_key("recon", {**gs[0][2][0], "feasible_max_steps": None}) == S.point_key(
         "recon", gs[0][2][0]

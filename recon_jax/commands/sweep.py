@@ -1,6 +1,7 @@
 """`recon sweep`: a grid of exploration settings x methods over batched sim worlds.
 
-Vectorisation: delta1, delta2, eps, feasible_max_steps and stop_confirm_steps are TRACED
+Vectorisation: delta1, delta2, eps, feasible_max_steps, stop_confirm_steps and
+look_trigger_steps are TRACED
 (ExploreParams): every grid point of them gets its own copy of the worlds in ONE batched env
 (per-world [N] params), so a whole (method, beta, H) group runs as one compiled program. beta
 is traced too but fine-tuning shares one model across the batch, so each beta is its own run
@@ -46,6 +47,11 @@ def add_parser(subparsers):
         help="control steps in a row the stop test must pass before exploration stops "
         "(ExploreConfig.stop_confirm_steps; 1: the paper)",
     )  # fmt: skip
+    p.add_argument(
+        "--look-trigger-steps", default="0",
+        help="turn in place when the goal seems nearer than this many steps "
+        "(ExploreConfig.look_trigger_steps; 0: off, the paper)",
+    )  # fmt: skip
     p.add_argument("--beta", default="0.01", help="fine-tuning KL weight (ExploreConfig.beta)")
     p.add_argument("--horizon-s", default="5")
     p.add_argument("--methods", default="recon")
@@ -56,10 +62,21 @@ def add_parser(subparsers):
     return p
 
 
-TRACED = ("delta1", "delta2", "eps", "feasible_max_steps", "stop_confirm_steps")
+TRACED = (
+    "delta1",
+    "delta2",
+    "eps",
+    "feasible_max_steps",
+    "stop_confirm_steps",
+    "look_trigger_steps",
+)
 # Settings that appear in a point's key only away from their default, so sweep.json files
 # written before they existed resume with the same keys.
-KEY_DEFAULTS = {"feasible_max_steps": math.inf, "stop_confirm_steps": 1.0}
+KEY_DEFAULTS = {
+    "feasible_max_steps": math.inf,
+    "stop_confirm_steps": 1.0,
+    "look_trigger_steps": 0.0,
+}
 OUTER = ("beta", "horizon_s")
 METRICS = (
     "success",
@@ -105,7 +122,9 @@ def _stored(v: float):
 
 
 def groups(methods, grid: dict[str, list[float]]):
-    """[(method, outer setting, [traced settings])]: one batched run per entry."""
+    """[(method, outer setting, [traced settings])]: one batched run per entry. A traced
+    setting of KEY_DEFAULTS missing from grid takes its default."""
+    grid = {**{k: [v] for k, v in KEY_DEFAULTS.items()}, **grid}
     traced = [
         dict(zip(TRACED, v, strict=True)) for v in itertools.product(*(grid[k] for k in TRACED))
     ]
@@ -194,6 +213,8 @@ def run(args) -> int:
         raise UserError(f"--feasible-max-steps: must be > 0 steps, got {args.feasible_max_steps}")
     if any(not (v >= 1 and math.isfinite(v)) for v in grid["stop_confirm_steps"]):
         raise UserError(f"--stop-confirm-steps: must be >= 1 step, got {args.stop_confirm_steps}")
+    if any(not (v >= 0 and math.isfinite(v)) for v in grid["look_trigger_steps"]):
+        raise UserError(f"--look-trigger-steps: must be >= 0 steps, got {args.look_trigger_steps}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "sweep.json"
