@@ -183,22 +183,18 @@ def confirmed(passed, streak, p: ExploreParams):
     return streak >= p.stop_confirm_steps, streak
 
 
+def turn_in_place(cfg: ExploreConfig, p: ExploreParams, n: int):
+    """(control steps of one full turn at max_angular, int32 [] or [N]; the turn's action
+    (0, max_angular) [N, 2]): the look-around here and navigation's final_spin."""
+    steps = jnp.ceil(2 * jnp.pi / (p.max_angular * cfg.dt)).astype(jnp.int32)
+    action = jnp.stack([jnp.zeros((n,)), jnp.broadcast_to(p.max_angular, (n,))], axis=-1)
+    return steps, action
+
+
 def subgoal_navigate(
-    env,
-    m,
-    cfg,
-    p,
-    env_state,
-    obs,
-    goal,
-    z,
-    active,
-    key,
-    ext=None,
-    servo=None,
-    streak=None,
+    env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None, servo=None, streak=None,
     look=None,
-):
+):  # fmt: skip
     """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
 
     servo [N] (with cfg.goal_servo): worlds whose subgoal is the goal image itself re-encode
@@ -216,8 +212,7 @@ def subgoal_navigate(
     """
     servoing = cfg.goal_servo and servo is not None
     n = obs.shape[0]
-    turn_len = jnp.ceil(2 * jnp.pi / (p.max_angular * cfg.dt)).astype(jnp.int32)
-    turn = jnp.stack([jnp.zeros((n,)), jnp.broadcast_to(p.max_angular, (n,))], axis=-1)
+    turn_len, turn = turn_in_place(cfg, p, n)
 
     def step(carry, xs):
         k, ext_t = xs

@@ -133,7 +133,7 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     sub_steps0 = jnp.where(replan | (pos != s.pos), 0, s.sub_steps)
     # A plan with somewhere to go first re-arms the final turn (final_spin).
     spun0 = s.spun & ~(replan & (path_len > 1))
-    spin_len = jnp.ceil(2 * jnp.pi / (p.max_angular * cfg.dt)).astype(jnp.int32)
+    spin_len, turn = E.turn_in_place(cfg, p, s.goal.shape[0])
 
     def step(carry, k):
         env_state, obs, alive, pos, z, sub_steps, fresh, steps, bs, hit, spin, spun = carry
@@ -165,7 +165,6 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         z = mean2 if cfg.goal_servo else jnp.where((fresh | switch)[:, None], mean2, z)
         action = am.policy_action(m, z, feats, p.max_linear, p.max_angular)
         if cfg.final_spin:  # turn in place: (0, max_angular)
-            turn = jnp.array([0.0, 1.0], action.dtype) * p.max_angular
             action = jnp.where(spinning[:, None], turn, action)
         action, bs = E.backup_override(cfg, bs, hit, action, k)
         action = jnp.where(alive[:, None], action, 0.0)
