@@ -98,6 +98,7 @@ def measure(n, size, args, fusion="early"):
     from recon_jax import agent_model as am
     from recon_jax import episodes
     from recon_jax import explore as E
+    from recon_jax import explore_run as ER
     from recon_jax.config import ModelConfig
     from recon_jax.models.goal_model import LatentGoalModel
 
@@ -124,7 +125,7 @@ def measure(n, size, args, fusion="early"):
     )  # fmt: skip
     p = cfg.params()
     key = jax.random.key(0)
-    env_state, obs, goal = E.start_episode(env, key, ep.starts, ep.goals)
+    env_state, obs, goal = ER.start_episode(env, key, ep.starts, ep.goals)
     s = E.init_state(cfg, env_state, obs, goal, jnp.asarray(ep.starts), key)
     s = E.with_node_features(cfg, agent, s)  # late fusion: the nodes' features cached
     t0 = time.perf_counter()

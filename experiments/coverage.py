@@ -60,7 +60,7 @@ def segment_fn(env, horizon: int, max_linear: float, max_angular: float):
     import jax.numpy as jnp
 
     from recon_jax import agent_model as am
-    from recon_jax.explore import env_jit
+    from recon_jax.explore_run import env_jit
     from recon_jax.sim import robot
     from recon_jax.sim.collect import walk_step
 
@@ -103,13 +103,13 @@ def run_mode(ep, agent, cfg, key, segments: int, use_latent: bool):
     import jax
     import jax.numpy as jnp
 
-    from recon_jax import explore as E
+    from recon_jax import explore_run as ER
     from recon_jax.sim import robot
     from recon_jax.sim.collect import walk_init
 
     n = ep.num_worlds
     k0, k_walk, k_run = jax.random.split(key, 3)
-    state, obs, _ = E.start_episode(ep.env, k0, ep.starts, ep.goals)
+    state, obs, _ = ER.start_episode(ep.env, k0, ep.starts, ep.goals)
     ws = walk_init(jax.random.split(k_walk, n), cfg.max_linear, cfg.max_angular)
     z = jnp.zeros(n, bool)
     carry = (state, obs, ws, robot.backup_init(n), z, z)

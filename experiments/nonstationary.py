@@ -59,7 +59,7 @@ def start_under(env):
     robots in the worlds of `fields`, goal photos from the ORIGINAL worlds."""
     import jax
 
-    from recon_jax.explore import env_jit
+    from recon_jax.explore_run import env_jit
 
     def make():
         def start(k, s, g, fields):
@@ -77,20 +77,20 @@ def navigate_under(env, agent, graph, cfg, key, starts, goals, fields):
     import jax
     import jax.numpy as jnp
 
-    from recon_jax import explore as E
+    from recon_jax import explore_run as ER
     from recon_jax import navigate as N
 
     p = cfg.params()
     k_reset, k_run = jax.random.split(key)
     start = jnp.asarray(starts, jnp.float32)
     env_state, obs, goal = start_under(env)(k_reset, start, jnp.asarray(goals, jnp.float32), fields)
-    init_fn = E.env_jit(
+    init_fn = ER.env_jit(
         env,
         ("init_nav", cfg),
         lambda: jax.jit(lambda a, gr, es, o, gl, ps, k: N.init_nav(cfg, a, gr, es, o, gl, ps, k)),
     )
     s = init_fn(agent, graph, env_state, obs, goal, start, k_run)
-    step_fn = E.env_jit(
+    step_fn = ER.env_jit(
         env, ("nav_cycle", cfg), lambda: jax.jit(lambda a, p, s: N.nav_cycle(env, cfg, a, p, s))
     )
     pieces = [[np.asarray(start[i])[None]] for i in range(obs.shape[0])]

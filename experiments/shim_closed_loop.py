@@ -8,7 +8,7 @@
 
 The worlds, start poses, goal photos, control rate, speed limits, subgoal horizon and time
 limits are those `recon explore` uses for the same flags (same defaults): episodes.build_episodes
-with the same EpisodeSpec, explore.start_episode for the frames, ExploreConfig.from_env for the
+with the same EpisodeSpec, explore_run.start_episode for the frames, ExploreConfig.from_env for the
 limits. Per world, as episodes.run_recon does for the JAX agent:
 
 1. Alg. 1 (Navigator mode="explore", no fine-tuning): the goal photo is set, the robot drives on
@@ -88,20 +88,20 @@ def drive(ep, cfg, navs, limit_steps, active, *, backup=True, seed=0, phase="", 
     """Resets every robot to its start pose and drives the worlds with active[i] on navs[i]'s
     commands, cycle by cycle (H steps), until all of them stopped or limit_steps.
 
-    As explore.run_exploration / navigate.run_navigation: a step counts when the world had not
+    As explore_run.run_exploration / navigate.run_navigation: a step counts when the world had not
     stopped before it; a stopped robot gets (0, 0) and the pose it came to rest at, at the end
     of the cycle it stopped in, ends its trajectory. Returns per-world steps, stopped (the shim
     said "reached"), trajectories [T_i, 3], collisions and the shim's mean ms per frame.
     """
     import jax
 
-    from recon_jax import explore as E
+    from recon_jax import explore_run as ER
 
     n = ep.num_worlds
     env = ep.env
-    state, obs, _ = E.start_episode(env, jax.random.key(seed), ep.starts, ep.goals)
+    state, obs, _ = ER.start_episode(env, jax.random.key(seed), ep.starts, ep.goals)
     obs = np.asarray(obs)
-    step_fn = E.env_jit(env, "shim_closed_loop_step", lambda: jax.jit(env.step))
+    step_fn = ER.env_jit(env, "shim_closed_loop_step", lambda: jax.jit(env.step))
     alive = np.asarray(active, bool).copy()
     stopped = np.zeros(n, bool)
     rest_pending = np.zeros(n, bool)
@@ -203,12 +203,12 @@ def run(
         nav.horizon_steps = cfg.horizon  # H as the JAX run's --horizon-s, whatever the export says
         return nav
 
-    # The goal photos of the JAX episodes: explore.start_episode's, from the goal poses.
+    # The goal photos of the JAX episodes: explore_run.start_episode's, from the goal poses.
     import jax
 
-    from recon_jax import explore as E
+    from recon_jax import explore_run as ER
 
-    _, _, goal_imgs = E.start_episode(ep.env, jax.random.key(0), ep.starts, ep.goals)
+    _, _, goal_imgs = ER.start_episode(ep.env, jax.random.key(0), ep.starts, ep.goals)
     goal_imgs = np.asarray(goal_imgs)
     log(f"phase 1: Alg. 1 through the shim in {n} worlds, limit {cfg.time_limit_s:g} s, "
         f"{cfg.control_hz:g} Hz, H = {cfg.horizon} steps")  # fmt: skip

@@ -36,7 +36,8 @@ from __future__ import annotations
 
 import argparse
 
-from common import add_table_args, entry, run_table
+from common import entry
+from tables import add_table_args, run_table
 
 from recon_jax.baselines import METHODS
 

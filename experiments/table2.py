@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import argparse
 
-from common import add_table_args, entry, run_table
+from common import entry
+from tables import add_table_args, run_table
 
 # The paper's Table 2 (exploration s, navigation s, SCT): its RECON / Random Actions rows
 # differ slightly from Table 1's (09:56 / 00:25.8 vs 09:54 / 00:26).

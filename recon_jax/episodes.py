@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax import navigate as N
 from recon_jax.errors import UserError
 
@@ -287,11 +288,11 @@ def render_at(env, poses, more_poses=None):
     """uint8 [N, h, w, 3]: what each world's camera sees from poses [N, 3]; with more_poses
     also the frames from those: (frames, more_frames).
 
-    Goes through explore.start_episode (robots placed at `poses`, "goal photos" at
+    Goes through explore_run.start_episode (robots placed at `poses`, "goal photos" at
     `more_poses`), whose compiled function the run already has: no extra compile.
     """
     other = poses if more_poses is None else more_poses
-    _, obs, obs2 = E.start_episode(env, jax.random.key(0), poses, other)
+    _, obs, obs2 = ER.start_episode(env, jax.random.key(0), poses, other)
     if more_poses is None:
         return np.asarray(obs)
     return np.asarray(obs), np.asarray(obs2)

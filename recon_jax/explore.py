@@ -5,7 +5,7 @@ One jitted `cycle` advances every world by one iteration of Alg. 1's while loop:
   (goal / prior sample at the frontier / go to the frontier) -> SubgoalNavigate for H steps with a
   FIXED latent (lax.scan over time of the batched env step) -> AssociateToVertex of the endpoint,
   count += 1 -> ExpandGraph -> store the segment for fine-tuning.
-The Python driver `run_exploration` only repeats cycles, checks termination and fine-tunes.
+The Python driver `explore_run.run_exploration` repeats cycles, checks termination, fine-tunes.
 
 Choices where the paper is vague (all documented in ExploreConfig):
 - The graph starts with the start observation as node 0 (the paper starts empty; then the first
@@ -21,19 +21,14 @@ Choices where the paper is vague (all documented in ExploreConfig):
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-import optax
 from flax import struct
 
 from recon_jax import agent_model as am
 from recon_jax import graph as G
-from recon_jax.errors import UserError
 from recon_jax.explore_config import ExploreConfig, ExploreParams
 from recon_jax.sim import robot as R
 
@@ -392,145 +387,4 @@ def _store(buf: SegmentBuffer, frames, actions, seg_len, keep):
         length=put(buf.length, seg_len),
         cursor=jnp.where(keep, (c + 1) % s, c),
         total=buf.total + keep.astype(jnp.int32),
-    )
-
-
-def env_jit(env, name, make):
-    """The jitted function `name` of this env, built by make() on first use.
-
-    Kept on the env object itself (so it lives and dies with the env): repeated runs on one env
-    (exploration then navigation, several sweeps, benchmarks) trace and compile once. `name`
-    must include every static setting the function closes over (e.g. the ExploreConfig).
-    """
-    cache = env.__dict__.setdefault("_recon_jit_cache", {})
-    if name not in cache:
-        cache[name] = make()
-    return cache[name]
-
-
-def start_episode(env, key, start_poses, goal_poses):
-    """(env_state, obs [N, h, w, 3], goal images [N, h, w, 3]) with the robots at start_poses
-    [N, 3] and the goal photos taken at goal_poses [N, 3]: one jitted call (compiled once per
-    env; an eager MJX-Warp reset + render costs seconds of op-by-op dispatch)."""
-
-    def make():
-        def start(k, s, g):
-            st = env.reset(k, s)
-            return st, env.observe(st), env.goal_images(st, g)
-
-        return jax.jit(start)
-
-    fn = env_jit(env, "start_episode", make)
-    return fn(key, jnp.asarray(start_poses, jnp.float32), jnp.asarray(goal_poses, jnp.float32))
-
-
-def record_poses(pieces, poses, moving, stopped) -> None:
-    """Appends a cycle's driven poses (poses [N, H, 3] where moving [N, H]) to each world's
-    trajectory pieces; a world that stopped in this cycle (stopped [N]) also gets the pose it
-    came to rest at (the robot coasts for a moment after its last command, and success is
-    judged where it stands)."""
-    for i, pc in enumerate(pieces):
-        pc.append(poses[i][moving[i]])
-        if stopped[i] and not moving[i, -1]:
-            last = next(p[-1] for p in reversed(pc) if len(p))
-            if np.max(np.abs(poses[i, -1] - last)) > 1e-4:
-                pc.append(poses[i, -1:])
-
-
-def check_resolution(obs, agent: am.AgentModel) -> None:
-    """The camera must render at the model's input size (no silent resizing)."""
-    want = tuple(agent.acting().cfg.image_shape)
-    got = tuple(obs.shape[1:])
-    if got != want:
-        raise UserError(
-            f"camera renders {got[1]}x{got[0]} but the model expects {want[1]}x{want[0]} "
-            "(build the env with the model's image size)"
-        )
-
-
-@dataclasses.dataclass
-class ExploreRun:
-    """Host-side result of `run_exploration` (numpy arrays, one entry per world)."""
-
-    state: ExploreState
-    agent: am.AgentModel
-    trajectories: list  # [T_i + 1, 3] ground-truth poses from the start
-    steps: np.ndarray  # [N] control steps until the agent stopped (or the time limit)
-    stopped: np.ndarray  # [N] bool: the agent believed it reached the goal
-    cycles: int
-    finetune_losses: list
-
-
-def run_exploration(
-    env,
-    agent: am.AgentModel,
-    cfg: ExploreConfig,
-    key,
-    start_poses,
-    goal_poses,
-    params: ExploreParams | None = None,
-    log=None,
-) -> ExploreRun:
-    """Alg. 1 in all worlds until every agent believes it is at its goal or the time limit.
-
-    env: BatchedEnv-like (reset, step, observe, goal_images); agent: am.split_model(model);
-    start_poses, goal_poses: [N, 3]. Fine-tuning (if cfg.finetune) updates one shared model.
-    """
-    p = cfg.params() if params is None else params
-    k_reset, k_run, k_ft = jax.random.split(key, 3)
-    start_poses = jnp.asarray(start_poses, jnp.float32)
-    env_state, obs, goal = start_episode(env, k_reset, start_poses, goal_poses)
-    check_resolution(obs, agent)
-    s = init_state(cfg, env_state, obs, goal, start_poses, k_run)
-    late = am.is_late_fusion(agent.acting())
-    refresh = jax.jit(lambda a, s: with_node_features(cfg, a, s)) if late else (lambda a, s: s)
-    s = refresh(agent, s)
-    step_fn = env_jit(
-        env, ("cycle", cfg), lambda: jax.jit(lambda a, p, s: cycle(env, cfg, a, p, s))
-    )
-    if cfg.finetune:
-        optimizer = optax.adam(cfg.learning_rate)
-        opt_state = optimizer.init(agent.params)
-        ft = am.make_finetune(
-            optimizer,
-            batch_size=cfg.finetune_batch,
-            chunk=cfg.finetune_chunk,
-            negative_fraction=cfg.finetune_negative_fraction,
-            negative_distance=cfg.finetune_negative_distance,
-        )
-    pieces = [[np.asarray(start_poses[i])[None]] for i in range(obs.shape[0])]
-    losses, c = [], 0
-    was_done = np.zeros(len(pieces), bool)
-    for c in range(1, cfg.max_cycles + 1):
-        s, out = step_fn(agent, p, s)
-        poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
-        done = np.asarray(s.done)
-        record_poses(pieces, poses, moving, done & ~was_done)
-        was_done = done
-        if log is not None:
-            log(c, s, out)
-        if bool(jnp.all(s.done)):
-            break
-        if cfg.finetune and c % cfg.finetune_every == 0:
-            n_samples = int(jnp.sum(s.buffer.length))
-            rounds = (
-                min(
-                    cfg.finetune_max_steps,
-                    math.ceil(cfg.finetune_epochs * n_samples / cfg.finetune_batch),
-                )
-                // cfg.finetune_chunk
-            )
-            for _ in range(max(1, rounds) if n_samples else 0):
-                k_ft, k = jax.random.split(k_ft)
-                agent, opt_state, loss = ft(agent, opt_state, s.buffer, k, jnp.float32(cfg.beta))
-                losses.append(float(loss))
-            s = refresh(agent, s)  # the nodes' features under the fine-tuned weights
-    return ExploreRun(
-        state=s,
-        agent=agent,
-        trajectories=[np.concatenate(pc) for pc in pieces],
-        steps=np.asarray(s.steps),
-        stopped=np.asarray(s.done),
-        cycles=c,
-        finetune_losses=losses,
     )

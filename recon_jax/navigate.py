@@ -27,6 +27,7 @@ from flax import struct
 
 from recon_jax import agent_model as am
 from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax import graph as G
 from recon_jax import metrics
 from recon_jax.sim import robot as R
@@ -238,15 +239,15 @@ def run_navigation(
     p = cfg.params() if params is None else params
     k_reset, k_run = jax.random.split(key)
     start = jnp.asarray(start_poses, jnp.float32)
-    env_state, obs, goal = E.start_episode(env, k_reset, start, goal_poses)
-    E.check_resolution(obs, agent)
-    init_fn = E.env_jit(
+    env_state, obs, goal = ER.start_episode(env, k_reset, start, goal_poses)
+    ER.check_resolution(obs, agent)
+    init_fn = ER.env_jit(
         env,
         ("init_nav", cfg),
         lambda: jax.jit(lambda a, gr, es, o, gl, ps, k: init_nav(cfg, a, gr, es, o, gl, ps, k)),
     )
     s = init_fn(agent, graph, env_state, obs, goal, start, k_run)
-    step_fn = E.env_jit(
+    step_fn = ER.env_jit(
         env, ("nav_cycle", cfg), lambda: jax.jit(lambda a, p, s: nav_cycle(env, cfg, a, p, s))
     )
     pieces = [[np.asarray(start[i])[None]] for i in range(obs.shape[0])]
@@ -257,7 +258,7 @@ def run_navigation(
         poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
         replans += np.asarray(out["replanned"]) & np.asarray(moving.any(axis=1))
         done = np.asarray(s.done)
-        E.record_poses(pieces, poses, moving, done & ~was_done)
+        ER.record_poses(pieces, poses, moving, done & ~was_done)
         was_done = done
         if log is not None:
             log(c, s, out)
@@ -297,7 +298,7 @@ def navigation_result(cfg: E.ExploreConfig, nav: NavRun, i, start_pose, goal_pos
 
 def episode_result(
     cfg: E.ExploreConfig,
-    ex: E.ExploreRun,
+    ex: ER.ExploreRun,
     nav: NavRun,
     i: int,
     start_pose,
@@ -374,7 +375,7 @@ def run_episodes(
     start_poses = np.asarray(start_poses, np.float32)
     goal_poses = np.asarray(goal_poses, np.float32)
     phase_log = (lambda ph: None) if log is None else (lambda ph: lambda *a: log(ph, *a))
-    ex = E.run_exploration(
+    ex = ER.run_exploration(
         env, agent, cfg, k_exp, start_poses, goal_poses, log=phase_log("explore")
     )
     nav = run_navigation(

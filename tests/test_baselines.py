@@ -15,6 +15,7 @@ from toy_world import OracleModel, ToyEnv
 
 from recon_jax import agent_model as am
 from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax import graph as G
 from recon_jax import navigate as N
 from recon_jax.baselines import METHODS, RESULT_KEYS, ans, fit_joint_prior, ppo
@@ -139,7 +140,7 @@ def test_exploration_hooks_change_behaviour(setup):
     runs = {}
     for strat in ("recon", "random_actions"):
         c = dataclasses.replace(cfg, subgoal_strategy=strat)
-        runs[strat] = E.run_exploration(env, agents[True], c, jax.random.key(3), STARTS, STARTS)
+        runs[strat] = ER.run_exploration(env, agents[True], c, jax.random.key(3), STARTS, STARTS)
     for r in runs.values():
         assert (np.asarray(r.state.graph.num_nodes) == 1).all()  # no memory
         assert not r.stopped.any() and (r.steps == cfg.max_cycles * cfg.horizon).all()

@@ -3,7 +3,7 @@ checkpoint, 2 worlds, a few seconds of simulated time; the statistics helpers by
 
 The table, non-stationary and coverage tests share one world spec (2 junkyard worlds, goal at
 10 m, seed 0), so experiments/common.chunk_episodes hands them the same env and every jitted
-function compiles once (explore.env_jit caches them on the env).
+function compiles once (explore_run.env_jit caches them on the env).
 """
 
 import dataclasses

@@ -17,6 +17,7 @@ from toy_world import OracleModel, ToyEnv, decode_pose
 
 from recon_jax import agent_model as am
 from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax import graph as G
 from recon_jax import navigate as N
 from recon_jax.config import ModelConfig
@@ -158,7 +159,7 @@ def test_stop_confirmation_drives_on_and_counts_across_cycles():
     starts = np.zeros((3, 3), np.float32)
     goals = np.tile(np.array([[3.0, 0.0, 0.0]], np.float32), (3, 1))
     p = CFG.params().replace(stop_confirm_steps=jnp.array([1.0, 3.0, 5.0]))
-    run = E.run_exploration(env, agent, CFG, jax.random.key(0), starts, goals, params=p)
+    run = ER.run_exploration(env, agent, CFG, jax.random.key(0), starts, goals, params=p)
     s1 = int(run.steps[0])
     assert 8 <= s1 <= 10 and run.stopped.all()
     assert run.steps.tolist() == [s1, s1 + 2, s1 + 4]
@@ -175,7 +176,7 @@ def test_infeasible_goal_explores_from_frontier_and_overflow_is_flagged(oracle_s
     cfg = dataclasses.replace(CFG, capacity=3, eps=1.0)
     starts = np.zeros((2, 3), np.float32)
     modes = []
-    run = E.run_exploration(
+    run = ER.run_exploration(
         env, agent, cfg, jax.random.key(1), starts, starts + 2.0,
         log=lambda c, s, out: modes.append(np.asarray(out["mode"])),
     )  # fmt: skip
@@ -346,7 +347,7 @@ def _explore_unchunked_and_chunked(env, agent):
     runs = []
     for c in (0, 3):
         cfg = dataclasses.replace(CFG, eps=1.0, association_chunk=c)
-        runs.append(E.run_exploration(env, agent, cfg, jax.random.key(4), starts, goals))
+        runs.append(ER.run_exploration(env, agent, cfg, jax.random.key(4), starts, goals))
     return runs
 
 
@@ -420,7 +421,7 @@ def test_goal_servo_re_encodes_the_goal_latent_every_step():
     goals = np.array([[0.0, 3.0, 0.0]], np.float32)  # 3 m to the left: 90 degrees off
     ends = {}
     for servo in (False, True):
-        run = E.run_exploration(
+        run = ER.run_exploration(
             env, agent, dataclasses.replace(cfg, goal_servo=servo), jax.random.key(0),
             starts, goals,
         )  # fmt: skip
@@ -572,7 +573,7 @@ def test_look_around_turns_in_place_until_the_goal_is_recognised():
     p = cfg.params().replace(
         look_trigger_steps=jnp.array([0.0, 30.0, 30.0]), delta1=jnp.array([4.0, 4.0, 0.0])
     )
-    run = E.run_exploration(env, agent, cfg, jax.random.key(0), starts, goals, params=p)
+    run = ER.run_exploration(env, agent, cfg, jax.random.key(0), starts, goals, params=p)
     assert run.stopped.tolist() == [False, True, False]
     assert int(run.steps[1]) == 11
     yaw0, yaw1, yaw2 = (tr[:, 2] for tr in run.trajectories)

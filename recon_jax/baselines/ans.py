@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 
 from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax.baselines.common import (
     explore_limit_steps,
     nav_limit_steps,
@@ -220,7 +221,7 @@ def _bearings(env):
 def _phase(env, acfg, agent, p, key, starts, goals, s0, origin, limit, nav):
     bearings, cosines = _bearings(env)
     origin_t = tuple(float(v) for v in np.asarray(origin))
-    cyc = E.env_jit(
+    cyc = ER.env_jit(
         env,
         ("ans_cycle", acfg, origin_t, nav),
         lambda: jax.jit(
@@ -228,7 +229,7 @@ def _phase(env, acfg, agent, p, key, starts, goals, s0, origin, limit, nav):
         ),
     )
     k_reset, key = jax.random.split(key)
-    env_state, obs, goal = E.start_episode(env, k_reset, starts, goals)
+    env_state, obs, goal = ER.start_episode(env, k_reset, starts, goals)
     n = len(starts)
     s = s0.replace(env=env_state, obs=obs, goal=goal, pose=jnp.asarray(starts, jnp.float32),
                    done=jnp.zeros(n, bool), steps=jnp.zeros(n, jnp.int32), key=key)  # fmt: skip

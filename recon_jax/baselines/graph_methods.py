@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax import navigate as N
 from recon_jax.baselines.common import score_episodes
 
@@ -43,7 +43,7 @@ def _phase_log(options, phase):
 def _episode(name, env, agent, cfg, key, starts, goals, maps, params, options):
     options = options or {}
     k_exp, k_nav = jax.random.split(key)
-    ex = E.run_exploration(
+    ex = ER.run_exploration(
         env, agent, cfg, k_exp, starts, goals, params=params, log=_phase_log(options, "explore")
     )
     nav = N.run_navigation(
@@ -76,11 +76,11 @@ def run_reactive(env, agent, cfg, key, starts, goals, maps, *, params=None, opti
     # capacity 1: the start node only (never read; keeps the per-cycle encoder batch small).
     cfg = dataclasses.replace(cfg, use_graph=False, capacity=1)
     k_exp, k_nav = jax.random.split(key)
-    ex = E.run_exploration(
+    ex = ER.run_exploration(
         env, agent, cfg, k_exp, starts, goals, params=params, log=_phase_log(options, "explore")
     )
     nav_cfg = dataclasses.replace(cfg, time_limit_s=cfg.nav_time_limit_s, finetune=False)
-    nav = E.run_exploration(
+    nav = ER.run_exploration(
         env, ex.agent, nav_cfg, k_nav, starts, goals, params=params,
         log=_phase_log(options, "navigate"),
     )  # fmt: skip
@@ -119,7 +119,7 @@ def calibration_images(env, key, num_pairs: int = 256, near_m: float = 5.0, seed
         state = env.reset(key)
         half = getattr(env, "half", 5.0) * 0.8
         draw = lambda i: rng.uniform(-half, half, 2)  # noqa: E731
-    render = E.env_jit(env, "calibration_render", lambda: jax.jit(env.goal_images))
+    render = ER.env_jit(env, "calibration_render", lambda: jax.jit(env.goal_images))
     obs, goal = [], []
     for _ in range(rounds):
         a = np.array([[*draw(i), rng.uniform(-np.pi, np.pi)] for i in range(n)], np.float32)

@@ -34,6 +34,7 @@ from flax import struct
 
 from recon_jax import agent_model as am
 from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax.baselines.common import (
     explore_limit_steps,
     nav_limit_steps,
@@ -251,9 +252,9 @@ def _drive(env, agent, ps, p, key, starts, goals, kind, pcfg, limit_steps, train
     """Runs the policy (training it when `train`) until every world stops or the step limit."""
     n = len(starts)
     k_reset, k_run = jax.random.split(key)
-    env_state, obs, goal = E.start_episode(env, k_reset, starts, goals)
+    env_state, obs, goal = ER.start_episode(env, k_reset, starts, goals)
     carry = (env_state, obs, goal, jnp.ones(n, bool), jnp.zeros(n, jnp.int32), k_run)
-    roll = E.env_jit(
+    roll = ER.env_jit(
         env,
         ("ppo_rollout", kind, pcfg.rollout_steps, not train),
         lambda: jax.jit(make_rollout(env, kind, pcfg.rollout_steps, greedy=not train)),
@@ -284,7 +285,7 @@ def run_rl(kind, env, agent, cfg, key, starts, goals, maps, *, params=None, opti
         jax.eval_shape(m.obs_features, jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8)).shape[-1]
     )
     ps = init_ppo(k_init, feat_dim + m.cfg.latent_dim, feat_dim, pcfg, residual=kind == "infobot")
-    update = E.env_jit(env, ("ppo_update", pcfg), lambda: jax.jit(make_update(pcfg)))
+    update = ER.env_jit(env, ("ppo_update", pcfg), lambda: jax.jit(make_update(pcfg)))
     ps, ex_traj, ex_steps, log = _drive(
         env, agent, ps, p, k_exp, starts, goals, kind, pcfg, explore_limit_steps(cfg), True, update
     )
