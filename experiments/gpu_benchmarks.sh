@@ -13,6 +13,10 @@
 # cycles      the full cycle only (bench_explore --cycle-only: one compile per size, memory per
 #             world), 256/1024/4096 worlds at 160x120, then 4,096 at 64x48: the short version
 #             of explore160 + explore4k for a machine that may be taken back
+# cycles1k    the full cycle only at 1,024 worlds and 160x120 (its compile ran past ~250 s in run
+#             9, so it gets a call of its own)      cycles4k64  the same at 4,096 worlds, 64x48
+# data        the input pipeline on this host's cores: JPEG decoding and the cache, batch 256,
+#             0/4/8/15 grain workers (bench_data.py, synthetic 640x480 frames)
 # train       train step at the paper config, JAX vs the PyTorch reference, bf16 and f32
 # bf16nan     the bf16 batch-128 NaN of BENCHMARKS.md: loss and grad norm per step
 # traindiag   batch 128 bf16 with cuDNN's grouped conv against shifted slices for the depthwise
@@ -38,6 +42,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 date -u | tee -a "$OUT/device.txt"
 # Warp and XLA share the GPU: let XLA allocate on demand instead of taking 75% up front.
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
+# A section rerun on the same machine (after a cut run) reuses what finished compiling.
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/recon_jax_cache}
 run() {  # name, command...
   local name=$1
   shift
@@ -57,6 +63,9 @@ for section in "$@"; do
     explore64bf16) run explore64bf16 python -u experiments/bench_explore.py --worlds 1024 --image-size 64x48 --fills early --association-dtype bfloat16 --out "$OUT/explore64bf16.json" ;;
     cycles) run cycles160 python -u experiments/bench_explore.py --worlds 256,1024,4096 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles160.json"
         run cycles4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k.json" ;;
+    cycles1k) run cycles1k python -u experiments/bench_explore.py --worlds 1024 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles1k160.json" ;;
+    cycles4k64) run cycles4k64 python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k64.json" ;;
+    data) run data python -u experiments/bench_data.py --batches 40 --batch-size 256 --workers 0,4,8,15 ;;
     explore4k) run explore4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --fills early --out "$OUT/explore4k.json" ;;
     train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
     traindiag) run traindiag python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv,shift --ceilings --torch --torch-modes default,reduce-overhead --out "$OUT/traindiag.json" ;;
