@@ -75,3 +75,36 @@ def test_mean_and_plot(tmp_path):
     S.plot({"points": pts}, grid, tmp_path / "sweep.png")
     assert (tmp_path / "sweep.png").stat().st_size > 1000
     json.dumps(pts)  # JSON-ready
+
+
+def test_table_counts_episode_ends_and_plot_draws_intervals(tmp_path):
+    def row(found, believed, close, success):
+        return {"explore_success": found, "believed_at_goal": believed or found,
+                "closest_approach_m": close, "success": success, "sct": 0.5 * success,
+                "exploration_time_s": 60.0, "navigation_time_s": 10.0}  # fmt: skip
+
+    # delta2 = 5: found, false stop, passed (0.8 m, drove on), near (2 m), far (9 m)
+    a = [row(True, False, 0.2, True), row(False, True, 7.0, False), row(False, False, 0.8, False),
+         row(False, False, 2.0, True), row(False, False, 9.0, False)]  # fmt: skip
+    b = [row(False, False, 9.0, False)] * 5  # delta2 = 30: all far
+    grid = {"delta1": [4.0], "delta2": [5.0, 30.0], "eps": [0.001, 0.1], "beta": [1.0],
+            "horizon_s": [5.0]}  # fmt: skip
+    pts = {}
+    for d2, rows in ((5.0, a), (30.0, b)):
+        for eps in (0.001, 0.1):
+            p = {"method": "recon", "delta1": 4.0, "delta2": d2, "eps": eps, "beta": 1.0,
+                 "horizon_s": 5.0, "results": rows, "mean": S.mean_row(rows)}  # fmt: skip
+            pts[S.point_key("recon", p)] = p
+    # A point of another sweep into the same OUT (delta2 = 15) is not this grid's.
+    pts["other"] = {**p, "delta2": 15.0}
+    md = S.table({"points": pts}, grid).splitlines()
+    assert md[0] == ("| method | delta2 | eps | n | found | false stop | passed | near | far | "
+                     "nav. success | SCT | expl. time (s) |")  # fmt: skip
+    assert len(md) == 2 + 4
+    assert md[2] == "| recon | 5 | 0.001 | 5 | 1 | 1 | 1 | 1 | 1 | 2/5 | 0.200 | 60.0 |"
+    assert md[5] == "| recon | 30 | 0.1 | 5 | 0 | 0 | 0 | 0 | 5 | 0/5 | 0.000 | 60.0 |"
+    lo, hi = S._ci95([0.0, 1.0] * 50)
+    assert lo < 0.5 < hi and hi - lo < 0.3
+    assert S._ci95([3.0] * 4) == (3.0, 3.0)
+    S.plot({"points": pts}, grid, tmp_path / "sweep.png")
+    assert (tmp_path / "sweep.png").stat().st_size > 1000

@@ -11,8 +11,10 @@ also share the fine-tuned weights, as worlds already do.
 
 Output: OUT/sweep.json ({"points": {key: {...settings, "results": [...], "mean": {...}}}}) and
 OUT/sweep.png (goals found while exploring, navigation success, SCT and exploration time
-against each swept parameter). Resumable: a group whose points are all in sweep.json is
-skipped; the file is rewritten atomically after every group.
+against each swept parameter, with 95% bootstrap intervals) and OUT/sweep.md (a row per point:
+how its explorations ended, navigation success, SCT, exploration time). Resumable: a group
+whose points are all in sweep.json is skipped; the file is rewritten atomically after every
+group.
 """
 
 from __future__ import annotations
@@ -162,13 +164,53 @@ def mean_row(rows: list[dict]) -> dict:
     return {k: float(np.mean([float(r[k]) for r in rows])) for k in METRICS if k in rows[0]}
 
 
+def swept_keys(grid: dict) -> list[str]:
+    return [k for k in TRACED + OUTER if len(grid.get(k, ())) > 1] or ["delta1"]
+
+
+def table(data: dict, grid: dict) -> str:
+    """sweep.md: one row per point of this grid (method and the swept settings), with how its
+    explorations ended (metrics.episode_end: found / false stop / passed / near / far, counts
+    of n worlds), navigation success, mean SCT and mean exploration time."""
+    from recon_jax.metrics import EPISODE_ENDS, episode_end
+
+    swept = swept_keys(grid)
+    head = ["method", *swept, "n", *EPISODE_ENDS, "nav. success", "SCT", "expl. time (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in sorted(data["points"].values(),
+                    key=lambda p: (p["method"], *(_setting(p, k) for k in swept))):  # fmt: skip
+        if any(_setting(p, k) not in grid[k] for k in swept if k in grid):
+            continue  # a point of an earlier sweep into the same OUT
+        rows = p.get("results") or []
+        ends = [episode_end(r) for r in rows]
+        cells = [p["method"], *(f"{_setting(p, k):g}" for k in swept), str(len(rows)),
+                 *(str(ends.count(e)) for e in EPISODE_ENDS),
+                 f"{sum(bool(r['success']) for r in rows)}/{len(rows)}",
+                 f"{p['mean']['sct']:.3f}", f"{p['mean']['exploration_time_s']:.1f}"]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _ci95(values: list[float], n_boot: int = 1000) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean (fixed seed: the same file gives the same
+    picture)."""
+    import numpy as np
+
+    v = np.asarray(values, np.float64)
+    means = v[np.random.default_rng(0).integers(0, len(v), (n_boot, len(v)))].mean(1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
 def plot(data: dict, grid: dict, path: Path) -> None:
+    """Each metric against each swept setting, pooled over the other settings (the worlds of
+    every point with that value), with 95% bootstrap intervals where the points keep their
+    per-world results. A setting spanning 20x or more is drawn on a log axis."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    swept = [k for k in TRACED + OUTER if len(grid.get(k, ())) > 1] or ["delta1"]
+    swept = swept_keys(grid)
     shown = ("explore_success", "success", "sct", "exploration_time_s")
     fig, axes = plt.subplots(len(shown), len(swept), figsize=(4 * len(swept), 11), squeeze=False)
     pts = list(data["points"].values())
@@ -182,9 +224,19 @@ def plot(data: dict, grid: dict, path: Path) -> None:
             for i, metric in enumerate(shown):
                 ys = [sum(p["mean"][metric] for p in mine if _setting(p, k) == x)
                       / sum(1 for p in mine if _setting(p, k) == x) for x in xs]  # fmt: skip
-                axes[i, j].plot(at, ys, "o-", label=method)
+                pooled = [[float(r[metric]) for p in mine if _setting(p, k) == x
+                           for r in p.get("results") or []] for x in xs]  # fmt: skip
+                if all(pooled):
+                    lo, hi = zip(*(_ci95(v) for v in pooled), strict=True)
+                    err = [[y - a for y, a in zip(ys, lo, strict=True)],
+                           [b - y for y, b in zip(ys, hi, strict=True)]]  # fmt: skip
+                    axes[i, j].errorbar(at, ys, yerr=err, fmt="o-", capsize=3, label=method)
+                else:
+                    axes[i, j].plot(at, ys, "o-", label=method)
                 if at is not xs:
                     axes[i, j].set_xticks(at, [f"{x:g}" for x in xs])
+                elif min(xs) > 0 and max(xs) >= 20 * min(xs):
+                    axes[i, j].set_xscale("log")
                 axes[i, j].set_xlabel(k)
                 axes[i, j].set_ylabel(metric)
     axes[0, 0].legend()
@@ -262,5 +314,7 @@ def run(args) -> int:
             print(k, data["points"][k]["mean"])
         save(path, data)
     plot(data, grid, out / "sweep.png")
-    print(f"wrote {path} and {out / 'sweep.png'}")
+    (out / "sweep.md").write_text(table(data, grid))
+    print(table(data, grid), end="")
+    print(f"wrote {path}, {out / 'sweep.md'} and {out / 'sweep.png'}")
     return 0
