@@ -28,6 +28,7 @@ if str(REPO) not in sys.path:  # run as `python experiments/x.py` from anywhere
     sys.path.insert(0, str(REPO))
 
 from recon_jax.errors import UserError  # noqa: E402
+from recon_jax.metrics import bootstrap_ci  # noqa: E402  (also imported from here by the scripts)
 
 # Maps handed to the methods for T* and coverage: 0.5 m cells (T* on the whole 100 m map costs
 # ~0.35 s per world instead of ~1.9 s at 0.25 m; the lattice planner's T* differs by < 1%).
@@ -280,22 +281,7 @@ def load_agent(checkpoint):
 
 
 # -- statistics --------------------------------------------------------------------------------
-def bootstrap_ci(values, *, stat=None, n_boot: int = 10_000, level: float = 0.95, seed: int = 0):
-    """(point estimate, lower, upper): percentile bootstrap over the first axis of `values`.
-
-    stat maps resamples [B, n, ...] to [B] (default: the mean over axis 1); the point estimate
-    is stat of the data itself. Empty input gives NaNs; one value gives a zero-width interval.
-    """
-    x = np.asarray(values, np.float64)
-    stat = stat or (lambda s: s.mean(axis=1))
-    n = len(x)
-    if n == 0:
-        return (math.nan, math.nan, math.nan)
-    point = float(stat(x[None])[0])
-    idx = np.random.default_rng(seed).integers(0, n, (n_boot, n))
-    boots = np.asarray(stat(x[idx]), np.float64)
-    lo, hi = np.percentile(boots, [50.0 * (1 - level), 50.0 * (1 + level)])
-    return (point, float(lo), float(hi))
+# bootstrap_ci lives in recon_jax.metrics (recon sweep uses it too) and is imported above.
 
 
 def summarize(rows: list[dict], keys=METRICS) -> dict:

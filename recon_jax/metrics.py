@@ -167,3 +167,21 @@ def episode_metrics(
     ok = is_success(np.asarray(positions)[-1], goal_xy, success_radius)
     c = min(int(steps), int(time_limit_steps)) * float(dt)
     return {"success": ok, "time_s": c, "sct": sct(ok, c, t_star_s)}
+
+
+def bootstrap_ci(values, *, stat=None, n_boot: int = 10_000, level: float = 0.95, seed: int = 0):
+    """(point estimate, lower, upper): percentile bootstrap over the first axis of `values`.
+
+    stat maps resamples [B, n, ...] to [B] (default: the mean over axis 1); the point estimate
+    is stat of the data itself. Empty input gives NaNs; one value gives a zero-width interval.
+    """
+    x = np.asarray(values, np.float64)
+    stat = stat or (lambda s: s.mean(axis=1))
+    n = len(x)
+    if n == 0:
+        return (math.nan, math.nan, math.nan)
+    point = float(stat(x[None])[0])
+    idx = np.random.default_rng(seed).integers(0, n, (n_boot, n))
+    boots = np.asarray(stat(x[idx]), np.float64)
+    lo, hi = np.percentile(boots, [50.0 * (1 - level), 50.0 * (1 + level)])
+    return (point, float(lo), float(hi))

@@ -191,14 +191,12 @@ def table(data: dict, grid: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _ci95(values: list[float], n_boot: int = 1000) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean (fixed seed: the same file gives the same
-    picture)."""
-    import numpy as np
+def _ci95(values: list[float]) -> tuple[float, float]:
+    """95% percentile bootstrap interval of the mean (metrics.bootstrap_ci, fixed seed: the
+    same file gives the same picture)."""
+    from recon_jax.metrics import bootstrap_ci
 
-    v = np.asarray(values, np.float64)
-    means = v[np.random.default_rng(0).integers(0, len(v), (n_boot, len(v)))].mean(1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+    return bootstrap_ci(values)[1:]
 
 
 def plot(data: dict, grid: dict, path: Path) -> None:
@@ -314,7 +312,8 @@ def run(args) -> int:
             print(k, data["points"][k]["mean"])
         save(path, data)
     plot(data, grid, out / "sweep.png")
-    (out / "sweep.md").write_text(table(data, grid))
-    print(table(data, grid), end="")
+    md = table(data, grid)
+    (out / "sweep.md").write_text(md)
+    print(md, end="")
     print(f"wrote {path}, {out / 'sweep.md'} and {out / 'sweep.png'}")
     return 0
