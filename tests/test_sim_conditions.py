@@ -9,8 +9,8 @@ import pytest  # noqa: E402
 
 from recon_jax.errors import UserError  # noqa: E402
 from recon_jax.sim import conditions, scenes  # noqa: E402
-from recon_jax.sim.families import CYL, KIND  # noqa: E402
 from recon_jax.sim.render_tools import frame_grid, plot_world_map  # noqa: E402
+from recon_jax.sim.slots import CYL, KIND  # noqa: E402
 
 
 @pytest.fixture(scope="module")

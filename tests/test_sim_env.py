@@ -15,7 +15,7 @@ import pytest
 
 from recon_jax.sim import robot, scenes
 from recon_jax.sim.env import BatchedEnv, EnvConfig, fisheye_rays
-from recon_jax.sim.families import BOX
+from recon_jax.sim.slots import BOX
 
 N, W, H, T = 4, 64, 48, 20
 

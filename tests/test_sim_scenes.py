@@ -6,7 +6,7 @@ from scipy import ndimage
 
 from recon_jax.errors import UserError
 from recon_jax.sim import scenes
-from recon_jax.sim.families import BOX, CYL, KIND, KINDS
+from recon_jax.sim.slots import BOX, CYL, KIND, KINDS
 
 
 def _tree_equal(a, b):
@@ -110,7 +110,7 @@ def test_occupancy_of_one_box_and_one_cylinder():
 
 
 def test_skyline_walls_surround_the_map_and_leave_the_layout_alone():
-    from recon_jax.sim.families import PoolSpec
+    from recon_jax.sim.slots import PoolSpec
 
     size = 60.0
     w = scenes.generate_worlds(3, split="heldout", seed=4, size_m=size)

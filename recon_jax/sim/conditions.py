@@ -17,8 +17,8 @@ import numpy as np
 from scipy import ndimage
 
 from recon_jax.errors import UserError
-from recon_jax.sim.families import BOX, CYL, KIND, _yaw_quat
 from recon_jax.sim.scenes import LIGHT_PRESETS, WorldBatch, occupancy_grid
+from recon_jax.sim.slots import BOX, CYL, KIND, yaw_quat
 
 CONDITIONS = ("sunny", "overcast", "twilight", "recolor", "new_obstacles")
 
@@ -60,7 +60,7 @@ def apply_condition(worlds: WorldBatch, name: str, seed: int = 0) -> WorldBatch:
 def _set(w, i, s, kind, pos, size, yaw, rgba):
     w["active"][i, s], w["kind"][i, s] = True, KIND[kind]
     w["pos"][i, s], w["size"][i, s], w["yaw"][i, s] = pos, size, yaw
-    w["quat"][i, s], w["lying"][i, s] = _yaw_quat(yaw), False
+    w["quat"][i, s], w["lying"][i, s] = yaw_quat(yaw), False
     w["rgba"][i, s], w["mat"][i, s] = (*rgba, 1.0), 0
 
 

@@ -29,8 +29,8 @@ from mujoco import mjx
 
 from recon_jax.errors import UserError
 from recon_jax.sim import mjcf
-from recon_jax.sim.families import BOX, CYL
 from recon_jax.sim.scenes import LIGHT_PRESETS, WorldBatch
+from recon_jax.sim.slots import BOX, CYL
 
 
 @dataclasses.dataclass(frozen=True)

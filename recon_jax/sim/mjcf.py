@@ -12,7 +12,7 @@ Robot geoms sit in geom group 3, which the camera does not render.
 
 from __future__ import annotations
 
-from recon_jax.sim.families import CYL, SPH, PoolSpec
+from recon_jax.sim.slots import CYL, SPH, PoolSpec
 
 CHASSIS_HALF = (0.254, 0.215, 0.12)
 CHASSIS_Z = 0.2
@@ -20,7 +20,7 @@ CAMERA_POS = (0.22, 0.0, 0.42)
 ROBOT_MASS = 17.0
 PARK_Z = -50.0  # unused pool bodies wait here, under the floor and out of view
 
-# Material order fixes the material ids used in families.py (MAT_*): plain, checker, noise,
+# Material order fixes the material ids used in slots.py (MAT_*): plain, checker, noise,
 # lines, then the emissive sky.
 MAT_SKY = 4
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recon_jax.sim.families import BOX, CYL, KINDS
+from recon_jax.sim.slots import BOX, CYL, KINDS
 
 KIND_COLORS = {
     "tree": "#6b4a2b", "canopy": "#2e7d32", "rock": "#8d8d8d", "building": "#b0a48f",

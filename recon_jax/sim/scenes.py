@@ -19,16 +19,8 @@ from flax import struct
 from scipy import ndimage
 
 from recon_jax.errors import UserError
-from recon_jax.sim.families import (
-    BOX,
-    CYL,
-    FAMILY_SPECS,
-    KIND,
-    SPH,
-    Builder,
-    PoolSpec,
-    skyline,
-)
+from recon_jax.sim.families import FAMILY_SPECS, skyline
+from recon_jax.sim.slots import BOX, CYL, KIND, SPH, Builder, PoolSpec
 
 FAMILIES = tuple(f.name for f in FAMILY_SPECS)
 TRAIN_FAMILIES = tuple(f.name for f in FAMILY_SPECS if not f.heldout_only)
