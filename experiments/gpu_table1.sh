@@ -27,6 +27,9 @@
 # PARALLEL=2 on the same 2 cores, the same settings, the four methods in one call: 485 s
 # (against 673 s one at a time), Table 2 built; with DEADLINE=100 both running methods were
 # cut and reported as cut.
+# Rechecked after session 17's module split (session 18, 2-core CPU): METHODS=vanilla_sampling,
+# ving,infobot,ppo_rnd,ans PARALLEL=5 GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25: all five finished
+# in 392 s, Table 1 built.
 set -u
 OUT=${OUT:-gpu_table1_out}
 WORK=${WORK:-/tmp/table1_gpu}
