@@ -38,11 +38,11 @@ def heading_changes(yaw: np.ndarray, segments, k: int) -> np.ndarray:
 
 
 def bands(max_label: int) -> list[tuple[int, int]]:
-    """Label bands (inclusive): each of 1-3 (under the stop threshold), 1-3 together, 4-8, 9-max."""
-    out = [(1, 1), (2, 2), (3, 3), (1, 3), (4, min(8, max_label))]
-    if max_label > 8:
-        out.append((9, max_label))
-    return [b for b in out if b[0] <= max_label]
+    """Label bands (inclusive, clipped to max_label): each of 1-3 (under the stop threshold),
+    1-3 together, 4-8, 9-max."""
+    out = [(1, 1), (2, 2), (3, 3), (1, 3), (4, 8), (9, max_label)]
+    clipped = [(lo, min(hi, max_label)) for lo, hi in out if lo <= max_label]
+    return list(dict.fromkeys(clipped))  # max_label < 3 makes some bands the same
 
 
 def pair_heading_table(files, max_label: int = 20) -> dict:
@@ -86,6 +86,8 @@ def main(argv=None) -> None:
     ap.add_argument("--max-label", type=int, default=20, help="largest label k in steps")
     ap.add_argument("--out", help="write the table as JSON here")
     args = ap.parse_args(argv)
+    if args.max_label < 1:
+        ap.error(f"--max-label must be >= 1, got {args.max_label}")
     files = recon_h5.list_files(args.data)
     table = pair_heading_table(files, args.max_label)
     print(f"{table['files']} files ({len(table['skipped'])} skipped) in {args.data}")

@@ -63,3 +63,9 @@ def test_cli_prints_and_writes_json(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "1 files (0 skipped)" in text and "9-10" in text
     assert out.exists()
+
+
+def test_bands_clip_to_max_label():
+    assert pair_headings.bands(1) == [(1, 1)]
+    assert pair_headings.bands(2) == [(1, 1), (2, 2), (1, 2)]
+    assert pair_headings.bands(20)[-2:] == [(4, 8), (9, 20)]
