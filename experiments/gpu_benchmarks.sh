@@ -44,6 +44,9 @@ date -u | tee -a "$OUT/device.txt"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 # A section rerun on the same machine (after a cut run) reuses what finished compiling.
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/recon_jax_cache}
+# Kernels compiled on an earlier machine (Warp's and XLA's caches, carried in .gpu_cache/;
+# experiments/gpu_cache.sh says how): a fresh machine then skips Warp's ~100 s build.
+bash experiments/gpu_cache.sh restore | tee -a "$OUT/device.txt"
 run() {  # name, command...
   local name=$1
   shift
@@ -85,3 +88,4 @@ for section in "$@"; do
     *) echo "unknown section $section" ; exit 2 ;;
   esac
 done
+bash experiments/gpu_cache.sh save "$OUT"

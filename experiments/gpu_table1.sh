@@ -49,6 +49,8 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/recon_jax_cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=${JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS:-1}
 T0=$(date +%s)
+# Kernels compiled on an earlier machine (experiments/gpu_cache.sh; saved again at the end).
+bash experiments/gpu_cache.sh restore | tee -a "$LOG"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee -a "$LOG"
 echo "== $(date -u +%FT%TZ) methods $METHODS, $GOALS goals per distance, chunks of $WORLDS" \
   | tee -a "$LOG"
@@ -126,4 +128,5 @@ echo "== done at $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
 rm -rf /tmp/table1_gpu_pack && mkdir -p /tmp/table1_gpu_pack
 cp -r "$WORK" /tmp/table1_gpu_pack/table1_gpu
 tar czf "$OUT/table1_gpu.tar.gz" -C /tmp/table1_gpu_pack table1_gpu
+bash experiments/gpu_cache.sh save "$OUT"
 ls -la "$OUT"
