@@ -119,7 +119,9 @@ def run_chunk(ep, agent, cfg, args, key, conditions):
     from recon_jax.sim.scenes import occupancy_grid
 
     k_run, k_cond = jax.random.split(key)
-    results, ex, _ = episodes.run_recon(ep, agent, cfg, k_run)
+    line = lambda text: say("nonstationary", f"  {text}")
+    log = episodes.progress_log(cfg, ep.num_worlds, line, 30.0)
+    results, ex, _ = episodes.run_recon(ep, agent, cfg, k_run, log=log)
     base = {
         i: {"world": r["world"], "family": r["family"], "goal_distance_m": r["goal_distance_m"],
             "explore_success": r["explore_success"], "exploration_time_s": r["exploration_time_s"],

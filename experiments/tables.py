@@ -35,6 +35,8 @@ from common import (
 
 from recon_jax.errors import UserError
 
+PROGRESS_EVERY_S = 30.0
+
 
 def add_table_args(p, *, methods_default: str) -> None:
     add_run_args(p, worlds=25)
@@ -95,7 +97,7 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
     import jax
 
     from recon_jax import baselines as B
-    from recon_jax.episodes import EpisodeSpec, json_ready
+    from recon_jax.episodes import EpisodeSpec, json_ready, progress_log
 
     check_run_args(args)
     if args.goals < 1:
@@ -150,7 +152,12 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
             for m in pending:
                 t0 = time.monotonic()
                 say(name, f"{tag}: {m.name} ...")
-                opts = {"worlds": list(idx), "families": list(ep.worlds.family)}
+                # A line every PROGRESS_EVERY_S wall seconds: a method at the paper's scale
+                # runs for minutes on a GPU and much longer on a CPU.
+                line = lambda text, head=f"{tag}: {m.name}": say(name, f"{head}: {text}")
+                progress = progress_log(cfg, len(idx), line, PROGRESS_EVERY_S)
+                opts = {"worlds": list(idx), "families": list(ep.worlds.family),
+                        "progress": progress}  # fmt: skip
                 res = m.run(ep.env, agents[m.bottleneck], cfg, key, ep.starts, ep.goals, maps,
                             options=opts)  # fmt: skip
                 rows = [{**json_ready(r)[0], "goal_distance_arg": spec.world_goal_distance(i)}

@@ -96,9 +96,11 @@ def test_every_method_yields_the_same_sane_result_dicts(setup, all_results):
     # PPO trained (both RL methods log one update per rollout) with finite losses and rewards.
     log = all_results.pop("_ppo_log")
     assert len(log) >= 2 and all(np.isfinite([e["loss"], e["reward"]]).all() for e in log)
-    # The graph methods report every cycle of both phases to options["progress"].
+    # Every method reports each cycle of both phases to options["progress"]: ANS replans and
+    # PPO rolls out every 4 control steps here, one cycle of H = 4 (common.step_progress).
+    assert CFG.horizon == 4
     progress = all_results.pop("_progress")
-    for name in ("recon", "ecr", "ving", "reactive", "vanilla_sampling"):
+    for name in METHODS:
         for phase, cycles in (("explore", CFG.max_cycles), ("navigate", CFG.nav_max_cycles)):
             seen = [c for n, ph, c in progress if n == name and ph == phase]
             assert seen and seen == list(range(1, len(seen) + 1)) and len(seen) <= cycles
@@ -201,3 +203,19 @@ def test_wavefront_and_depth_mapping():
     assert (grid[8, 8:14] == ans.FREE).all()  # in front of the robot, up to the wall
     assert (grid[:, :8] == ans.UNKNOWN).all()  # behind the robot: never seen
     assert (grid == ans.OCC).sum() >= 8  # the wall seen across the 90 deg field of view
+
+
+def test_step_progress_counts_whole_cycles_up_to_the_limit():
+    from recon_jax.baselines.common import step_progress
+
+    seen = []
+    opts = {"progress": lambda phase, c, s, out: seen.append((phase, c, s.done.tolist(), out))}
+    report = step_progress(opts, "explore", CFG)  # H = 4 steps, 4 cycles in 4 s
+    for steps in (3, 4, 10, 16, 20):  # 20: a last chunk past the limit reads as the limit
+        report(steps, np.array([steps >= 10, False]))
+    assert [c for _, c, _, _ in seen] == [0, 1, 2, 4, 4]
+    assert seen[2] == ("explore", 2, [True, False], None)
+    nav = step_progress(opts, "navigate", CFG)  # 3 s: 3 cycles
+    nav(40, np.zeros(2, bool))
+    assert seen[-1][:2] == ("navigate", CFG.nav_max_cycles) and CFG.nav_max_cycles == 3
+    step_progress({}, "explore", CFG)(4, np.zeros(2, bool))  # no log: nothing to call

@@ -35,6 +35,7 @@ from recon_jax.baselines.common import (
     explore_limit_steps,
     nav_limit_steps,
     score_episodes,
+    step_progress,
     trajectories_from,
 )
 from recon_jax.errors import UserError
@@ -218,7 +219,7 @@ def _bearings(env):
     return jnp.asarray(b, jnp.float32), jnp.asarray(c, jnp.float32)
 
 
-def _phase(env, acfg, agent, p, key, starts, goals, s0, origin, limit, nav):
+def _phase(env, acfg, agent, p, key, starts, goals, s0, origin, limit, nav, report):
     bearings, cosines = _bearings(env)
     origin_t = tuple(float(v) for v in np.asarray(origin))
     cyc = ER.env_jit(
@@ -234,10 +235,11 @@ def _phase(env, acfg, agent, p, key, starts, goals, s0, origin, limit, nav):
     s = s0.replace(env=env_state, obs=obs, goal=goal, pose=jnp.asarray(starts, jnp.float32),
                    done=jnp.zeros(n, bool), steps=jnp.zeros(n, jnp.int32), key=key)  # fmt: skip
     poses, moving = [], []
-    for _ in range(math.ceil(limit / acfg.replan_every)):
+    for i in range(math.ceil(limit / acfg.replan_every)):
         s, (ps, mv) = cyc(agent, p, s)
         poses.append(ps)
         moving.append(mv)
+        report((i + 1) * acfg.replan_every, s.done)
         if bool(jnp.all(s.done)):
             break
     return s, trajectories_from(starts, poses, moving), np.minimum(np.asarray(s.steps), limit)
@@ -257,11 +259,13 @@ def run_ans(env, agent, cfg, key, starts, goals, maps, *, params=None, options=N
                   goal_xy=jnp.zeros((n, 2), jnp.float32), **none)  # fmt: skip
     k_ex, k_nav = jax.random.split(key)
     ex, ex_traj, ex_steps = _phase(
-        env, acfg, agent, p, k_ex, starts, goals, s0, origin, explore_limit_steps(cfg), False
-    )
+        env, acfg, agent, p, k_ex, starts, goals, s0, origin, explore_limit_steps(cfg), False,
+        step_progress(options, "explore", cfg),
+    )  # fmt: skip
     _, nav_traj, nav_steps = _phase(
-        env, acfg, agent, p, k_nav, starts, goals, ex, origin, nav_limit_steps(cfg), True
-    )
+        env, acfg, agent, p, k_nav, starts, goals, ex, origin, nav_limit_steps(cfg), True,
+        step_progress(options, "navigate", cfg),
+    )  # fmt: skip
     if "maps_out" in options:
         options["maps_out"].append(np.asarray(ex.grid))
     return score_episodes(

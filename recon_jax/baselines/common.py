@@ -10,13 +10,15 @@ the same ExploreConfig time limits and control rate, and the same scoring (`scor
 so that Table 1 compares like with like. The result keys are exactly those of
 navigate.run_episodes (plus "method"); methods without a topological graph report
 graph_nodes = 0 and graph = None. options may hold "worlds" and "families" (labels for the
-results), "progress" (episodes.progress_log: the graph methods report their cycles to it) and
-method-specific entries (ppo: "log", a list that collects its training updates).
+results), "progress" (episodes.progress_log: every method reports to it, in Alg. 1 cycles of
+H control steps, step_progress) and method-specific entries (ppo: "log", a list that
+collects its training updates).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import types
 from collections.abc import Callable
 
 import jax
@@ -71,6 +73,23 @@ def explore_limit_steps(cfg: ExploreConfig) -> int:
 
 def nav_limit_steps(cfg: ExploreConfig) -> int:
     return cfg.nav_max_cycles * cfg.horizon
+
+
+def step_progress(options, phase: str, cfg: ExploreConfig):
+    """options["progress"] (episodes.progress_log) for a method that steps in chunks of control
+    steps rather than Alg. 1 cycles (ANS's replanning interval, PPO's rollouts): returns
+    report(steps_done, done [N]) that hands the progress log the whole cycles those steps amount
+    to (at most the phase's limit), so every method's lines read alike. A no-op without one."""
+    log = (options or {}).get("progress")
+    if log is None:
+        return lambda steps_done, done: None
+    limit = cfg.max_cycles if phase == "explore" else cfg.nav_max_cycles
+
+    def report(steps_done, done):
+        cycles = min(int(steps_done) // cfg.horizon, limit)
+        log(phase, cycles, types.SimpleNamespace(done=done), None)
+
+    return report
 
 
 def score_episodes(

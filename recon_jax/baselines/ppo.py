@@ -39,6 +39,7 @@ from recon_jax.baselines.common import (
     explore_limit_steps,
     nav_limit_steps,
     score_episodes,
+    step_progress,
     trajectories_from,
 )
 
@@ -248,8 +249,11 @@ def make_update(pcfg: PPOConfig):
     return update
 
 
-def _drive(env, agent, ps, p, key, starts, goals, kind, pcfg, limit_steps, train, update=None):
-    """Runs the policy (training it when `train`) until every world stops or the step limit."""
+def _drive(
+    env, agent, ps, p, key, starts, goals, kind, pcfg, limit_steps, train, update=None, report=None
+):
+    """Runs the policy (training it when `train`) until every world stops or the step limit;
+    report(steps done, done [N]) after each rollout (common.step_progress)."""
     n = len(starts)
     k_reset, k_run = jax.random.split(key)
     env_state, obs, goal = ER.start_episode(env, k_reset, starts, goals)
@@ -260,8 +264,10 @@ def _drive(env, agent, ps, p, key, starts, goals, kind, pcfg, limit_steps, train
         lambda: jax.jit(make_rollout(env, kind, pcfg.rollout_steps, greedy=not train)),
     )
     poses, moving, log = [], [], []
-    for _ in range(math.ceil(limit_steps / pcfg.rollout_steps)):
+    for i in range(math.ceil(limit_steps / pcfg.rollout_steps)):
         carry, traj, last = roll(agent, ps, p, carry)
+        if report is not None:
+            report((i + 1) * pcfg.rollout_steps, ~carry[3])
         poses.append(np.moveaxis(np.asarray(traj["pose"]), 0, 1))
         moving.append(np.moveaxis(np.asarray(traj["alive"]), 0, 1))
         if train:
@@ -287,11 +293,13 @@ def run_rl(kind, env, agent, cfg, key, starts, goals, maps, *, params=None, opti
     ps = init_ppo(k_init, feat_dim + m.cfg.latent_dim, feat_dim, pcfg, residual=kind == "infobot")
     update = ER.env_jit(env, ("ppo_update", pcfg), lambda: jax.jit(make_update(pcfg)))
     ps, ex_traj, ex_steps, log = _drive(
-        env, agent, ps, p, k_exp, starts, goals, kind, pcfg, explore_limit_steps(cfg), True, update
-    )
+        env, agent, ps, p, k_exp, starts, goals, kind, pcfg, explore_limit_steps(cfg), True,
+        update, step_progress(options, "explore", cfg),
+    )  # fmt: skip
     _, nav_traj, nav_steps, _ = _drive(
-        env, agent, ps, p, k_nav, starts, goals, kind, pcfg, nav_limit_steps(cfg), False
-    )
+        env, agent, ps, p, k_nav, starts, goals, kind, pcfg, nav_limit_steps(cfg), False,
+        report=step_progress(options, "navigate", cfg),
+    )  # fmt: skip
     if "log" in options:
         options["log"].extend(log)
     return score_episodes(
