@@ -1,7 +1,7 @@
 #!/bin/bash
 # Carry compiled kernels from one fresh GPU machine to the next. Every device call may land on a
 # bare machine, and a large share of a 600 s call goes on compiling: Warp builds its CUDA
-# kernels once per machine (~100-140 s on the first env step, BENCHMARKS.md "Simulator"), and
+# kernels once per machine (108-139 s of the first env step, BENCHMARKS.md "Simulator"), and
 # XLA compiles each program (the 160x120 exploration cycle: 114 s at 256 worlds). Both keep
 # caches on disk, so the scripts that run on the GPU save them to $OUT at the end and restore
 # them at the start from CACHE_DIR (default .gpu_cache/, git-ignored: copy the fetched files
@@ -12,7 +12,7 @@
 #
 # Warp's cache holds sm_90 binaries, good on an H100 and an H200 alike; XLA's is keyed by the
 # device kind and the jax version, so it helps only on the same card model (a stale entry is
-# never used, only ignored). An archive over MAX_MB (default 15: the device returns files of up
+# never used, only ignored). What restoring saves has not been measured yet. An archive over MAX_MB (default 15: the device returns files of up
 # to 16 MB) is not written; the script says so and the run's other outputs are kept.
 set -u
 CACHE_DIR=${CACHE_DIR:-.gpu_cache}
