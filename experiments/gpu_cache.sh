@@ -12,8 +12,9 @@
 #
 # Warp's cache holds sm_90 binaries, good on an H100 and an H200 alike; XLA's is keyed by the
 # device kind and the jax version, so it helps only on the same card model (a stale entry is
-# never used, only ignored). What restoring saves has not been measured yet. An archive over MAX_MB (default 15: the device returns files of up
-# to 16 MB) is not written; the script says so and the run's other outputs are kept.
+# never used, only ignored). What restoring saves has not been measured yet. An archive over
+# MAX_MB (default 15: the device returns files of up to 16 MB) is not written; the script says
+# so and the run's other outputs are kept.
 set -u
 CACHE_DIR=${CACHE_DIR:-.gpu_cache}
 WARP_DIR=${WARP_CACHE_PATH:-$HOME/.cache/warp}
