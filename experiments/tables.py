@@ -169,21 +169,35 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
                                            "wall_s": wall, "device": device_line()})  # fmt: skip
                 ok = np.mean([r["success"] for r in rows])
                 say(name, f"{tag}: {m.name} done in {wall:.0f} s, nav success {ok:.2f}")
-    rows = [
-        r
+    saved = {
+        (m.name, group, c): store.load(f"{m.name}_{group}_c{c:03d}")
         for group, _ in groups
         for c in range(len(chunks))
         for m in methods
-        for r in store.load(f"{m.name}_{group}_c{c:03d}")["rows"]
-    ]
+    }
+    rows = [r for chunk in saved.values() for r in chunk["rows"]]
+    # Chunks of one table may come from different machines (a run resumed elsewhere): each
+    # method's devices, from its chunks (chunks saved before they recorded one read "unknown").
+    devices = {m.name: sorted({ch.get("device", "unknown") for (mn, _, _), ch in saved.items()
+                               if mn == m.name}) for m in methods}  # fmt: skip
     write_table_outputs(args.out, name, title, rows, [m.name for m in methods], distances,
-                        paper, skipped, settings)  # fmt: skip
+                        paper, skipped, settings, devices)  # fmt: skip
     say(name, f"wrote {args.out}/results.json, {name}.md, {name}_per_env.png "
               f"({time.monotonic() - t_start:.0f} s)")  # fmt: skip
     return 0
 
 
-def write_table_outputs(out, name, title, rows, methods, distances, paper, skipped, settings):
+def device_note(devices: dict[str, list[str]]) -> str:
+    """'Device: X.' when every method ran on X, else 'Devices: m1: X; m2: X, Y.'"""
+    every = sorted({d for ds in devices.values() for d in ds})
+    if len(every) == 1:
+        return f"Device: {every[0]}."
+    return "Devices: " + "; ".join(f"{m}: {', '.join(ds)}" for m, ds in devices.items()) + "."
+
+
+def write_table_outputs(
+    out, name, title, rows, methods, distances, paper, skipped, settings, devices
+):
     out = Path(out)
     rows = [with_target(r) for r in rows]
     summary = {m: summarize([r for r in rows if r["method"] == m]) for m in methods}
@@ -195,15 +209,15 @@ def write_table_outputs(out, name, title, rows, methods, distances, paper, skipp
     from recon_jax.baselines import METHODS
 
     write_json(out / "results.json", {
-        "device": device_line(), "settings": settings, "methods": methods,
+        "device": device_line(), "devices": devices, "settings": settings, "methods": methods,
         "goal_distances_m": distances, "summary": summary, "by_distance": by_dist,
         "paper": {m: paper.get(m) for m in methods}, "skipped": skipped, "rows": rows,
         "descriptions": {m: METHODS[m].description for m in methods},
     })  # fmt: skip
     lines = [f"# {title}", "",
              f"{len(distances)} goal distances ({', '.join(f'{d:g}' for d in distances)} m), "
-             f"95% bootstrap CIs in brackets, paper numbers from the RECON paper. Device: "
-             f"{device_line()}.", "",
+             f"95% bootstrap CIs in brackets, paper numbers from the RECON paper. "
+             f"{device_note(devices)}", "",
              "Found: exploration reached the goal; Success: navigation reached it again.", "",
              "| Method | n | Found | Success | Expl. time | Expl. (paper) | Nav. time "
              "| Nav. (paper) | SCT | SCT (paper) |",

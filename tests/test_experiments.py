@@ -87,6 +87,8 @@ def test_table1_outputs_resume_and_settings_check(ckpt, tmp_path, monkeypatch, c
     assert table1.main([*argv, "--methods", "recon,vanilla_sampling"]) == 0
     log = capsys.readouterr().out
     assert "device cpu" in log and "SKIP vanilla_sampling" in log
+    # Progress from the method's cycles (the first line at cycle 1, the last at the limit).
+    assert "recon: explore: cycle 1/3, " in log and "recon: navigate: cycle 1/1, " in log
     res = json.loads((out / "results.json").read_text())
     assert res["methods"] == ["recon"] and "vanilla_sampling" in res["skipped"]
     rows = res["rows"]
@@ -127,6 +129,18 @@ def test_table1_outputs_resume_and_settings_check(ckpt, tmp_path, monkeypatch, c
     assert table1.main([*argv, "--methods", "recon,ecr"]) == 0
     assert "done, skipped" in capsys.readouterr().out
     assert json.loads((out / "results.json").read_text())["rows"] == res2["rows"]
+    assert "Device: cpu (" in (out / "table1.md").read_text()
+    # A chunk from another machine: the table names each method's devices.
+    ecr_chunk = out / "chunks" / "ecr_d10_c000.json"
+    saved = json.loads(ecr_chunk.read_text())
+    saved["payload"]["device"] = "gpu (NVIDIA H100 80GB HBM3, 1 device(s))"
+    ecr_chunk.write_text(json.dumps(saved))
+    assert table1.main([*argv, "--methods", "recon,ecr"]) == 0
+    res3 = json.loads((out / "results.json").read_text())
+    assert res3["devices"]["ecr"] == ["gpu (NVIDIA H100 80GB HBM3, 1 device(s))"]
+    assert res3["devices"]["recon"][0].startswith("cpu (")
+    md = (out / "table1.md").read_text()
+    assert "Devices: recon: cpu (" in md and "; ecr: gpu (NVIDIA H100 80GB HBM3" in md
     # Other flags than the chunks were run with: refused, naming the file and the flag.
     with pytest.raises(UserError, match=r"recon_d10_c000.json: ran with max_minutes=0.1"):
         table1.main([*argv, "--methods", "recon", "--max-minutes", "0.2"])
