@@ -27,6 +27,11 @@
 # PARALLEL=2 on the same 2 cores, the same settings, the four methods in one call: 485 s
 # (against 673 s one at a time), Table 2 built; with DEADLINE=100 both running methods were
 # cut and reported as cut.
+# Why a GPU: on the 2-core CPU the same chunk (vanilla_sampling, 100 worlds, --no-finetune,
+# session 19) compiled in ~1.5 min, then ran 8 exploration cycles a minute while the graphs
+# were small and 1.3 a minute by cycle 110 (association grows with the graph), reaching cycle
+# 118 of 360 after 46 min (part of it sharing the cores with a second method): several hours
+# a method, against 170-246 s on an H100.
 # Rechecked after session 17's module split (session 18, 2-core CPU): METHODS=vanilla_sampling,
 # ving,infobot,ppo_rnd,ans PARALLEL=5 GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25: all five finished
 # in 392 s, Table 1 built.
