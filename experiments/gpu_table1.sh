@@ -31,7 +31,9 @@
 # session 19) compiled in ~1.5 min, then ran 8 exploration cycles a minute while the graphs
 # were small and 1.3 a minute by cycle 110 (association grows with the graph), reaching cycle
 # 118 of 360 after 46 min (part of it sharing the cores with a second method): several hours
-# a method, against 170-246 s on an H100.
+# a method, against 170-246 s on an H100. (That day the same CPU ran `bench_train.py --width
+# 0.25 --batch-sizes 32` at 199 samples/s against the 417 of BENCHMARKS.md: a slow day, but
+# twice the speed is still hours.)
 # Rechecked after session 17's module split (session 18, 2-core CPU): METHODS=vanilla_sampling,
 # ving,infobot,ppo_rnd,ans PARALLEL=5 GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25: all five finished
 # in 392 s, Table 1 built.
