@@ -37,7 +37,8 @@
 # PARALLEL on the H100 (session 20): vanilla_sampling, ving and infobot at once, DEADLINE=500,
 # were all cut at 485 s at exploration cycles 208, 205 and 246 of 360 (about 40 cycles per 30 s
 # each once compiled); recon alone took 246 s in all. Within one ~540 s call, run methods one
-# at a time (PARALLEL=1): two can finish, three at once finish none.
+# at a time (PARALLEL=1, the default): session 15's first call finished recon and reactive
+# that way in 433 s; three at once finished none.
 # Rechecked after session 17's module split (session 18, 2-core CPU): METHODS=vanilla_sampling,
 # ving,infobot,ppo_rnd,ans PARALLEL=5 GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25: all five finished
 # in 392 s, Table 1 built.
