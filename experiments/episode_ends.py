@@ -93,7 +93,9 @@ def plot(rows: list[dict], rep: dict, path: Path) -> None:
         a1.bar(list(rep), vals, bottom=bottom, label=k)
         bottom += vals
     a1.set_ylabel("share of episodes")
-    a1.legend(fontsize=8, loc="upper right")
+    # Eight method names side by side overlap unless turned.
+    a1.tick_params(axis="x", labelrotation=30)
+    a1.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     a1.set_title("how exploration ended")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
