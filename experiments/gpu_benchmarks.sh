@@ -45,8 +45,7 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 # A section rerun on the same machine (after a cut run) reuses what finished compiling.
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/recon_jax_cache}
 # Kernels compiled on an earlier machine (Warp's and XLA's caches, carried in .gpu_cache/;
-# experiments/gpu_cache.sh says how), so a fresh machine need not rebuild them (saving not
-# measured yet).
+# experiments/gpu_cache.sh says how), so a fresh machine need not rebuild them.
 bash experiments/gpu_cache.sh restore | tee -a "$OUT/device.txt"
 run() {  # name, command...
   local name=$1

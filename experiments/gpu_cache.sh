@@ -12,9 +12,14 @@
 #
 # Warp's cache holds sm_90 binaries, good on an H100 and an H200 alike; XLA's is keyed by the
 # device kind and the jax version, so it helps only on the same card model (a stale entry is
-# never used, only ignored). What restoring saves has not been measured yet. An archive over
-# MAX_MB (default 15: the device returns files of up to 16 MB) is not written; the script says
-# so and the run's other outputs are kept.
+# never used, only ignored). Measured (session 21, H100): with the restored Warp cache all 40
+# of a Table 1 method's Warp modules loaded from it, where a cold machine compiled 34 of them
+# (187 s summed, session 20, three processes at once); the XLA cache's saving is not
+# separated. The device carries at most 64 MiB with the working tree (~11 MB), so carry
+# .gpu_cache (~19 MB) in a call of its own, e.g. `bash experiments/gpu_cache.sh restore` as
+# the first call: the caches land outside the working tree and last as long as the machine.
+# An archive over MAX_MB (default 15: the device returns files of up to 16 MB) is not written;
+# the script says so and the run's other outputs are kept.
 set -u
 CACHE_DIR=${CACHE_DIR:-.gpu_cache}
 WARP_DIR=${WARP_CACHE_PATH:-$HOME/.cache/warp}

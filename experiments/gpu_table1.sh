@@ -11,16 +11,24 @@
 #
 #   OUT=out METHODS=recon,ecr EXTRA=--no-finetune bash experiments/gpu_table1.sh
 #   OUT=out PARALLEL=3 bash experiments/gpu_table1.sh   # three methods at a time
-#   # resuming on a fresh machine: WORK in the repository (tracked, or carried), e.g. the
-#   # session-15 run, which has recon, ecr and reactive:
-#   OUT=out WORK=docs/gpu_runs/table1_s15 METHODS=ving,vanilla_sampling,infobot \
+#   # resuming a run kept in the repository: SEED names it, its chunks are copied into WORK
+#   # (outside the repository, default /tmp/table1_gpu) and skipped:
+#   OUT=out SEED=docs/gpu_runs/table1_s15 METHODS=ving,vanilla_sampling \
 #       EXTRA=--no-finetune bash experiments/gpu_table1.sh
+# Why WORK stays outside the repository: each device call gets a fresh copy of the working
+# tree, so files a call wrote there are gone by the next call, even on the same warm machine
+# (session 21: WORK=docs/gpu_runs/table1_s15 lost the first call's two new chunks; the
+# archive in $OUT still had them). /tmp lasts as long as the machine. SEED checked on the 2-core
+# CPU (session 21): a GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25 recon run (444 s) as the seed, then
+# METHODS=recon with SEED= and a new WORK: "seeded ... 1 chunks", skipped, 17 s.
 #
 # Needs MuJoCo, MJX, Warp and Grain (device image: ../shared/tools/device-wheels, then
 # PYTHONPATH=/tmp/site:$PWD). EXTRA passes more table1.py flags (e.g. --no-finetune); a chunk
 # refuses to resume under other flags. Runtime on an H100 (session 15, 100 worlds, 30 + 5
 # simulated minutes, --no-finetune, the shipped 64x48 models): recon 246 s, reactive 170 s,
-# ecr 219 s per method, env build and compilation included (docs/RESULTS.md section 3c).
+# ecr 219 s per method, env build and compilation included; session 21, kernel caches
+# restored: vanilla_sampling 199 s, ving 175 s, infobot 161 s, ppo_rnd 162 s, ans 232 s
+# (docs/RESULTS.md section 3c). A ~560 s call fits three methods one after another.
 # Checked end to end on the 2-core CPU with `GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25
 # METHODS=recon,reactive` (290 s), then resumed with METHODS=ecr,vanilla_sampling (383 s,
 # Table 2 built from the four methods' chunks) and with METHODS=recon (17 s: all skipped).
@@ -52,7 +60,14 @@ MINUTES=${MINUTES:-30}
 NAV=${NAV:-5}
 DEADLINE=${DEADLINE:-560}
 EXTRA=${EXTRA:-}
-mkdir -p "$OUT" "$WORK"
+SEED=${SEED:-}
+mkdir -p "$OUT" "$WORK/chunks"
+if [ -n "$SEED" ]; then
+  # cp -n: a chunk this machine already finished is not replaced by the seed's copy.
+  cp -n "$SEED"/chunks/*.json "$WORK/chunks/" 2>/dev/null
+  [ -f "$SEED/table1_gpu.log" ] && cp -n "$SEED/table1_gpu.log" "$WORK/"
+  echo "seeded $WORK from $SEED: $(ls "$WORK/chunks" | wc -l) chunks"
+fi
 LOG="$WORK/table1_gpu.log"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 # JAX's persistent compilation cache: a method rerun on the same machine after a cut (and the

@@ -20,9 +20,10 @@ OUT/results.json (settings, per-method and per-distance summaries with CIs, ever
 OUT/table1.md (ours beside the paper's numbers, mm:ss) and OUT/table1_per_env.png (exploration
 and navigation time per scene family, failures hatched, like the paper's appendix figure).
 
-Runtime: GPU (one H100, session 15): 100 worlds in one chunk per method (--mix-distances
---goals 25 --worlds 100 --no-finetune, via experiments/gpu_table1.sh): recon 246 s, reactive
-170 s, ecr 219 s, env build and compilation included (docs/RESULTS.md section 3c).
+Runtime: GPU (one H100, sessions 15 and 21): 100 worlds in one chunk per method
+(--mix-distances --goals 25 --worlds 100 --no-finetune, via experiments/gpu_table1.sh): recon
+246 s, reactive 170 s, ecr 219 s, vanilla_sampling 199 s, ving 175 s, infobot 161 s, ppo_rnd
+162 s, ans 232 s, env build and compilation included (docs/RESULTS.md section 3c).
 CPU (2 cores shared with other jobs, load ~9; the small command above, untrained 64x48
 width-0.25 checkpoint, 7 methods, vanilla skipped): 278 s wall, of
 which 24-55 s per method (mostly compilation: each method's cycle compiles once per env).

@@ -14,9 +14,9 @@ with a message (and noted in table2.md). Defaults as table1.py (held-out split, 
 Produces OUT/chunks/*.json (resumable), OUT/results.json, OUT/table2.md (ours beside the
 paper's Table 2) and OUT/table2_per_env.png.
 
-Runtime: GPU: not yet run as such; its methods are Table 1's, and experiments/gpu_table1.sh
-builds it from their chunks (recon, reactive and ecr ran on an H100, 170-246 s each; vanilla
-sampling not yet). CPU (2 cores shared with other jobs, load ~9; the small command
+Runtime: GPU: its methods are Table 1's, so experiments/gpu_table1.sh builds it from copies
+of their chunks (one H100, 100 worlds per method: recon 246 s, reactive 170 s, ecr 219 s,
+vanilla_sampling 199 s; docs/gpu_runs/table1_s15/table2/, docs/RESULTS.md section 3c). CPU (2 cores shared with other jobs, load ~9; the small command
 above, untrained 64x48 width-0.25 checkpoint): 101 s wall (recon 55 s, reactive 30 s).
 """
 

@@ -157,3 +157,16 @@ def test_fisheye_rays():
     edge = r.reshape(48, 64, 3)[24, 0]  # left edge pixel centre, half a pixel inside
     angle = np.degrees(np.arccos(-edge[2]))
     assert abs(angle - 85.0 * (31.5 / 32)) < 0.1 and edge[0] < 0
+
+
+def test_only_the_solver_iteration_warnings_are_silenced(env):
+    # The low iteration limits are deliberate (mjcf.py); buffer overflows must still be printed.
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    mask = int(env.m.opt._impl.warn_overflow)
+    assert mask & int(OverflowType.ITERATIONS) == 0
+    assert mask & int(OverflowType.LS_ITERATIONS) == 0
+    quiet = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    assert mask == int(OverflowType.ALL) & ~quiet
+    for kept in (OverflowType.NEFC, OverflowType.NARROWPHASE, OverflowType.BROADPHASE):
+        assert mask & int(kept)

@@ -124,6 +124,22 @@ class EnvState:
     cmd_trail: jax.Array
 
 
+def _quiet_solver_limits(m):
+    """MuJoCo Warp prints a line (and a second on how to silence it) every step in which a
+    world's solver or line search hits its iteration limit. Our limits (mjcf.py: 4 and 6) are
+    set low on purpose, for speed, so hitting them is expected; on the H100 Table 1 runs the
+    lines were 90-99% of a method's log (4,433 pairs in one InfoBot run). Only those two
+    warnings are turned off: the others (contact or constraint buffers overflowing) stay on,
+    because they mean lost physics."""
+    impl = getattr(m.opt, "_impl", None)
+    if impl is None or not hasattr(impl, "warn_overflow"):
+        return m  # impl="jax": no such printing
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    mask = int(impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    return m.tree_replace({"opt._impl.warn_overflow": mask})
+
+
 def wrap_angle(a):
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
@@ -172,7 +188,7 @@ class BatchedEnv:
         gid = lambda name: mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
         self.floor_geom, self.sky_geom = gid("floor"), gid("sky")
         self.slot_geoms = np.array([gid(f"g{s}") for s in range(worlds.pool.n_slots)])
-        self.m = mjx.put_model(mjm, impl=cfg.impl)
+        self.m = _quiet_solver_limits(mjx.put_model(mjm, impl=cfg.impl))
         axes = jax.tree.map(lambda _: None, self.m)
         self._in_axes = axes.tree_replace({f: 0 for f in _MODEL_FIELDS})
         self.rc = mjx.create_render_context(
