@@ -17,8 +17,10 @@
 # into $OUT/gpu_sec5.tar.gz (unpacks to gpu_sec5/: per section results.json, the .md table, the
 # picture, chunks and log). Needs MuJoCo, MJX, Warp and Grain (device image:
 # ../shared/tools/device-wheels, then PYTHONPATH=/tmp/site:$PWD).
-# Checked end to end on the 2-core CPU (session 21) with `WORLDS=2 MINUTES_COV=0.25 MINUTES=0.5
-# NAV=0.25 bash experiments/gpu_sec5.sh coverage nonstationary`; runtime on the GPU not yet
+# Checked end to end on the 2-core CPU (session 21, the shipped model): `WORLDS=2 MINUTES_COV=0.25
+# MINUTES=0.5 NAV=0.25 bash experiments/gpu_sec5.sh coverage nonstationary` took 133 s (coverage
+# 33 s, nonstationary 98 s, both finished, the archive written); the same with SEED= the
+# unpacked archive and a new WORK skipped both chunks, 11 s. Runtime on the GPU not yet
 # measured (the CPU runs of docs/RESULTS.md sections 2 and 3: 32 worlds, 8-9 min each).
 set -u
 OUT=${OUT:-gpu_sec5_out}
