@@ -16,8 +16,9 @@ paper's Table 2) and OUT/table2_per_env.png.
 
 Runtime: GPU: its methods are Table 1's, so experiments/gpu_table1.sh builds it from copies
 of their chunks (one H100, 100 worlds per method: recon 246 s, reactive 170 s, ecr 219 s,
-vanilla_sampling 199 s; docs/gpu_runs/table1_s15/table2/, docs/RESULTS.md section 3c). CPU (2 cores shared with other jobs, load ~9; the small command
-above, untrained 64x48 width-0.25 checkpoint): 101 s wall (recon 55 s, reactive 30 s).
+vanilla_sampling 199 s; docs/gpu_runs/table1_s15/table2/, docs/RESULTS.md section 3c).
+CPU (2 cores shared with other jobs, load ~9; the small command above, untrained 64x48
+width-0.25 checkpoint): 101 s wall (recon 55 s, reactive 30 s).
 """
 
 from __future__ import annotations
