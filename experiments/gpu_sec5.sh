@@ -20,13 +20,19 @@
 # Checked end to end on the 2-core CPU (session 21, the shipped model): `WORLDS=2 MINUTES_COV=0.25
 # MINUTES=0.5 NAV=0.25 bash experiments/gpu_sec5.sh coverage nonstationary` took 133 s (coverage
 # 33 s, nonstationary 98 s, both finished, the archive written); the same with SEED= the
-# unpacked archive and a new WORK skipped both chunks, 11 s. Runtime on the GPU not yet
-# measured (the CPU runs of docs/RESULTS.md sections 2 and 3: 32 worlds, 8-9 min each).
+# unpacked archive and a new WORK skipped both chunks, 11 s; with CHUNK=1 (two chunks each,
+# each chunk building its own env) 306 s, coverage 64 s and nonstationary 242 s; on the GPU the
+# second chunk's compile should come from JAX's persistent cache (same shapes), not measured.
+# Runtime on the GPU not yet measured (the CPU runs of docs/RESULTS.md sections 2 and 3: 32
+# worlds, 8-9 min each).
 set -u
 OUT=${OUT:-gpu_sec5_out}
 WORK=${WORK:-/tmp/gpu_sec5}
 SEED=${SEED:-}
 WORLDS=${WORLDS:-100}
+# Worlds per chunk: a chunk is what a cut loses. The non-stationary chunk explores for MINUTES,
+# then navigates once per condition (six times); 100 worlds in one chunk could outlast a call.
+CHUNK=${CHUNK:-50}
 MINUTES_COV=${MINUTES_COV:-5}
 MINUTES=${MINUTES:-30}
 NAV=${NAV:-5}
@@ -40,7 +46,7 @@ mkdir -p "$OUT" "$WORK"
 LOG="$WORK/gpu_sec5.log"
 bash experiments/gpu_cache.sh restore | tee -a "$LOG"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee -a "$LOG"
-echo "== $(date -u +%FT%TZ) sections ${*:-none}, $WORLDS worlds" | tee -a "$LOG"
+echo "== $(date -u +%FT%TZ) sections ${*:-none}, $WORLDS worlds in chunks of $CHUNK" | tee -a "$LOG"
 for section in "$@"; do
   dir="$WORK/$section"
   mkdir -p "$dir/chunks"
@@ -56,10 +62,10 @@ for section in "$@"; do
   case $section in
     coverage)
       cmd=(python experiments/coverage.py --checkpoint "$CKPT" --out "$dir"
-           --num-worlds "$WORLDS" --worlds "$WORLDS" --minutes "$MINUTES_COV") ;;
+           --num-worlds "$WORLDS" --worlds "$CHUNK" --minutes "$MINUTES_COV") ;;
     nonstationary)
       cmd=(python experiments/nonstationary.py --checkpoint "$CKPT" --out "$dir"
-           --num-worlds "$WORLDS" --worlds "$WORLDS" --max-minutes "$MINUTES"
+           --num-worlds "$WORLDS" --worlds "$CHUNK" --max-minutes "$MINUTES"
            --nav-max-minutes "$NAV" --no-finetune) ;;
     *) echo "== unknown section $section (coverage, nonstationary)" | tee -a "$LOG"; continue ;;
   esac
