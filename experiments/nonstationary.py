@@ -54,66 +54,13 @@ from recon_jax.errors import UserError
 UNCHANGED = "unchanged"
 
 
-def start_under(env):
-    """jitted (key, starts [N, 3], goal poses [N, 3], fields) -> (env_state, obs, goal images):
-    robots in the worlds of `fields`, goal photos from the ORIGINAL worlds."""
-    import jax
-
-    from recon_jax.explore_run import env_jit
-
-    def make():
-        def start(k, s, g, fields):
-            st = env.reset(k, s, fields=fields)
-            return st, env.observe(st), env.goal_images(None, g)
-
-        return jax.jit(start)
-
-    return env_jit(env, "start_under_condition", make)
-
-
-def navigate_under(env, agent, graph, cfg, key, starts, goals, fields):
-    """Alg. 2 as navigate.run_navigation, from a start in the worlds of `fields`. Reuses the
-    env's compiled init_nav / nav_cycle (same cache keys). Returns (NavRun, start obs)."""
-    import jax
-    import jax.numpy as jnp
-
-    from recon_jax import explore_run as ER
-    from recon_jax import navigate as N
-
-    p = cfg.params()
-    k_reset, k_run = jax.random.split(key)
-    start = jnp.asarray(starts, jnp.float32)
-    env_state, obs, goal = start_under(env)(k_reset, start, jnp.asarray(goals, jnp.float32), fields)
-    init_fn = ER.env_jit(
-        env,
-        ("init_nav", cfg),
-        lambda: jax.jit(lambda a, gr, es, o, gl, ps, k: N.init_nav(cfg, a, gr, es, o, gl, ps, k)),
-    )
-    s = init_fn(agent, graph, env_state, obs, goal, start, k_run)
-    step_fn = ER.env_jit(
-        env, ("nav_cycle", cfg), lambda: jax.jit(lambda a, p, s: N.nav_cycle(env, cfg, a, p, s))
-    )
-    pieces = [[np.asarray(start[i])[None]] for i in range(obs.shape[0])]
-    replans = np.zeros(obs.shape[0], int)
-    for _ in range(cfg.nav_max_cycles):
-        s, out = step_fn(agent, p, s)
-        poses, moving = np.asarray(out["poses"]), np.asarray(out["moving"])
-        replans += np.asarray(out["replanned"]) & moving.any(axis=1)
-        for i in range(len(pieces)):
-            pieces[i].append(poses[i][moving[i]])
-        if bool(jnp.all(s.done)):
-            break
-    trajs = [np.concatenate(pc) for pc in pieces]
-    nav = N.NavRun(s, trajs, np.asarray(s.steps), np.asarray(s.done), replans)
-    return nav, np.asarray(obs), np.asarray(goal)
-
-
 def run_chunk(ep, agent, cfg, args, key, conditions):
     """Rows (one per world and condition) and world 0's goal image + start views unchanged and
     under each condition, uint8 [2 + C, H, W, 3]."""
     import jax
 
     from recon_jax import episodes
+    from recon_jax import explore_run as ER
     from recon_jax import navigate as N
     from recon_jax.sim.conditions import apply_condition
     from recon_jax.sim.scenes import occupancy_grid
@@ -132,14 +79,17 @@ def run_chunk(ep, agent, cfg, args, key, conditions):
     rows = [{**base[i], "condition": UNCHANGED, **{k: r[k] for k in keep}}
             for i, r in enumerate(results)]  # fmt: skip
     # What the robot sees at the start, unchanged and under each condition (world 0).
-    _, obs0, goal0 = start_under(ep.env)(k_cond, ep.starts, ep.goals, ep.env.default_fields)
+    _, obs0, goal0 = ER.start_episode(ep.env, k_cond, ep.starts, ep.goals)
     views = [np.asarray(goal0[0]), np.asarray(obs0[0])]
     for ci, name in enumerate(conditions):
         new = apply_condition(ep.worlds, name, args.condition_seed)
-        nav, obs, _ = navigate_under(ep.env, ex.agent, ex.state.graph, cfg,
-                                        jax.random.fold_in(k_cond, ci), ep.starts, ep.goals,
-                                        ep.env.world_fields(new))  # fmt: skip
-        views.append(obs[0])
+        fields = ep.env.world_fields(new)
+        # The same Alg. 2 run as the unchanged one (N.run_navigation), in the changed worlds.
+        nav = N.run_navigation(ep.env, ex.agent, ex.state.graph, cfg,
+                               jax.random.fold_in(k_cond, ci), ep.starts, ep.goals,
+                               fields=fields)  # fmt: skip
+        _, obs, _ = ER.start_episode(ep.env, k_cond, ep.starts, ep.goals, fields)
+        views.append(np.asarray(obs[0]))
         occ, origin, res = occupancy_grid(new, 0.25)
         for i in range(ep.num_worlds):
             t_star = episodes.t_star_windowed(cfg, (occ[i], origin, res), ep.starts[i],

@@ -35,20 +35,35 @@ def env_jit(env, name, make):
     return cache[name]
 
 
-def start_episode(env, key, start_poses, goal_poses):
+def start_episode(env, key, start_poses, goal_poses, fields=None):
     """(env_state, obs [N, h, w, 3], goal images [N, h, w, 3]) with the robots at start_poses
     [N, 3] and the goal photos taken at goal_poses [N, 3]: one jitted call (compiled once per
-    env; an eager MJX-Warp reset + render costs seconds of op-by-op dispatch)."""
+    env; an eager MJX-Warp reset + render costs seconds of op-by-op dispatch).
 
-    def make():
-        def start(k, s, g):
-            st = env.reset(k, s)
-            return st, env.observe(st), env.goal_images(st, g)
+    fields: batched WorldFields (env.world_fields of changed worlds, e.g. a non-stationary
+    condition) to start the robots in; the goal photos are still taken in the env's own
+    worlds, as a user's photo predates the change."""
+    s = jnp.asarray(start_poses, jnp.float32)
+    g = jnp.asarray(goal_poses, jnp.float32)
+    if fields is None:
+
+        def make():
+            def start(k, s, g):
+                st = env.reset(k, s)
+                return st, env.observe(st), env.goal_images(st, g)
+
+            return jax.jit(start)
+
+        return env_jit(env, "start_episode", make)(key, s, g)
+
+    def make_under():
+        def start(k, s, g, fields):
+            st = env.reset(k, s, fields=fields)
+            return st, env.observe(st), env.goal_images(env.reset(k, s), g)
 
         return jax.jit(start)
 
-    fn = env_jit(env, "start_episode", make)
-    return fn(key, jnp.asarray(start_poses, jnp.float32), jnp.asarray(goal_poses, jnp.float32))
+    return env_jit(env, "start_episode_under_fields", make_under)(key, s, g, fields)
 
 
 def record_poses(pieces, poses, moving, stopped) -> None:

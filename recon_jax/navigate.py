@@ -231,15 +231,17 @@ def run_navigation(
     goal_poses,
     params: E.ExploreParams | None = None,
     log=None,
+    fields=None,
 ) -> NavRun:
     """Alg. 2 from start_poses [N, 3] to the goal images of goal_poses with graphs [N, ...].
 
     log(cycle, state, outputs), if given, is called after every cycle (progress displays).
+    fields: changed worlds to drive in (ER.start_episode; the goal photos stay the originals).
     """
     p = cfg.params() if params is None else params
     k_reset, k_run = jax.random.split(key)
     start = jnp.asarray(start_poses, jnp.float32)
-    env_state, obs, goal = ER.start_episode(env, k_reset, start, goal_poses)
+    env_state, obs, goal = ER.start_episode(env, k_reset, start, goal_poses, fields)
     ER.check_resolution(obs, agent)
     init_fn = ER.env_jit(
         env,

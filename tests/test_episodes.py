@@ -14,11 +14,12 @@ from toy_world import OracleModel, PoseStampedEnv
 
 from recon_jax import agent_model as am
 from recon_jax import episodes, viz
+from recon_jax import explore_run as ER
 from recon_jax import graph as G
 from recon_jax import navigate as N
 from recon_jax.config import ModelConfig
 from recon_jax.errors import UserError
-from recon_jax.sim import scenes
+from recon_jax.sim import conditions, scenes
 from recon_jax.sim.env import BatchedEnv, EnvConfig
 
 MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
@@ -54,15 +55,15 @@ def open_ground_run():
     oracle = OracleModel(MCFG, v_max=cfg.max_linear, dt=cfg.dt, w_max=cfg.max_angular)
     occ, origin, res = scenes.occupancy_grid(worlds, 0.25)
     maps = [(occ[i], origin, res) for i in range(2)]
+    stamped = PoseStampedEnv(env)
     out = N.run_episodes(
-        PoseStampedEnv(env), am.split_model(oracle), cfg, jax.random.key(0),
-        worlds.start, worlds.goal, maps,
-    )  # fmt: skip
-    return cfg, worlds, maps, out
+        stamped, am.split_model(oracle), cfg, jax.random.key(0), worlds.start, worlds.goal, maps
+    )
+    return cfg, worlds, maps, out, stamped
 
 
 def test_oracle_reaches_goal_in_open_ground_on_real_env(open_ground_run):
-    cfg, worlds, _, (results, ex, nav) = open_ground_run
+    cfg, worlds, _, (results, ex, nav), _ = open_ground_run
     assert cfg.max_linear == 1.5 and cfg.max_angular == 2.0 and cfg.horizon == 4
     # T* to the 1.5 m success region: 1.5 m at 1.5 m/s = 1 s straight ahead; the left goal
     # adds a quarter turn at 2 rad/s (0.79 s). Lattice resolution 0.25 m: +- 1 cell.
@@ -87,7 +88,7 @@ def test_oracle_reaches_goal_in_open_ground_on_real_env(open_ground_run):
 
 
 def test_graph_nodes_record_the_route(open_ground_run):
-    _, worlds, _, (results, _, _) = open_ground_run
+    _, worlds, _, (results, _, _), _ = open_ground_run
     g = results[0]["graph"]
     nodes, segs = viz.graph_segments(g)
     assert len(nodes) == results[0]["graph_nodes"]
@@ -105,8 +106,33 @@ def test_graph_nodes_record_the_route(open_ground_run):
     assert len(viz.driven_segments(g)) >= n - 1
 
 
+def test_navigation_in_changed_worlds_is_the_same_run(open_ground_run):
+    # nonstationary.py drives Alg. 2 in changed worlds with run_navigation(fields=...). Given
+    # the unchanged worlds' fields it must be the very run without them; under a lighting
+    # change the robot sees other frames, but the goal photos stay the ones taken before.
+    cfg, worlds, _, (_, ex, _), env = open_ground_run
+    key = jax.random.key(7)
+    same = env.env.world_fields(worlds)
+    runs = [
+        N.run_navigation(
+            env, ex.agent, ex.state.graph, cfg, key, worlds.start, worlds.goal, fields=f
+        )  # fmt: skip
+        for f in (None, same)
+    ]
+    for a, b in zip(runs[0].trajectories, runs[1].trajectories, strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(runs[0].steps, runs[1].steps)
+    assert runs[0].stopped.all()
+    dark = env.env.world_fields(conditions.apply_condition(worlds, "twilight"))
+    _, obs, goal = ER.start_episode(env, key, worlds.start, worlds.goal)
+    _, obs_dark, goal_dark = ER.start_episode(env, key, worlds.start, worlds.goal, dark)
+    np.testing.assert_array_equal(goal_dark, goal)
+    rows = slice(1, None)  # row 0 carries the pose code, the same under any light
+    assert np.abs(np.asarray(obs_dark, float) - np.asarray(obs, float))[:, rows].mean() > 10
+
+
 def test_t_star_window_equals_full_map_in_open_ground(open_ground_run):
-    cfg, worlds, maps, (results, _, _) = open_ground_run
+    cfg, worlds, maps, (results, _, _), _ = open_ground_run
     for i in range(2):
         full = N.world_t_star(cfg, maps[i], worlds.start[i], worlds.goal[i])
         win = episodes.t_star_windowed(cfg, maps[i], worlds.start[i], worlds.goal[i], 2.0)

@@ -189,8 +189,8 @@ class PoseStampedEnv:
     def __init__(self, env):
         self.env, self.cfg = env, env.cfg
 
-    def reset(self, key, start_poses=None):
-        return self.env.reset(key, start_poses)
+    def reset(self, key, start_poses=None, fields=None):
+        return self.env.reset(key, start_poses, fields=fields)
 
     def observe(self, state):
         return stamp_pose(self.env.observe(state), self.env.pose(state))
