@@ -20,8 +20,10 @@ rollouts. Produces OUT/chunks/c<k>.json (resumable), OUT/results.json (per-mode 
 paired bootstrap CI, every row), OUT/coverage.md and OUT/coverage.png (trajectories of both
 modes in a few worlds + mean area covered against time).
 
-Runtime: GPU: not yet run. CPU (2 cores shared with other jobs, load ~9; the small command
-above, untrained 64x48 width-0.25 checkpoint, 2 x 120 steps): 77 s wall.
+Runtime: GPU (one H100, session 22, via experiments/gpu_sec5.sh): the shipped model, 100
+held-out worlds in 2 chunks of 50 (--num-worlds 100 --worlds 50 --minutes 5), 80 s wall (chunks
+40 s and 29 s); docs/RESULTS.md section 2. CPU (2 cores shared with other jobs, load ~9; the
+small command above, untrained 64x48 width-0.25 checkpoint, 2 x 120 steps): 77 s wall.
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@
 # unpacked archive and a new WORK skipped both chunks, 11 s; with CHUNK=1 (two chunks each,
 # each chunk building its own env) 306 s, coverage 64 s and nonstationary 242 s; on the GPU the
 # second chunk's compile should come from JAX's persistent cache (same shapes), not measured.
-# Runtime on the GPU not yet measured (the CPU runs of docs/RESULTS.md sections 2 and 3: 32
-# worlds, 8-9 min each).
+# On one H100 (session 22) the defaults took 516 s in one call: coverage 87 s, nonstationary
+# 429 s (docs/gpu_runs/sec5_s22/gpu_sec5.log; RESULTS.md sections 2 and 3).
 set -u
 OUT=${OUT:-gpu_sec5_out}
 WORK=${WORK:-/tmp/gpu_sec5}

@@ -20,7 +20,10 @@ views under each condition, world 0), OUT/results.json (success rate per conditi
 worlds and over the worlds whose exploration reached the goal, with 95% bootstrap CIs; every
 row), OUT/nonstationary.md and OUT/nonstationary.png.
 
-Runtime: GPU: not yet run. CPU (2 cores shared with other jobs, load ~9; the small command
+Runtime: GPU (one H100, session 22, via experiments/gpu_sec5.sh): the shipped model, 100
+junkyard worlds in 2 chunks of 50 (--num-worlds 100 --worlds 50 --max-minutes 30
+--nav-max-minutes 5 --no-finetune, all 5 conditions), 421 s wall (chunks 218 s and 195 s);
+docs/RESULTS.md section 3. CPU (2 cores shared with other jobs, load ~9; the small command
 above, untrained 64x48 width-0.25 checkpoint, all 5 conditions): 72 s wall.
 """
 
