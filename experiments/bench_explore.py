@@ -61,6 +61,19 @@ def _timed(fn, *args, repeats):
     return first, (time.perf_counter() - t0) / max(1, repeats)
 
 
+def _timed_chain(cycle, agent, p, state, *, repeats):
+    """(last state, mean seconds per call) of a donating cycle, each call fed the state the one
+    before returned (one untimed call first)."""
+    import jax
+
+    state, _ = jax.block_until_ready(cycle(agent, p, state))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        state, out = cycle(agent, p, state)
+    jax.block_until_ready((state, out))
+    return state, (time.perf_counter() - t0) / max(1, repeats)
+
+
 def _memory(compiled, state, n):
     """Bytes of the exploration state (graph, buffer, sim) and of the cycle's XLA temporaries,
     in total and per world: what sets the largest world count per GPU."""
@@ -72,6 +85,9 @@ def _memory(compiled, state, n):
         m = compiled.memory_analysis()
         out["cycle_temp_bytes"] = int(m.temp_size_in_bytes)
         out["cycle_argument_bytes"] = int(m.argument_size_in_bytes)
+        out["cycle_output_bytes"] = int(m.output_size_in_bytes)
+        # Outputs written over donated arguments: the state is not held twice.
+        out["cycle_alias_bytes"] = int(m.alias_size_in_bytes)
     except Exception:  # not every backend reports buffer sizes
         return out
     out["bytes_per_world"] = (state_bytes + out["cycle_temp_bytes"]) / n
@@ -129,8 +145,9 @@ def measure(n, size, args, fusion="early"):
     s = E.init_state(cfg, env_state, obs, goal, jnp.asarray(ep.starts), key)
     s = E.with_node_features(cfg, agent, s)  # late fusion: the nodes' features cached
     t0 = time.perf_counter()
-    # Compiled ahead of time so XLA's buffer sizes come from the executable that is timed.
-    cycle = jax.jit(lambda a, p, s: E.cycle(env, cfg, a, p, s)).lower(agent, p, s).compile()
+    # Compiled ahead of time so XLA's buffer sizes come from the executable that is timed; the
+    # state donated as in ER.run_exploration (each call deletes the state it is given).
+    cycle = ER.donating_cycle(env, cfg).lower(agent, p, s).compile()
     s, _ = jax.block_until_ready(cycle(agent, p, s))  # one node more, a segment in the buffer
     t_first_cycle = time.perf_counter() - t0
     r = args.repeats
@@ -148,11 +165,15 @@ def measure(n, size, args, fusion="early"):
     h = cfg.horizon
 
     def time_cycles():  # the compiled cycle at the first cycle's fill and at half the slots
-        res["cycle"] = _timed(cycle, agent, p, s, repeats=r)[1]
+        # Chained, since each call donates its state: the graph gains a node per call (2 to
+        # 2 + r of 64 slots here, 32 to 32 + r below). Last, as s is used up.
+        st, res["cycle"] = _timed_chain(cycle, agent, p, s, repeats=r)
         # Association, the part that grows with the map, at a mid-run size instead of the 2
         # nodes of the first cycle.
-        half = s.replace(graph=s.graph.replace(valid=jnp.broadcast_to(half_fill, (n, m_slots))))
-        res["cycle_half"] = _timed(cycle, agent, p, half, repeats=r)[1]
+        valid = jnp.broadcast_to(half_fill, (n, m_slots))
+        res["cycle_half"] = _timed_chain(
+            cycle, agent, p, st.replace(graph=st.graph.replace(valid=valid)), repeats=r
+        )[1]
         res["steps_per_s"] = n * h / res["cycle"]
         res["steps_per_s_half"] = n * h / res["cycle_half"]
 

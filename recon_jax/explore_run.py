@@ -35,6 +35,12 @@ def env_jit(env, name, make):
     return cache[name]
 
 
+def donating_cycle(env, cfg: ExploreConfig):
+    """jitted (agent, params, state) -> (state, outputs): one Alg. 1 cycle (explore.cycle) that
+    donates `state`, whose arrays are deleted by the call; pass the returned state on."""
+    return jax.jit(lambda a, p, s: cycle(env, cfg, a, p, s), donate_argnums=2)
+
+
 def start_episode(env, key, start_poses, goal_poses, fields=None):
     """(env_state, obs [N, h, w, 3], goal images [N, h, w, 3]) with the robots at start_poses
     [N, 3] and the goal photos taken at goal_poses [N, 3]: one jitted call (compiled once per
@@ -126,10 +132,11 @@ def run_exploration(
     s = init_state(cfg, env_state, obs, goal, start_poses, k_run)
     late = am.is_late_fusion(agent.acting())
     refresh = jax.jit(lambda a, s: with_node_features(cfg, a, s)) if late else (lambda a, s: s)
-    s = refresh(agent, s)
-    step_fn = env_jit(
-        env, ("cycle", cfg), lambda: jax.jit(lambda a, p, s: cycle(env, cfg, a, p, s))
-    )
+    # The cycle donates its state: XLA writes the new graph, buffer and sim state over the
+    # old instead of holding both (13.6 MB a world at 160x120, BENCHMARKS.md run 9). A copy
+    # first, so no array the caller holds (start_poses, the env's fields) is donated with it.
+    s = jax.tree.map(jnp.copy, refresh(agent, s))
+    step_fn = env_jit(env, ("cycle", cfg), lambda: donating_cycle(env, cfg))
     if cfg.finetune:
         optimizer = optax.adam(cfg.learning_rate)
         opt_state = optimizer.init(agent.params)

@@ -189,6 +189,23 @@ def test_infeasible_goal_explores_from_frontier_and_overflow_is_flagged(oracle_s
         assert G.check_graph(jax.tree.map(lambda x, i=i: x[i], g)) == []
 
 
+def test_the_cycle_donates_its_state_but_not_the_callers_arrays(oracle_setup):
+    # run_exploration's cycle writes each new state over the one it was given (donation), so
+    # the state is not held twice; the caller's own arrays stay usable. start poses given as
+    # a float32 jax array are the very array jnp.asarray returns inside.
+    env, agent = oracle_setup
+    cfg = dataclasses.replace(CFG, capacity=3, eps=1.0)  # the compiled cycle of the test above
+    starts = jnp.zeros((2, 3), jnp.float32)
+    run = ER.run_exploration(env, agent, cfg, jax.random.key(1), starts, np.asarray(starts) + 2)
+    assert not starts.is_deleted() and float(jnp.sum(starts)) == 0.0
+    cycle = ER.env_jit(env, ("cycle", cfg), None)  # the one run_exploration compiled
+    given = jax.tree.map(jnp.copy, run.state)
+    new, _ = cycle(agent, cfg.params(), given)
+    assert given.graph.node_obs.is_deleted() and given.buffer.frames.is_deleted()
+    np.testing.assert_array_equal(new.graph.num_nodes, run.state.graph.num_nodes)  # full
+    assert int(new.steps[0]) == int(run.state.steps[0]) + cfg.horizon
+
+
 @pytest.mark.slow  # ~40-50 s CPU: compiles the MobileNet cycle, navigation and fine-tuning
 def test_untrained_model_with_finetuning_is_sane():
     env = ToyEnv(2)
