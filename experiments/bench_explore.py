@@ -144,6 +144,7 @@ def measure(n, size, args, fusion="early"):
     env_state, obs, goal = ER.start_episode(env, key, ep.starts, ep.goals)
     s = E.init_state(cfg, env_state, obs, goal, jnp.asarray(ep.starts), key)
     s = E.with_node_features(cfg, agent, s)  # late fusion: the nodes' features cached
+    s = jax.tree.map(jnp.copy, s)  # no buffer twice in a donated state (as run_exploration)
     t0 = time.perf_counter()
     # Compiled ahead of time so XLA's buffer sizes come from the executable that is timed; the
     # state donated as in ER.run_exploration (each call deletes the state it is given).

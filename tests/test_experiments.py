@@ -462,6 +462,26 @@ def test_trace_summary_by_hand():
     assert "35%" in trace_summary.format_summary(s)
 
 
+def test_bench_explore_cycle_writes_the_new_state_over_the_old(tmp_path, monkeypatch):
+    """The exploration benchmark times the cycle run_exploration uses, which donates its
+    state: XLA's buffer assignment aliases every byte of the state to the outputs (the new
+    state is not a second copy), and the chained timing of a donating cycle runs."""
+    import bench_explore
+
+    out = tmp_path / "explore.json"
+    argv = ["bench_explore.py", "--worlds", "2", "--image-size", "64x48", "--width", "0.25",
+            "--capacity", "8", "--buffer-segments", "2", "--horizon-s", "1", "--repeats", "1",
+            "--cycle-only", "--out", str(out)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    assert bench_explore.main() == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["worlds"] == 2 and row["horizon"] == 4 and row["capacity"] == 8
+    assert row["cycle_alias_bytes"] == row["state_bytes"] > 0
+    # Beyond the aliased state the outputs are the cycle's small per-step records.
+    assert 0 < row["cycle_output_bytes"] - row["cycle_alias_bytes"] < 0.01 * row["state_bytes"]
+    assert row["cycle"] > 0 and row["cycle_half"] > 0 and row["steps_per_s"] > 0
+
+
 def test_bench_association_applies_the_explorers_pixel_cap(tmp_path, monkeypatch):
     """The association benchmark encodes in the chunks explore.cycle would use: with a cap of
     3 slots' pixels for o_t -> nodes (2 worlds x 32x32), 3 slots per call one way, 1 both ways
