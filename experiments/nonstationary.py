@@ -14,6 +14,9 @@ condition of recon_jax.sim.conditions is swapped in as new batched WorldFields
 compiled Alg. 2 cycle, no rebuild. The goal image stays the photo taken before the change (what
 the user gave the robot); the graph's node images are from exploration. Success is judged on
 the ground truth; T* (for SCT) is planned on the changed world's map (new obstacles block).
+A control row, "unchanged_again", navigates the unchanged worlds a second time with other
+random draws through the same path as the conditions: the noise between two navigations, which
+a condition's effect must exceed (added after the session-22 GPU run, whose chunks lack it).
 
 Produces OUT/chunks/c<k>.json (resumable), OUT/chunks/views_c000.npy (goal image and start
 views under each condition, world 0), OUT/results.json (success rate per condition over all
@@ -55,6 +58,11 @@ from common import (
 from recon_jax.errors import UserError
 
 UNCHANGED = "unchanged"
+# The control: the unchanged worlds navigated a second time, with other random draws, through
+# the same path as the conditions. How far it falls from "unchanged" is the noise between two
+# navigations; a condition is a change only beyond that.
+AGAIN = "unchanged_again"
+AGAIN_KEY = 10_000  # fold_in index of the control's key (the conditions use 0, 1, ...)
 
 
 def run_chunk(ep, agent, cfg, args, key, conditions):
@@ -84,15 +92,16 @@ def run_chunk(ep, agent, cfg, args, key, conditions):
     # What the robot sees at the start, unchanged and under each condition (world 0).
     _, obs0, goal0 = ER.start_episode(ep.env, k_cond, ep.starts, ep.goals)
     views = [np.asarray(goal0[0]), np.asarray(obs0[0])]
-    for ci, name in enumerate(conditions):
-        new = apply_condition(ep.worlds, name, args.condition_seed)
-        fields = ep.env.world_fields(new)
+    for ci, name in [*enumerate(conditions), (AGAIN_KEY, AGAIN)]:
+        new = ep.worlds if name == AGAIN else apply_condition(ep.worlds, name, args.condition_seed)
+        fields = None if name == AGAIN else ep.env.world_fields(new)
         # The same Alg. 2 run as the unchanged one (N.run_navigation), in the changed worlds.
         nav = N.run_navigation(ep.env, ex.agent, ex.state.graph, cfg,
                                jax.random.fold_in(k_cond, ci), ep.starts, ep.goals,
                                fields=fields)  # fmt: skip
-        _, obs, _ = ER.start_episode(ep.env, k_cond, ep.starts, ep.goals, fields)
-        views.append(np.asarray(obs[0]))
+        if name != AGAIN:
+            _, obs, _ = ER.start_episode(ep.env, k_cond, ep.starts, ep.goals, fields)
+            views.append(np.asarray(obs[0]))
         occ, origin, res = occupancy_grid(new, 0.25)
         for i in range(ep.num_worlds):
             t_star = episodes.t_star_windowed(cfg, (occ[i], origin, res), ep.starts[i],
@@ -106,7 +115,7 @@ def run_chunk(ep, agent, cfg, args, key, conditions):
 
 def summarize(rows, conditions) -> dict:
     out = {}
-    for c in (UNCHANGED, *conditions):
+    for c in (UNCHANGED, AGAIN, *conditions):
         mine = [r for r in rows if r["condition"] == c]
         found = [r for r in mine if r["explore_success"]]
 
@@ -126,7 +135,7 @@ def plot(summary, views, path) -> None:
     top = views is not None
     fig = plt.figure(figsize=(max(8, 2.0 * len(conds)), 6.5 if top else 4))
     if top:
-        names = ["goal image", *conds]
+        names = ["goal image", *(c for c in conds if c != AGAIN)]  # the control: no view
         for j, (img, nm) in enumerate(zip(views, names, strict=False)):
             ax = fig.add_subplot(2, len(views), j + 1)
             ax.imshow(img)
@@ -221,7 +230,7 @@ def main(argv=None) -> int:
 
     lines = [
         f"# Non-stationary {args.family} worlds: same graph and model, changed world", "",
-        f"{len(rows) // (1 + len(conditions))} worlds, RECON explored each once, then navigated"
+        f"{len({r['world'] for r in rows})} worlds, RECON explored each once, then navigated"
         f" again per condition; 95% bootstrap CIs. Device: {device_line()}.", "",
         "| Condition | Success | Success (explored) | SCT | Nav. time |", "|---|---|---|---|---|",
         *(f"| {c} | {f(s['success'])} | {f(s['success_if_explored'])} (n={s['n_explored']}) | "

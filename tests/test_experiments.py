@@ -209,10 +209,12 @@ def test_nonstationary_outputs(ckpt, tmp_path):
             "--goal-distance", "10", "--conditions", "sunny,new_obstacles"]  # fmt: skip
     assert nonstationary.main(argv) == 0
     res = json.loads((out / "results.json").read_text())
-    conds = ["unchanged", "sunny", "new_obstacles"]
+    conds = ["unchanged", "unchanged_again", "sunny", "new_obstacles"]
     assert list(res["summary"]) == conds
     rows = res["rows"]
-    assert len(rows) == 6 and [r["condition"] for r in rows[::2]] == conds
+    # Rows: unchanged, each condition, then the control (a second unchanged navigation).
+    order = ["unchanged", "sunny", "new_obstacles", "unchanged_again"]
+    assert len(rows) == 8 and [r["condition"] for r in rows[::2]] == order
     by = {(r["world"], r["condition"]): r for r in rows}
     for w in (0, 1):
         base = by[(w, "unchanged")]
@@ -224,10 +226,12 @@ def test_nonstationary_outputs(ckpt, tmp_path):
             assert 0 <= r["navigation_time_s"] <= LIMIT_NAV and 0 <= r["sct"] <= 1
         # Lighting leaves the map alone; new obstacles can only lengthen the shortest path.
         assert by[(w, "sunny")]["t_star_s"] == pytest.approx(base["t_star_s"])
+        assert by[(w, "unchanged_again")]["t_star_s"] == pytest.approx(base["t_star_s"])
         assert by[(w, "new_obstacles")]["t_star_s"] >= base["t_star_s"] - 1e-6
     views = np.load(out / "chunks" / "views_c000.npy")
     assert views.shape == (4, 48, 64, 3) and views.dtype == np.uint8
-    assert "| new_obstacles |" in (out / "nonstationary.md").read_text()
+    md = (out / "nonstationary.md").read_text()
+    assert "| new_obstacles |" in md and "| unchanged_again |" in md and "2 worlds" in md
     assert (out / "nonstationary.png").stat().st_size > 5000
     with pytest.raises(UserError, match="--conditions"):
         nonstationary.main([*argv[:-1], "fog"])
