@@ -9,6 +9,7 @@
 #
 #   bash experiments/gpu_cache.sh restore          # before the first JAX/Warp program
 #   bash experiments/gpu_cache.sh save "$OUT"      # at the end: $OUT/warp_cache.tar.gz, ...
+#   bash experiments/gpu_cache.sh pack WORK NAME "$OUT"   # $OUT/NAME.tar.gz of WORK, then save
 #
 # Warp's cache holds sm_90 binaries, good on an H100 and an H200 alike; XLA's is keyed by the
 # device kind and the jax version, so it helps only on the same card model (a stale entry is
@@ -56,5 +57,16 @@ case ${1:-} in
       fi
     done
     ;;
-  *) echo "usage: gpu_cache.sh restore | save OUT_DIR" >&2; exit 2 ;;
+  pack)
+    # The end of a resumable GPU run (gpu_table1.sh, gpu_sec5.sh): its work folder as
+    # OUT/NAME.tar.gz (unpacks to NAME/), then the caches as `save` does, then what OUT holds.
+    work=${2:?usage: gpu_cache.sh pack WORK_DIR NAME OUT_DIR} name=${3:?NAME} out=${4:?OUT_DIR}
+    mkdir -p "$out"
+    tmp=$(mktemp -d)
+    cp -r "$work" "$tmp/$name" && tar czf "$out/$name.tar.gz" -C "$tmp" "$name"
+    rm -rf "$tmp"
+    bash "$0" save "$out"
+    ls -la "$out"
+    ;;
+  *) echo "usage: gpu_cache.sh restore | save OUT_DIR | pack WORK_DIR NAME OUT_DIR" >&2; exit 2 ;;
 esac

@@ -23,6 +23,8 @@
 # unpacked archive and a new WORK skipped both chunks, 11 s; with CHUNK=1 (two chunks each,
 # each chunk building its own env) 306 s, coverage 64 s and nonstationary 242 s; on the GPU the
 # second chunk's compile should come from JAX's persistent cache (same shapes), not measured.
+# Session 22, after the control row and `gpu_cache.sh pack`: the first command above, 220 s
+# on the 2-core CPU, both sections finished, the archive written.
 # On one H100 (session 22) the defaults took 516 s in one call: coverage 87 s, nonstationary
 # 429 s (docs/gpu_runs/sec5_s22/gpu_sec5.log; RESULTS.md sections 2 and 3).
 set -u
@@ -84,8 +86,4 @@ for section in "$@"; do
   fi
 done
 echo "== done at $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
-rm -rf /tmp/gpu_sec5_pack && mkdir -p /tmp/gpu_sec5_pack
-cp -r "$WORK" /tmp/gpu_sec5_pack/gpu_sec5
-tar czf "$OUT/gpu_sec5.tar.gz" -C /tmp/gpu_sec5_pack gpu_sec5
-bash experiments/gpu_cache.sh save "$OUT"
-ls -la "$OUT"
+bash experiments/gpu_cache.sh pack "$WORK" gpu_sec5 "$OUT"

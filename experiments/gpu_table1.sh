@@ -49,7 +49,8 @@
 # that way in 433 s; three at once finished none.
 # Rechecked after session 17's module split (session 18, 2-core CPU): METHODS=vanilla_sampling,
 # ving,infobot,ppo_rnd,ans PARALLEL=5 GOALS=1 WORLDS=4 MINUTES=0.5 NAV=0.25: all five finished
-# in 392 s, Table 1 built.
+# in 392 s, Table 1 built. Session 22 (packing moved to `gpu_cache.sh pack`): METHODS=recon,
+# reactive GOALS=1 WORLDS=2 MINUTES=0.25 NAV=0.1 EXTRA=--no-finetune, 386 s, archive written.
 set -u
 OUT=${OUT:-gpu_table1_out}
 WORK=${WORK:-/tmp/table1_gpu}
@@ -152,8 +153,4 @@ if (( t2 == 4 )); then
     --nav-max-minutes "$NAV" $EXTRA 2>&1 | grep -v -i "warn" | tail -3 | tee -a "$LOG"
 fi
 echo "== done at $(( $(date +%s) - T0 )) s" | tee -a "$LOG"
-rm -rf /tmp/table1_gpu_pack && mkdir -p /tmp/table1_gpu_pack
-cp -r "$WORK" /tmp/table1_gpu_pack/table1_gpu
-tar czf "$OUT/table1_gpu.tar.gz" -C /tmp/table1_gpu_pack table1_gpu
-bash experiments/gpu_cache.sh save "$OUT"
-ls -la "$OUT"
+bash experiments/gpu_cache.sh pack "$WORK" table1_gpu "$OUT"

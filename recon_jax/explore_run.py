@@ -49,27 +49,19 @@ def start_episode(env, key, start_poses, goal_poses, fields=None):
     fields: batched WorldFields (env.world_fields of changed worlds, e.g. a non-stationary
     condition) to start the robots in; the goal photos are still taken in the env's own
     worlds, as a user's photo predates the change."""
-    s = jnp.asarray(start_poses, jnp.float32)
-    g = jnp.asarray(goal_poses, jnp.float32)
-    if fields is None:
 
-        def make():
-            def start(k, s, g):
-                st = env.reset(k, s)
-                return st, env.observe(st), env.goal_images(st, g)
-
-            return jax.jit(start)
-
-        return env_jit(env, "start_episode", make)(key, s, g)
-
-    def make_under():
+    def make():
         def start(k, s, g, fields):
-            st = env.reset(k, s, fields=fields)
-            return st, env.observe(st), env.goal_images(env.reset(k, s), g)
+            if fields is None:
+                st = photo = env.reset(k, s)
+            else:  # (a trace of its own: jit keys on the pytree structure of fields)
+                st, photo = env.reset(k, s, fields=fields), env.reset(k, s)
+            return st, env.observe(st), env.goal_images(photo, g)
 
         return jax.jit(start)
 
-    return env_jit(env, "start_episode_under_fields", make_under)(key, s, g, fields)
+    s = jnp.asarray(start_poses, jnp.float32)
+    return env_jit(env, "start_episode", make)(key, s, jnp.asarray(goal_poses, jnp.float32), fields)
 
 
 def record_poses(pieces, poses, moving, stopped) -> None:

@@ -47,3 +47,22 @@ def test_oversized_empty_and_corrupt_caches(tmp_path):
     assert "not a readable archive; starting cold" in restored.stdout
 
     assert _run("bogus").returncode == 2
+
+
+def test_pack_archives_the_work_folder_under_its_name_then_saves_the_caches(tmp_path):
+    import tarfile
+
+    work, warp, out = tmp_path / "work", tmp_path / "warp", tmp_path / "out"
+    (work / "chunks").mkdir(parents=True)
+    (work / "chunks" / "c000.json").write_text('{"rows": []}')
+    warp.mkdir()
+    (warp / "kernel").write_text("sm_90")
+    packed = _run("pack", work, "gpu_sec5", out, WARP_CACHE_PATH=warp,
+                  JAX_COMPILATION_CACHE_DIR=tmp_path / "none")  # fmt: skip
+    assert packed.returncode == 0, packed.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["gpu_sec5.tar.gz", "warp_cache.tar.gz"]
+    with tarfile.open(out / "gpu_sec5.tar.gz") as tar:
+        member = tar.extractfile("gpu_sec5/chunks/c000.json")
+        assert member is not None and member.read() == b'{"rows": []}'
+    assert "gpu_sec5.tar.gz" in packed.stdout  # what OUT holds is listed
+    assert _run("pack", work).returncode != 0  # NAME and OUT_DIR are required
