@@ -23,7 +23,7 @@
 # unpacked archive and a new WORK skipped both chunks, 11 s; with CHUNK=1 (two chunks each,
 # each chunk building its own env) 306 s, coverage 64 s and nonstationary 242 s; on the GPU the
 # second chunk's compile should come from JAX's persistent cache (same shapes), not measured.
-# Session 22, after the control row and `gpu_cache.sh pack`: the first command above, 220 s
+# Session 22, after the control row and `gpu_cache.sh pack`: the same WORLDS=2 command, 220 s
 # on the 2-core CPU, both sections finished, the archive written.
 # On one H100 (session 22) the defaults took 516 s in one call: coverage 87 s, nonstationary
 # 429 s (docs/gpu_runs/sec5_s22/gpu_sec5.log; RESULTS.md sections 2 and 3).
