@@ -35,7 +35,7 @@ def bench_step(
     profile_steps=0,
     batchnorm="auto",
 ):
-    """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32),
+    """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32 | mixed),
     RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused) for this
     configuration; the model reads them when the step is traced,
     so each configuration compiles its own choice. profile_steps > 0: after the timing, trace
@@ -233,7 +233,7 @@ def main(argv=None):
         "--depthwise", default="auto",
         help="comma-separated RECON_DEPTHWISE choices to time: auto (shift on CPU; elsewhere "
         "conv, conv32 in bf16) | conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in "
-        "float32) | shift (sum of shifted slices)",
+        "float32) | mixed (bf16 grouped conv, float32 weight gradient) | shift (shifted slices)",
     )  # fmt: skip
     p.add_argument(
         "--pointwise", default="auto",

@@ -23,6 +23,9 @@
 #             layers, XLA's FLOP/byte counts, copy/matmul ceilings, PyTorch default and CUDA graphs
 # conv32      bf16 with the depthwise grouped conv in float32 (the NaN's candidate fix), batch
 #             128 and 512, beside f32
+# mixed       bf16 with the depthwise layers as conv32 and as mixed (bf16 grouped conv, float32
+#             weight gradient), batch 128 and 512, 30 steps for the NaN check, command buffers
+#             on, beside the PyTorch reference with CUDA graphs
 # kernels     bf16 with conv32 depthwise layers, pointwise as cuDNN conv and as dot (GEMM),
 #             batch 128 and 512, each with a 5-step profile by kernel (trace_summary.py)
 # cmdbuf      the same step with XLA command buffers (CUDA graphs) over convolutions and custom
@@ -73,6 +76,8 @@ for section in "$@"; do
     train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
     traindiag) run traindiag python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv,shift --ceilings --torch --torch-modes default,reduce-overhead --out "$OUT/traindiag.json" ;;
     conv32) run conv32 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --out "$OUT/conv32.json" ;;
+    mixed) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        run mixed python -u experiments/bench_train.py --batch-sizes 512,128 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --torch --torch-modes reduce-overhead --out "$OUT/mixed.json" ;;
     kernels) run kernels python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/kernels.json" ;;
     cmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/cmdbuf.json" ;;

@@ -79,7 +79,7 @@ def test_shifted_depthwise_equals_the_grouped_conv(hw, stride):
     assert float(jnp.max(jnp.abs(got - want))) < 1e-5
 
 
-@pytest.mark.parametrize("mode", ["conv", "shift", "conv32"])
+@pytest.mark.parametrize("mode", ["conv", "shift", "conv32", "mixed"])
 def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     layer = mobilenet.ConvBN(8, 8, 3, 2, groups=8, rngs=nnx.Rngs(1))
     x = jax.random.normal(jax.random.key(2), (2, 9, 11, 8))
@@ -93,6 +93,36 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     y = low(x)
     assert y.dtype == jnp.bfloat16
     assert float(jnp.max(jnp.abs(y.astype(jnp.float32) - want))) < 0.1
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride):
+    kx, kk, kc = jax.random.split(jax.random.key(4), 3)
+    x = jax.random.normal(kx, (3, 9, 11, 6))
+    kernel = jax.random.normal(kk, (3, 3, 1, 6))
+    cotangent = jax.random.normal(kc, _grouped_conv(x, kernel, stride).shape)
+
+    def loss(fn, x, k):
+        return jnp.sum(fn(x, k).astype(jnp.float32) * cotangent)
+
+    want = jax.grad(lambda x, k: loss(lambda a, b: _grouped_conv(a, b, stride), x, k), (0, 1))(
+        x, kernel
+    )
+    mixed = jax.jit(
+        jax.grad(
+            lambda x, k: loss(lambda a, b: mobilenet.mixed_depthwise(a, b, (stride, stride)), x, k),
+            (0, 1),
+        )
+    )
+    got = mixed(x, kernel)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == jnp.float32
+        assert float(jnp.max(jnp.abs(g - w))) < 1e-4
+    # bf16 inputs: the input gradient stays bf16, the weight gradient is float32 and close to
+    # the float32 one (only the forward's and dy's rounding to bf16 differ).
+    dx, dk = mixed(x.astype(jnp.bfloat16), kernel)
+    assert dx.dtype == jnp.bfloat16 and dk.dtype == jnp.float32
+    assert float(jnp.max(jnp.abs(dk - want[1])) / jnp.max(jnp.abs(want[1]))) < 0.02
 
 
 def test_auto_modes_by_backend_and_dtype(monkeypatch):

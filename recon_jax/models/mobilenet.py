@@ -18,13 +18,19 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
 - Pointwise (1x1, stride 1) convolutions run as matmuls ("dot"): as fast as cuDNN's 1x1 conv
   without command buffers and 1.43x faster with them (XLA captures GEMMs in its CUDA graphs,
   not cuDNN's custom calls).
-RECON_DEPTHWISE=conv|shift|conv32 and RECON_POINTWISE=conv|dot override these (benchmarks).
+- "mixed" (not the default until measured): the grouped conv and its input gradient in the
+  compute dtype (bf16), only the weight gradient in float32 (`mixed_depthwise`). Why: conv32
+  converts every depthwise input and output to float32, which cost 18% at batch 512 (13.1k
+  against 15.9k samples/s, runs 3 and 5); this keeps the float32 kernel only where cuDNN's
+  bf16 path is suspect, the weight gradient's long reduction over batch x pixels.
+RECON_DEPTHWISE=conv|shift|conv32|mixed and RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
 a hand-written gradient with the same results (fused_bn.py).
 """
 
 from __future__ import annotations
 
+import functools
 import os
 
 import jax
@@ -77,10 +83,10 @@ def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1
 
 
 def depthwise_mode(dtype=jnp.float32) -> str:
-    """ "shift" | "conv" | "conv32": RECON_DEPTHWISE, else ("auto") by backend and compute
+    """ "shift" | "conv" | "conv32" | "mixed": RECON_DEPTHWISE, else ("auto") by backend and compute
     dtype: shift on CPU; elsewhere conv32 for 16-bit compute, conv for float32 (module doc)."""
     choice = os.environ.get("RECON_DEPTHWISE", "auto")
-    if choice in ("conv", "shift", "conv32"):
+    if choice in ("conv", "shift", "conv32", "mixed"):
         return choice
     if jax.default_backend() == "cpu":
         return "shift"
@@ -129,6 +135,48 @@ def shifted_depthwise(x, kernel, stride: int):
     return acc
 
 
+def _grouped_conv(x, kernel, strides):
+    return lax.conv_general_dilated(
+        x,
+        kernel,
+        strides,
+        "SAME",
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        feature_group_count=x.shape[-1],
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _mixed_depthwise(x, kernel, strides):
+    return _grouped_conv(x, kernel.astype(x.dtype), strides)
+
+
+def _mixed_fwd(x, kernel, strides):
+    return _mixed_depthwise(x, kernel, strides), (x, kernel)
+
+
+def _mixed_bwd(strides, residuals, dy):
+    x, kernel = residuals
+    # Input gradient in the compute dtype: the transposed grouped conv, as conv would run it.
+    _, input_vjp = jax.vjp(lambda a: _grouped_conv(a, kernel.astype(x.dtype), strides), x)
+    (dx,) = input_vjp(dy.astype(x.dtype))
+    # Weight gradient in float32: a sum over batch x pixels per tap and channel.
+    _, kernel_vjp = jax.vjp(
+        lambda k: _grouped_conv(x.astype(jnp.float32), k, strides), kernel.astype(jnp.float32)
+    )
+    (dk,) = kernel_vjp(dy.astype(jnp.float32))
+    return dx, dk.astype(kernel.dtype)
+
+
+_mixed_depthwise.defvjp(_mixed_fwd, _mixed_bwd)
+
+
+def mixed_depthwise(x, kernel, strides: tuple[int, int]):
+    """Depthwise conv (SAME, NHWC; kernel [kh, kw, 1, C]) in x's dtype, whose weight gradient
+    is computed in float32 ("mixed" mode, module doc). Same values as the plain grouped conv."""
+    return _mixed_depthwise(x, kernel, tuple(strides))
+
+
 class ConvBN(nnx.Module):
     """Conv -> BatchNorm -> ReLU6."""
 
@@ -160,6 +208,8 @@ class ConvBN(nnx.Module):
             y = jnp.dot(x.astype(dtype), conv.kernel[0, 0].astype(dtype))
         elif mode == "shift":
             y = shifted_depthwise(x.astype(conv.dtype), conv.kernel[...], conv.strides[0])
+        elif mode == "mixed":
+            y = mixed_depthwise(x.astype(conv.dtype or x.dtype), conv.kernel[...], conv.strides)
         elif mode == "conv32":
             y = lax.conv_general_dilated(
                 x.astype(jnp.float32),
