@@ -36,8 +36,8 @@ def bench_step(
     batchnorm="auto",
 ):
     """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32 | mixed),
-    RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused) for this
-    configuration; the model reads them when the step is traced,
+    RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused | fuseddot)
+    for this configuration; the model reads them when the step is traced,
     so each configuration compiles its own choice. profile_steps > 0: after the timing, trace
     that many more steps with jax.profiler and summarize the device's kernels
     (trace_summary.py)."""
@@ -243,7 +243,8 @@ def main(argv=None):
     p.add_argument(
         "--batchnorm", default="auto",
         help="comma-separated RECON_BATCHNORM choices: auto (flax) | flax (nnx.BatchNorm + "
-        "relu6, autodiff) | fused (recon_jax/models/fused_bn.py: hand-written gradient)",
+        "relu6, autodiff) | fused (recon_jax/models/fused_bn.py: hand-written gradient) | "
+        "fuseddot (the same, channel sums as matmuls)",
     )  # fmt: skip
     p.add_argument(
         "--profile-steps", type=int, default=0,

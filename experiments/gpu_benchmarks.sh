@@ -26,6 +26,10 @@
 # mixed       bf16 with the depthwise layers as conv32 and as mixed (bf16 grouped conv, float32
 #             weight gradient), batch 128 and 512, 30 steps for the NaN check, command buffers
 #             on, beside the PyTorch reference with CUDA graphs
+# bnlayers    BatchNorm + ReLU6 alone over the MobileNet's 27 BN shapes, fwd+bwd, flax / fused /
+#             fuseddot (channel sums as matmuls), batch 128 and 512 (bench_bn.py, JAX only)
+# trainnext   bnlayers, then the step at batch 512 with depthwise mixed and conv32 beside PyTorch
+#             (CUDA graphs), then mixed with fuseddot BatchNorm, then batch 128 mixed and conv32
 # kernels     bf16 with conv32 depthwise layers, pointwise as cuDNN conv and as dot (GEMM),
 #             batch 128 and 512, each with a 5-step profile by kernel (trace_summary.py)
 # cmdbuf      the same step with XLA command buffers (CUDA graphs) over convolutions and custom
@@ -78,6 +82,12 @@ for section in "$@"; do
     conv32) run conv32 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --out "$OUT/conv32.json" ;;
     mixed) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run mixed python -u experiments/bench_train.py --batch-sizes 512,128 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --torch --torch-modes reduce-overhead --out "$OUT/mixed.json" ;;
+    bnlayers) run bnlayers python -u experiments/bench_bn.py --batch-sizes 128,512 --out "$OUT/bnlayers.json" ;;
+    trainnext) run bnlayers python -u experiments/bench_bn.py --batch-sizes 128,512 --out "$OUT/bnlayers.json"
+        export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
+        run trainnext python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --torch --torch-modes reduce-overhead --out "$OUT/train512.json"
+        run trainnext python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed --batchnorm fuseddot --steps 30 --out "$OUT/train512dot.json"
+        run trainnext python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --out "$OUT/train128.json" ;;
     kernels) run kernels python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/kernels.json" ;;
     cmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/cmdbuf.json" ;;

@@ -179,8 +179,11 @@ def _flax_bn_relu6(x, scale, bias):
     return jax.nn.relu6(bn(x))
 
 
-def test_fused_batchnorm_matches_flax_values_and_gradients():
+@pytest.mark.parametrize("mode", ["fused", "fuseddot"])
+def test_fused_batchnorm_matches_flax_values_and_gradients(mode, monkeypatch):
     from recon_jax.models.fused_bn import batchnorm_relu6
+
+    monkeypatch.setenv("RECON_BATCHNORM", mode)  # fuseddot: the channel sums as matmuls
 
     kx, ks, kb, kw = jax.random.split(jax.random.key(7), 4)
     # Offsets and a wide scale put many units in both clipped regions of ReLU6 (z < 0, z > 6).
@@ -216,12 +219,13 @@ def test_fused_batchnorm_matches_flax_values_and_gradients():
     assert g16.dtype == jnp.bfloat16
 
 
-def test_fused_batchnorm_layer_trains_like_flax(monkeypatch):
+@pytest.mark.parametrize("fused", ["fused", "fuseddot"])
+def test_fused_batchnorm_layer_trains_like_flax(fused, monkeypatch):
     # The same ConvBN layer, both modes: same output, same running statistics after an update,
     # same parameter gradients through the conv; eval mode ignores the setting.
     x = jax.random.normal(jax.random.key(8), (3, 7, 9, 6))
     grads, stats, outs = {}, {}, {}
-    for mode in ("flax", "fused"):
+    for mode in ("flax", fused):
         monkeypatch.setenv("RECON_BATCHNORM", mode)
         layer = mobilenet.ConvBN(6, 12, 3, 2, rngs=nnx.Rngs(9))
         graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
@@ -232,10 +236,10 @@ def test_fused_batchnorm_layer_trains_like_flax(monkeypatch):
             return jnp.sum(y * jnp.cos(y)), (y, nnx.state(m, nnx.BatchStat))
 
         (_, (outs[mode], stats[mode])), grads[mode] = jax.value_and_grad(loss, has_aux=True)(params)
-    assert float(jnp.max(jnp.abs(outs["fused"] - outs["flax"]))) < 1e-5
-    for a, b in zip(jax.tree.leaves(stats["fused"]), jax.tree.leaves(stats["flax"]), strict=True):
+    assert float(jnp.max(jnp.abs(outs[fused] - outs["flax"]))) < 1e-5
+    for a, b in zip(jax.tree.leaves(stats[fused]), jax.tree.leaves(stats["flax"]), strict=True):
         assert float(jnp.max(jnp.abs(a - b))) < 1e-5
-    for a, b in zip(jax.tree.leaves(grads["fused"]), jax.tree.leaves(grads["flax"]), strict=True):
+    for a, b in zip(jax.tree.leaves(grads[fused]), jax.tree.leaves(grads["flax"]), strict=True):
         assert float(jnp.max(jnp.abs(a - b))) < 1e-4 * (1.0 + float(jnp.max(jnp.abs(b))))
     monkeypatch.setenv("RECON_BATCHNORM", "fast")
     from recon_jax.models.fused_bn import batchnorm_mode

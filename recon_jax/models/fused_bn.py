@@ -19,12 +19,17 @@ The batch mean and variance are returned for the running-average update and are 
 differentiable (their cotangents are ignored; flax also stops their gradient). Results match
 flax's BatchNorm + ReLU6 to float rounding (tests/test_models.py): parameters, checkpoints and
 the ONNX export do not change. Inference (running averages) keeps flax's path.
-RECON_BATCHNORM=flax|fused picks it; "auto" is "flax" (docs/BENCHMARKS.md says what the
-fused form measured).
+RECON_BATCHNORM=flax|fused|fuseddot picks it; "auto" is "flax" (docs/BENCHMARKS.md says what
+the fused form measured). "fuseddot" is "fused" with every per-channel sum (mean, E[x^2], dbias,
+dscale) a matmul with a ones vector, [1, P] @ [P, C] accumulated in float32. Why try it: on the
+H100 the step's reductions moved their bytes at a fraction of the copy bandwidth (run 5), and a
+GEMV over P rows is a shape cuBLAS and XLA's Triton GEMM fusions (which take elementwise
+producers into the GEMM) run near the memory bandwidth. Same values up to summation order.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 
 import jax
@@ -36,8 +41,8 @@ def batchnorm_mode() -> str:
     choice = os.environ.get("RECON_BATCHNORM", "auto")
     if choice == "auto":
         return "flax"
-    if choice not in ("flax", "fused"):
-        raise ValueError(f"RECON_BATCHNORM must be auto, flax or fused, not {choice!r}")
+    if choice not in ("flax", "fused", "fuseddot"):
+        raise ValueError(f"RECON_BATCHNORM must be auto, flax, fused or fuseddot, not {choice!r}")
     return choice
 
 
@@ -45,16 +50,29 @@ def _axes(x):
     return tuple(range(x.ndim - 1))  # NHWC (or [B, C]): statistics over all but channels
 
 
-def _stats(x):
+def _channel_sums(by_dot, *terms):
+    """Per-channel sums over all axes but the last of each term [..., C], in float32: by jnp.sum
+    or (by_dot) as one ones-vector matmul over the terms side by side ([P, k C])."""
+    if not by_dot:
+        return [jnp.sum(t.astype(jnp.float32), _axes(t)) for t in terms]
+    c = terms[0].shape[-1]
+    rows = jnp.concatenate([t.reshape(-1, c).astype(jnp.float32) for t in terms], axis=-1)
+    ones = jnp.ones((rows.shape[0],), jnp.float32)
+    # HIGHEST: no TF32 rounding of the summands (a GEMV is bound by memory, not arithmetic).
+    sums = jnp.dot(ones, rows, precision=jax.lax.Precision.HIGHEST)
+    return [sums[i * c : (i + 1) * c] for i in range(len(terms))]
+
+
+def _stats(x, by_dot=False):
     x32 = x.astype(jnp.float32)
-    axes = _axes(x)
-    mean = jnp.mean(x32, axes)
-    mean_sq = jnp.mean(jnp.square(x32), axes)
+    count = x.size // x.shape[-1]
+    total, total_sq = _channel_sums(by_dot, x32, jnp.square(x32))
+    mean, mean_sq = total / count, total_sq / count
     return mean, jnp.maximum(0.0, mean_sq - jnp.square(mean))
 
 
-def _forward(x, scale, bias, epsilon):
-    mean, var = _stats(x)
+def _forward(x, scale, bias, epsilon, by_dot=False):
+    mean, var = _stats(x, by_dot)
     rstd = jax.lax.rsqrt(var + epsilon)
     z = (x.astype(jnp.float32) - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(
         jnp.float32
@@ -63,28 +81,26 @@ def _forward(x, scale, bias, epsilon):
     return out, mean, var, rstd
 
 
-@jax.custom_vjp
-def _bn_relu6(x, scale, bias, epsilon):
-    out, mean, var, _ = _forward(x, scale, bias, epsilon)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _bn_relu6(x, scale, bias, epsilon, by_dot):
+    out, mean, var, _ = _forward(x, scale, bias, epsilon, by_dot)
     return out, mean, var
 
 
-def _bn_relu6_fwd(x, scale, bias, epsilon):
-    out, mean, var, rstd = _forward(x, scale, bias, epsilon)
+def _bn_relu6_fwd(x, scale, bias, epsilon, by_dot):
+    out, mean, var, rstd = _forward(x, scale, bias, epsilon, by_dot)
     return (out, mean, var), (x, mean, rstd, scale, bias, epsilon)
 
 
-def _bn_relu6_bwd(res, cotangents):
+def _bn_relu6_bwd(by_dot, res, cotangents):
     x, mean, rstd, scale, bias, epsilon = res
     g = cotangents[0].astype(jnp.float32)  # mean/var cotangents: not differentiable (doc)
-    axes = _axes(x)
     count = x.size // x.shape[-1]
     scale32 = scale.astype(jnp.float32)
     xhat = (x.astype(jnp.float32) - mean) * rstd
     z = xhat * scale32 + bias.astype(jnp.float32)
     dz = jnp.where((z > 0.0) & (z < 6.0), g, 0.0)
-    dbias = jnp.sum(dz, axes)
-    dscale = jnp.sum(dz * xhat, axes)
+    dbias, dscale = _channel_sums(by_dot, dz, dz * xhat)
     dx = (scale32 * rstd / count) * (count * dz - dbias - xhat * dscale)
     return (
         dx.astype(x.dtype),
@@ -102,5 +118,6 @@ def batchnorm_relu6(x, scale, bias, epsilon: float = 1e-5):
 
     x: [..., C] any float dtype; scale, bias: [C]. Returns (out [..., C] in x's dtype, batch
     mean [C] float32, biased batch variance [C] float32); the statistics carry no gradient."""
-    out, mean, var = _bn_relu6(x, scale, bias, jnp.asarray(epsilon, jnp.float32))
+    by_dot = batchnorm_mode() == "fuseddot"
+    out, mean, var = _bn_relu6(x, scale, bias, jnp.asarray(epsilon, jnp.float32), by_dot)
     return out, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(var)
