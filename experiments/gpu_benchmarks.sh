@@ -74,6 +74,7 @@ for section in "$@"; do
     cycles) run cycles160 python -u experiments/bench_explore.py --worlds 256,1024,4096 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles160.json"
         run cycles4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k.json" ;;
     cycles1k) run cycles1k python -u experiments/bench_explore.py --worlds 1024 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles1k160.json" ;;
+    cycles1kc1) XLA_PYTHON_CLIENT_MEM_FRACTION=0.92 run cycles1kc1 python -u experiments/bench_explore.py --worlds 1024,1536 --image-size 160x120 --cycle-only --repeats 2 --association-max-pixels 39321600 --out "$OUT/cycles1kc1.json" ;;
     cycles4k64) run cycles4k64 python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k64.json" ;;
     data) run data python -u experiments/bench_data.py --batches 40 --batch-size 256 --workers 0,4,8,15 ;;
     explore4k) run explore4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --fills early --out "$OUT/explore4k.json" ;;
