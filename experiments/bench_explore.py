@@ -136,6 +136,7 @@ def measure(n, size, args, fusion="early"):
         capacity=args.capacity, horizon_s=args.horizon_s, buffer_segments=args.buffer_segments,
         finetune_batch=args.finetune_batch, finetune_chunk=1, association_chunk=args.chunks[0],
         association_dtype=args.association_dtype,
+        reuse_association=not args.no_reuse_association,
         **({} if args.association_max_pixels is None
            else {"association_max_pixels": args.association_max_pixels}),
     )  # fmt: skip
@@ -155,6 +156,7 @@ def measure(n, size, args, fusion="early"):
     res = {"worlds": n, "size": f"{size[0]}x{size[1]}", "capacity": cfg.capacity,
            "association_max_pixels": cfg.association_max_pixels,
            "association_dtype": cfg.association_dtype,
+           "reuse_association": cfg.reuse_association,
            "encoder_fusion": mcfg.encoder_fusion, "horizon": cfg.horizon,
            "compile_cycle_s": t_first_cycle,
            "association_chunk_used": am.effective_chunk(
@@ -254,6 +256,11 @@ def main() -> int:
         help="pixels of image pairs one association call may encode (default: ExploreConfig's; "
         "the chunk C shrinks to fit)",
     )  # fmt: skip
+    ap.add_argument(
+        "--no-reuse-association", action="store_true",
+        help="encode o_t against every node each cycle instead of carrying the last cycle's o_H "
+        "pass (ExploreConfig.reuse_association)",
+    )  # fmt: skip
     ap.add_argument("--assoc-only", action="store_true", help="time the association only")
     ap.add_argument(
         "--cycle-only", action="store_true",
@@ -316,6 +323,7 @@ def main() -> int:
             f"(cycle compile {r['compile_cycle_s']:.0f} s, "
             f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
             f"{r['encoder_fusion']} fusion, "
+            f"reuse {'on' if r['reuse_association'] else 'off'}, "
             f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world"
             + (
                 f", device peak {r['device_peak_bytes'] / 2**30:.1f} GiB"

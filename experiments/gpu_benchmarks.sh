@@ -75,6 +75,8 @@ for section in "$@"; do
         run cycles4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k.json" ;;
     cycles1k) run cycles1k python -u experiments/bench_explore.py --worlds 1024 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles1k160.json" ;;
     cycles1kc1) XLA_PYTHON_CLIENT_MEM_FRACTION=0.92 run cycles1kc1 python -u experiments/bench_explore.py --worlds 1024,1536 --image-size 160x120 --cycle-only --repeats 2 --association-max-pixels 39321600 --out "$OUT/cycles1kc1.json" ;;
+    reuse) run reuse python -u experiments/bench_explore.py --worlds 512 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/reuse_on.json"
+        run reuse python -u experiments/bench_explore.py --worlds 512 --image-size 160x120 --cycle-only --repeats 2 --no-reuse-association --out "$OUT/reuse_off.json" ;;
     cycles4k64) run cycles4k64 python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k64.json" ;;
     data) run data python -u experiments/bench_data.py --batches 40 --batch-size 256 --workers 0,4,8,15 ;;
     explore4k) run explore4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --fills early --out "$OUT/explore4k.json" ;;

@@ -63,7 +63,9 @@ class ExploreState:
     (ExploreParams.look_trigger_steps): > 0 steps left of a turn in place, < 0 steps left of
     its cool-down, 0 ready; key: PRNG key; node_feats:
     am.NodeFeatures of the graph's nodes for a late-fusion model (with_node_features), or None:
-    association then runs the MobileNets on every pair.
+    association then runs the MobileNets on every pair; d_to_nodes: float32 [N, M] d bar from
+    obs to each slot (+inf or stale where not valid), trusted where d_fresh: bool [N] is True
+    in every world (ExploreConfig.reuse_association; init_state and mark_stale clear it).
     """
 
     env: Any
@@ -78,6 +80,14 @@ class ExploreState:
     look: jax.Array
     key: jax.Array
     node_feats: am.NodeFeatures | None = None
+    d_to_nodes: jax.Array | None = None
+    d_fresh: jax.Array | None = None
+
+
+def mark_stale(s: ExploreState) -> ExploreState:
+    """s whose carried association (d_to_nodes) the next cycle recomputes: call after anything
+    outside the cycle changes the model's weights, the graph or obs (fine-tuning does)."""
+    return s.replace(d_fresh=jnp.zeros_like(s.d_fresh))
 
 
 def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState) -> ExploreState:
@@ -126,7 +136,10 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
     )
     zeros = jnp.zeros((n,), jnp.int32)
     done = jnp.zeros(n, bool)
-    return ExploreState(env_state, obs, goal, pose, g, buf, done, zeros, zeros, zeros, key)
+    return ExploreState(
+        env_state, obs, goal, pose, g, buf, done, zeros, zeros, zeros, key,
+        d_to_nodes=far, d_fresh=jnp.zeros(n, bool),
+    )  # fmt: skip
 
 
 def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions):
@@ -264,7 +277,14 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     n = s.obs.shape[0]
     # o_t -> every used node slot (association, the frontier's latent) and o_t -> o_g.
     nodes = node_scorer(cfg, m, s)
-    ((n_mean, n_log_std, d_nodes),) = nodes(s.obs, feats, ("to",))
+    m_assoc = am.with_compute_dtype(m, cfg.association_dtype)
+    reuse = cfg.reuse_association and s.node_feats is None
+    if reuse:  # last cycle's o_H -> nodes (ExploreConfig.reuse_association), unless stale
+        d_nodes = jax.lax.cond(
+            jnp.all(s.d_fresh), lambda: s.d_to_nodes, lambda: nodes(s.obs, feats, ("to",))[0][2]
+        )
+    else:
+        ((n_mean, n_log_std, d_nodes),) = nodes(s.obs, feats, ("to",))
     g_mean, g_log_std, d_goal = am.encode_distance(m, s.obs, s.goal, feats)
     # LeastExploredNeighbor(G, o_t; delta2) and its distance d bar_t^n.
     v, _ = jax.vmap(G.associate)(d_nodes, s.graph)
@@ -276,6 +296,11 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         nb = jax.vmap(G.least_explored_neighbor)(s.graph, v, delta2)
     take = lambda x: jnp.take_along_axis(x, nb[:, None, None], axis=1)[:, 0]
     d_nb = jnp.take_along_axis(d_nodes, nb[:, None], axis=1)[:, 0]
+    if reuse:  # the frontier's latent: one pair, o_t -> the chosen neighbour's image
+        nb_obs = jnp.take_along_axis(s.graph.node_obs, nb[:, None, None, None, None], axis=1)[:, 0]
+        nb_mean, nb_log_std, _ = am.encode_distance(m_assoc, s.obs, nb_obs, feats)
+    else:
+        nb_mean, nb_log_std = take(n_mean), take(n_log_std)
     # Encode the relative goal; the while-loop test "not reached goal".
     # (Step 0 of SubgoalNavigate tests this frame again; it counts on from s.streak itself,
     # so the frame is counted once.)
@@ -284,7 +309,6 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     active = ~s.done & ~arrived
     # Choose the subgoal latent.
     z_prior = jax.random.normal(k_prior, z_goal.shape)
-    nb_mean, nb_log_std = take(n_mean), take(n_log_std)
     z_front = nb_mean + jnp.exp(nb_log_std) * jax.random.normal(k_front, nb_mean.shape)
     z_prior = p.prior_mean + p.prior_std * z_prior
     at_frontier = (d_nb < p.delta1) | (not cfg.use_graph)
@@ -306,7 +330,6 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     # One pass over the used slots for both directions: o_H -> node j, node j -> o_H.
     feats_h = m.obs_features(obs_h)
     cached = s.node_feats is not None  # late fusion: o_H's frame features, once for both uses
-    m_assoc = am.with_compute_dtype(m, cfg.association_dtype)
     enc_h = m_assoc.frame_features(obs_h) if cached else None
     (_, _, d_h_nodes), (_, _, d_nodes_h) = nodes(obs_h, feats_h, ("to", "from"), enc_h)
     v_h, _ = jax.vmap(G.associate)(d_h_nodes, s.graph)
@@ -326,6 +349,14 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     if cached:  # the new node's features, where it was added
         node_feats = am.set_node_features(node_feats, new, enc_h, feats_h, drove)
     buffer = _store(s.buffer, frames, actions, seg_len, drove & (seg_len > 0))
+    # The next cycle's o_t -> nodes: this pass, and for the slot just filled with o_H, (o_H, o_H).
+    d_next, fresh = s.d_to_nodes, s.d_fresh
+    if reuse:
+        _, _, d_self = am.encode_distance(m_assoc, obs_h, obs_h, feats_h)
+        filled = drove & (new >= 0)
+        slot = jnp.arange(cfg.capacity)[None, :] == new[:, None]
+        d_next = jnp.where(filled[:, None] & slot, d_self[:, None], d_h_nodes)
+        fresh = jnp.ones_like(s.d_fresh)
     new_state = ExploreState(
         env=env_state,
         obs=obs_h,
@@ -339,6 +370,8 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         look=look,
         key=key,
         node_feats=node_feats,
+        d_to_nodes=d_next,
+        d_fresh=fresh,
     )
     out = {"poses": poses, "moving": moving, "mode": mode, "d_goal": d_goal, "feasible": feasible}
     return new_state, out

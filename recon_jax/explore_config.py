@@ -62,6 +62,16 @@ class ExploreConfig:
     # parameters stay float32 and the distances come back as float32. Its error against
     # float32 is measured in tests/test_explore.py and by bench_explore --association-dtype.
     association_dtype: str = "float32"
+    # Reuse of work: the cycle's o_t is the last cycle's o_H, and the graph has changed since
+    # only by the node added from that same o_H, so o_t's distances to every slot are the last
+    # cycle's o_H -> node pass plus one pair (o_H, o_H) for the new slot: carried in the state
+    # (ExploreState.d_to_nodes) instead of a third encoder pass over the used slots each cycle
+    # (association, both directions at o_H, and o_t's again). The frontier's latent then comes
+    # from one pair, o_t -> the chosen neighbour. Recomputed in full when the cache is stale
+    # (after fine-tuning; explore.mark_stale). Same results up to float rounding of other batch
+    # sizes (tests/test_explore.py). Early fusion only; a late-fusion model's cached node
+    # features already make association cheap.
+    reuse_association: bool = True
     # After a look-around (look_trigger_steps), none for this many simulated seconds.
     look_cooldown_s: float = 10.0
     # Not in the paper: while the subgoal is an image (the goal in exploration's goal mode, a

@@ -18,7 +18,7 @@ import optax
 
 from recon_jax import agent_model as am
 from recon_jax.errors import UserError
-from recon_jax.explore import ExploreState, cycle, init_state, with_node_features
+from recon_jax.explore import ExploreState, cycle, init_state, mark_stale, with_node_features
 from recon_jax.explore_config import ExploreConfig, ExploreParams
 
 
@@ -165,7 +165,8 @@ def run_exploration(
                 k_ft, k = jax.random.split(k_ft)
                 agent, opt_state, loss = ft(agent, opt_state, s.buffer, k, jnp.float32(cfg.beta))
                 losses.append(float(loss))
-            s = refresh(agent, s)  # the nodes' features under the fine-tuned weights
+            # The nodes' features, and o_t's carried distances, under the fine-tuned weights.
+            s = mark_stale(refresh(agent, s))
     return ExploreRun(
         state=s,
         agent=agent,

@@ -387,6 +387,52 @@ def test_chunked_association_gives_the_same_exploration_oracle(oracle_setup):
     _assert_same_exploration(*_explore_unchunked_and_chunked(*oracle_setup))
 
 
+def test_reused_association_gives_the_same_exploration(oracle_setup):
+    """o_t's distances carried from the last cycle's o_H pass (ExploreConfig.reuse_association)
+    explore exactly as a fresh o_t pass each cycle; the carried ones are the fresh ones; a
+    stale cache is recomputed, and a fresh one is really what the cycle reads."""
+    env, agent = oracle_setup
+    starts = np.array([[0.0, 0.0, 0.0], [-2.0, 1.0, 1.0]], np.float32)
+    goals = np.array([[4.0, 4.0, 0.0], [2.0, -3.0, 0.0]], np.float32)
+    runs = [
+        ER.run_exploration(
+            env,
+            agent,
+            dataclasses.replace(CFG, eps=1.0, reuse_association=reuse),
+            jax.random.key(4),
+            starts,
+            goals,
+        )  # fmt: skip
+        for reuse in (False, True)
+    ]
+    _assert_same_exploration(*runs)
+    s, m = runs[1].state, agent.acting()
+    assert bool(jnp.all(s.d_fresh)) and not bool(jnp.any(runs[0].state.d_fresh))
+    ((_, _, fresh),) = E.node_scorer(CFG, m, s)(s.obs, m.obs_features(s.obs), ("to",))
+    v = np.asarray(s.graph.valid)
+    np.testing.assert_allclose(np.asarray(s.d_to_nodes)[v], np.asarray(fresh)[v], atol=1e-5)
+    # One more cycle from a wrong cache: marked stale it is recomputed (same graph as from the
+    # right cache); trusted, it misassociates o_t (all distances 0: slot 0 is the nearest), so
+    # the cycle's temporal edge starts at slot 0.
+    cfg = dataclasses.replace(CFG, eps=1.0)
+    step = jax.jit(lambda a, p, s: E.cycle(env, cfg, a, p, s))
+    p = cfg.params()
+    wrong = s.replace(d_to_nodes=jnp.zeros_like(s.d_to_nodes))
+    right_out, _ = step(agent, p, s)
+    stale_out, _ = step(agent, p, E.mark_stale(wrong))
+    trusted_out, _ = step(agent, p, wrong)
+    np.testing.assert_array_equal(
+        np.asarray(stale_out.graph.counts), np.asarray(right_out.graph.counts)
+    )
+    np.testing.assert_allclose(np.asarray(stale_out.pose), np.asarray(right_out.pose), atol=1e-5)
+    np.testing.assert_array_equal(
+        np.asarray(stale_out.graph.driven), np.asarray(right_out.graph.driven)
+    )
+    new = CFG.max_cycles + 1  # the slot this cycle fills (slots 0..6 were filled before)
+    assert np.asarray(trusted_out.graph.driven)[:, 0, new].all()
+    assert not np.asarray(right_out.graph.driven)[:, 0, new].any()
+
+
 @pytest.mark.slow  # ~45 s CPU: compiles the MobileNet cycle twice (unchunked and chunked)
 def test_chunked_association_gives_the_same_exploration_tiny_model():
     agent = am.split_model(LatentGoalModel(MCFG, rngs=nnx.Rngs(0)))
