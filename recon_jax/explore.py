@@ -17,6 +17,8 @@ Choices where the paper is vague (all documented in ExploreConfig):
 - Edges: predicted distances below `edge_threshold` (graph.edge_weights), plus a temporal edge
   from the cycle's start vertex to the new node weighted by the steps actually driven.
 - Segments are cut at the first collision (like the offline data) and at the stop.
+- o_t's distances to the nodes are those of the last cycle's o_H, carried in the state
+  (reuse_association): the paper's algorithm, one encoder pass over the map fewer per cycle.
 """
 
 from __future__ import annotations
