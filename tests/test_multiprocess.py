@@ -1,5 +1,6 @@
 """Two local processes (jax.distributed on 127.0.0.1, one CPU device each) train together on
-their halves of each global batch: bit for bit the 2-device sharded program of one process, and
+their halves of each global batch: the 2-device sharded program of one process (bit for bit
+where both compile the same kernels; see the test), and
 within float32 rounding of one device on the global batch (see the test for the numbers)."""
 
 import os
@@ -124,16 +125,18 @@ def test_two_processes_match_single_process(tmp_path):
             grads = [f[f"arr_{j}"] for j in range(ng)]
             final = [f[f"arr_{j}"] for j in range(ng, ng + len(ref1_final))]
 
-        # 1) Two processes run exactly the program of a 2-device mesh in one process. Measured:
-        # bit-identical losses, step-1 gradients, and parameters and BatchNorm statistics after
-        # 3 steps (with two participants each all-reduce is one commutative f32 add). The 1e-6
-        # slack only allows another kernel choice; the bugs this guards against (per-process
-        # BatchNorm statistics or loss mean, latent noise repeated per process, shards in the
-        # wrong order) change step-1 gradients by whole percents.
-        np.testing.assert_allclose(losses, [m["loss"] for m in ref2_metrics], rtol=1e-6)
-        for got, want in ((grads, ref2_metrics[0]["grads"]), (final, ref2_final)):
-            for a, b in zip(got, want, strict=True):
-                np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6 * np.abs(b).max())
+        # 1) Two processes run the program of a 2-device mesh in one process. Measured on the
+        # AMD EPYC CI machine (2026-12-13): bit-identical losses, step-1 gradients, parameters
+        # and BatchNorm statistics after 3 steps. Another machine of the same size
+        # (2026-12-22) compiled the two processes' kernels differently: losses 1.0e-5 apart,
+        # the step-1 gradient 2.3e-5 (L1-relative; one small array up to 2.4% of its largest
+        # entry), the parameters after 3 steps 2.6e-8. So the check is L1-relative over each
+        # whole tree, with 4x to 40x slack over those; the bugs this guards against
+        # (per-process BatchNorm statistics or loss mean, latent noise repeated per process,
+        # shards in the wrong order) change step-1 gradients by whole percents.
+        np.testing.assert_allclose(losses, [m["loss"] for m in ref2_metrics], rtol=1e-4)
+        assert tt.rel_l1(ref2_metrics[0]["grads"], grads) < 1e-4
+        assert tt.rel_l1(ref2_final, final) < 1e-6
 
         # 2) Against one device on the same global batch. Step 1 (same parameters): loss within
         # 1.7e-7 and the whole gradient within 4.7e-5 (L1-relative); a float64 evaluation of
