@@ -211,13 +211,8 @@ class ConvBN(nnx.Module):
         elif mode == "mixed":
             y = mixed_depthwise(x.astype(conv.dtype or x.dtype), conv.kernel[...], conv.strides)
         elif mode == "conv32":
-            y = lax.conv_general_dilated(
-                x.astype(jnp.float32),
-                conv.kernel[...].astype(jnp.float32),
-                conv.strides,
-                "SAME",
-                dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                feature_group_count=conv.feature_group_count,
+            y = _grouped_conv(
+                x.astype(jnp.float32), conv.kernel[...].astype(jnp.float32), conv.strides
             ).astype(conv.dtype or x.dtype)
         else:
             y = conv(x)
