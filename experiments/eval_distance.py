@@ -1,7 +1,7 @@
 """How well a checkpoint predicts temporal distance and recognises goals on RECON-layout data.
 
     python experiments/eval_distance.py --checkpoint data/pretrained --data DIR [--out eval.json]
-        [--max-horizon 20] [--pairs-per-segment 64] [--far 40] [--seed 0]
+        [--max-horizon 20] [--pairs-per-segment 64] [--far 40] [--seed 0] [--goal-data DIR]
 
 For (o_t, o_g) pairs drawn from each trajectory segment (collision cuts as in training) with
 g - t uniform in 0..max_horizon, plus "far" pairs (g - t >= --far steps in the same segment,
@@ -15,6 +15,10 @@ or frames of another session) it reports, on the encoder mean as the agent uses 
   sampled from p(z | o_t, o_g) > eps): the rate at which near and far goals pass it, and the AUC
   of the tail probability separating near from far. A test that passes far goals as often as
   near ones makes Alg. 1 always drive at the goal latent and never use its frontier rule.
+With --goal-data the goal frames come from the same trajectories collected under another light
+(`recon collect --lighting twilight`, same seed): o_t under one light, o_g under another, the
+situation of a goal photo taken before a change (paper Sec. 5.2); a pair at 0 steps is then the
+same view under two lights.
 This is the check that tells whether a model is worth exploring with, in seconds on a CPU.
 """
 
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -69,7 +74,16 @@ def spearman(a, b) -> float:
 
 
 def evaluate(
-    checkpoint, data_dir, *, max_horizon=20, per_segment=64, far=40, seed=0, batch=256, eps=1e-2
+    checkpoint,
+    data_dir,
+    *,
+    max_horizon=20,
+    per_segment=64,
+    far=40,
+    seed=0,
+    batch=256,
+    eps=1e-2,
+    goal_data=None,
 ):
     import h5py
     import jax
@@ -102,8 +116,11 @@ def evaluate(
             frames[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
             if "jackal/position" in h and "jackal/yaw" in h:
                 odometry[i] = (np.asarray(h["jackal/position"])[:, :2], np.asarray(h["jackal/yaw"]))
+    goal_frames = frames if goal_data is None else matched_frames(indices, odometry, goal_data, hw)
     obs = np.stack([frames[i][t] for i, t, _, _ in pairs])
-    goal = np.stack([frames[i][g] if g >= 0 else frames[-g - 1][0] for i, _, g, _ in pairs])
+    goal = np.stack(
+        [goal_frames[i][g] if g >= 0 else goal_frames[-g - 1][0] for i, _, g, _ in pairs]
+    )
     graphdef, state = nnx.split(model)
 
     @jax.jit
@@ -142,6 +159,7 @@ def evaluate(
     return {
         "checkpoint": str(checkpoint),
         "data": str(data_dir),
+        "goal_data": None if goal_data is None else str(goal_data),
         "pairs": int(len(pairs)),
         "near_pairs": int(is_near.sum()),
         "far_pairs": int((~is_near).sum()),
@@ -159,6 +177,31 @@ def evaluate(
         "stop_test": stop_test_report(d_pred, d_true, dist[~is_near]),
         "action": action_report(near, act[is_near], indices, odometry),
     }
+
+
+def matched_frames(indices, odometry, goal_dir, hw) -> dict:
+    """{file i: frames [T,H,W,3]} of the same-named files in goal_dir: the same trajectories
+    collected under another light (`recon collect --lighting`, same seed); positions must match."""
+    import h5py
+
+    from recon_jax.data import recon_h5
+
+    out = {}
+    for i, idx in enumerate(indices):
+        path = Path(goal_dir) / Path(idx.path).name
+        if not path.exists():
+            raise SystemExit(f"{path}: --goal-data lacks the file matching {idx.path}")
+        with h5py.File(path, "r", locking=False) as h:
+            if i in odometry and "jackal/position" in h:
+                pos = np.asarray(h["jackal/position"])[:, :2]
+                if pos.shape != odometry[i][0].shape or not np.allclose(
+                    pos, odometry[i][0], atol=1e-3
+                ):
+                    raise SystemExit(
+                        f"{path}: not the same trajectory as {idx.path} (positions differ)"
+                    )
+            out[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
+    return out
 
 
 def action_report(near, pred, indices, odometry, min_steps=2, min_bearing_deg=10.0) -> dict:
@@ -235,6 +278,11 @@ def main(argv=None) -> int:
     p.add_argument("--far", type=int, default=40, help="far pairs: at least this many steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eps", type=float, default=1e-2, help="feasibility threshold (explore's eps)")
+    p.add_argument(
+        "--goal-data",
+        help="take o_g from the same-named files here: the same trajectories under another "
+        "light (recon collect --lighting, same seed), o_t from --data",
+    )
     p.add_argument("--out", help="write the JSON here too")
     args = p.parse_args(argv)
     import jax
@@ -248,6 +296,7 @@ def main(argv=None) -> int:
         far=args.far,
         seed=args.seed,
         eps=args.eps,
+        goal_data=args.goal_data,
     )
     text = json.dumps(res, indent=1)
     print(text)

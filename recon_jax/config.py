@@ -125,6 +125,22 @@ class TrainConfig:
     # held-out goals 53% of the time while the executed command did 89%; eval_distance.py
     # "action"). A larger weight makes the goal's direction worth its nats.
     action_weight: float = 1.0
+    # Photometric jitter (not in the paper; recon_jax/data/photometric.py): this share of the
+    # images, o_t and o_g drawn independently, gets a random exposure, light colour, contrast and
+    # gamma in the train step, so pairs show one place under two lights. Simulated data are all
+    # rendered under one light, and the model trained on them recognised no goal under another
+    # (docs/RESULTS.md section 3). Each range is a half-width in log space. 0 = the paper's data.
+    photometric_share: float = 0.0
+    photometric_gain: float = 0.9
+    photometric_color: float = 0.25
+    photometric_contrast: float = 0.4
+    photometric_gamma: float = 0.3
+    # Light twins (not in the paper): this share of the examples whose goal comes from their own
+    # file reads the goal frame from a twin of the file instead: the same walk under another
+    # light (`recon collect --lighting`, one seed, one folder per light; relabel.twin_files).
+    # A pair then shows one place under two lights, which simulated data never does otherwise.
+    # 0 = the paper's relabelling; files without twins are unaffected.
+    twin_share: float = 0.0
     num_workers: int = 0  # grain worker processes; 0 = in-process
 
 

@@ -21,6 +21,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from recon_jax import losses
 from recon_jax.config import ModelConfig, TrainConfig
+from recon_jax.data import photometric
 from recon_jax.models.goal_model import LatentGoalModel
 
 BATCH_KEYS = ("obs", "goal", "action", "distance")
@@ -136,6 +137,17 @@ def global_batch(local_batch: dict, mesh: Mesh) -> dict:
 # Steps
 
 
+def photometric_config(train_cfg: TrainConfig) -> photometric.PhotometricConfig:
+    """The train config's photometric jitter (share 0 = off)."""
+    return photometric.PhotometricConfig(
+        share=train_cfg.photometric_share,
+        gain=train_cfg.photometric_gain,
+        color=train_cfg.photometric_color,
+        contrast=train_cfg.photometric_contrast,
+        gamma=train_cfg.photometric_gamma,
+    )
+
+
 def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
     """Returns jitted `step(state, batch, beta) -> (state, metrics)`.
 
@@ -150,9 +162,12 @@ def make_train_step(train_cfg: TrainConfig, mesh: Mesh | None = None, tx=None):
 
     kl_warmup = max(int(train_cfg.kl_warmup_steps), 0)
     variance_warmup = max(int(train_cfg.variance_warmup_steps), 0)
+    jitter_cfg = photometric_config(train_cfg)
 
     def step(state: TrainState, batch, beta):
         key = jax.random.fold_in(state.rng, state.step)
+        if jitter_cfg.share > 0:  # static: with the default 0 the step is the paper's, unchanged
+            batch = photometric.jitter_pair(jax.random.fold_in(key, 1), batch, jitter_cfg)
         # Warm-ups are functions of the step counter in the state, so a resumed run continues
         # the same schedule.
         if kl_warmup:
@@ -201,6 +216,7 @@ def cached_steps(train_cfg: TrainConfig, mesh: Mesh | None = None):
         train_cfg.variance_warmup_steps,
         train_cfg.kl_free_nats,
         train_cfg.action_weight,
+        photometric_config(train_cfg),
         mesh,
     )
     if key not in _STEP_CACHE:

@@ -323,3 +323,93 @@ def test_shift_image_by_hand():
     assert relabel.shift_image(img, -2)[..., 0].tolist() == [[2, 3, 3, 3], [6, 7, 7, 7]]
     assert relabel.shift_image(img, 0) is img
     assert relabel.shift_image(img, 9)[..., 0].tolist() == [[0, 0, 0, 0], [4, 4, 4, 4]]
+
+
+@pytest.fixture(scope="module")
+def twin_dir(tmp_path_factory):
+    """Two folders holding the same walks, the second with inverted pictures ("another
+    light"), plus one walk without a twin."""
+    d = tmp_path_factory.mktemp("twins")
+    synthetic.write_synthetic_dataset(d / "sunny", sessions=3, files_per_session=1, num_steps=14)
+    for path in sorted((d / "sunny").glob("*.hdf5")):
+        other = d / "dark" / path.name
+        other.parent.mkdir(exist_ok=True)
+        other.write_bytes(path.read_bytes())
+        with h5py.File(other, "r+") as f:
+            frames = recon_h5.read_frames(f, range(14), None)
+            del f["images/rgb_left"]
+            f["images/rgb_left"] = synthetic.jpeg_dataset_array(
+                [synthetic.encode_jpeg(255 - fr) for fr in frames]
+            )
+    synthetic.write_recon_file(d / "sunny" / "jackal_2019-01-01-00-00-00_0_r00.hdf5", 14, seed=9,
+                               image_hw=(48, 64), collision_at=11)  # fmt: skip
+    return d
+
+
+def test_twin_goals_come_from_the_same_walk_under_the_other_light(twin_dir):
+    files = [recon_h5.index_file(p) for p in recon_h5.list_files(twin_dir)]
+    twins = relabel.twin_files([f.path for f in files], [f.num_steps for f in files],
+                               [f.positions for f in files])  # fmt: skip
+    names = [Path(f.path).name for f in files]
+    for i, tw in enumerate(twins):  # the twin is the same name in the other folder, or none
+        assert [names[j] for j in tw] == ([names[i]] if names.count(names[i]) == 2 else [])
+    tc = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.0, twin_share=0.5)
+    src = source.ReconSource(twin_dir, files, HW, 4, 3, use_cache=False, twin_share=0.5)
+    frames = {}
+    for f in files:
+        with h5py.File(f.path, "r") as h:
+            frames[f.path] = recon_h5.read_frames(h, range(f.num_steps), HW)
+    twinned = plain = 0
+    for draw in range(300):
+        ex = src.example(draw % len(src), draw)
+        # Which file o_t came from: the frame that equals it (the pictures differ per folder;
+        # within one, every walk starts with the same frame, so step 0 matches several files).
+        d = int(ex["distance"])
+        found = []
+        for path, fr in frames.items():
+            for t in range(len(fr) - d):
+                if np.array_equal(fr[t], ex["obs"]):
+                    twin = Path(path).parents[1] / ("dark" if "sunny" in path else "sunny")
+                    twin_frames = frames.get(str(twin / Path(path).name))
+                    own = np.array_equal(ex["goal"], fr[t + d])
+                    other = twin_frames is not None and np.array_equal(
+                        ex["goal"], twin_frames[t + d]
+                    )
+                    if own or other:
+                        found.append((own, other))
+        assert found, draw
+        own, other = found[0]
+        assert own != other  # exactly one of: its own file's frame, its twin's
+        twinned += other
+        plain += own
+        if other:
+            assert relabel.use_twin(3, draw, 0.5)
+    assert 100 <= twinned <= 170 and twinned + plain == 300
+    # Off by default: no twin is read.
+    src0 = source.ReconSource(twin_dir, files, HW, 4, 3, use_cache=False)
+    assert all(tw == () for tw in src0.twins)
+    # The config reaches the source through the pipeline.
+    built, _ = pipeline.build_source(twin_dir, MC, tc, seed=3, use_cache=False)
+    split_names = [Path(q).name for q in built.paths]  # a session may be held out for val
+    paired = sum(split_names.count(n) == 2 for n in split_names)
+    assert built.twin_share == 0.5 and paired >= 2
+    assert sum(len(tw) > 0 for tw in built.twins) == paired
+
+
+def test_links_of_one_name_in_two_folders_get_their_own_caches(twin_dir, tmp_path):
+    # A training folder of symlinks to two collections whose files share names (one folder per
+    # light): each link's cache holds its own collection's frames.
+    for light in ("sunny", "dark"):
+        (tmp_path / light).mkdir()
+        for path in sorted((twin_dir / light).glob("*.hdf5")):
+            (tmp_path / light / path.name).symlink_to(path)
+    cache.write_cache(tmp_path, HW)
+    name = sorted(p.name for p in (twin_dir / "dark").glob("*.hdf5"))[0]  # in both folders
+    paths = {light: tmp_path / light / name for light in ("sunny", "dark")}
+    caches = {k: cache.cache_path(tmp_path, p, HW) for k, p in paths.items()}
+    assert caches["sunny"] != caches["dark"] and all(c.exists() for c in caches.values())
+    for path in paths.values():
+        with h5py.File(path, "r") as f:
+            want = recon_h5.read_frames(f, range(14), HW)
+        got = cache.open_cache(tmp_path, path, 14, HW)
+        np.testing.assert_array_equal(got, want)

@@ -24,6 +24,7 @@ import episode_ends  # noqa: E402
 import eval_distance  # noqa: E402
 import goal_landscape  # noqa: E402
 import graph_edges  # noqa: E402
+import light_pairs  # noqa: E402
 import nonstationary  # noqa: E402
 import table1  # noqa: E402
 import table2  # noqa: E402
@@ -502,3 +503,34 @@ def test_bench_association_applies_the_explorers_pixel_cap(tmp_path, monkeypatch
     (row,) = json.loads(out.read_text())["rows"]
     assert (row["chunk_to"], row["chunk_to_from"], row["max_pixels"]) == (3, 1, cap)
     assert all(row[k] > 0 for k in ("early", "late", "late_cached", "late_refill"))
+
+
+def test_light_pairs_scores_each_condition_against_the_sunny_goal(ckpt, tmp_path, monkeypatch):
+    # The simulator's part (same walks under each light) is tested in test_sim_collect; here
+    # the "twilight" collection is the sunny one written again, so every cross-light pair is
+    # the same-light pair and its row must equal the sunny row exactly. A collection of other
+    # walks is refused by name.
+    from recon_jax.data import synthetic
+
+    def fake_collect(out, conditions, **kw):
+        for c in conditions:
+            synthetic.write_synthetic_dataset(out / f"data_{c}", sessions=2, files_per_session=1,
+                                              num_steps=30, seed=0)  # fmt: skip
+
+    monkeypatch.setattr(light_pairs, "collect_conditions", fake_collect)
+    out = tmp_path / "lp"
+    argv = ["--checkpoints", ckpt, "--names", "tiny", "--out", str(out),
+            "--conditions", "sunny,twilight"]  # fmt: skip
+    assert light_pairs.main(argv) == 0
+    rows = json.loads((out / "light_pairs.json").read_text())["rows"]
+    assert [r["condition"] for r in rows] == ["sunny", "twilight"]
+    sunny, dusk = ({k: r[k] for k in light_pairs.KEYS} for r in rows)
+    assert sunny == dusk and 0.0 <= sunny["goal_auc"] <= 1.0
+    assert (out / "light_pairs.png").stat().st_size > 10_000
+    assert "| tiny | twilight |" in (out / "light_pairs.md").read_text()
+    other = tmp_path / "other"
+    synthetic.write_synthetic_dataset(other, sessions=2, files_per_session=1, num_steps=30, seed=1)
+    with pytest.raises(SystemExit, match="not the same trajectory"):
+        eval_distance.evaluate(ckpt, out / "data_twilight", goal_data=other)
+    with pytest.raises(UserError, match="--names"):
+        light_pairs.main(["--checkpoints", ckpt, "--names", "a,b", "--out", str(out)])

@@ -54,3 +54,16 @@ def test_shipped_vanilla_model_is_deterministic_and_loads():
     # deterministic encoder: the same pair gives the same z (no sampling anywhere)
     again, _ = model.encode(obs, obs[::-1])
     np.testing.assert_array_equal(np.asarray(mean), np.asarray(again))
+
+
+def test_shipped_light_model_loads_with_the_shipped_architecture():
+    # data/pretrained_light: the shipped model fine-tuned with photometric jitter (data/README.md;
+    # its recognition across lights is measured in docs/RESULTS.md 3e, not here).
+    light, cfg = load_model(SHIPPED.parent / "pretrained_light")
+    _, base_cfg = load_model(SHIPPED)
+    assert cfg == base_cfg
+    rng = np.random.default_rng(1)
+    obs = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
+    mean, _ = light.encode(obs, obs[::-1])
+    dec, _ = light.decode(mean, obs)
+    assert dec.shape == (2, 3) and np.all(np.isfinite(np.asarray(dec)))

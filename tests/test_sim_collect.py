@@ -198,6 +198,7 @@ def test_spin_targets_turn_in_place_and_leave_the_default_walk_alone():
         (["--steps", "10", "--image-size", "64by48"], "--image-size"),
         (["--steps", "10", "--split", "test"], "--split"),
         (["--steps", "10", "--family", "moon"], "--family"),
+        (["--steps", "10", "--lighting", "snow"], "--lighting"),
     ],
 )
 def test_bad_flags_one_line(argv, msg, tmp_path, capsys):
@@ -226,3 +227,31 @@ def test_resume_with_other_settings_is_refused(tmp_path):
     old_walk = {k: v for k, v in base["walk"].items() if not k.startswith("spin")}
     (tmp_path / "collection.json").write_text(json.dumps(dict(base, walk=old_walk, sessions={})))
     C._check_same_collection(tmp_path / "collection.json", dict(base, sessions={}))
+    # One written before --lighting existed was sunny: resuming it sunny passes, varied does not.
+    C._check_same_collection(tmp_path / "collection.json", dict(base, lighting="sunny"))
+    with pytest.raises(UserError, match=r"other settings \(lighting\)"):
+        C._check_same_collection(tmp_path / "collection.json", dict(base, lighting="varied"))
+
+
+def test_another_lighting_drives_the_same_trajectories(runs, tmp_path):
+    # `--lighting` changes only the pictures: the same seed under twilight records the same
+    # poses and commands as the sunny run, in darker frames (the eval of a goal photo taken
+    # before a change pairs the two: experiments/eval_distance.py --goal-data).
+    from recon_jax.data import recon_h5
+
+    full, _, _ = runs
+    worlds = scenes.generate_worlds(2, seed=3)
+    collect.collect(
+        tmp_path, worlds, steps=12, chunk_steps=12, seed=3, image_size=(64, 48), progress=False,
+        lighting="twilight",
+    )  # fmt: skip
+    assert json.loads((tmp_path / "collection.json").read_text())["lighting"] == "twilight"
+    names = sorted(p.name for p in tmp_path.glob("jackal_*.hdf5"))
+    assert len(names) == 2
+    for n in names:
+        with h5py.File(full / n) as a, h5py.File(tmp_path / n) as b:
+            for key in ("jackal/position", "jackal/yaw", "commands/linear_velocity"):
+                np.testing.assert_array_equal(a[key][:], b[key][:])
+            sunny = recon_h5.read_frames(a, range(12), (48, 64)).astype(float)
+            dusk = recon_h5.read_frames(b, range(12), (48, 64)).astype(float)
+        assert dusk.mean() < 0.75 * sunny.mean()

@@ -67,3 +67,33 @@ def test_plot_world_map_and_grid(worlds, tmp_path):
     g = frame_grid(frames, cols=2, pad=1)
     assert g.shape == (3 * 9 + 1, 2 * 11 + 1, 3)
     np.testing.assert_array_equal(g[1 + 9 : 1 + 9 + 8, 1 + 11 : 1 + 11 + 10], frames[3])
+
+
+def test_varied_lighting_mixes_the_presets(worlds):
+    presets = [
+        worlds,
+        conditions.apply_condition(worlds, "overcast"),
+        conditions.apply_condition(worlds, "twilight"),
+    ]
+    many = scenes.generate_worlds(24, split="train", seed=5)
+    mixed = conditions.varied_lighting(many, seed=4)
+    np.testing.assert_array_equal(mixed.pos, many.pos)  # geometry untouched
+    np.testing.assert_allclose(np.linalg.norm(mixed.light_dir, axis=1), 1.0, rtol=1e-5)
+    # A convex mix of the presets: every channel between the presets' extremes.
+    many_presets = [many] + [conditions.apply_condition(many, c) for c in ("overcast", "twilight")]
+    for field in ("light_diffuse", "light_ambient", "sky_rgba"):
+        stack = np.stack([getattr(p, field) for p in many_presets])
+        v = getattr(mixed, field)
+        assert (v >= stack.min(0) - 1e-6).all() and (v <= stack.max(0) + 1e-6).all(), field
+    # Worlds differ from one another, and the draw is fixed by the seed.
+    assert np.std(mixed.light_ambient[:, 0]) > 0.02
+    again = conditions.varied_lighting(many, seed=4)
+    np.testing.assert_array_equal(again.light_diffuse, mixed.light_diffuse)
+    other = conditions.varied_lighting(many, seed=5)
+    assert not np.allclose(other.light_diffuse, mixed.light_diffuse)
+    # By name: sunny is the worlds as generated, a condition is apply_condition's.
+    assert conditions.collection_lighting(worlds, "sunny") is worlds
+    tw = conditions.collection_lighting(worlds, "twilight")
+    np.testing.assert_array_equal(tw.light_diffuse, presets[2].light_diffuse)
+    with pytest.raises(UserError, match="--lighting 'snow'"):
+        conditions.collection_lighting(worlds, "snow")

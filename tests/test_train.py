@@ -405,3 +405,26 @@ def test_train_command_adds_gpu_command_buffers_unless_told_not_to():
     # The user's own command-buffer setting wins, and RECON_COMMAND_BUFFERS=0 opts out.
     assert with_command_buffers({"XLA_FLAGS": "--xla_gpu_enable_command_buffer="}) is None
     assert with_command_buffers({"RECON_COMMAND_BUFFERS": "0"}) is None
+
+
+def test_photometric_jitter_is_in_the_step_and_a_batch_is_still_fitted():
+    # photometric_share > 0 is its own compiled step (the cache key holds the jitter); it sees
+    # other pixels than the plain step from the same state, and still fits a fixed batch.
+    mesh = ts.data_mesh()
+    batch = ts.global_batch(random_batch(7), mesh)
+    plain, _ = ts.cached_steps(TrainConfig(batch_size=B), mesh)
+    jittered, _ = ts.cached_steps(TrainConfig(batch_size=B, photometric_share=0.5), mesh)
+    assert jittered is not plain
+    first = {}
+    for name, step in (("plain", plain), ("jittered", jittered)):
+        state = ts.replicate_state(ts.init_train_state(MODEL, TrainConfig(batch_size=B)), mesh)
+        _, m = step(state, batch, jnp.float32(1.0))
+        first[name] = float(m["loss"])
+    assert first["plain"] != first["jittered"]
+    state = ts.replicate_state(ts.init_train_state(MODEL, TrainConfig(batch_size=B)), mesh)
+    hist = []
+    for _ in range(100):
+        state, m = jittered(state, batch, jnp.float32(1.0))
+        hist.append(float(m["loss"]))
+    assert np.isfinite(hist).all()
+    assert np.mean(hist[-5:]) < 0.5 * np.mean(hist[:5])

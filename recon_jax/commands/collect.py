@@ -30,6 +30,11 @@ def add_parser(subparsers) -> None:
         help="share of random-walk targets that turn in place (0.7 x max turn rate): one "
         "place seen under many headings (default 0: the walk of earlier collections)",
     )  # fmt: skip
+    p.add_argument(
+        "--lighting", default="sunny",
+        help="sunny (default) | varied (each world its own mix of sunny, overcast and twilight) | "
+        "overcast | twilight | recolor (the Sec. 5.2 conditions; same trajectories per seed)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -61,6 +66,10 @@ def check_args(args: argparse.Namespace) -> tuple[int, int]:
         raise UserError(f"--turn-frac: must be in [0, 1], got {args.turn_frac}")
     if not 0 <= args.spin_share <= 1:
         raise UserError(f"--spin-share: must be in [0, 1], got {args.spin_share}")
+    from recon_jax.sim.conditions import LIGHTINGS
+
+    if args.lighting not in LIGHTINGS:
+        raise UserError(f"--lighting {args.lighting!r}: choose from {', '.join(LIGHTINGS)}")
     return _image_size(args.image_size)
 
 
@@ -81,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         image_size=size,
         progress=not args.no_progress,
         walk=WalkConfig(angular_frac=args.turn_frac, spin_share=args.spin_share),
+        lighting=args.lighting,
     )
     print(f"{len(paths)} files in {args.out}")
     return 0

@@ -52,6 +52,18 @@ def add_parser(subparsers):
         "goal_turn_max_deg (default 60), the turn's time added to the label (default 0)",
     )
     p.add_argument(
+        "--photometric-share",
+        type=float,
+        help="share of training images (o_t and o_g independently) given a random exposure, "
+        "light colour, contrast and gamma: one place under two lights (default 0)",
+    )
+    p.add_argument(
+        "--twin-share",
+        type=float,
+        help="share of examples whose goal frame comes from the same walk under another light "
+        "(same file name in another folder of --data: recon collect --lighting; default 0)",
+    )
+    p.add_argument(
         "--variance-warmup-steps",
         type=int,
         help="hold the decoder log-std at 0 for the first N steps (default 0)",
@@ -137,6 +149,8 @@ def resolve_configs(args):
             "same_file_negatives": args.same_file_negatives,
             "revisit_positives": args.revisit_positives,
             "goal_turn_share": args.goal_turn_share,
+            "photometric_share": args.photometric_share,
+            "twin_share": args.twin_share,
             "action_weight": args.action_weight,
         }.items()
         if v is not None
@@ -197,6 +211,19 @@ def resolve_configs(args):
             f"{train_cfg.goal_turn_max_deg} in [0, 180], goal_turn_fov_deg and "
             "goal_turn_deg_per_step > 0)"
         )
+    jitter = (
+        train_cfg.photometric_gain,
+        train_cfg.photometric_color,
+        train_cfg.photometric_contrast,
+        train_cfg.photometric_gamma,
+    )
+    if not 0 <= train_cfg.photometric_share <= 1 or not all(0 <= r <= 3 for r in jitter):
+        raise UserError(
+            f"--photometric-share {train_cfg.photometric_share}: must be in [0, 1] (the log-space "
+            f"ranges photometric_gain/color/contrast/gamma {jitter} in [0, 3])"
+        )
+    if not 0 <= train_cfg.twin_share <= 1:
+        raise UserError(f"--twin-share {train_cfg.twin_share}: must be in [0, 1]")
     if not (train_cfg.action_weight > 0 and math.isfinite(train_cfg.action_weight)):
         raise UserError(f"--action-weight {train_cfg.action_weight}: must be a finite number > 0")
     if not train_cfg.kl_free_nats >= 0:

@@ -22,12 +22,17 @@ CACHE_DIRNAME = ".recon_cache"
 
 
 def cache_path(data_dir: str | Path, file: str | Path, image_hw: tuple[int, int]) -> Path:
-    """Where the cache of `file` (inside data_dir) at image_hw=(H, W) lives."""
-    data_dir, file = Path(data_dir).resolve(), Path(file).resolve()
+    """Where the cache of `file` (inside data_dir) at image_hw=(H, W) lives.
+
+    Named by the file's path relative to data_dir as listed, symlinks not followed: a folder
+    of links to other collections (e.g. one folder per light, the same file names in each:
+    TrainConfig.twin_share) gives each link its own cache. Resolving them named two twins'
+    caches by their common file name, so one light's frames were read for both."""
+    data_dir, file = Path(os.path.abspath(data_dir)), Path(os.path.abspath(file))
     try:
         rel = file.relative_to(data_dir)
-    except ValueError:
-        rel = Path(file.name)
+    except ValueError:  # a file outside data_dir: its whole path names it
+        rel = Path(*file.parts[1:])
     h, w = image_hw
     return data_dir / CACHE_DIRNAME / f"{w}x{h}" / ("__".join(rel.parts) + ".npy")
 

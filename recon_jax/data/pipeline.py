@@ -190,6 +190,7 @@ def build_source(
             train_cfg.goal_turn_fov_deg,
             train_cfg.goal_turn_deg_per_step,
         ),
+        twin_share=train_cfg.twin_share,
     )
     return source, summary
 

@@ -20,6 +20,7 @@ examples per segment (cum[0] = 0).
 from __future__ import annotations
 
 import bisect
+from pathlib import Path
 
 import numpy as np
 
@@ -223,6 +224,40 @@ def goal_turn_deg(seed: int, draw: int, share: float, max_deg: float) -> float |
         return None
     u = (_mix64(h) >> 11) / float(1 << 53)
     return (2.0 * u - 1.0) * max_deg
+
+
+_TWIN_SALT = 0x7E1_A5E5
+
+
+def use_twin(seed: int, draw: int, share: float) -> bool:
+    """Whether this example reads its goal frame from a light twin of its file (a pure function
+    of seed and draw; TrainConfig.twin_share)."""
+    if share <= 0.0:
+        return False
+    h = _mix64(_mix64((seed ^ _TWIN_SALT) & _M64) ^ (draw & _M64))
+    return (h >> 11) / float(1 << 53) < share
+
+
+def twin_files(paths, num_steps, positions) -> list[tuple[int, ...]]:
+    """For each file, the other files holding the same walk: the same file name in another
+    folder, as many steps, and (where both have odometry) the same positions to 1 mm. `recon
+    collect --lighting L` with one seed writes the same walk under each light, so a folder per
+    light makes every file's twins its other lights."""
+    by_name: dict[str, list[int]] = {}
+    for i, path in enumerate(paths):
+        by_name.setdefault(Path(path).name, []).append(i)
+    out = []
+    for i, path in enumerate(paths):
+        same = []
+        for j in by_name[Path(path).name]:
+            if j == i or num_steps[j] != num_steps[i]:
+                continue
+            a, b = positions[i], positions[j]
+            if a is not None and b is not None and not np.allclose(a, b, atol=1e-3):
+                continue
+            same.append(j)
+        out.append(tuple(same))
+    return out
 
 
 def shift_image(image: np.ndarray, k: int) -> np.ndarray:

@@ -44,9 +44,11 @@ class ReconSource:
         same_file_min_m: float = 4.0,
         revisit=(0.0, 3, 1.0, 0.375),
         goal_turn=(0.0, 60.0, 170.0, 28.6),
+        twin_share: float = 0.0,
     ):
         """revisit: (share, min_gap, max_m, m_per_step) of TrainConfig.revisit_*; goal_turn:
-        (share, max_deg, fov_deg, deg_per_step) of TrainConfig.goal_turn_*."""
+        (share, max_deg, fov_deg, deg_per_step) of TrainConfig.goal_turn_*; twin_share:
+        TrainConfig.twin_share."""
         self.data_dir = str(data_dir)
         self.paths = [f.path for f in files]
         self.num_steps = np.array([f.num_steps for f in files], np.int64)
@@ -69,6 +71,12 @@ class ReconSource:
         self.positions = [f.positions for f in files]
         self.revisit = (float(revisit[0]), int(revisit[1]), float(revisit[2]), float(revisit[3]))
         self.goal_turn = tuple(float(v) for v in goal_turn)
+        self.twin_share = float(twin_share)
+        self.twins = (
+            relabel.twin_files(self.paths, self.num_steps, self.positions)
+            if self.twin_share > 0
+            else [()] * len(self.paths)
+        )
         # Each file's usable steps (inside its segments), for same-file negatives.
         self.file_frames = [
             np.concatenate([np.arange(a, b) for a, b in f.segments]).astype(np.int64) for f in files
@@ -175,15 +183,19 @@ class ReconSource:
                 self.seed, draw, start + t, self.file_frames[file_id], self.positions[file_id],
                 r_share, r_gap, r_max_m,
             )  # fmt: skip
+        neg_file = None  # the file of an other-segment negative's goal
         if back is not None:
-            frames = self._frames(file_id, (start + t, back[0]))
+            goal_step = back[0]
         elif own is not None:
-            frames = self._frames(file_id, (start + t, own))
+            goal_step = own
         elif neg is None:
-            frames = self._frames(file_id, (start + t, start + g))
+            goal_step = start + g
+        if back is not None or own is not None or neg is None:
+            frames = self._frames(file_id, (start + t, goal_step))
         else:  # o_g from another segment (possibly of the same file): one read per file
             nseg, ng = neg
             nfile, nstart = int(self.seg_file[nseg]), int(self.seg_start[nseg])
+            neg_file = nfile
             frames = self._frames(file_id, (start + t,))
             if isinstance(frames, list):
                 other = self._frames(nfile, (nstart + ng,))
@@ -191,6 +203,14 @@ class ReconSource:
         if isinstance(frames, tuple):
             return frames
         obs, goal = frames
+        twins = self.twins[file_id]
+        if twins and neg_file is None and relabel.use_twin(self.seed, draw, self.twin_share):
+            # The goal photo of the same step from the same walk under another light.
+            twin = twins[int(relabel.splitmix64(np.uint64(draw)) % np.uint64(len(twins)))]
+            other = self._frames(twin, (goal_step,))
+            if isinstance(other, tuple):
+                return other
+            goal = other[0]
         if back is not None:  # the drive there: no recorded action leads to it
             distance, no_action = back[1] / r_m_per_step, True
         elif neg is None:

@@ -247,6 +247,9 @@ def _check_same_collection(path: Path, manifest: dict) -> None:
     if "walk" in manifest and "walk" not in old:
         keys.append("walk")  # made before the walk was recorded: default walk
         old = dict(old, walk=dataclasses.asdict(WalkConfig()))
+    if "lighting" in manifest and "lighting" not in old:  # made before lighting was recorded
+        keys.append("lighting")
+        old = dict(old, lighting="sunny")
     if "walk" in old:  # fields added since (spin_share, spin_frac) had their defaults
         old = dict(old, walk={**dataclasses.asdict(WalkConfig()), **old["walk"]})
     changed = [k for k in keys if json.loads(json.dumps(manifest[k])) != old[k]]
@@ -270,10 +273,19 @@ def collect(
     progress: bool = True,
     env_overrides: dict | None = None,
     walk: WalkConfig = WalkConfig(),
+    lighting: str = "sunny",
 ) -> list[Path]:
     """Collect `steps` commands per world in chunks; returns the paths of all files (new and
-    already present). Writes `collection.json` describing sessions and settings (walk included)."""
+    already present). Writes `collection.json` describing sessions and settings (walk included).
+
+    lighting: "sunny" (the worlds as generated), "varied" (each world its own mix of the light
+    presets) or a condition name (sim/conditions.py collection_lighting). The random walk does
+    not depend on it: the same seed under two lightings drives the same trajectories.
+    """
+    from recon_jax.sim.conditions import collection_lighting
     from recon_jax.sim.env import BatchedEnv, EnvConfig
+
+    worlds = collection_lighting(worlds, lighting, seed)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -294,6 +306,7 @@ def collect(
         "image_size": list(image_size),
         "control_hz": cfg.control_hz,
         "walk": dataclasses.asdict(walk),
+        "lighting": lighting,
         "sessions": {
             session_name(worlds, i, seed): {
                 "family": worlds.family[i],

@@ -57,6 +57,51 @@ def apply_condition(worlds: WorldBatch, name: str, seed: int = 0) -> WorldBatch:
     return _new_obstacles(worlds, rngs)
 
 
+LIGHTINGS = ("sunny", "varied", "overcast", "twilight", "recolor")
+
+
+def varied_lighting(worlds: WorldBatch, seed: int = 0) -> WorldBatch:
+    """Each world lit by its own random mix of the three presets (not in the paper).
+
+    Per world, weights w ~ Dirichlet(0.5, 0.5, 0.5) over (the world's own sunny light, overcast,
+    twilight) blend the sun's direction, its colour, the ambient light and the sky; the
+    concentration 0.5 puts much of the mass near one preset and the rest between them. Meant for
+    training data ("recon collect --lighting varied"): the test conditions of Sec. 5.2 are the
+    pure presets, so they lie inside this span (the paper's 18 months of data spanned its test
+    conditions too).
+    """
+    presets = [worlds, apply_condition(worlds, "overcast"), apply_condition(worlds, "twilight")]
+    n = worlds.num_worlds
+    w = np.stack(
+        [np.random.default_rng([seed, int(s), 7]).dirichlet([0.5] * 3) for s in worlds.world_seed]
+    ).astype(np.float32)
+
+    def blend(field):
+        return np.einsum("np,pn...->n...", w, np.stack([getattr(b, field) for b in presets]))
+
+    ldir = blend("light_dir")
+    ldir /= np.maximum(np.linalg.norm(ldir, axis=-1, keepdims=True), 1e-6)
+    assert ldir.shape == (n, 3)
+    return worlds.replace(
+        light_dir=ldir.astype(np.float32),
+        light_diffuse=blend("light_diffuse").astype(np.float32),
+        light_ambient=blend("light_ambient").astype(np.float32),
+        sky_rgba=blend("sky_rgba").astype(np.float32),
+    )
+
+
+def collection_lighting(worlds: WorldBatch, name: str, seed: int = 0) -> WorldBatch:
+    """`worlds` under a collection's --lighting: "sunny" (as generated), "varied"
+    (varied_lighting) or a condition of CONDITIONS other than new_obstacles."""
+    if name not in LIGHTINGS:
+        raise UserError(f"--lighting {name!r}: choose from {', '.join(LIGHTINGS)}")
+    if name == "sunny":
+        return worlds
+    if name == "varied":
+        return varied_lighting(worlds, seed)
+    return apply_condition(worlds, name, seed)
+
+
 def _set(w, i, s, kind, pos, size, yaw, rgba):
     w["active"][i, s], w["kind"][i, s] = True, KIND[kind]
     w["pos"][i, s], w["size"][i, s], w["yaw"][i, s] = pos, size, yaw
