@@ -396,6 +396,20 @@ def test_twin_goals_come_from_the_same_walk_under_the_other_light(twin_dir):
     assert sum(len(tw) > 0 for tw in built.twins) == paired
 
 
+def test_pick_twin_follows_use_twin_and_spreads_over_the_twins():
+    twins = (4, 9, 11)
+    picks = [relabel.pick_twin(7, draw, twins, 0.5) for draw in range(3000)]
+    # Whether: exactly use_twin's stream; which: every twin, about equally often.
+    assert [p is not None for p in picks] == [relabel.use_twin(7, d, 0.5) for d in range(3000)]
+    counts = {t: picks.count(t) for t in twins}
+    assert sum(counts.values()) == sum(p is not None for p in picks)
+    assert all(400 <= c <= 600 for c in counts.values()), counts
+    assert picks == [relabel.pick_twin(7, draw, twins, 0.5) for draw in range(3000)]
+    assert picks != [relabel.pick_twin(8, draw, twins, 0.5) for draw in range(3000)]  # seeded
+    assert all(relabel.pick_twin(7, d, (), 1.0) is None for d in range(50))  # no twin
+    assert all(relabel.pick_twin(7, d, twins, 0.0) is None for d in range(50))  # off
+
+
 def test_links_of_one_name_in_two_folders_get_their_own_caches(twin_dir, tmp_path):
     # A training folder of symlinks to two collections whose files share names (one folder per
     # light): each link's cache holds its own collection's frames.

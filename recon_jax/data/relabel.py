@@ -238,6 +238,18 @@ def use_twin(seed: int, draw: int, share: float) -> bool:
     return (h >> 11) / float(1 << 53) < share
 
 
+_TWIN_PICK_SALT = 0x7E1_91C4
+
+
+def pick_twin(seed: int, draw: int, twins: tuple[int, ...], share: float) -> int | None:
+    """The light twin (a file id from twin_files) this example reads its goal frame from, or None
+    for its own file: use_twin decides whether, a second stream of (seed, draw) which one."""
+    if not twins or not use_twin(seed, draw, share):
+        return None
+    h = _mix64(_mix64((seed ^ _TWIN_PICK_SALT) & _M64) ^ (draw & _M64))
+    return twins[int(h % len(twins))]
+
+
 def twin_files(paths, num_steps, positions) -> list[tuple[int, ...]]:
     """For each file, the other files holding the same walk: the same file name in another
     folder, as many steps, and (where both have odometry) the same positions to 1 mm. `recon

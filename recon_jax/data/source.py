@@ -183,34 +183,33 @@ class ReconSource:
                 self.seed, draw, start + t, self.file_frames[file_id], self.positions[file_id],
                 r_share, r_gap, r_max_m,
             )  # fmt: skip
-        neg_file = None  # the file of an other-segment negative's goal
         if back is not None:
             goal_step = back[0]
         elif own is not None:
             goal_step = own
         elif neg is None:
             goal_step = start + g
-        if back is not None or own is not None or neg is None:
+        else:
+            goal_step = None  # o_g from another segment (possibly of the same file)
+        twin = None  # the same walk under another light, to read the goal photo from
+        if goal_step is not None:
+            twin = relabel.pick_twin(self.seed, draw, self.twins[file_id], self.twin_share)
+        if goal_step is not None and twin is None:
             frames = self._frames(file_id, (start + t, goal_step))
-        else:  # o_g from another segment (possibly of the same file): one read per file
-            nseg, ng = neg
-            nfile, nstart = int(self.seg_file[nseg]), int(self.seg_start[nseg])
-            neg_file = nfile
+        else:  # o_g from another file: one read per file
+            if twin is not None:
+                goal_file, goal_frame = twin, goal_step
+            else:
+                nseg, ng = neg
+                goal_file = int(self.seg_file[nseg])
+                goal_frame = int(self.seg_start[nseg]) + ng
             frames = self._frames(file_id, (start + t,))
             if isinstance(frames, list):
-                other = self._frames(nfile, (nstart + ng,))
+                other = self._frames(goal_file, (goal_frame,))
                 frames = other if isinstance(other, tuple) else frames + other
         if isinstance(frames, tuple):
             return frames
         obs, goal = frames
-        twins = self.twins[file_id]
-        if twins and neg_file is None and relabel.use_twin(self.seed, draw, self.twin_share):
-            # The goal photo of the same step from the same walk under another light.
-            twin = twins[int(relabel.splitmix64(np.uint64(draw)) % np.uint64(len(twins)))]
-            other = self._frames(twin, (goal_step,))
-            if isinstance(other, tuple):
-                return other
-            goal = other[0]
         if back is not None:  # the drive there: no recorded action leads to it
             distance, no_action = back[1] / r_m_per_step, True
         elif neg is None:
