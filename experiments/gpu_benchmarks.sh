@@ -30,6 +30,9 @@
 #             fuseddot (channel sums as matmuls), batch 128 and 512 (bench_bn.py, JAX only)
 # trainnext   bnlayers, then the step at batch 512 with depthwise mixed and conv32 beside PyTorch
 #             (CUDA graphs), then mixed with fuseddot BatchNorm, then batch 128 mixed and conv32
+# mixedlong   depthwise mixed beside conv32, bf16, batch 512 then 128, 1,500 steps each on
+#             bench_train's fixed batch, command buffers on: the long-run NaN check (loss and grad
+#             norm per step in the JSON) that mixed needs before it can be the bf16 default
 # kernels     bf16 with conv32 depthwise layers, pointwise as cuDNN conv and as dot (GEMM),
 #             batch 128 and 512, each with a 5-step profile by kernel (trace_summary.py)
 # cmdbuf      the same step with XLA command buffers (CUDA graphs) over convolutions and custom
@@ -91,6 +94,9 @@ for section in "$@"; do
         run trainnext python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --torch --torch-modes reduce-overhead --out "$OUT/train512.json"
         run trainnext python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed --batchnorm fuseddot --steps 30 --out "$OUT/train512dot.json"
         run trainnext python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --out "$OUT/train128.json" ;;
+    mixedlong) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
+        run mixedlong python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,conv32 --steps 1500 --out "$OUT/mixedlong512.json"
+        run mixedlong python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,conv32 --steps 1500 --out "$OUT/mixedlong128.json" ;;
     kernels) run kernels python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/kernels.json" ;;
     cmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/cmdbuf.json" ;;
