@@ -54,7 +54,8 @@ def autodiff_bn_relu6(x, scale, bias, epsilon=1e-5):
     return jnp.clip(y, 0.0, 6.0).astype(x.dtype)
 
 
-def measure(mode: str, batch: int, shapes, steps: int):
+def make_step(mode: str, batch: int, shapes):
+    """The jitted forward+backward over every BN+ReLU6 layer, and its arguments (xs, params, gs)."""
     import jax
     import jax.numpy as jnp
 
@@ -75,17 +76,26 @@ def measure(mode: str, batch: int, shapes, steps: int):
     ]
     params = [(jnp.ones(s[-1]), jnp.full(s[-1], 0.5)) for s in shapes]
 
-    def loss(xs, params):
+    # The cotangents are an argument, not closed over: a closed-over array is baked into the
+    # executable as a constant (batch 512: 2.9 GB, which JAX's persistent cache refused to
+    # write in run 12, "GpuExecutableProto ... must be smaller than 2GiB").
+    def loss(xs, params, gs):
         outs = [layer(x, sc, b) for x, (sc, b) in zip(xs, params, strict=True)]
         return sum(jnp.vdot(o, g).astype(jnp.float32) for o, g in zip(outs, gs, strict=True))
 
-    step = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    return jax.jit(jax.grad(loss, argnums=(0, 1))), (xs, params, gs)
+
+
+def measure(mode: str, batch: int, shapes, steps: int):
+    import jax
+
+    step, (xs, params, gs) = make_step(mode, batch, shapes)
     t0 = time.perf_counter()
-    jax.block_until_ready(step(xs, params))
+    jax.block_until_ready(step(xs, params, gs))
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     for _ in range(steps):
-        out = step(xs, params)
+        out = step(xs, params, gs)
     jax.block_until_ready(out)
     ms = (time.perf_counter() - t0) / steps * 1e3
     elements = sum(batch * h * w * c for h, w, c in shapes)

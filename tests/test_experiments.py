@@ -534,3 +534,25 @@ def test_light_pairs_scores_each_condition_against_the_sunny_goal(ckpt, tmp_path
         eval_distance.evaluate(ckpt, out / "data_twilight", goal_data=other)
     with pytest.raises(UserError, match="--names"):
         light_pairs.main(["--checkpoints", ckpt, "--names", "a,b", "--out", str(out)])
+
+
+def test_bench_bn_passes_its_arrays_as_arguments_and_its_modes_agree(monkeypatch):
+    # Run 12's batch-512 BN bench failed because its cotangents were closed over: baked into the
+    # executable as constants, whose size grows with the batch. Now the program text must not
+    # grow with the batch, and the three BN gradients must agree.
+    import bench_bn
+    import jax
+
+    monkeypatch.setenv("RECON_BATCHNORM", "flax")  # make_step sets it; restored after the test
+    shapes = bench_bn.layer_shapes(24, 32)[:4]
+    sizes = [len(bench_bn.make_step("flax", b, shapes)[0].lower(
+        *bench_bn.make_step("flax", b, shapes)[1]).as_text()) for b in (2, 64)]  # fmt: skip
+    assert sizes[1] < 1.05 * sizes[0], sizes
+    grads = {}
+    for mode in ("flax", "fused", "fuseddot"):
+        step, args = bench_bn.make_step(mode, 4, shapes)
+        grads[mode] = jax.tree.leaves(step(*args))
+    for mode in ("fused", "fuseddot"):
+        for a, b in zip(grads["flax"], grads[mode], strict=True):
+            a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+            assert np.abs(a - b).max() <= 0.05 * np.abs(a).max() + 1e-3, mode
