@@ -119,8 +119,12 @@ class _MetricsLog:
                 csv.DictWriter(f, CSV_FIELDS).writerow(row)
 
 
-def _check_resume_config(workdir: Path, step: int, model_cfg: ModelConfig):
-    saved, _ = ckpt.read_configs(ckpt.checkpoints_dir(workdir) / str(step))
+def _check_resume_config(
+    workdir: Path, step: int, model_cfg: ModelConfig, train_cfg: TrainConfig
+) -> list[str]:
+    """UserError if the checkpoint holds another model; else the training settings that differ
+    from the checkpoint's (a resumed run may change them, e.g. more steps, but is told so)."""
+    saved, saved_train = ckpt.read_configs(ckpt.checkpoints_dir(workdir) / str(step))
     if saved != model_cfg:
         diff = [
             f"{f.name}={getattr(model_cfg, f.name)!r} (checkpoint: {getattr(saved, f.name)!r})"
@@ -130,6 +134,13 @@ def _check_resume_config(workdir: Path, step: int, model_cfg: ModelConfig):
         raise UserError(
             f"{workdir}: checkpoint step {step} has a different model config: {', '.join(diff)}"
         )
+    if saved_train is None:
+        return []
+    return [
+        f"{f.name}={getattr(train_cfg, f.name)!r} (checkpoint: {getattr(saved_train, f.name)!r})"
+        for f in dataclasses.fields(TrainConfig)
+        if getattr(saved_train, f.name) != getattr(train_cfg, f.name)
+    ]
 
 
 def _check_init_config(checkpoint_dir, model_cfg: ModelConfig) -> None:
@@ -265,8 +276,9 @@ def train(
     beta = jnp.float32(train_cfg.beta)
 
     start = ckpt.latest_step(workdir) or 0
+    changed = []
     if start:
-        _check_resume_config(workdir, start, model_cfg)
+        changed = _check_resume_config(workdir, start, model_cfg, train_cfg)
     elif init_from is not None:
         _check_init_config(init_from, model_cfg)  # before anything is written to workdir
     if lead:
@@ -283,6 +295,8 @@ def train(
         abstract = ts.abstract_train_state(model_cfg, train_cfg)
         state = ckpt.restore_train_state(mngr, start, abstract, repl, train_it)
         log(f"resumed from {mngr.directory}/{start}")
+        if changed:
+            log(f"training settings changed since that checkpoint: {', '.join(changed)}")
     else:
         state = ts.init_train_state(model_cfg, train_cfg)
         if init_from is not None:

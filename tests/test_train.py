@@ -242,8 +242,12 @@ def test_resume_after_sigterm_matches_uninterrupted(data_dir, tmp_path):
     )
     assert first.preempted and first.step == 3
     assert ckpt.latest_step(tmp_path / "b") == 3
-    resumed = train_lib.train(data_dir, tmp_path / "b", MODEL, _cfg(6), progress=False)
+    said = []
+    resumed = train_lib.train(
+        data_dir, tmp_path / "b", MODEL, _cfg(6), progress=False, log=said.append
+    )
     assert resumed.step == 6 and not resumed.preempted
+    assert any("resumed from" in m for m in said) and not any("changed" in m for m in said)
     for a, b in zip(params_of(straight.state), params_of(resumed.state), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
@@ -291,9 +295,11 @@ def test_cli_train_and_conflicting_resume(data_dir, tmp_path, capsys):
     assert cli.main(args + small + ["--steps", "2", "--no-progress"]) == 0
     assert ckpt.latest_step(tmp_path / "w") == 2
     # resume: the model comes from the checkpoint; only --steps changes
+    capsys.readouterr()
     assert cli.main(args + ["--steps", "3", "--batch-size", "8", "--no-progress"]) == 0
     assert ckpt.latest_step(tmp_path / "w") == 3
-    capsys.readouterr()
+    out = capsys.readouterr().out  # the changed setting is named, and only it
+    assert "training settings changed since that checkpoint: steps=3 (checkpoint: 2)\n" in out
     assert cli.main(args + ["--steps", "4", "--width", "0.5"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--width 0.5" in err and "0.25" in err
