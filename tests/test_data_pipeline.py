@@ -9,6 +9,7 @@ import pytest
 
 from recon_jax.config import ModelConfig, TrainConfig
 from recon_jax.data import cache, order, pipeline, recon_h5, relabel, source, synthetic
+from recon_jax.errors import UserError
 
 MC = ModelConfig(image_width=64, image_height=48, width=0.25)
 TC = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3)
@@ -394,6 +395,15 @@ def test_twin_goals_come_from_the_same_walk_under_the_other_light(twin_dir):
     paired = sum(split_names.count(n) == 2 for n in split_names)
     assert built.twin_share == 0.5 and paired >= 2
     assert sum(len(tw) > 0 for tw in built.twins) == paired
+
+
+def test_twin_share_without_any_twin_is_refused(twin_dir):
+    # One light's folder alone: --twin-share would silently train on plain pairs.
+    tc = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.0, twin_share=0.5)
+    with pytest.raises(UserError, match=r"sunny: --twin-share 0.5: no file has a light twin"):
+        pipeline.build_source(twin_dir / "sunny", MC, tc, seed=3, use_cache=False)
+    built, _ = pipeline.build_source(twin_dir, MC, tc, seed=3, use_cache=False)  # both: fine
+    assert any(built.twins)
 
 
 def test_pick_twin_follows_use_twin_and_spreads_over_the_twins():

@@ -192,6 +192,12 @@ def build_source(
         ),
         twin_share=train_cfg.twin_share,
     )
+    if split == "train" and source.twin_share > 0 and not any(source.twins):
+        raise UserError(
+            f"{data_dir}: --twin-share {source.twin_share}: no file has a light twin (the same"
+            " file name, length and poses in another folder: `recon collect --lighting L` with"
+            " the same --seed, one folder per light)"
+        )
     return source, summary
 
 
