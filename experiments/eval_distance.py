@@ -192,6 +192,9 @@ def matched_frames(indices, odometry, goal_dir, hw) -> dict:
         if not path.exists():
             raise SystemExit(f"{path}: --goal-data lacks the file matching {idx.path}")
         with h5py.File(path, "r", locking=False) as h:
+            steps = h[recon_h5.IMAGE_KEY].shape[0] if recon_h5.IMAGE_KEY in h else 0
+            if steps != idx.num_steps:
+                raise SystemExit(f"{path}: {steps} frames, {idx.path} has {idx.num_steps}")
             if i in odometry and "jackal/position" in h:
                 pos = np.asarray(h["jackal/position"])[:, :2]
                 if pos.shape != odometry[i][0].shape or not np.allclose(

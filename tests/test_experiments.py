@@ -532,6 +532,41 @@ def test_light_pairs_scores_each_condition_against_the_sunny_goal(ckpt, tmp_path
     synthetic.write_synthetic_dataset(other, sessions=2, files_per_session=1, num_steps=30, seed=1)
     with pytest.raises(SystemExit, match="not the same trajectory"):
         eval_distance.evaluate(ckpt, out / "data_twilight", goal_data=other)
+    # The goal frames are read from --goal-data: the same walks with inverted pictures.
+    import h5py
+
+    from recon_jax.data import recon_h5
+
+    sunny_dir, dark = out / "data_sunny", tmp_path / "dark"
+    paths = recon_h5.list_files(sunny_dir)
+    indices = [recon_h5.index_file(p) for p in paths]
+    for path in paths:
+        target = dark / Path(path).relative_to(sunny_dir)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(Path(path).read_bytes())
+        with h5py.File(target, "r+") as f:
+            frames = recon_h5.read_frames(f, range(30), None)
+            del f[recon_h5.IMAGE_KEY]
+            f[recon_h5.IMAGE_KEY] = synthetic.jpeg_dataset_array(
+                [synthetic.encode_jpeg(255 - fr) for fr in frames]
+            )
+    hw = (48, 64)  # the checkpoint's image size
+    got = eval_distance.matched_frames(indices, {}, dark, hw)
+    for i, path in enumerate(paths):
+        with h5py.File(path, "r") as f:
+            own = recon_h5.read_frames(f, range(30), hw).astype(np.float32)
+        assert np.abs(got[i].astype(np.float32) - (255 - own)).mean() < 8  # JPEG's loss only
+    inverted = eval_distance.evaluate(ckpt, sunny_dir, goal_data=dark)
+    plain = eval_distance.evaluate(ckpt, sunny_dir)
+    assert inverted["pairs"] == plain["pairs"]  # the same pairs, other goal pictures
+    assert inverted["distance_mae"] != plain["distance_mae"]
+    with h5py.File(recon_h5.list_files(dark)[0], "r+") as f:  # a shorter file is named
+        del f[recon_h5.IMAGE_KEY]
+        f[recon_h5.IMAGE_KEY] = synthetic.jpeg_dataset_array(
+            [synthetic.encode_jpeg(np.zeros((48, 64, 3), np.uint8))] * 5
+        )
+    with pytest.raises(SystemExit, match="5 frames, .* has 30"):
+        eval_distance.matched_frames(indices, {}, dark, hw)
     with pytest.raises(UserError, match="--names"):
         light_pairs.main(["--checkpoints", ckpt, "--names", "a,b", "--out", str(out)])
 
