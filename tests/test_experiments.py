@@ -591,3 +591,48 @@ def test_bench_bn_passes_its_arrays_as_arguments_and_its_modes_agree(monkeypatch
         for a, b in zip(grads["flax"], grads[mode], strict=True):
             a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
             assert np.abs(a - b).max() <= 0.05 * np.abs(a).max() + 1e-3, mode
+
+
+def test_pixel_pairs_is_blind_to_exposure_and_sees_inversion(tmp_path):
+    import h5py
+    import pixel_pairs
+
+    from recon_jax.data import recon_h5, synthetic
+
+    frames = np.random.default_rng(0).integers(0, 256, (5, 6, 8, 3)).astype(np.uint8)
+    f = pixel_pairs.standardised(frames, "rgb")
+    np.testing.assert_allclose(f.mean(1), 0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(f, axis=1), 1, atol=1e-12)
+    brighter = (frames.astype(np.float64) * 0.5 + 20).astype(np.float64)  # a * x + b, unrounded
+    np.testing.assert_allclose(pixel_pairs.standardised(brighter, "rgb"), f, atol=1e-12)
+    assert pixel_pairs.standardised(frames, "gray/4").shape == (5, 2)  # 6x8 -> 1x2 blocks
+
+    # Folders in light_pairs.py's layout: the same walks, sunny, darker (x0.5) and inverted.
+    def relit(name, fn):
+        for path in recon_h5.list_files(tmp_path / "data_sunny"):
+            target = tmp_path / name / path.relative_to(tmp_path / "data_sunny")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(path.read_bytes())
+            with h5py.File(target, "r+") as h:
+                fr = recon_h5.read_frames(h, range(h[recon_h5.IMAGE_KEY].shape[0]), None)
+                del h[recon_h5.IMAGE_KEY]
+                h[recon_h5.IMAGE_KEY] = synthetic.jpeg_dataset_array(
+                    [synthetic.encode_jpeg(fn(x)) for x in fr]
+                )
+
+    synthetic.write_synthetic_dataset(tmp_path / "data_sunny", sessions=3, files_per_session=1,
+                                      num_steps=60, seed=0)  # fmt: skip
+    relit("data_dark", lambda x: (x // 2).astype(np.uint8))
+    relit("data_inverted", lambda x: 255 - x)
+    out = tmp_path / "pix.md"
+    argv = ["--data", str(tmp_path), "--conditions", "sunny,dark,inverted", "--out", str(out)]
+    assert pixel_pairs.main(argv) == 0
+    rows = {
+        (r["condition"], r["feature"]): r for r in json.loads(out.with_suffix(".json").read_text())
+    }
+    sunny, dark, inv = (rows[(c, "rgb")] for c in ("sunny", "dark", "inverted"))
+    assert sunny["pairs"] == dark["pairs"] == inv["pairs"] > 100
+    assert sunny["goal_auc"] > 0.6  # the synthetic walks' near frames look alike
+    assert abs(dark["goal_auc"] - sunny["goal_auc"]) < 0.03  # exposure: only JPEG and rounding
+    assert inv["goal_auc"] < 1 - sunny["goal_auc"] + 0.05  # inversion flips the correlation
+    assert "| dark | gray/4 |" in out.read_text()
