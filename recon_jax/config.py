@@ -13,6 +13,13 @@ from typing import Any
 
 from recon_jax.errors import UserError
 
+INPUT_NORMS = ("unit", "image")  # ModelConfig.input_norm
+# input_norm "image": variance floor, in [0, 1] units squared (a std of 0.003, ~0.8 grey
+# levels, under JPEG's noise): a flat picture is not amplified without bound, while a dim one
+# (a twilight channel's std can be a few grey levels) keeps its contrast; 1e-4 shrank a
+# channel of std 0.026 by 7%.
+IMAGE_NORM_EPS = 1e-5
+
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
@@ -30,6 +37,13 @@ class ModelConfig:
     early-fusion model recognises a goal only from within about 15 degrees of the photo's
     heading (RESULTS.md 1f), and a late-fusion encoder's per-frame features can be computed
     once per graph node instead of once per (frame, node) pair.
+    input_norm: how a picture is scaled before the first layer. "unit" (the default):
+    x / 255 * 2 - 1. "image" (not in the paper): each picture on its own, per channel, minus its
+    mean over the pixels, over its standard deviation, times 0.5 (models.goal_model
+    .normalize_images), so a change of exposure, contrast or light colour (x -> a_c x + b_c)
+    does not reach the network. Why offered: the "unit" models read a goal photo under other
+    light as another place (RESULTS.md 3e) where the correlation of standardised pictures still
+    tells near from far (experiments/pixel_pairs.py).
     """
 
     image_width: int = 160
@@ -41,12 +55,15 @@ class ModelConfig:
     # outputs have similar magnitude. Labels and predictions are converted at the boundary.
     distance_scale: float = 10.0
     encoder_fusion: str = "early"
+    input_norm: str = "unit"
 
     def __post_init__(self):
         if self.encoder_fusion not in ("early", "late"):
             raise UserError(
                 f"model.encoder_fusion must be 'early' or 'late', not {self.encoder_fusion!r}"
             )
+        if self.input_norm not in INPUT_NORMS:
+            raise UserError(f"model.input_norm must be 'unit' or 'image', not {self.input_norm!r}")
 
     @property
     def image_shape(self) -> tuple[int, int, int]:

@@ -39,6 +39,16 @@ from recon_jax.errors import UserError
 
 PARITY_ATOL = 1e-4
 PARITY_RTOL = 2e-4
+# What the graphs do to a picture before the first layer (ModelConfig.input_norm); for readers
+# of meta.json, the graphs need no preprocessing.
+NORMALIZATION = {
+    "unit": {"formula": "x / 255 * 2 - 1", "input_range": [0, 255]},
+    "image": {
+        "formula": "u = x / 255; 0.5 * (u - mean(u)) / sqrt(var(u) + 1e-5), mean and var per "
+        "picture and channel over its pixels",
+        "input_range": [0, 255],
+    },
+}
 DEFAULT_OPSET = 17  # TensorRT 8.x/10.x on Jetson parse opset <= 17 reliably
 FORMAT_VERSION = 1
 GRAPH_NAMES = ("encoder", "decoder", "decoder_features", "decoder_head")
@@ -246,8 +256,8 @@ def export_model(
             "image_height": cfg.image_height,
             "layout": "NHWC",
             "input_dtype": "uint8",
-            # as recon_jax.models.goal_model.to_unit_float; done inside the graphs
-            "normalization": {"formula": "x / 255 * 2 - 1", "input_range": [0, 255]},
+            # as recon_jax.models.goal_model.normalize_images; done inside the graphs
+            "normalization": NORMALIZATION[cfg.input_norm],
             "latent_dim": cfg.latent_dim,
             "feature_dim": int(model.decoder_net.features),
             "bottleneck": cfg.bottleneck,

@@ -25,6 +25,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from recon_jax.config import IMAGE_NORM_EPS
+
 BATCH = "batch"  # name of the symbolic batch dimension
 
 
@@ -79,12 +81,39 @@ def fold_conv_bn(conv, bn) -> tuple[np.ndarray, np.ndarray]:
     return weight.astype(np.float32), bias.astype(np.float32)
 
 
-def emit_normalize(g: GraphBuilder, name: str, uint8: bool) -> str:
-    """NHWC image (uint8 [0, 255] or float [0, 1]) -> float NCHW in [-1, 1] (as to_unit_float)."""
+def emit_normalize(
+    g: GraphBuilder, name: str, uint8: bool, input_norm: str = "unit", height=None, width=None
+) -> str:
+    """NHWC image (uint8 [0, 255] or float [0, 1]) -> float NHWC as
+    models.goal_model.normalize_images: "unit" to [-1, 1]; "image" standardised per picture and
+    channel (height and width needed)."""
     x = name
     if uint8:
         x = g.node("Cast", [x], "as_float", to=TensorProto.FLOAT)
         x = g.node("Div", [x, g.const("c255", np.float32(255.0))], "unit")
+    if input_norm == "image":
+        if height is None or width is None:
+            raise ValueError("input_norm 'image' needs the picture's height and width")
+        # Means over the pixels as MatMuls with 1/W and 1/H rows (row means, then their mean),
+        # not GlobalAveragePool or one MatMul over all H W pixels: onnxruntime sums those in
+        # float32 in long runs (1.4e-5 and 6e-6 off the float64 result, against JAX's 2e-7),
+        # which 27 layers amplify past the parity tolerance; runs of W and H terms are short.
+        avg_w = g.const("img_avg_w", np.full((1, width), 1.0 / width, np.float32))
+        avg_h = g.const("img_avg_h", np.full((1, height), 1.0 / height, np.float32))
+        rows = g.const("img_rows", np.array([-1, height, 3], np.int64))
+        back = g.const("img_back", np.array([-1, 1, 1, 3], np.int64))
+
+        def pixel_mean(v, hint):  # [B, H, W, 3] -> [B, 1, 1, 3]
+            row_means = g.node("Reshape", [g.node("MatMul", [avg_w, v], hint), rows], f"{hint}_r")
+            return g.node("Reshape", [g.node("MatMul", [avg_h, row_means], hint), back], hint)
+
+        centred = g.node("Sub", [x, pixel_mean(x, "img_mean")], "img_centred")
+        var = pixel_mean(g.node("Mul", [centred, centred], "img_sq"), "img_var")
+        var = g.node("Add", [var, g.const("img_eps", np.float32(IMAGE_NORM_EPS))], "img_var_eps")
+        y = g.node("Div", [centred, g.node("Sqrt", [var], "img_std")], "img_normed")
+        return g.node("Mul", [y, g.const("c_half", np.float32(0.5))], "img_half")
+    if input_norm != "unit":
+        raise ValueError(f"input_norm {input_norm!r}: not exportable")
     x = g.node("Mul", [x, g.const("c2", np.float32(2.0))], "scaled")
     x = g.node("Sub", [x, g.const("c1", np.float32(1.0))], "centered")
     return x
@@ -203,12 +232,16 @@ def build_graphs(model, opset: int, uint8: bool, log_std_bounds) -> dict[str, on
 
     g = GraphBuilder()
     late = cfg.encoder_fusion == "late"
+    norm = cfg.input_norm
     # Early fusion (the paper): frames stacked on channels. Late: stacked on the batch axis
     # through the one MobileNet (its weights emitted once), split back, then the PairHead as
     # LatentGoalModel.encode_frame_features.
     both = g.node(
         "Concat",
-        [emit_normalize(g, "obs", uint8), emit_normalize(g, "goal", uint8)],
+        [
+            emit_normalize(g, "obs", uint8, norm, hgt, wid),
+            emit_normalize(g, "goal", uint8, norm, hgt, wid),
+        ],
         "stack",
         axis=0 if late else 3,
     )
@@ -232,7 +265,8 @@ def build_graphs(model, opset: int, uint8: bool, log_std_bounds) -> dict[str, on
         g.rename(mean, "mean"), g.rename(log_std, "log_std")
 
     def decoder_features(g):
-        x = g.node("Transpose", [emit_normalize(g, "obs", uint8)], "nchw", perm=[0, 3, 1, 2])
+        obs = emit_normalize(g, "obs", uint8, norm, hgt, wid)
+        x = g.node("Transpose", [obs], "nchw", perm=[0, 3, 1, 2])
         return emit_mobilenet(g, model.decoder_net, x, hgt, wid)
 
     g = GraphBuilder()

@@ -153,7 +153,13 @@ def _check_init_config(checkpoint_dir, model_cfg: ModelConfig) -> None:
         for f in dataclasses.fields(model_cfg)
         if getattr(saved, f.name) != getattr(model_cfg, f.name)
     }
-    allowed = {"bottleneck": (False, True), "encoder_fusion": ("early", "late")}
+    # Fine-tuning may open a bottleneck, go to late fusion or to per-picture input standardisation
+    # (its 0.5 keeps the first layer's input spread: models.goal_model.normalize_images).
+    allowed = {
+        "bottleneck": (False, True),
+        "encoder_fusion": ("early", "late"),
+        "input_norm": ("unit", "image"),
+    }
     if diff and all(allowed.get(k) == v for k, v in diff.items()):
         return
     if diff:

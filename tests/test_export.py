@@ -1,5 +1,6 @@
 """ONNX export: parity with JAX (batch 1 and > 1), graph structure, metadata, weights, errors."""
 
+import dataclasses
 import hashlib
 import json
 
@@ -265,3 +266,45 @@ def test_late_fusion_encoder_exports_with_parity(tmp_path):
             g, np.asarray(w), atol=export.PARITY_ATOL, rtol=export.PARITY_RTOL
         )
     assert np.ptp(got[0], axis=0).max() > 0.1  # the pairs differ
+
+
+def test_image_input_norm_exports_with_parity_and_ignores_the_light(tmp_path):
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.25, input_norm="image")
+    m = randomize_batchnorm(LatentGoalModel(cfg, rngs=nnx.Rngs(4)), seed=2)
+    m = calibrate_batchnorm(m, smooth_frames(16, cfg, 3), nets=("encoder_net",))
+    export.export_model(m, cfg, tmp_path, parity_frames=smooth_frames(2, cfg))
+    meta = json.loads((tmp_path / "metadata.json").read_text())
+    assert "per picture and channel" in meta["normalization"]["formula"]
+    assert meta["model_config"]["input_norm"] == "image"
+    enc = onnx.load(str(tmp_path / "encoder.onnx"))
+    assert onnx_builder.count_ops(enc)["MatMul"] >= 8  # mean and var of two pictures, 2 each
+    obs, goal = smooth_frames(3, cfg, seed=6), smooth_frames(3, cfg, seed=8)
+    got = ort_session(tmp_path / "encoder.onnx").run(None, {"obs": obs, "goal": goal})
+    want = m.encode(jnp.asarray(obs), jnp.asarray(goal))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(
+            g, np.asarray(w), atol=export.PARITY_ATOL, rtol=export.PARITY_RTOL
+        )
+    dec = ort_session(tmp_path / "decoder.onnx")
+    z = np.asarray(want[0])
+    np.testing.assert_allclose(dec.run(None, {"z": z, "obs": obs})[0],
+                               np.asarray(m.decode(jnp.asarray(z), jnp.asarray(obs))[0]),
+                               atol=export.PARITY_ATOL, rtol=export.PARITY_RTOL)  # fmt: skip
+
+    # The point of it: o_t under a darker, bluer light moves the latent far less than another
+    # place does (float pictures, no rounding; what is left is IMAGE_NORM_EPS's 0.7% of the
+    # variances, amplified by the random net), where the same net with "unit" inputs moves
+    # about as far for either.
+    def shifts(model):
+        unit = jnp.asarray(obs, jnp.float32) / 255.0
+        mean = lambda o: np.asarray(model.encode(o, jnp.asarray(goal))[0])  # noqa: E731
+        relit = mean(unit * jnp.array([0.6, 0.7, 0.9]))
+        elsewhere = mean(jnp.asarray(smooth_frames(3, cfg, seed=11), jnp.float32) / 255.0)
+        return np.abs(relit - mean(unit)).max(), np.abs(elsewhere - mean(unit)).max()
+
+    light, place = shifts(m)
+    assert place > 0.3 and light < 0.05 * place, (light, place)
+    unit_cfg = dataclasses.replace(cfg, input_norm="unit")
+    u = randomize_batchnorm(LatentGoalModel(unit_cfg, rngs=nnx.Rngs(4)), seed=2)
+    light_u, place_u = shifts(calibrate_batchnorm(u, smooth_frames(16, cfg, 3), ("encoder_net",)))
+    assert light_u > 0.2 * place_u, (light_u, place_u)

@@ -333,3 +333,27 @@ def test_unknown_fusion_is_a_user_error():
 
     with pytest.raises(UserError, match="encoder_fusion"):
         ModelConfig(encoder_fusion="middle")
+
+
+def test_image_input_norm_by_hand_and_blind_to_each_channels_exposure():
+    from recon_jax.errors import UserError
+    from recon_jax.models.goal_model import normalize_images, to_unit_float
+
+    # One 2x2 picture, one channel: mean 0.5, var (0.25 + 0 + 0 + 0.25) / 4 = 0.125.
+    x = jnp.array([[[[0.0], [0.5]], [[0.5], [1.0]]]])
+    want = 0.5 * (np.array([-0.5, 0.0, 0.0, 0.5]) / np.sqrt(0.125 + 1e-5)).reshape(1, 2, 2, 1)
+    np.testing.assert_allclose(normalize_images(x, "image"), want, rtol=1e-6)
+    imgs = jnp.asarray(np.random.default_rng(0).integers(0, 256, (2, 6, 8, 3), dtype=np.uint8))
+    np.testing.assert_array_equal(normalize_images(imgs, "unit"), to_unit_float(imgs))
+    unit = imgs.astype(jnp.float32) / 255.0
+    np.testing.assert_allclose(normalize_images(imgs, "image"), normalize_images(unit, "image"),
+                               atol=1e-6)  # fmt: skip
+    # Per channel: another gain and offset in each channel (a light's colour) changes nothing.
+    # (Exact but for IMAGE_NORM_EPS, 0.3% of these channels' variances after the gains.)
+    relit = unit * jnp.array([0.6, 0.8, 1.1]) + jnp.array([0.05, 0.0, 0.1])
+    out = normalize_images(unit, "image")
+    np.testing.assert_allclose(normalize_images(relit, "image"), out, atol=1e-3)
+    np.testing.assert_allclose(out.mean(axis=(1, 2)), 0, atol=1e-6)
+    np.testing.assert_allclose(out.std(axis=(1, 2)), 0.5, atol=2e-3)
+    with pytest.raises(UserError, match="input_norm"):
+        ModelConfig(input_norm="imagenet")

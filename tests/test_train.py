@@ -434,3 +434,26 @@ def test_photometric_jitter_is_in_the_step_and_a_batch_is_still_fitted():
         hist.append(float(m["loss"]))
     assert np.isfinite(hist).all()
     assert np.mean(hist[-5:]) < 0.5 * np.mean(hist[:5])
+
+
+def test_init_from_may_switch_to_image_input_norm_and_not_back(tmp_path):
+    from flax import nnx
+
+    from recon_jax.models.goal_model import LatentGoalModel
+
+    ckpt.save_model_only(LatentGoalModel(MODEL, rngs=nnx.Rngs(5)), MODEL, tmp_path / "unit")
+    image_cfg = dataclasses.replace(MODEL, input_norm="image")
+    train_lib._check_init_config(tmp_path / "unit", image_cfg)  # allowed: fine-tune to it
+    ckpt.save_model_only(LatentGoalModel(image_cfg, rngs=nnx.Rngs(5)), image_cfg, tmp_path / "img")
+    with pytest.raises(UserError, match="input_norm"):
+        train_lib._check_init_config(tmp_path / "img", MODEL)
+    # and the flag reaches the config of a new run started from the "unit" weights
+    import argparse
+
+    from recon_jax.commands.train import add_parser, resolve_configs
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="command"))
+    init = ["--init-from", str(tmp_path / "unit"), "--input-norm", "image"]
+    args = parser.parse_args(["train", "--data", "d", "--workdir", str(tmp_path / "w"), *init])
+    assert resolve_configs(args)[0] == image_cfg

@@ -22,6 +22,12 @@ def add_parser(subparsers):
     p.add_argument("--batch-size", type=int, help="global batch size (default 128)")
     p.add_argument("--image-size", help="model input WxH (default 160x120)")
     p.add_argument("--width", type=float, help="MobileNet width multiplier (default 1.0)")
+    p.add_argument(
+        "--input-norm",
+        choices=("unit", "image"),
+        help="picture scaling before the first layer: unit = x/255*2-1 (default); image = each "
+        "picture standardised on its own per channel, blind to exposure and light colour",
+    )
     p.add_argument("--beta", type=float, help="KL weight (default 1.0)")
     p.add_argument("--lr", type=float, help="Adam learning rate (default 1e-4)")
     p.add_argument(
@@ -133,6 +139,8 @@ def resolve_configs(args):
         flag_model[f"--width {args.width}"] = {"width": args.width}
     if args.no_bottleneck:
         flag_model["--no-bottleneck"] = {"bottleneck": False}
+    if args.input_norm is not None:
+        flag_model[f"--input-norm {args.input_norm}"] = {"input_norm": args.input_norm}
     flag_train = {
         k: v
         for k, v in {

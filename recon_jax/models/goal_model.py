@@ -8,7 +8,8 @@ Decoder q_theta(a, d | z, o_t): its own MobileNet on o_t -> features, concatenat
 z -> dense -> mean and log-std of a 3-d Gaussian over (linear velocity, angular velocity,
 distance / distance_scale). Prior r(z) = N(0, I).
 
-Images enter as uint8 [B, H, W, 3] (or float in [0, 1]); the model scales them to [-1, 1].
+Images enter as uint8 [B, H, W, 3] (or float in [0, 1]); the model scales them to [-1, 1]
+(ModelConfig.input_norm "unit") or standardises each picture on its own ("image").
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from recon_jax.config import ModelConfig
+from recon_jax.config import IMAGE_NORM_EPS, ModelConfig
 from recon_jax.models.mobilenet import MobileNetV1
 
 # Bounds on predicted log-std: exp() of an unbounded output is the paper's choice but makes early
@@ -32,6 +33,23 @@ def to_unit_float(images, dtype=jnp.float32):
     if images.dtype == jnp.uint8:
         images = images.astype(dtype) / 255.0
     return images.astype(dtype) * 2.0 - 1.0
+
+
+def normalize_images(images, input_norm: str = "unit", dtype=jnp.float32):
+    """[..., H, W, C] uint8 (or float in [0, 1]) -> float, as ModelConfig.input_norm says.
+
+    "unit": to_unit_float. "image": 0.5 * (x - mean) / sqrt(var + IMAGE_NORM_EPS), mean and var
+    per picture and channel over its H x W pixels, computed in float32 (x in [0, 1]); the 0.5
+    gives the spread of "unit" inputs, so a "unit" model fine-tunes from its own weights.
+    """
+    if input_norm == "unit":
+        return to_unit_float(images, dtype)
+    x = images.astype(jnp.float32)
+    if images.dtype == jnp.uint8:
+        x = x / 255.0
+    mean = jnp.mean(x, axis=(-3, -2), keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=(-3, -2), keepdims=True)
+    return (0.5 * (x - mean) / jnp.sqrt(var + IMAGE_NORM_EPS)).astype(dtype)
 
 
 class PairHead(nnx.Module):
@@ -76,6 +94,9 @@ class LatentGoalModel(nnx.Module):
             self.decoder_net.features + cfg.latent_dim, 6, dtype=dtype, rngs=rngs
         )
 
+    def _normalize(self, images):
+        return normalize_images(images, self.cfg.input_norm, self.dtype)
+
     def encode(self, obs, goal):
         """p_phi(z | o_t, o_g). obs, goal: [B, H, W, 3] -> (mean, log_std): [B, latent_dim] each.
 
@@ -85,13 +106,13 @@ class LatentGoalModel(nnx.Module):
             # One trunk call over both frames: one batch, one set of batch statistics.
             both = self.frame_features(jnp.concatenate([obs, goal], axis=0))
             return self.encode_frame_features(*jnp.split(both, 2, axis=0))
-        x = jnp.concatenate([to_unit_float(obs, self.dtype), to_unit_float(goal, self.dtype)], -1)
+        x = jnp.concatenate([self._normalize(obs), self._normalize(goal)], -1)
         return self._posterior(self.encoder_head(self.encoder_net(x)))
 
     def frame_features(self, images):
         """Late fusion only: the encoder's MobileNet on single frames [B, H, W, 3] -> [B, F].
         A frame's features serve every pair it is in (as o_t or as o_g)."""
-        return self.encoder_net(to_unit_float(images, self.dtype))
+        return self.encoder_net(self._normalize(images))
 
     def encode_frame_features(self, f_obs, f_goal):
         """Late fusion only: p_phi(z | o_t, o_g) from frame_features of both. [B, F] each."""
@@ -106,7 +127,7 @@ class LatentGoalModel(nnx.Module):
 
     def obs_features(self, obs):
         """The decoder's MobileNet on o_t: [B, H, W, 3] -> [B, F]. Reusable across goals."""
-        return self.decoder_net(to_unit_float(obs, self.dtype))
+        return self.decoder_net(self._normalize(obs))
 
     def decode_features(self, z, features):
         """q_theta given precomputed o_t features. z: [B, L] -> (mean, log_std): [B, 3] each.
