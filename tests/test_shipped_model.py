@@ -67,3 +67,28 @@ def test_shipped_light_model_loads_with_the_shipped_architecture():
     mean, _ = light.encode(obs, obs[::-1])
     dec, _ = light.decode(mean, obs)
     assert dec.shape == (2, 3) and np.all(np.isfinite(np.asarray(dec)))
+
+
+def test_shipped_imagenorm_model_reads_a_dimmer_view_as_the_same_place():
+    # data/pretrained_imagenorm: fine-tuned with ModelConfig.input_norm "image" (data/README.md;
+    # recognition across lights in docs/RESULTS.md 3f). Its inputs are standardised per picture,
+    # so a uniformly dimmer and bluer o_t (float, no rounding) predicts the distance it predicts
+    # for the original view, while the shipped "unit" model's prediction moves.
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    model, cfg = load_model(SHIPPED.parent / "pretrained_imagenorm")
+    base, base_cfg = load_model(SHIPPED)
+    assert cfg == dataclasses.replace(base_cfg, input_norm="image")
+    rng = np.random.default_rng(2)
+    obs = jnp.asarray(rng.integers(40, 216, (4, 48, 64, 3)), jnp.float32) / 255.0
+    goal = obs[::-1]
+    dim = obs * jnp.array([0.5, 0.55, 0.7])
+
+    def distance(m, o):
+        mean, _ = m.encode(o, goal)
+        return np.asarray(m.decode(mean, o)[0][:, 2]) * cfg.distance_scale
+
+    assert np.abs(distance(model, dim) - distance(model, obs)).max() < 0.05  # steps
+    assert np.abs(distance(base, dim) - distance(base, obs)).max() > 0.5
