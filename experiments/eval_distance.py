@@ -85,7 +85,6 @@ def evaluate(
     eps=1e-2,
     goal_data=None,
 ):
-    import h5py
     import jax
     import jax.numpy as jnp
     from flax import nnx
@@ -93,34 +92,16 @@ def evaluate(
     from recon_jax import losses
     from recon_jax.agent_model import prior_tail_prob
     from recon_jax.checkpoint import load_model
-    from recon_jax.data import recon_h5
 
     model, cfg = load_model(checkpoint)
     model.eval()
     hw = (cfg.image_height, cfg.image_width)
-    files = recon_h5.list_files(data_dir)
-    indices = []
-    for f in files:
-        try:
-            indices.append(recon_h5.index_file(f, check_images="none"))
-        except recon_h5.BadFileError:
-            continue
-    if not indices:
-        raise SystemExit(f"{data_dir}: no usable RECON-layout files")
+    indices, frames, odometry = read_walks(data_dir, hw)
     rng = np.random.default_rng(seed)
     near, far_pairs = draw_pairs(indices, rng, max_horizon, per_segment, far)
     pairs = near + far_pairs
-    frames, odometry = {}, {}
-    for i, idx in enumerate(indices):
-        with h5py.File(idx.path, "r", locking=False) as h:
-            frames[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
-            if "jackal/position" in h and "jackal/yaw" in h:
-                odometry[i] = (np.asarray(h["jackal/position"])[:, :2], np.asarray(h["jackal/yaw"]))
     goal_frames = frames if goal_data is None else matched_frames(indices, odometry, goal_data, hw)
-    obs = np.stack([frames[i][t] for i, t, _, _ in pairs])
-    goal = np.stack(
-        [goal_frames[i][g] if g >= 0 else goal_frames[-g - 1][0] for i, _, g, _ in pairs]
-    )
+    obs, goal = pair_frames(pairs, frames, goal_frames)
     graphdef, state = nnx.split(model)
 
     @jax.jit
@@ -177,6 +158,40 @@ def evaluate(
         "stop_test": stop_test_report(d_pred, d_true, dist[~is_near]),
         "action": action_report(near, act[is_near], indices, odometry),
     }
+
+
+def read_walks(data_dir, hw):
+    """(indices, {file i: frames [T,H,W,3]}, {file i: (positions [T,2], yaws [T])}) of the
+    usable RECON-layout files of data_dir (odometry only where a file has it)."""
+    import h5py
+
+    from recon_jax.data import recon_h5
+
+    indices = []
+    for f in recon_h5.list_files(data_dir):
+        try:
+            indices.append(recon_h5.index_file(f, check_images="none"))
+        except recon_h5.BadFileError:
+            continue
+    if not indices:
+        raise SystemExit(f"{data_dir}: no usable RECON-layout files")
+    frames, odometry = {}, {}
+    for i, idx in enumerate(indices):
+        with h5py.File(idx.path, "r", locking=False) as h:
+            frames[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
+            if "jackal/position" in h and "jackal/yaw" in h:
+                odometry[i] = (np.asarray(h["jackal/position"])[:, :2], np.asarray(h["jackal/yaw"]))
+    return indices, frames, odometry
+
+
+def pair_frames(pairs, frames, goal_frames):
+    """(o_t [N,H,W,3], o_g [N,H,W,3]) of draw_pairs' pairs; a far pair's g < 0 names the file
+    whose first frame is the goal."""
+    obs = np.stack([frames[i][t] for i, t, _, _ in pairs])
+    goal = np.stack(
+        [goal_frames[i][g] if g >= 0 else goal_frames[-g - 1][0] for i, _, g, _ in pairs]
+    )
+    return obs, goal
 
 
 def matched_frames(indices, odometry, goal_dir, hw) -> dict:

@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-from eval_distance import auc, draw_pairs, matched_frames, spearman
+from eval_distance import auc, draw_pairs, matched_frames, pair_frames, read_walks, spearman
 
 FEATURES = ("rgb", "gray", "gray/4")
 
@@ -42,28 +42,13 @@ def score_pairs(data_dir, goal_dir, hw, feature, *, max_horizon=20, per_segment=
                 seed=0) -> dict:  # fmt: skip
     """Goal AUC (pairs <= 3 steps apart against the far ones) and Spearman over the near pairs
     of the score 1 - corr, o_t from data_dir, o_g from the same-named files of goal_dir."""
-    import h5py
-
-    from recon_jax.data import recon_h5
-
-    indices = [recon_h5.index_file(f, check_images="none") for f in recon_h5.list_files(data_dir)]
-    if not indices:
-        raise SystemExit(f"{data_dir}: no RECON-layout files")
+    indices, frames, odometry = read_walks(data_dir, hw)
     near, far_pairs = draw_pairs(
         indices, np.random.default_rng(seed), max_horizon, per_segment, far
     )
-    frames, odometry = {}, {}
-    for i, idx in enumerate(indices):
-        with h5py.File(idx.path, "r", locking=False) as h:
-            frames[i] = recon_h5.read_frames(h, range(idx.num_steps), hw)
-            if "jackal/position" in h:
-                odometry[i] = (np.asarray(h["jackal/position"])[:, :2], None)
     goals = frames if goal_dir is None else matched_frames(indices, odometry, goal_dir, hw)
     pairs = near + far_pairs
-    obs = standardised(np.stack([frames[i][t] for i, t, _, _ in pairs]), feature)
-    goal = standardised(
-        np.stack([goals[i][g] if g >= 0 else goals[-g - 1][0] for i, _, g, _ in pairs]), feature
-    )
+    obs, goal = (standardised(x, feature) for x in pair_frames(pairs, frames, goals))
     score = 1.0 - np.einsum("nd,nd->n", obs, goal)
     labels = np.array([p[3] for p in pairs])
     is_near = labels >= 0
