@@ -636,3 +636,28 @@ def test_pixel_pairs_is_blind_to_exposure_and_sees_inversion(tmp_path):
     assert abs(dark["goal_auc"] - sunny["goal_auc"]) < 0.03  # exposure: only JPEG and rounding
     assert inv["goal_auc"] < 1 - sunny["goal_auc"] + 0.05  # inversion flips the correlation
     assert "| dark | gray/4 |" in out.read_text()
+
+
+def test_plot_train_trace_reads_bench_train_rows_and_finds_the_first_nan(tmp_path, capsys):
+    import plot_train_trace
+
+    loss = [28.0, 10.0, 4.0, 2.0, float("nan"), 1.0]
+    run = {"device_kind": "cpu", "train_step": [
+        {"batch_size": 4, "dtype": "bf16", "depthwise": "mixed", "samples_per_s": 10.0,
+         "trace": {"loss": loss, "grad_norm": [1.0, 2, 3, 4, 5, 6]}},
+        {"batch_size": 4, "dtype": "f32", "depthwise": "conv", "samples_per_s": 5.0,
+         "trace": {}},  # no trace (timing only): skipped
+    ]}  # fmt: skip
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps(run))
+    rows = plot_train_trace.load_traces([path])
+    assert [r["label"] for r in rows] == ["bf16 batch 4 depthwise mixed"]
+    s = plot_train_trace.summarize(rows[0]["series"]["loss"])
+    assert (s["first"], s["middle"], s["first_nonfinite"]) == (28.0, 2.0, 4)
+    assert s["last_tenth_mean"] == 1.0  # the last tenth of 6 steps: the last step
+    plot_train_trace.main([str(path), "--out", str(tmp_path / "t.png")])
+    assert (tmp_path / "t.png").stat().st_size > 1000
+    assert "first non-finite: 4" in capsys.readouterr().out
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(SystemExit, match="bad.json: not a bench_train JSON"):
+        plot_train_trace.load_traces([tmp_path / "bad.json"])

@@ -127,14 +127,15 @@ def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride):
 
 def test_auto_modes_by_backend_and_dtype(monkeypatch):
     # The measured defaults (module doc): shifted slices and cuDNN-free 1x1 convs on CPU; on
-    # the GPU the grouped conv, in float32 under 16-bit compute, and 1x1 convs as matmuls.
+    # the GPU the grouped conv (bf16: float32 weight gradient only; float16: all float32),
+    # and 1x1 convs as matmuls.
     monkeypatch.delenv("RECON_DEPTHWISE", raising=False)
     monkeypatch.delenv("RECON_POINTWISE", raising=False)
     assert mobilenet.depthwise_mode(jnp.bfloat16) == "shift"
     assert mobilenet.pointwise_mode() == "conv"
     monkeypatch.setattr(mobilenet.jax, "default_backend", lambda: "gpu")
     assert mobilenet.depthwise_mode(jnp.float32) == "conv"
-    assert mobilenet.depthwise_mode(jnp.bfloat16) == "conv32"
+    assert mobilenet.depthwise_mode(jnp.bfloat16) == "mixed"
     assert mobilenet.depthwise_mode(jnp.float16) == "conv32"
     assert mobilenet.pointwise_mode() == "dot"
     monkeypatch.setenv("RECON_DEPTHWISE", "conv")

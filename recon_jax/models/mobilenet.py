@@ -12,17 +12,17 @@ sum from the very same `nnx.Conv` kernel; on GPU/TPU they call the grouped conv 
 Parameters, checkpoints and the ONNX export are identical either way.
 
 Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.2):
-- Depthwise in bf16 runs the grouped conv in float32 ("conv32"): cuDNN's bf16 grouped conv
-  turns the train step NaN at its third step; conv32 trains finitely (loss 28.5 -> 2.6 in 22
-  steps) at 8.5k samples/s at batch 128. In float32 the grouped conv runs as it is ("conv").
+- Depthwise in bf16 runs "mixed" (the default since session 26): the grouped conv and its input
+  gradient in bf16, only the weight gradient in float32 (`mixed_depthwise`), the one place
+  where cuDNN's bf16 path turned the step NaN (its long reduction over batch x pixels; the plain
+  bf16 grouped conv went NaN at its third step, run 5). Measured (runs 12-13): 1.22x "conv32"
+  (grouped conv wholly in float32) at batch 512 and 1.08x at 128; finite for 1,500 steps at both
+  batch sizes, with a slightly slower fall of the loss on a fixed batch (-6.70 against -7.26
+  after 1,500 steps at batch 512, -7.13 against -7.25 at 128). float16 keeps "conv32" (not
+  measured). In float32 the grouped conv runs as it is ("conv").
 - Pointwise (1x1, stride 1) convolutions run as matmuls ("dot"): as fast as cuDNN's 1x1 conv
   without command buffers and 1.43x faster with them (XLA captures GEMMs in its CUDA graphs,
   not cuDNN's custom calls).
-- "mixed" (not the default until measured): the grouped conv and its input gradient in the
-  compute dtype (bf16), only the weight gradient in float32 (`mixed_depthwise`). Why: conv32
-  converts every depthwise input and output to float32, which cost 18% at batch 512 (13.1k
-  against 15.9k samples/s, runs 3 and 5); this keeps the float32 kernel only where cuDNN's
-  bf16 path is suspect, the weight gradient's long reduction over batch x pixels.
 RECON_DEPTHWISE=conv|shift|conv32|mixed and RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
 a hand-written gradient with the same results (fused_bn.py).
@@ -84,12 +84,15 @@ def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1
 
 def depthwise_mode(dtype=jnp.float32) -> str:
     """ "shift" | "conv" | "conv32" | "mixed": RECON_DEPTHWISE, else ("auto") by backend and compute
-    dtype: shift on CPU; elsewhere conv32 for 16-bit compute, conv for float32 (module doc)."""
+    dtype: shift on CPU; elsewhere mixed for bfloat16, conv32 for float16, conv for float32
+    (module doc)."""
     choice = os.environ.get("RECON_DEPTHWISE", "auto")
     if choice in ("conv", "shift", "conv32", "mixed"):
         return choice
     if jax.default_backend() == "cpu":
         return "shift"
+    if jnp.dtype(dtype) == jnp.bfloat16:
+        return "mixed"
     return "conv32" if jnp.dtype(dtype).itemsize < 4 else "conv"
 
 
