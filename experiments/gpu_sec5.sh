@@ -13,7 +13,9 @@
 # Each section runs under the time left before DEADLINE seconds (default 560) and keeps its
 # finished chunks in WORK/<section>/chunks (WORK outside the repository, default /tmp/gpu_sec5:
 # each device call gets a fresh copy of the working tree; SEED's chunks are copied in first, as
-# in gpu_table1.sh). A cut section reruns its unfinished chunk next time. Everything is packed
+# in gpu_table1.sh). A cut section reruns its unfinished chunk next time; nonstationary also
+# keeps the conditions a cut chunk finished (chunks/c<k>.partial.json, summarised offline by
+# nonstationary.py --summarize-partial). Everything is packed
 # into $OUT/gpu_sec5.tar.gz (unpacks to gpu_sec5/: per section results.json, the .md table, the
 # picture, chunks and log). Needs MuJoCo, MJX, Warp and Grain (device image:
 # ../shared/tools/device-wheels, then PYTHONPATH=/tmp/site:$PWD).
@@ -79,6 +81,9 @@ for section in "$@"; do
     | tee -a "$LOG"
   if (( rc == 124 || rc == 137 )); then
     echo "== $section: cut at the deadline (its unfinished chunk reruns next time)" | tee -a "$LOG"
+    # nonstationary keeps a cut chunk's finished conditions: summarise them from the archive on
+    # any machine with the same command plus --summarize-partial (--out the unpacked folder).
+    ls "$dir"/chunks/*.partial.json 2>/dev/null | sed 's/^/== kept partial: /' | tee -a "$LOG"
   elif (( rc != 0 )); then
     echo "== $section: failed (exit $rc; $dir/$section.log)" | tee -a "$LOG"
   else

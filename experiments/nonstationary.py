@@ -65,9 +65,11 @@ AGAIN = "unchanged_again"
 AGAIN_KEY = 10_000  # fold_in index of the control's key (the conditions use 0, 1, ...)
 
 
-def run_chunk(ep, agent, cfg, args, key, conditions):
+def run_chunk(ep, agent, cfg, args, key, conditions, save_partial=None):
     """Rows (one per world and condition) and world 0's goal image + start views unchanged and
-    under each condition, uint8 [2 + C, H, W, 3]."""
+    under each condition, uint8 [2 + C, H, W, 3]. save_partial(rows), if given, is called with
+    the rows so far after the unchanged navigation and after each condition, so that a run cut
+    mid-chunk (a GPU call's time limit) keeps the conditions that finished."""
     import jax
 
     from recon_jax import episodes
@@ -89,6 +91,14 @@ def run_chunk(ep, agent, cfg, args, key, conditions):
     keep = ("success", "navigation_time_s", "sct", "t_star_s")
     rows = [{**base[i], "condition": UNCHANGED, **{k: r[k] for k in keep}}
             for i, r in enumerate(results)]  # fmt: skip
+    found = np.mean([r["explore_success"] for r in rows])
+    ok = np.mean([r["success"] for r in rows])
+    say(
+        "nonstationary",
+        f"  found while exploring {found:.2f}; {UNCHANGED}: navigation success {ok:.2f}",
+    )
+    if save_partial is not None:
+        save_partial(rows)
     # What the robot sees at the start, unchanged and under each condition (world 0).
     _, obs0, goal0 = ER.start_episode(ep.env, k_cond, ep.starts, ep.goals)
     views = [np.asarray(goal0[0]), np.asarray(obs0[0])]
@@ -110,6 +120,8 @@ def run_chunk(ep, agent, cfg, args, key, conditions):
             rows.append({**base[i], "condition": name, **r, "t_star_s": float(t_star)})
         ok = np.mean([r["success"] for r in rows[-ep.num_worlds :]])
         say("nonstationary", f"  {name}: navigation success {ok:.2f}")
+        if save_partial is not None:
+            save_partial(rows)
     return rows, np.stack(views)
 
 
@@ -173,6 +185,9 @@ def main(argv=None) -> int:
     p.add_argument("--goal-distance", type=float, default=None, help="m (default: random)")
     p.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated")
     p.add_argument("--condition-seed", type=int, default=0, help="seed of the changes")
+    p.add_argument("--summarize-partial", action="store_true",
+                   help="run nothing: summarise the finished chunks and, of chunks cut mid-way, "
+                        "the conditions they finished (chunks/c<k>.partial.json)")  # fmt: skip
     args = p.parse_args(argv)
     check_run_args(args)
     if args.num_worlds < 1:
@@ -202,6 +217,8 @@ def main(argv=None) -> int:
     t_start = time.monotonic()
     for c, idx in enumerate(chunks):
         tag = f"chunk {c + 1}/{len(chunks)} (worlds {idx.start}-{idx.stop - 1})"
+        if args.summarize_partial:
+            break
         if store.load(f"c{c:03d}") is not None:
             say("nonstationary", f"{tag}: done, skipped")
             continue
@@ -213,17 +230,38 @@ def main(argv=None) -> int:
         cfg = explore_config(ep, args)
         t0 = time.monotonic()
         key = jax.random.fold_in(jax.random.key(args.seed), c)
-        rows, views = run_chunk(ep, agent, cfg, args, key, conditions)
+        partial = f"c{c:03d}.partial"
+
+        def save_partial(rows_so_far, partial=partial, t0=t0):
+            store.save(partial, {"rows": rows_so_far, "wall_s": time.monotonic() - t0,
+                                 "device": device_line()})  # fmt: skip
+
+        rows, views = run_chunk(ep, agent, cfg, args, key, conditions, save_partial)
         if c == 0 and views is not None:
             np.save(store.dir / "views_c000.npy", views)
         store.save(f"c{c:03d}", {"rows": rows, "wall_s": time.monotonic() - t0,
                                  "device": device_line()})  # fmt: skip
+        store.path(partial).unlink(missing_ok=True)
         say("nonstationary", f"{tag}: done in {time.monotonic() - t0:.0f} s")
-    rows = [r for c in range(len(chunks)) for r in store.load(f"c{c:03d}")["rows"]]
+    rows, partial_chunks = [], []
+    for c in range(len(chunks)):
+        done = store.load(f"c{c:03d}")
+        if done is None:  # only with --summarize-partial: the loop above ran every other chunk
+            done = store.load(f"c{c:03d}.partial")
+            if done is None:
+                continue
+            partial_chunks.append(c)
+        rows += done["rows"]
+    if not rows:
+        raise UserError(f"{store.dir}: no finished or partial chunk to summarise")
+    if partial_chunks:
+        say("nonstationary", f"chunks {partial_chunks} cut mid-way: only the conditions they "
+                             "finished are in the summary")  # fmt: skip
     summary = summarize(rows, conditions)
     out = store.dir.parent
     write_json(out / "results.json", {"device": device_line(), "settings": settings,
-                                      "summary": summary, "rows": rows})  # fmt: skip
+                                      "summary": summary, "rows": rows,
+                                      "partial_chunks": partial_chunks})  # fmt: skip
 
     def f(e):
         return "-" if np.isnan(e["mean"]) else f"{e['mean']:.2f} [{e['lo']:.2f}, {e['hi']:.2f}]"
@@ -231,7 +269,9 @@ def main(argv=None) -> int:
     lines = [
         f"# Non-stationary {args.family} worlds: same graph and model, changed world", "",
         f"{len({r['world'] for r in rows})} worlds, RECON explored each once, then navigated"
-        f" again per condition; 95% bootstrap CIs. Device: {device_line()}.", "",
+        f" again per condition; 95% bootstrap CIs. Device: {device_line()}."
+        + (f" Chunks {partial_chunks} were cut mid-way: a condition's n counts only the worlds"
+           " it finished in." if partial_chunks else ""), "",
         "| Condition | Success | Success (explored) | SCT | Nav. time |", "|---|---|---|---|---|",
         *(f"| {c} | {f(s['success'])} | {f(s['success_if_explored'])} (n={s['n_explored']}) | "
           f"{f(s['sct'])} | {mmss(s['navigation_time_s']['mean'])} |" for c, s in summary.items()),

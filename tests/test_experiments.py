@@ -204,11 +204,42 @@ def test_table2_paper_numbers_and_vanilla_checks(ckpt, tmp_path, capsys):
     assert (out / "table2_per_env.png").exists()
 
 
-def test_nonstationary_outputs(ckpt, tmp_path):
+def test_nonstationary_outputs(ckpt, tmp_path, monkeypatch):
+    from recon_jax import navigate
+
+    calls = []
+    run_navigation = navigate.run_navigation
+
+    def counted(*a, **k):
+        calls.append(1)
+        if cut_at and len(calls) == cut_at:
+            raise RuntimeError("cut")  # stands in for the GPU call's time limit
+        return run_navigation(*a, **k)
+
+    cut_at = 0
+    monkeypatch.setattr(navigate, "run_navigation", counted)
     out = tmp_path / "ns"
     argv = ["--checkpoint", ckpt, "--out", str(out), *FAST, "--num-worlds", "2",
             "--goal-distance", "10", "--conditions", "sunny,new_obstacles"]  # fmt: skip
     assert nonstationary.main(argv) == 0
+    assert not list((out / "chunks").glob("*.partial.json"))  # removed once the chunk finished
+    assert json.loads((out / "results.json").read_text())["partial_chunks"] == []
+
+    # Cut during the last navigation (the control row): the chunk is not finished, but the
+    # conditions before it are kept and can be summarised.
+    cut_at, calls[:] = len(calls), []
+    cut = tmp_path / "ns_cut"
+    cut_argv = [*argv[:3], str(cut), *argv[4:]]
+    with pytest.raises(RuntimeError, match="cut"):
+        nonstationary.main(cut_argv)
+    assert not (cut / "chunks" / "c000.json").exists()
+    cut_at = 0
+    assert nonstationary.main([*cut_argv, "--summarize-partial"]) == 0
+    part = json.loads((cut / "results.json").read_text())
+    assert part["partial_chunks"] == [0]
+    assert [r["condition"] for r in part["rows"][::2]] == ["unchanged", "sunny", "new_obstacles"]
+    assert part["summary"]["unchanged_again"]["n"] == 0 and part["summary"]["sunny"]["n"] == 2
+    assert "cut mid-way" in (cut / "nonstationary.md").read_text()
     res = json.loads((out / "results.json").read_text())
     conds = ["unchanged", "unchanged_again", "sunny", "new_obstacles"]
     assert list(res["summary"]) == conds
