@@ -11,7 +11,13 @@
 # each in 4 files of 120 (491,520 frames at 64x48), seed 21 (not used by any shipped model's
 # data), trained on from INIT (the stage-2 CPU model) with experiments/configs/gpu_stage3.json:
 # the recipe of the shipped data/pretrained (data/README.md).
-# DEADLINE (default 560 s) shortens training so the whole script ends by then.
+# DEADLINE (default 560 s) shortens training so the whole script ends by then. INIT=none trains
+# from scratch (needed when CONFIG changes the architecture, e.g. experiments/configs/
+# gpu_w05_imagenorm.json: width 0.5, per-picture input standardisation and photometric jitter,
+# the next candidate for the shipped model). SPIN (default 0) is `recon collect --spin-share`.
+# Checked end to end on the 2-core CPU (session 26, before "bf16": true was added to that
+# config): WORLDS=4 STEPS=120 TRAIN_S=120 INIT=none SPIN=0.1 CONFIG=that file, 203 s, trained
+# from scratch to step 74 (stopped by the signal, checkpoint saved), a 7.1 MB archive.
 # Rerunning with the same DATA skips the collection and cache (both resumable) and resumes
 # training from WORK's last checkpoint.
 set -u
@@ -25,6 +31,7 @@ TRAIN_S=${TRAIN_S:-300}
 DEADLINE=${DEADLINE:-560}  # seconds from the start: training is cut short to end the call in time
 CONFIG=${CONFIG:-experiments/configs/gpu_stage3.json}
 INIT=${INIT:-data/pretrained_stage2}
+SPIN=${SPIN:-0}
 mkdir -p "$OUT"
 LOG="$OUT/pretrain.log"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
@@ -35,7 +42,8 @@ recon() { python -m recon_jax.cli "$@" 2>&1 | grep -v -i "warn\|module .* load o
 
 stage "collect $WORLDS worlds x $STEPS commands"
 recon collect --out "$DATA" --worlds "$WORLDS" --steps "$STEPS" --chunk-steps 120 \
-  --image-size 64x48 --split train --seed "$SEED" --size-m 60 --no-progress | tail -3 | tee -a "$LOG"
+  --image-size 64x48 --split train --seed "$SEED" --size-m 60 --spin-share "$SPIN" --no-progress \
+  | tail -3 | tee -a "$LOG"
 cp "$DATA/collection.json" "$OUT/collection.json"
 stage "cache"
 recon data cache "$DATA" --image-size 64x48 --workers "$(nproc)" --no-progress | tail -2 | tee -a "$LOG"
@@ -44,7 +52,7 @@ LEFT=$(( DEADLINE - ($(date +%s) - T0) - 45 ))  # 45 s to save, convert and pack
 [ "$TRAIN_S" -lt 30 ] && { stage "no time left to train"; exit 1; }
 stage "train for $TRAIN_S s"
 INIT_ARG=()
-ls "$WORK"/checkpoints >/dev/null 2>&1 || INIT_ARG=(--init-from "$INIT")
+[ "$INIT" != none ] && ! ls "$WORK"/checkpoints >/dev/null 2>&1 && INIT_ARG=(--init-from "$INIT")
 timeout -s TERM "$TRAIN_S" python -m recon_jax.cli train --data "$DATA" --workdir "$WORK" \
   --config "$CONFIG" "${INIT_ARG[@]}" --no-progress > "$OUT/train_stdout.log" 2>&1
 echo "train rc=$?" | tee -a "$LOG"
