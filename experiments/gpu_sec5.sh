@@ -5,7 +5,9 @@
 #   coverage       experiments/coverage.py: WORLDS held-out worlds, MINUTES_COV simulated
 #                  minutes each of latent-goal rollouts against the random walk (paper: 5x)
 #   nonstationary  experiments/nonstationary.py: WORLDS junkyard worlds explored once
-#                  (MINUTES, NAV), then navigated back under each unseen change
+#                  (MINUTES, NAV), then navigated back under each unseen change (CONDITIONS,
+#                  comma-separated, default all five: e.g. CONDITIONS=overcast,twilight to fit
+#                  a call; each condition is one NAV-minute navigation of every world)
 #
 #   OUT=out bash experiments/gpu_sec5.sh coverage nonstationary
 #   OUT=out SEED=docs/gpu_runs/sec5 bash experiments/gpu_sec5.sh nonstationary  # resume a kept run
@@ -27,6 +29,10 @@
 # second chunk's compile should come from JAX's persistent cache (same shapes), not measured.
 # Session 22, after the control row and `gpu_cache.sh pack`: the same WORLDS=2 command, 220 s
 # on the 2-core CPU, both sections finished, the archive written.
+# Session 26, the cut path on the 2-core CPU: `WORLDS=2 CHUNK=2 MINUTES=0.25 NAV=0.5
+# CONDITIONS=overcast,twilight,recolor DEADLINE=100` was cut during the control row after the
+# three conditions (85 s), kept chunks/c000.partial.json, and nonstationary.py with the same
+# flags plus --summarize-partial wrote results.json and the table from it (control row empty).
 # On one H100 (session 22) the defaults took 516 s in one call: coverage 87 s, nonstationary
 # 429 s (docs/gpu_runs/sec5_s22/gpu_sec5.log; RESULTS.md sections 2 and 3).
 set -u
@@ -70,7 +76,7 @@ for section in "$@"; do
     nonstationary)
       cmd=(python experiments/nonstationary.py --checkpoint "$CKPT" --out "$dir"
            --num-worlds "$WORLDS" --worlds "$CHUNK" --max-minutes "$MINUTES"
-           --nav-max-minutes "$NAV" --no-finetune) ;;
+           --nav-max-minutes "$NAV" --no-finetune ${CONDITIONS:+--conditions "$CONDITIONS"}) ;;
     *) echo "== unknown section $section (coverage, nonstationary)" | tee -a "$LOG"; continue ;;
   esac
   echo "== $section at $(( $(date +%s) - T0 )) s, $left s left: ${cmd[*]}" | tee -a "$LOG"
