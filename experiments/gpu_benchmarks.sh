@@ -15,6 +15,8 @@
 #             of explore160 + explore4k for a machine that may be taken back
 # cycles1k    the full cycle only at 1,024 worlds and 160x120 (its compile ran past ~250 s in run
 #             9, so it gets a call of its own)      cycles4k64  the same at 4,096 worlds, 64x48
+# cycles8k64  8,192 worlds at 64x48, XLA allowed 92% of the card: the most worlds that fit
+#             there (4,096 peaked at 36.2 GiB in run 13)
 # cycles1kbf16  run 12's cycles1kc1 at 1,024 worlds with the association in bfloat16 (its
 #             depthwise layers bf16 grouped convs since run 13's default): the 160x120 half-fill
 #             goal (10k env steps/s; run 12: 9.5k in float32)
@@ -80,6 +82,7 @@ for section in "$@"; do
     cycles) run cycles160 python -u experiments/bench_explore.py --worlds 256,1024,4096 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles160.json"
         run cycles4k python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles4k.json" ;;
     cycles1k) run cycles1k python -u experiments/bench_explore.py --worlds 1024 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/cycles1k160.json" ;;
+    cycles8k64) XLA_PYTHON_CLIENT_MEM_FRACTION=0.92 run cycles8k64 python -u experiments/bench_explore.py --worlds 8192 --image-size 64x48 --cycle-only --repeats 2 --out "$OUT/cycles8k64.json" ;;
     cycles1kbf16) XLA_PYTHON_CLIENT_MEM_FRACTION=0.92 run cycles1kbf16 python -u experiments/bench_explore.py --worlds 1024 --image-size 160x120 --cycle-only --repeats 2 --association-max-pixels 39321600 --association-dtype bfloat16 --out "$OUT/cycles1kbf16.json" ;;
     cycles1kc1) XLA_PYTHON_CLIENT_MEM_FRACTION=0.92 run cycles1kc1 python -u experiments/bench_explore.py --worlds 1024,1536 --image-size 160x120 --cycle-only --repeats 2 --association-max-pixels 39321600 --out "$OUT/cycles1kc1.json" ;;
     reuse) run reuse python -u experiments/bench_explore.py --worlds 512 --image-size 160x120 --cycle-only --repeats 2 --out "$OUT/reuse_on.json"
