@@ -215,10 +215,9 @@ def main(argv=None) -> int:
     store = ChunkStore(args.out, settings)
     chunks = chunk_ranges(args.num_worlds, args.worlds)
     t_start = time.monotonic()
-    for c, idx in enumerate(chunks):
+    # --summarize-partial runs no chunk: only the summary below, over what the store holds.
+    for c, idx in [] if args.summarize_partial else enumerate(chunks):
         tag = f"chunk {c + 1}/{len(chunks)} (worlds {idx.start}-{idx.stop - 1})"
-        if args.summarize_partial:
-            break
         if store.load(f"c{c:03d}") is not None:
             say("nonstationary", f"{tag}: done, skipped")
             continue

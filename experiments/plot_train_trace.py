@@ -16,13 +16,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import pyplot  # noqa: E402
+from common import pyplot
 
 
 def load_traces(paths: list[Path]) -> list[dict]:

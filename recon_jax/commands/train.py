@@ -12,6 +12,8 @@ import math
 import os
 from pathlib import Path
 
+from recon_jax.config import INPUT_NORMS
+
 
 def add_parser(subparsers):
     p = subparsers.add_parser("train", help="pretrain the latent goal model (resumes from workdir)")
@@ -24,7 +26,7 @@ def add_parser(subparsers):
     p.add_argument("--width", type=float, help="MobileNet width multiplier (default 1.0)")
     p.add_argument(
         "--input-norm",
-        choices=("unit", "image"),
+        choices=INPUT_NORMS,
         help="picture scaling before the first layer: unit = x/255*2-1 (default); image = each "
         "picture standardised on its own per channel, blind to exposure and light colour",
     )
