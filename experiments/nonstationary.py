@@ -242,7 +242,7 @@ def main(argv=None) -> int:
                                  "device": device_line()})  # fmt: skip
         store.path(partial).unlink(missing_ok=True)
         say("nonstationary", f"{tag}: done in {time.monotonic() - t0:.0f} s")
-    rows, partial_chunks = [], []
+    rows, partial_chunks, ran_on = [], [], set()
     for c in range(len(chunks)):
         done = store.load(f"c{c:03d}")
         if done is None:  # only with --summarize-partial: the loop above ran every other chunk
@@ -251,6 +251,7 @@ def main(argv=None) -> int:
                 continue
             partial_chunks.append(c)
         rows += done["rows"]
+        ran_on.add(done.get("device", "not recorded"))
     if not rows:
         raise UserError(f"{store.dir}: no finished or partial chunk to summarise")
     if partial_chunks:
@@ -258,7 +259,9 @@ def main(argv=None) -> int:
                              "finished are in the summary")  # fmt: skip
     summary = summarize(rows, conditions)
     out = store.dir.parent
-    write_json(out / "results.json", {"device": device_line(), "settings": settings,
+    # The chunks' own device, not this process's: --summarize-partial often runs elsewhere.
+    device = ", ".join(sorted(ran_on))
+    write_json(out / "results.json", {"device": device, "settings": settings,
                                       "summary": summary, "rows": rows,
                                       "partial_chunks": partial_chunks})  # fmt: skip
 
@@ -268,7 +271,7 @@ def main(argv=None) -> int:
     lines = [
         f"# Non-stationary {args.family} worlds: same graph and model, changed world", "",
         f"{len({r['world'] for r in rows})} worlds, RECON explored each once, then navigated"
-        f" again per condition; 95% bootstrap CIs. Device: {device_line()}."
+        f" again per condition; 95% bootstrap CIs. Device: {device}."
         + (f" Chunks {partial_chunks} were cut mid-way: a condition's n counts only the worlds"
            " it finished in." if partial_chunks else ""), "",
         "| Condition | Success | Success (explored) | SCT | Nav. time |", "|---|---|---|---|---|",

@@ -68,6 +68,7 @@ def test_explore_writes_sane_results(explored):
     cfg = json.loads((explored / "config.json").read_text())
     assert cfg["explore"]["max_linear"] == 1.5 and cfg["explore"]["control_hz"] == 4.0
     assert cfg["env"]["image_width"] == 64 and cfg["env"]["image_height"] == 48
+    assert cfg["explore"]["association_dtype"] == "float32"  # the default
     for r in rows:
         for k in ("world", "family", "goal_distance_m", "success", "exploration_time_s",
                   "navigation_time_s", "sct", "graph_nodes", "explore_success", "explore_sct",
@@ -151,6 +152,9 @@ def test_bad_input_is_one_line_exit_2(explored, checkpoint, tmp_path, capsys):
     assert "--capacity" in _error(["explore", *ck, "--capacity", "1", *out], capsys)
     assert "--family" in _error(["explore", *ck, "--family", "moon", *out], capsys)
     assert "invalid int" in _error(["explore", *ck, "--worlds", "two", *out], capsys)
+    assert "--association-dtype" in _error(
+        ["explore", *ck, "--association-dtype", "float16", *out], capsys
+    )
     # A graph whose node images are 32x32 does not fit a 64x48 model.
     small = tmp_path / "small.npz"
     g, _ = G.add_node(G.init_graph(4, (32, 32, 3)), jnp.zeros((32, 32, 3), jnp.uint8),
@@ -161,3 +165,25 @@ def test_bad_input_is_one_line_exit_2(explored, checkpoint, tmp_path, capsys):
     assert "graph file not found" in _error([*nav, "--graph", str(tmp_path / "x.npz")], capsys)
     # The graph of world 1 is refused for world 0.
     assert "world 1" in _error([*nav, "--graph", str(explored / "world_1" / "graph.npz")], capsys)
+
+
+def test_association_dtype_reaches_the_explore_config(checkpoint, tmp_path, monkeypatch):
+    """--association-dtype bfloat16 is the ExploreConfig the exploration runs with (the run
+    itself is stopped there: its numerics are tests/test_explore.py's tolerance test)."""
+    from recon_jax import episodes
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def stop(ep, agent, cfg, key, log=None):
+        seen.append(cfg)
+        raise Stop
+
+    monkeypatch.setattr(episodes, "run_recon", stop)
+    argv = ["explore", "--checkpoint", str(checkpoint), *EXPLORE_ARGS,
+            "--association-dtype", "bfloat16", "--out", str(tmp_path)]  # fmt: skip
+    with pytest.raises(Stop):
+        cli.main(argv)
+    assert seen[0].association_dtype == "bfloat16"

@@ -234,8 +234,15 @@ def test_nonstationary_outputs(ckpt, tmp_path, monkeypatch):
         nonstationary.main(cut_argv)
     assert not (cut / "chunks" / "c000.json").exists()
     cut_at = 0
+    # The summary names the device the chunk ran on, not the one summarising it.
+    kept = cut / "chunks" / "c000.partial.json"
+    stored = json.loads(kept.read_text())
+    stored["payload"]["device"] = "gpu (NVIDIA H100 80GB HBM3, 1 device(s))"
+    kept.write_text(json.dumps(stored))
     assert nonstationary.main([*cut_argv, "--summarize-partial"]) == 0
     part = json.loads((cut / "results.json").read_text())
+    assert part["device"] == stored["payload"]["device"]
+    assert "Device: gpu (NVIDIA H100" in (cut / "nonstationary.md").read_text()
     assert part["partial_chunks"] == [0]
     assert [r["condition"] for r in part["rows"][::2]] == ["unchanged", "sunny", "new_obstacles"]
     assert part["summary"]["unchanged_again"]["n"] == 0 and part["summary"]["sunny"]["n"] == 2

@@ -84,6 +84,11 @@ def add_parser(subparsers) -> None:
         "--capacity", type=int, default=None,
         help="graph slots per world (default: one per cycle in the time limit, + 1)",
     )  # fmt: skip
+    p.add_argument(
+        "--association-dtype", choices=("float32", "bfloat16"), default=None,
+        help="compute dtype of the graph association (default float32; bfloat16: 1.32x the "
+        "160x120 loop at half fill on an H100, within a tested tolerance, BENCHMARKS.md run 14)",
+    )  # fmt: skip
     p.add_argument("--frames", type=int, default=8, help="frames per route in camera_strip.png")
     p.add_argument(
         "--max-pictures", type=int, default=None, help="draw PNGs for the first N worlds only"
@@ -257,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
             **thresholds,
             "feasible_max_steps": fmax,
             "stop_confirm_steps": confirm,
+            "association_dtype": args.association_dtype,
             **finetune,
         }.items()  # fmt: skip
         if v is not None
