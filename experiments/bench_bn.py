@@ -8,12 +8,13 @@ at their shapes in one MobileNet at 160x120, in bf16, for each RECON_BATCHNORM f
             nnx.BatchNorm + relu6 computes in training mode)
   fused     the hand-written gradient (recon_jax/models/fused_bn.py)
   fuseddot  the same with every per-channel sum as a ones-vector matmul
+  pallas    the same with the per-channel sums as Pallas kernels (recon_jax/models/pallas_bn.py)
 
 and reports milliseconds and the bandwidth of a floor of 8 passes over each activation (forward:
 read x twice, write the output; backward: read the cotangent and x twice each, write dx), so
 the achieved fraction of the GPU's bandwidth says how far each form is from a fused kernel.
 
-    python experiments/bench_bn.py --batch-sizes 128,512 --out bn_layers.json
+    python experiments/bench_bn.py --batch-sizes 128,512 --modes flax,fused,pallas --out bn.json
 """
 
 from __future__ import annotations

@@ -36,7 +36,8 @@ def bench_step(
     batchnorm="auto",
 ):
     """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32 | mixed),
-    RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused | fuseddot)
+    RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused | fuseddot |
+    pallas)
     for this configuration; the model reads them when the step is traced,
     so each configuration compiles its own choice. profile_steps > 0: after the timing, trace
     that many more steps with jax.profiler and summarize the device's kernels
@@ -244,7 +245,8 @@ def main(argv=None):
         "--batchnorm", default="auto",
         help="comma-separated RECON_BATCHNORM choices: auto (flax) | flax (nnx.BatchNorm + "
         "relu6, autodiff) | fused (recon_jax/models/fused_bn.py: hand-written gradient) | "
-        "fuseddot (the same, channel sums as matmuls)",
+        "fuseddot (the same, channel sums as matmuls) | pallas (the same, channel sums as "
+        "Pallas kernels: recon_jax/models/pallas_bn.py)",
     )  # fmt: skip
     p.add_argument(
         "--profile-steps", type=int, default=0,

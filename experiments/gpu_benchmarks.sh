@@ -17,6 +17,9 @@
 #             9, so it gets a call of its own)      cycles4k64  the same at 4,096 worlds, 64x48
 # cycles8k64  8,192 worlds at 64x48, XLA allowed 92% of the card: the most worlds that fit
 #             there (4,096 peaked at 36.2 GiB in run 13)
+# bnpallas    BatchNorm's per-channel sums as Pallas kernels (RECON_BATCHNORM=pallas, session 27,
+#             untried on a GPU): the 27 BN layers alone (flax / fused / pallas), then the bf16
+#             train step at batch 128 and 512 with flax and pallas BatchNorm, command buffers on
 # cycles1kbf16  run 12's cycles1kc1 at 1,024 worlds with the association in bfloat16 (its
 #             depthwise layers bf16 grouped convs since run 13's default): the 160x120 half-fill
 #             goal (10k env steps/s; run 12: 9.5k in float32)
@@ -111,6 +114,9 @@ for section in "$@"; do
         run nocmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise dot --out "$OUT/nocmdbuf.json" ;;
     vstorch) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run vstorch python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --batchnorm flax,fused --torch --torch-modes reduce-overhead --out "$OUT/vstorch.json" ;;
+    bnpallas) run bnpallas python -u experiments/bench_bn.py --batch-sizes 128,512 --modes flax,fused,pallas --out "$OUT/bnpallas_layers.json"
+        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        run bnpallas python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --batchnorm flax,pallas --out "$OUT/bnpallas_train.json" ;;
     bn) run bn python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16,f32 --batchnorm flax,fused --profile-steps 3 --out "$OUT/bn.json" ;;
     assoc) run assoc python -u experiments/bench_association.py --worlds 1024 --image-size 64x48 --out "$OUT/assoc64.json" &&
         run assoc python -u experiments/bench_association.py --worlds 256 --image-size 160x120 --out "$OUT/assoc160.json" ;;

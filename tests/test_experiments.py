@@ -622,10 +622,10 @@ def test_bench_bn_passes_its_arrays_as_arguments_and_its_modes_agree(monkeypatch
         *bench_bn.make_step("flax", b, shapes)[1]).as_text()) for b in (2, 64)]  # fmt: skip
     assert sizes[1] < 1.05 * sizes[0], sizes
     grads = {}
-    for mode in ("flax", "fused", "fuseddot"):
+    for mode in ("flax", "fused", "fuseddot", "pallas"):
         step, args = bench_bn.make_step(mode, 4, shapes)
         grads[mode] = jax.tree.leaves(step(*args))
-    for mode in ("fused", "fuseddot"):
+    for mode in ("fused", "fuseddot", "pallas"):
         for a, b in zip(grads["flax"], grads[mode], strict=True):
             a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
             assert np.abs(a - b).max() <= 0.05 * np.abs(a).max() + 1e-3, mode

@@ -180,8 +180,8 @@ def _flax_bn_relu6(x, scale, bias):
     return jax.nn.relu6(bn(x))
 
 
-@pytest.mark.parametrize("mode", ["fused", "fuseddot"])
-def test_fused_batchnorm_matches_flax_values_and_gradients(mode, monkeypatch):
+@pytest.mark.parametrize("mode", ["fused", "fuseddot", "pallas"])
+def test_fused_batchnorm_matches_flax_values_and_gradients(mode, monkeypatch, pallas_calls):
     from recon_jax.models.fused_bn import batchnorm_relu6
 
     monkeypatch.setenv("RECON_BATCHNORM", mode)  # fuseddot: the channel sums as matmuls
@@ -218,17 +218,72 @@ def test_fused_batchnorm_matches_flax_values_and_gradients(mode, monkeypatch):
         x.astype(jnp.bfloat16), scale, bias
     )
     assert g16.dtype == jnp.bfloat16
+    # pallas: rows 120 = 8 x 15, 16 channels: every sum above ran in the kernels.
+    assert ("_grad_kernel" in pallas_calls) == (mode == "pallas")
 
 
-@pytest.mark.parametrize("fused", ["fused", "fuseddot"])
-def test_fused_batchnorm_layer_trains_like_flax(fused, monkeypatch):
+@pytest.fixture
+def pallas_calls(monkeypatch):
+    """A list that grows by one per Pallas kernel traced (pallas_bn._call)."""
+    from recon_jax.models import pallas_bn
+
+    calls, call = [], pallas_bn._call
+
+    def counted(*a, **k):
+        calls.append(a[0].__name__)
+        return call(*a, **k)
+
+    monkeypatch.setattr(pallas_bn, "_call", counted)
+    return calls
+
+
+def test_pallas_channel_sums_match_numpy_over_many_tiles(pallas_calls):
+    """The Pallas kernels (interpreted on the CPU) against float64 numpy sums, on a shape of
+    several row and channel blocks, and their jnp fallback where no tile fits."""
+    from recon_jax.models import pallas_bn
+
+    # Tiles: powers of two dividing the rows, at most 8,192 elements; none for odd rows or
+    # channel counts that are not powers of two.
+    assert pallas_bn.tiles(2 * 5 * 8 * 6, 256) == (32, 128)  # rows 480 = 32 * 15
+    assert pallas_bn.tiles(128 * 80 * 60, 32) == (256, 32)
+    assert pallas_bn.tiles(128 * 20, 1024) == (64, 128)
+    assert pallas_bn.tiles(3 * 5 * 7, 32) is None and pallas_bn.tiles(64, 24) is None
+    rng = np.random.default_rng(3)
+    for shape, tiled in [((2, 5, 8, 256), True), ((3, 5, 7, 32), False)]:  # 15 x 2 blocks
+        pallas_calls.clear()
+        x = (3.0 + 2.0 * rng.standard_normal(shape)).astype(np.float32)
+        g = rng.standard_normal(shape).astype(np.float32)
+        c = shape[-1]
+        mean, rstd = rng.standard_normal(c), 0.5 + rng.random(c)
+        scale, bias = 4.0 * rng.standard_normal(c), 3.0 * rng.standard_normal(c)
+        for dtype in (jnp.float32, jnp.bfloat16):
+            xs, gs = jnp.asarray(x, dtype), jnp.asarray(g, dtype)
+            x64 = np.asarray(xs.astype(jnp.float32), np.float64).reshape(-1, c)
+            g64 = np.asarray(gs.astype(jnp.float32), np.float64).reshape(-1, c)
+            total, total_sq = jax.jit(pallas_bn.channel_stats)(xs)
+            np.testing.assert_allclose(total, x64.sum(0), rtol=1e-5, atol=1e-3)
+            np.testing.assert_allclose(total_sq, (x64**2).sum(0), rtol=1e-5, atol=1e-3)
+            xhat = (x64 - mean) * rstd
+            z = xhat * scale + bias
+            dz = np.where((z > 0) & (z < 6), g64, 0.0)
+            assert 0.1 < (dz == 0).mean() < 0.9  # both sides of the mask are exercised
+            args = [jnp.asarray(v, jnp.float32) for v in (mean, rstd, scale, bias)]
+            dbias, dscale = jax.jit(pallas_bn.channel_grad_sums)(gs, xs, *args)
+            np.testing.assert_allclose(dbias, dz.sum(0), rtol=1e-4, atol=1e-3)
+            np.testing.assert_allclose(dscale, (dz * xhat).sum(0), rtol=1e-4, atol=1e-3)
+        assert pallas_calls == (["_stats_kernel", "_grad_kernel"] * 2 if tiled else [])
+
+
+@pytest.mark.parametrize("fused", ["fused", "fuseddot", "pallas"])
+def test_fused_batchnorm_layer_trains_like_flax(fused, monkeypatch, pallas_calls):
     # The same ConvBN layer, both modes: same output, same running statistics after an update,
-    # same parameter gradients through the conv; eval mode ignores the setting.
-    x = jax.random.normal(jax.random.key(8), (3, 7, 9, 6))
+    # same parameter gradients through the conv; eval mode ignores the setting. Output
+    # [4, 4, 4, 16]: 64 rows of 16 channels, one Pallas tile.
+    x = jax.random.normal(jax.random.key(8), (4, 8, 8, 6))
     grads, stats, outs = {}, {}, {}
     for mode in ("flax", fused):
         monkeypatch.setenv("RECON_BATCHNORM", mode)
-        layer = mobilenet.ConvBN(6, 12, 3, 2, rngs=nnx.Rngs(9))
+        layer = mobilenet.ConvBN(6, 16, 3, 2, rngs=nnx.Rngs(9))
         graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
 
         def loss(p, rest=rest, graphdef=graphdef):
@@ -237,6 +292,7 @@ def test_fused_batchnorm_layer_trains_like_flax(fused, monkeypatch):
             return jnp.sum(y * jnp.cos(y)), (y, nnx.state(m, nnx.BatchStat))
 
         (_, (outs[mode], stats[mode])), grads[mode] = jax.value_and_grad(loss, has_aux=True)(params)
+    assert ("_grad_kernel" in pallas_calls) == (fused == "pallas")
     assert float(jnp.max(jnp.abs(outs[fused] - outs["flax"]))) < 1e-5
     for a, b in zip(jax.tree.leaves(stats[fused]), jax.tree.leaves(stats["flax"]), strict=True):
         assert float(jnp.max(jnp.abs(a - b))) < 1e-5

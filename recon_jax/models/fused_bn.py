@@ -19,12 +19,15 @@ The batch mean and variance are returned for the running-average update and are 
 differentiable (their cotangents are ignored; flax also stops their gradient). Results match
 flax's BatchNorm + ReLU6 to float rounding (tests/test_models.py): parameters, checkpoints and
 the ONNX export do not change. Inference (running averages) keeps flax's path.
-RECON_BATCHNORM=flax|fused|fuseddot picks it; "auto" is "flax" (docs/BENCHMARKS.md says what
-the fused form measured). "fuseddot" is "fused" with every per-channel sum (mean, E[x^2], dbias,
-dscale) a matmul with a ones vector, [1, P] @ [P, C] accumulated in float32. Why try it: on the
-H100 the step's reductions moved their bytes at a fraction of the copy bandwidth (run 5), and a
-GEMV over P rows is a shape cuBLAS and XLA's Triton GEMM fusions (which take elementwise
-producers into the GEMM) run near the memory bandwidth. Same values up to summation order.
+RECON_BATCHNORM=flax|fused|fuseddot|pallas picks it; "auto" is "flax" (docs/BENCHMARKS.md says
+what the fused form measured). "pallas" is "fused" with the per-channel sums of the forward (sum
+x, sum x^2) and of the backward (sum dz, sum dz * xhat, with dz's ReLU6 mask computed in the
+kernel) as Pallas kernels (pallas_bn.py). "fuseddot" is "fused" with every per-channel sum
+(mean, E[x^2], dbias, dscale) a matmul with a ones vector, [1, P] @ [P, C] accumulated in
+float32. Why try it: on the H100 the step's reductions moved their bytes at a fraction of the
+copy bandwidth (run 5), and a GEMV over P rows is a shape cuBLAS and XLA's Triton GEMM fusions
+(which take elementwise producers into the GEMM) run near the memory bandwidth. Same values up
+to summation order.
 """
 
 from __future__ import annotations
@@ -35,14 +38,18 @@ import os
 import jax
 import jax.numpy as jnp
 
+from recon_jax.models import pallas_bn
+
 
 def batchnorm_mode() -> str:
     """ "flax" | "fused": RECON_BATCHNORM, else ("auto") flax (module doc)."""
     choice = os.environ.get("RECON_BATCHNORM", "auto")
     if choice == "auto":
         return "flax"
-    if choice not in ("flax", "fused", "fuseddot"):
-        raise ValueError(f"RECON_BATCHNORM must be auto, flax, fused or fuseddot, not {choice!r}")
+    if choice not in ("flax", "fused", "fuseddot", "pallas"):
+        raise ValueError(
+            f"RECON_BATCHNORM must be auto, flax, fused, fuseddot or pallas, not {choice!r}"
+        )
     return choice
 
 
@@ -63,16 +70,19 @@ def _channel_sums(by_dot, *terms):
     return [sums[i * c : (i + 1) * c] for i in range(len(terms))]
 
 
-def _stats(x, by_dot=False):
+def _stats(x, sums="jnp"):
     x32 = x.astype(jnp.float32)
     count = x.size // x.shape[-1]
-    total, total_sq = _channel_sums(by_dot, x32, jnp.square(x32))
+    if sums == "pallas":
+        total, total_sq = pallas_bn.channel_stats(x)
+    else:
+        total, total_sq = _channel_sums(sums == "dot", x32, jnp.square(x32))
     mean, mean_sq = total / count, total_sq / count
     return mean, jnp.maximum(0.0, mean_sq - jnp.square(mean))
 
 
-def _forward(x, scale, bias, epsilon, by_dot=False):
-    mean, var = _stats(x, by_dot)
+def _forward(x, scale, bias, epsilon, sums="jnp"):
+    mean, var = _stats(x, sums)
     rstd = jax.lax.rsqrt(var + epsilon)
     z = (x.astype(jnp.float32) - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(
         jnp.float32
@@ -82,17 +92,17 @@ def _forward(x, scale, bias, epsilon, by_dot=False):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
-def _bn_relu6(x, scale, bias, epsilon, by_dot):
-    out, mean, var, _ = _forward(x, scale, bias, epsilon, by_dot)
+def _bn_relu6(x, scale, bias, epsilon, sums):
+    out, mean, var, _ = _forward(x, scale, bias, epsilon, sums)
     return out, mean, var
 
 
-def _bn_relu6_fwd(x, scale, bias, epsilon, by_dot):
-    out, mean, var, rstd = _forward(x, scale, bias, epsilon, by_dot)
+def _bn_relu6_fwd(x, scale, bias, epsilon, sums):
+    out, mean, var, rstd = _forward(x, scale, bias, epsilon, sums)
     return (out, mean, var), (x, mean, rstd, scale, bias, epsilon)
 
 
-def _bn_relu6_bwd(by_dot, res, cotangents):
+def _bn_relu6_bwd(sums, res, cotangents):
     x, mean, rstd, scale, bias, epsilon = res
     g = cotangents[0].astype(jnp.float32)  # mean/var cotangents: not differentiable (doc)
     count = x.size // x.shape[-1]
@@ -100,7 +110,10 @@ def _bn_relu6_bwd(by_dot, res, cotangents):
     xhat = (x.astype(jnp.float32) - mean) * rstd
     z = xhat * scale32 + bias.astype(jnp.float32)
     dz = jnp.where((z > 0.0) & (z < 6.0), g, 0.0)
-    dbias, dscale = _channel_sums(by_dot, dz, dz * xhat)
+    if sums == "pallas":  # the kernel recomputes xhat and the mask from (g, x) in one read
+        dbias, dscale = pallas_bn.channel_grad_sums(cotangents[0], x, mean, rstd, scale, bias)
+    else:
+        dbias, dscale = _channel_sums(sums == "dot", dz, dz * xhat)
     dx = (scale32 * rstd / count) * (count * dz - dbias - xhat * dscale)
     return (
         dx.astype(x.dtype),
@@ -118,6 +131,6 @@ def batchnorm_relu6(x, scale, bias, epsilon: float = 1e-5):
 
     x: [..., C] any float dtype; scale, bias: [C]. Returns (out [..., C] in x's dtype, batch
     mean [C] float32, biased batch variance [C] float32); the statistics carry no gradient."""
-    by_dot = batchnorm_mode() == "fuseddot"
-    out, mean, var = _bn_relu6(x, scale, bias, jnp.asarray(epsilon, jnp.float32), by_dot)
+    sums = {"fuseddot": "dot", "pallas": "pallas"}.get(batchnorm_mode(), "jnp")
+    out, mean, var = _bn_relu6(x, scale, bias, jnp.asarray(epsilon, jnp.float32), sums)
     return out, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(var)

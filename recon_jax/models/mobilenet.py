@@ -25,7 +25,8 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   not cuDNN's custom calls).
 RECON_DEPTHWISE=conv|shift|conv32|mixed and RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
-a hand-written gradient with the same results (fused_bn.py).
+a hand-written gradient with the same results (fused_bn.py; =pallas: its per-channel sums as
+Pallas kernels, pallas_bn.py).
 """
 
 from __future__ import annotations
