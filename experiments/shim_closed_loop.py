@@ -225,6 +225,7 @@ def run(
         me = metrics.episode_metrics(
             positions=ex["trajectories"][i], goal_xy=goal[:2], steps=ex["steps"][i],
             dt=cfg.dt, time_limit_steps=cfg.max_cycles * cfg.horizon, t_star_s=t_stars[i],
+            stopped=bool(ex["stopped"][i]),
         )  # fmt: skip
         rows.append(
             {
@@ -271,6 +272,7 @@ def run(
         mn = metrics.episode_metrics(
             positions=nv["trajectories"][i], goal_xy=ep.goals[i][:2], steps=nv["steps"][i],
             dt=cfg.dt, time_limit_steps=cfg.nav_max_cycles * cfg.horizon, t_star_s=t_stars[i],
+            stopped=bool(nv["stopped"][i]),
         )  # fmt: skip
         r.update(
             navigated=True,

@@ -343,14 +343,14 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         cur = jax.vmap(lambda gg, a, b: gg.dist[jnp.maximum(a, 0), jnp.maximum(b, 0)])(g, v, new)
         w = jnp.minimum(cur, steps_taken.astype(jnp.float32))
         g = jax.vmap(lambda gg, a, b, ww: G.set_edge(gg, a, b, ww, driven=True))(g, v, new, w)
-    drove = steps_taken > 0
-    if not cfg.use_graph:
-        drove = jnp.zeros_like(drove)  # Reactive: the graph stays the start node
+    moved = steps_taken > 0
+    # Reactive: the graph stays the start node; its drives are still stored for fine-tuning.
+    drove = moved if cfg.use_graph else jnp.zeros_like(moved)
     g = jax.tree.map(lambda a, b: jnp.where(_bcast(drove, a), a, b), g, s.graph)
     node_feats = s.node_feats
     if cached:  # the new node's features, where it was added
         node_feats = am.set_node_features(node_feats, new, enc_h, feats_h, drove)
-    buffer = _store(s.buffer, frames, actions, seg_len, drove & (seg_len > 0))
+    buffer = _store(s.buffer, frames, actions, seg_len, moved & (seg_len > 0))
     # The next cycle's o_t -> nodes: this pass, and for the slot just filled with o_H, (o_H, o_H).
     d_next, fresh = s.d_to_nodes, s.d_fresh
     if reuse:

@@ -143,10 +143,19 @@ class ExploreConfig:
     learning_rate: float = 1e-4
 
     def __post_init__(self):
-        if self.association_dtype not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"association_dtype must be float32 or bfloat16, not {self.association_dtype!r}"
-            )
+        # A typo in a strategy name would otherwise run RECON's default without a word.
+        choices = {
+            "association_dtype": ("float32", "bfloat16"),
+            "subgoal_strategy": ("recon", "random_actions"),
+            "frontier": ("least_explored", "random_neighbor"),
+            "nav_edges": ("all", "driven"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"ExploreConfig.{name} must be one of {', '.join(allowed)}, "
+                    f"not {getattr(self, name)!r}"
+                )
 
     @property
     def horizon(self) -> int:

@@ -154,13 +154,11 @@ def run_exploration(
             break
         if cfg.finetune and c % cfg.finetune_every == 0:
             n_samples = int(jnp.sum(s.buffer.length))
-            rounds = (
-                min(
-                    cfg.finetune_max_steps,
-                    math.ceil(cfg.finetune_epochs * n_samples / cfg.finetune_batch),
-                )
-                // cfg.finetune_chunk
-            )
+            # gamma epochs over the stored samples in whole chunks (the unit the step is
+            # compiled for): rounded up, within the cap's whole chunks, at least one.
+            needed = math.ceil(cfg.finetune_epochs * n_samples / cfg.finetune_batch)
+            cap = max(1, cfg.finetune_max_steps // cfg.finetune_chunk)
+            rounds = min(math.ceil(needed / cfg.finetune_chunk), cap)
             for _ in range(max(1, rounds) if n_samples else 0):
                 k_ft, k = jax.random.split(k_ft)
                 agent, opt_state, loss = ft(agent, opt_state, s.buffer, k, jnp.float32(cfg.beta))

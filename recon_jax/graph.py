@@ -293,6 +293,8 @@ def load_graph(path: str | Path) -> GraphState:
         header = json.loads(str(data.pop("header")))
     except (KeyError, json.JSONDecodeError):
         raise UserError(f"{path}: missing or unreadable graph header") from None
+    if not isinstance(header, dict) or not isinstance(header.get("shapes"), dict):
+        raise UserError(f"{path}: graph header is not an object with array shapes")
     if header.get("format") != "recon_jax.graph" or header.get("version") != GRAPH_FORMAT_VERSION:
         raise UserError(
             f"{path}: unsupported graph format {header.get('format')!r} "
@@ -327,4 +329,9 @@ def load_graph(path: str | Path) -> GraphState:
             raise UserError(
                 f"{path}: array {f!r} shape {data[f].shape} inconsistent with capacity {m}"
             )
-    return GraphState(**{f: jnp.asarray(data[f]) for f in _FIELDS})
+    graph = GraphState(**{f: jnp.asarray(data[f]) for f in _FIELDS})
+    if not lead:  # one graph: its invariants (counts, edges to empty slots, num_nodes)
+        problems = check_graph(graph)
+        if problems:
+            raise UserError(f"{path}: inconsistent graph: {problems[0]}")
+    return graph

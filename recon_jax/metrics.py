@@ -157,14 +157,21 @@ def episode_metrics(
     dt,
     time_limit_steps,
     t_star_s,
+    stopped=None,
     success_radius=SUCCESS_RADIUS_M,
 ):
     """Success, completion time and SCT of one run from its ground-truth trajectory.
 
-    positions: [T, >=2] poses of the run (T >= 1, the last one is where it stopped);
-    steps: control steps the run took; dt: control period in seconds.
+    positions: [T, >=2] poses of the run (T >= 1, the last one is where it ended); steps:
+    control steps the run took; dt: control period in seconds; stopped: whether the agent
+    stopped because it believed it was at the goal (default: it ended before the time limit).
+    Success is a stop inside the radius: a run the time limit ends is a failure wherever it
+    is (the issue: "the agent stops when it believes it is at the goal ... a time limit ends
+    failures"), so driving through the goal's radius as time runs out does not count.
     """
-    ok = is_success(np.asarray(positions)[-1], goal_xy, success_radius)
+    if stopped is None:
+        stopped = int(steps) < int(time_limit_steps)
+    ok = bool(stopped) and is_success(np.asarray(positions)[-1], goal_xy, success_radius)
     c = min(int(steps), int(time_limit_steps)) * float(dt)
     return {"success": ok, "time_s": c, "sct": sct(ok, c, t_star_s)}
 

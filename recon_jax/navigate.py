@@ -41,6 +41,8 @@ class NavState:
     current subgoal (it carries over into the next cycle while the subgoal stays the same);
     v_goal: int32 [N]; spin: int32 [N] control steps left of the final turn in place;
     spun: bool [N] the final turn was made since the robot last planned a path of 2+ nodes;
+    path_cut: bool [N] the plan had more than P nodes and path holds its first P (the robot
+    replans when it reaches the last of them; never a silent cut);
     done: bool [N]; steps: int32 [N]; other fields as in explore.ExploreState."""
 
     env: Any
@@ -56,14 +58,16 @@ class NavState:
     v_goal: jax.Array
     spin: jax.Array
     spun: jax.Array
+    path_cut: jax.Array
     done: jax.Array
     steps: jax.Array
     key: jax.Array
 
 
-def _target(s_path, path_len, pos):
-    """Node index of the subgoal, or -1 when the goal image itself is the subgoal."""
-    nxt = pos + 1
+def _target(s_path, path_len, pos, cut):
+    """Node index of the subgoal, or -1 when the goal image itself is the subgoal. Past the
+    end of a cut plan (cut [N]) the subgoal stays its last stored node until the replan."""
+    nxt = jnp.where(cut, jnp.minimum(pos + 1, path_len - 1), pos + 1)
     node = jnp.take_along_axis(s_path, jnp.clip(nxt, 0, s_path.shape[1] - 1)[:, None], 1)[:, 0]
     return jnp.where(nxt < path_len, node, -1)
 
@@ -103,6 +107,7 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
         v_goal=v_goal,
         spin=zeros,
         spun=jnp.zeros((n,), bool),
+        path_cut=jnp.zeros((n,), bool),
         done=jnp.zeros((n,), bool),
         steps=zeros,
         key=key,
@@ -120,13 +125,15 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     idx = jnp.arange(cfg.path_max_len)[None]
     on_path = (s.path == v[:, None]) & (idx >= s.pos[:, None]) & (idx < s.path_len[:, None])
     skip_to = jnp.argmax(on_path, axis=1).astype(jnp.int32)
-    replan = ~jnp.any(on_path, axis=1)
+    # Off the path, or at the last stored node of a cut plan (or the one before it).
+    replan = ~jnp.any(on_path, axis=1) | (s.path_cut & (skip_to >= s.path_len - 2))
     g_plan = jax.vmap(G.driven_only)(g) if cfg.nav_edges == "driven" else g
     new_path, new_len, _ = jax.vmap(lambda gg, a, b: G.shortest_path(gg, a, b, cfg.path_max_len))(
         g_plan, v, s.v_goal
     )
     path = jnp.where(replan[:, None], new_path, s.path)
     path_len = jnp.minimum(jnp.where(replan, new_len, s.path_len), cfg.path_max_len)
+    path_cut = jnp.where(replan, new_len > cfg.path_max_len, s.path_cut)
     pos = jnp.where(replan, 0, skip_to)
     # A new path or a skip ahead gives a new subgoal: its H-step budget starts now. (Resetting
     # only on a switch, the count from the previous cycle, H, fired the timeout at the first
@@ -139,8 +146,8 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     def step(carry, k):
         env_state, obs, alive, pos, z, sub_steps, fresh, steps, bs, hit, spin, spun = carry
         feats = m.obs_features(obs)
-        tgt = _target(path, path_len, pos)
-        nxt = _target(path, path_len, pos + 1)
+        tgt = _target(path, path_len, pos, path_cut)
+        nxt = _target(path, path_len, pos + 1, path_cut)
         # One encoder call: o_t -> goal, current subgoal, next subgoal (adopted on a switch).
         (gm, gls, d_goal), (m_cur, _, d_sub), (m_nxt, _, _) = am.encode_distance_many(
             m,
@@ -151,11 +158,12 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         alive = alive & ~arrived
         switch = (tgt >= 0) & ((d_sub < p.delta1) | (sub_steps >= cfg.horizon))
         pos = pos + switch.astype(jnp.int32)
+        pos = jnp.where(path_cut, jnp.minimum(pos, path_len - 1), pos)  # waits for the replan
         mean2 = jnp.where(switch[:, None], m_nxt, m_cur)
         # goal_servo: the subgoal's latent from this step's frame (explore.ExploreConfig)
         sub_steps = jnp.where(switch, 0, sub_steps)
         if cfg.final_spin:
-            begin = alive & ~spun & (_target(path, path_len, pos) < 0)
+            begin = alive & ~spun & (_target(path, path_len, pos, path_cut) < 0)
             spin = jnp.where(begin, spin_len, spin)
             spun = spun | begin
             spinning = spin > 0
@@ -200,6 +208,7 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         pose=jnp.where(drove[:, None], poses[:, -1], s.pose),
         path=path,
         path_len=path_len,
+        path_cut=path_cut,
         pos=pos,
         z=z,
         sub_steps=sub_steps,
@@ -294,6 +303,7 @@ def navigation_result(cfg: E.ExploreConfig, nav: NavRun, i, start_pose, goal_pos
         dt=cfg.dt,
         time_limit_steps=cfg.nav_max_cycles * cfg.horizon,
         t_star_s=t_star,
+        stopped=bool(nav.stopped[i]),
     )
     return {"success": bool(m["success"]), "navigation_time_s": m["time_s"], "sct": m["sct"]}
 
@@ -327,6 +337,7 @@ def episode_result(
         dt=cfg.dt,
         time_limit_steps=cfg.max_cycles * cfg.horizon,
         t_star_s=t_star,
+        stopped=bool(ex.stopped[i]),
     )
     g_i = jax.tree.map(lambda x: np.asarray(x[i]), ex.state.graph)
     return {

@@ -239,9 +239,12 @@ def test_untrained_model_with_finetuning_is_sane():
         assert G.check_graph(r["graph"]) == []
         assert len(r["trajectory"]) == 1 + round(r["exploration_time_s"] / cfg.dt)
         assert np.isfinite(r["trajectory"]).all() and np.isfinite(r["nav_trajectory"]).all()
-        # Success is judged from ground truth only.
+        # Success is judged from ground truth: a stop inside the radius (where the run ended
+        # is not enough: a run the time limit ends is a failure).
         final = r["nav_trajectory"][-1]
-        assert r["success"] == (np.hypot(*(final[:2] - goals[r["world"], :2])) < 1.5)
+        inside = np.hypot(*(final[:2] - goals[r["world"], :2])) < 1.5
+        stopped = r["navigation_time_s"] < cfg.nav_max_cycles * cfg.horizon * cfg.dt
+        assert r["success"] == (inside and stopped)
 
 
 def test_backup_override_reverses_then_turns_after_a_hit():
@@ -541,6 +544,10 @@ def test_bfloat16_association_stays_within_its_tolerance():
     assert (masked(to16) == masked(to32)).all()
     with pytest.raises(ValueError, match="association_dtype"):
         E.ExploreConfig(association_dtype="float16")
+    # Strategy names are checked too: a typo must not run RECON's default silently.
+    for field in ("subgoal_strategy", "frontier", "nav_edges"):
+        with pytest.raises(ValueError, match=f"ExploreConfig.{field}"):
+            E.ExploreConfig(**{field: "random_neighbour"})
 
 
 class LateOracle(OracleModel):

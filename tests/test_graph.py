@@ -236,3 +236,19 @@ def test_load_bad_files(tmp_path):
     np.savez(bad, **data)
     with pytest.raises(UserError, match="dist"):
         G.load_graph(bad)
+    # A header that is JSON but not an object with shapes, and a graph whose arrays disagree
+    # (num_nodes says 6, no slot is valid): one-line errors naming the file.
+    G.save_graph(bad, g)
+    with np.load(bad) as z:
+        data = dict(z)
+    for header in ("[1, 2]", '{"format": "recon_jax.graph"}'):
+        np.savez(bad, **{**data, "header": np.asarray(header)})
+        with pytest.raises(UserError, match=r"bad\.npz: graph header"):
+            G.load_graph(bad)
+    g3 = _random_graph(3, 6)
+    G.save_graph(bad, g3)
+    with np.load(bad) as z:
+        data = dict(z)
+    np.savez(bad, **{**data, "valid": np.zeros_like(data["valid"])})
+    with pytest.raises(UserError, match=r"bad\.npz: inconsistent graph: num_nodes 6 != valid"):
+        G.load_graph(bad)

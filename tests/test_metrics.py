@@ -111,6 +111,11 @@ def test_episode_metrics_success_and_failure():
         positions=pos, goal_xy=(9.0, 0.0), steps=500, dt=0.25, time_limit_steps=100, t_star_s=4.0
     )
     assert fail == {"success": False, "time_s": 25.0, "sct": 0.0}
+    # Inside the radius when the time limit ends the run: a failure (it never stopped).
+    late = dict(positions=pos, goal_xy=(4.5, 0.0), dt=0.25, time_limit_steps=100, t_star_s=4.0)
+    assert not metrics.episode_metrics(steps=100, **late)["success"]
+    assert metrics.episode_metrics(steps=99, **late)["success"]  # stopped before the limit
+    assert not metrics.episode_metrics(steps=99, stopped=False, **late)["success"]
     assert metrics.first_reach_step(pos, (3.5, 0.0), radius=0.6) == 1
     assert metrics.first_reach_step(pos, (9.0, 0.0)) == -1
 

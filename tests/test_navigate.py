@@ -187,3 +187,32 @@ def test_driven_edges_plan_the_explored_route():
         N.run_navigation(env, agent, graph, cfg, jax.random.key(0), start, goal, log=log)
         plans[edges] = seen[0]
     assert plans == {"all": [0, 2], "driven": [0, 1, 2]}
+
+
+def test_a_plan_longer_than_the_path_buffer_is_replanned_not_cut():
+    # A chain of 6 nodes 1.5 m apart on the x axis, edges only between neighbours, the goal's
+    # node the last: its plan has 6 nodes and the buffer holds 3 (path_max_len). The stored
+    # prefix is flagged cut, the robot drives to its last node (never to the goal image while
+    # the goal's node is not in the buffer) and replans from there until the plan fits.
+    env = ToyEnv(1)
+    agent = am.split_model(OracleModel(MCFG))
+    nodes = [[-5.0 + 1.5 * i, 0.0, 0.0] for i in range(6)]  # x = -5 ... 2.5 in the 12 m box
+    graph = _graph(env, nodes, {(i, i + 1): 6.0 for i in range(5)}, capacity=6)
+    cfg = dataclasses.replace(CFG, capacity=6, path_max_len=3, nav_time_limit_s=12.0)
+    seen = []
+
+    def log(c, s, out):
+        path = np.asarray(s.path[0, : int(s.path_len[0])]).tolist()
+        seen.append((int(out["vertex"][0]), path, bool(s.path_cut[0])))
+
+    start = np.array([[-5.0, 0.0, 0.0]], np.float32)
+    goal = np.array([[3.0, 0.0, 0.0]], np.float32)
+    nav = N.run_navigation(env, agent, graph, cfg, jax.random.key(0), start, goal, log=log)
+    assert seen[0] == (0, [0, 1, 2], True)
+    plans = [p for _, p, _ in seen]
+    # Every stored plan is a piece of the chain towards node 5, and the last one reaches it.
+    for p in plans:
+        assert p == list(range(p[0], p[0] + len(p)))
+    assert any(p[-1] == 5 and not cut for _, p, cut in seen)
+    assert bool(nav.stopped[0])  # reached the goal image at the end of the chain
+    assert abs(nav.trajectories[0][-1, 0] - 3.0) < 1.0

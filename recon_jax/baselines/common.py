@@ -140,6 +140,7 @@ def score_episodes(
             positions=explore_traj[i],
             steps=explore_steps[i],
             time_limit_steps=limit_ex,
+            stopped=bool(believed[i]),
             **common,
         )
         mn = metrics.episode_metrics(
