@@ -101,11 +101,13 @@ def t_star(
     w_max,
     goal_radius=SUCCESS_RADIUS_M,
     robot_radius=0.0,
+    return_border=False,
 ):
     """T* for SCT: the planner's fastest time into the success region around the goal.
 
     The success region is used as the planner's goal set so that T* is the fastest time to a
-    pose that counts as success, matching how the agent is judged.
+    pose that counts as success, matching how the agent is judged. return_border: also whether
+    the path touches the grid's edge (planner.plan_time).
     """
     return planner.plan_time(
         occupancy,
@@ -117,6 +119,7 @@ def t_star(
         w_max=w_max,
         goal_radius=goal_radius,
         robot_radius=robot_radius,
+        return_border=return_border,
     )
 
 

@@ -6,10 +6,12 @@ Dijkstra (scipy.sparse.csgraph) over (cell, heading-bin) states of the occupancy
 
 - K heading bins (default 16, 22.5 deg apart). From (cell, k) the robot may drive one lattice
   step along heading k (offsets (1,0), (2,1), (1,1), (1,2), ... i.e. 8-connected moves plus
-  knight moves, so 16 directions), costing step length / v_max; or turn in place to k +- 1,
-  costing (2 pi / K) / w_max. Driving and turning are sequential: the unicycle could blend them,
-  so T* is slightly pessimistic at corners (at most one bin's turn time per corner) and straight
-  lines off the 16 directions pay at most ~2% length plus one or two bin turns.
+  knight moves, so 16 directions), costing step length / v_max; with `reverse` (the default:
+  the simulator's robot takes v in [-v_max, v_max]) also one step backwards, heading kept; or
+  turn in place to k +- 1, costing (2 pi / K) / w_max. Driving and turning are sequential:
+  the unicycle could turn while it drives, so at a corner T* can exceed the true optimum by
+  up to the corner's turn time, and straight lines off the 16 directions pay at most ~2% length
+  plus one or two bin turns. T* is therefore a close, not a strict, lower bound.
 - A move is allowed only if the cells it sweeps are free (for diagonal and knight moves the
   cells beside the segment too: no corner cutting). Obstacles may be inflated by a robot radius.
 - The start snaps to the nearest bin of its yaw and, like the goal, to the nearest free cell.
@@ -91,10 +93,14 @@ def plan_time(
     goal_radius=0.0,
     robot_radius=0.0,
     heading_bins=16,
+    reverse=True,
+    return_border=False,
 ):
     """T* in seconds from start_pose (x, y, yaw) to goal_xy on the true occupancy grid.
 
     Returns inf when the goal is unreachable. See the module docstring for the model.
+    return_border: also return whether the fastest path found touches the grid's outermost
+    cells (on a window cut from a larger map, a faster path may then leave the window).
     """
     if heading_bins not in (8, 16):
         raise ValueError("heading_bins must be 8 or 16")
@@ -105,7 +111,7 @@ def plan_time(
     start = _nearest_free(free, world_to_cell(start_pose[:2], origin, resolution))
     goal = _nearest_free(free, world_to_cell(goal_xy, origin, resolution))
     if start is None or goal is None:
-        return math.inf
+        return (math.inf, False) if return_border else math.inf
 
     n_cells = gy * gx
     cell_id = np.arange(n_cells).reshape(gy, gx)
@@ -129,9 +135,14 @@ def plan_time(
             ok[inside] &= free[ty[inside], tx[inside]]
         src = cell_id[yy[ok], xx[ok]]
         dst = cell_id[yy[ok] + dy, xx[ok] + dx]
-        rows.append(k * n_cells + src)
-        cols.append(k * n_cells + dst)
-        costs.append(np.full(src.shape, math.hypot(dx, dy) * resolution / v_max))
+        cost = np.full(src.shape, math.hypot(dx, dy) * resolution / v_max)
+        # Forward along heading k; with reverse also backwards along the opposite heading,
+        # which makes the same cell move (offset k + K/2 = -offset k).
+        layers = (k, (k + k_bins // 2) % k_bins) if reverse else (k,)
+        for layer in layers:
+            rows.append(layer * n_cells + src)
+            cols.append(layer * n_cells + dst)
+            costs.append(cost)
     n_states = k_bins * n_cells
     mat = csr_matrix(
         (np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),
@@ -139,7 +150,7 @@ def plan_time(
     )
     k0 = round(float(start_pose[2]) / (2 * math.pi / k_bins)) % k_bins
     src_state = k0 * n_cells + cell_id[start]
-    dist = dijkstra(mat, directed=True, indices=src_state)
+    dist, pred = dijkstra(mat, directed=True, indices=src_state, return_predecessors=True)
     # Goal region: free cells whose centres lie within goal_radius of the goal point (or the
     # goal's own cell), any heading.
     cy = origin[1] + (np.arange(gy) + 0.5) * resolution
@@ -149,4 +160,16 @@ def plan_time(
     region[goal] = True
     goal_ids = cell_id[region]
     per_state = dist.reshape(k_bins, n_cells)[:, goal_ids]
-    return float(per_state.min())
+    best = float(per_state.min())
+    if not return_border:
+        return best
+    if not math.isfinite(best):
+        return best, False
+    k_end, j_end = np.unravel_index(int(np.argmin(per_state)), per_state.shape)
+    state, cells = int(k_end) * n_cells + int(goal_ids[j_end]), []
+    while state >= 0:  # predecessors back to the start (-9999 ends the chain)
+        cells.append(state % n_cells)
+        state = int(pred[state])
+    iy, ix = np.divmod(np.asarray(cells), gx)
+    border = bool(np.any((iy == 0) | (iy == gy - 1) | (ix == 0) | (ix == gx - 1)))
+    return best, border

@@ -152,6 +152,26 @@ def test_t_star_window_falls_back_to_the_full_map():
     assert t > (2 * math.hypot(3.0, 14.4) - 3.0) / 1.0  # had to detour through the gap
 
 
+def test_t_star_window_path_along_its_edge_is_replanned_on_the_full_map(monkeypatch):
+    # A wall across the window whose only gap is in the window's first row (y in [3, 3.25)):
+    # the window's fastest path runs along its edge, where a faster one might leave it, so the
+    # whole map is planned too (one full-map call); a path inside the window is not.
+    occ = np.zeros((80, 80), bool)  # 20 m x 20 m at 0.25 m, origin (-10, -10)
+    occ[:, 40] = True
+    occ[52, 40] = False  # the window spans rows 52 ... (y >= 3.0 with margin 2 around y = 5)
+    cfg = N.E.ExploreConfig(max_linear=1.0, max_angular=1.0)
+    m = (occ, (-10.0, -10.0), 0.25)
+    start, goal = np.array([-3.0, 5.0, 0.0]), np.array([3.0, 5.0, 0.0])
+    calls, full_map = [], N.world_t_star
+    monkeypatch.setattr(N, "world_t_star", lambda *a: calls.append(1) or full_map(*a))
+    t = episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
+    assert calls == [1] and t == pytest.approx(full_map(cfg, m, start, goal))
+    calls.clear()
+    occ[52:60, 40] = False  # a wide gap inside the window: its plan stands
+    episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
+    assert calls == []
+
+
 def test_json_ready_splits_scalars_and_arrays():
     r = {"world": np.int64(3), "success": np.bool_(True), "sct": np.float32(0.5),
          "t_star_s": math.inf, "family": "farmland", "trajectory": np.zeros((2, 3))}  # fmt: skip

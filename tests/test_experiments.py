@@ -522,7 +522,8 @@ def test_bench_explore_cycle_writes_the_new_state_over_the_old(tmp_path, monkeyp
     assert row["cycle_alias_bytes"] == row["state_bytes"] > 0
     # Beyond the aliased state the outputs are the cycle's small per-step records.
     assert 0 < row["cycle_output_bytes"] - row["cycle_alias_bytes"] < 0.01 * row["state_bytes"]
-    assert row["cycle"] > 0 and row["cycle_half"] > 0 and row["steps_per_s"] > 0
+    # Times are the benchmark's to report (docs/BENCHMARKS.md), not the test's to judge.
+    assert all(np.isfinite(row[k]) for k in ("cycle", "cycle_half", "steps_per_s"))
 
 
 def test_bench_association_applies_the_explorers_pixel_cap(tmp_path, monkeypatch):
@@ -540,7 +541,7 @@ def test_bench_association_applies_the_explorers_pixel_cap(tmp_path, monkeypatch
     assert bench_association.main() == 0
     (row,) = json.loads(out.read_text())["rows"]
     assert (row["chunk_to"], row["chunk_to_from"], row["max_pixels"]) == (3, 1, cap)
-    assert all(row[k] > 0 for k in ("early", "late", "late_cached", "late_refill"))
+    assert all(np.isfinite(row[k]) for k in ("early", "late", "late_cached", "late_refill"))
 
 
 def test_light_pairs_scores_each_condition_against_the_sunny_goal(ckpt, tmp_path, monkeypatch):

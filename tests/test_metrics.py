@@ -29,12 +29,13 @@ def test_straight_corridor_is_length_over_vmax():
     assert t == pytest.approx(8.0, abs=1e-9)
 
 
-def test_facing_away_adds_the_turn():
+def test_facing_away_adds_the_turn_unless_it_reverses():
     occ = _corridor()
-    # Yaw pi: a half turn at 2 rad/s (pi / 2 s) before driving 4 m at 1 m/s.
-    t = planner.plan_time(
-        occ, (0.0, 0.0), RES, (0.55, 0.55, math.pi), (4.55, 0.55), v_max=1.0, w_max=2.0
-    )
+    # Yaw pi: the robot backs up the 4 m at 1 m/s (the simulator takes v in [-v_max, v_max]);
+    # forward only, a half turn at 2 rad/s (pi / 2 s) comes first.
+    args = ((0.0, 0.0), RES, (0.55, 0.55, math.pi), (4.55, 0.55))
+    assert planner.plan_time(occ, *args, v_max=1.0, w_max=2.0) == pytest.approx(4.0, abs=1e-9)
+    t = planner.plan_time(occ, *args, v_max=1.0, w_max=2.0, reverse=False)
     assert t == pytest.approx(4.0 + math.pi / 2.0, abs=1e-9)
     # A quarter turn (facing +y) costs pi / 4 s.
     t = planner.plan_time(
@@ -72,6 +73,46 @@ def test_wall_makes_detour_longer_than_straight_line():
     assert t >= geodesic - 1e-9
     # Lattice detour costs at most a few percent of length plus ~2 pi of turning at 2 rad/s.
     assert t <= 1.06 * 2 * math.hypot(1.55, 3.05) + 2 * math.pi / 2.0
+
+
+def test_planner_matches_dijkstra_on_its_lattice_by_networkx_and_flags_the_border():
+    # A small random map: T* against networkx's Dijkstra over the same (cell, heading) lattice
+    # built independently here (forward and reverse drives, turns), and the border flag
+    # against the path networkx returns.
+    import networkx as nx
+
+    rng = np.random.default_rng(5)
+    occ = rng.random((9, 11)) < 0.2
+    occ[4, 1] = occ[4, 9] = False
+    free = ~occ
+    gy, gx, k_bins = 9, 11, 8
+    offsets = planner._OFFSETS_8
+    g = nx.DiGraph()
+    for y, x in zip(*np.nonzero(free), strict=True):
+        for k in range(k_bins):
+            for dk in (-1, 1):
+                g.add_edge((y, x, k), (y, x, (k + dk) % k_bins), weight=(2 * math.pi / 8) / 2.0)
+            for kk, sign in ((k, 1), ((k + 4) % 8, -1)):  # forward along k, back along k + 4
+                dx, dy = (sign * v for v in offsets[kk])
+                cells = [(dx, dy), *planner._swept_cells(dx, dy)]
+                if all(0 <= y + cy < gy and 0 <= x + cx < gx and free[y + cy, x + cx]
+                       for cx, cy in cells):  # fmt: skip
+                    g.add_edge((y, x, kk), (y + dy, x + dx, kk), weight=math.hypot(dx, dy) * RES)
+    start, goal = (0.15, 0.45, 0.0), (0.95, 0.45)
+    t, border = planner.plan_time(occ, (0.0, 0.0), RES, start, goal, v_max=1.0, w_max=2.0,
+                                  heading_bins=8, return_border=True)  # fmt: skip
+    lengths = nx.single_source_dijkstra_path_length(g, (4, 1, 0))
+    best = min(lengths.get((4, 9, k), math.inf) for k in range(k_bins))
+    assert t == pytest.approx(best, abs=1e-9)
+    path = min((nx.dijkstra_path(g, (4, 1, 0), (4, 9, k)) for k in range(k_bins)
+                if (4, 9, k) in lengths), key=lambda p: nx.path_weight(g, p, "weight"))  # fmt: skip
+    touches = any(y in (0, gy - 1) or x in (0, gx - 1) for y, x, _ in path)
+    assert border == touches  # (ties between equal paths could differ; this map has none)
+    # Open ground 10 x 60 cells: straight along row 5 stays off the border, along row 0 not.
+    for y, touches in ((0.55, False), (0.05, True)):
+        _, edge = planner.plan_time(_corridor(), (0.0, 0.0), RES, (0.55, y, 0.0), (4.55, y),
+                                    v_max=1.0, w_max=2.0, return_border=True)  # fmt: skip
+        assert edge == touches
 
 
 def test_unreachable_goal_is_inf_and_scores_zero():

@@ -38,9 +38,22 @@ def test_shipped_model_explores_a_heldout_world(tmp_path):
     # 0.25 min = 3 cycles of H = 5 s: times are bounded by the limits, the graph grew by cycles
     assert 0 < row["exploration_time_s"] <= 15.0 + 1e-6
     assert 0 < row["navigation_time_s"] <= 15.0 + 1e-6
-    assert 1 <= row["graph_nodes"] <= 4 and 0.0 <= row["sct"] <= 1.0
+    assert 0.0 <= row["sct"] <= 1.0
     assert math.isfinite(row["t_star_s"]) and row["t_star_s"] > 0
-    assert (out / f"world_{row['world']}" / "map.png").stat().st_size > 10_000
+    world = out / f"world_{row['world']}"
+    route = np.load(world / "trajectory.npy")
+    # One node per cycle driven (the start's, then each cycle's endpoint): 1 + 3 unless the
+    # robot stopped, believing it was at the goal, before the third cycle ended.
+    cycles = math.ceil(row["exploration_time_s"] / 5.0 - 1e-6)
+    assert row["graph_nodes"] == 1 + cycles
+    assert row["believed_at_goal"] or row["exploration_time_s"] == 15.0
+    # It drove: the shipped model's policy moves the robot (a random one would too, but a
+    # broken checkpoint that predicts zeros would not).
+    assert np.linalg.norm(route[-1, :2] - route[0, :2]) > 1.0
+    goal = np.asarray(json.loads((world / "episode.json").read_text())["goal"])[:2]
+    expect = np.linalg.norm(route[:, :2] - goal, axis=1).min()
+    assert abs(row["closest_approach_m"] - expect) < 1e-4
+    assert (world / "map.png").stat().st_size > 10_000
 
 
 def test_shipped_vanilla_model_is_deterministic_and_loads():
@@ -51,9 +64,21 @@ def test_shipped_vanilla_model_is_deterministic_and_loads():
     mean, _ = model.encode(obs, obs[::-1])
     dec, _ = model.decode(mean, obs)
     assert mean.shape == (2, 64) and np.all(np.isfinite(np.asarray(dec)))
-    # deterministic encoder: the same pair gives the same z (no sampling anywhere)
-    again, _ = model.encode(obs, obs[::-1])
-    np.testing.assert_array_equal(np.asarray(mean), np.asarray(again))
+    # No bottleneck: log_std is pinned at its floor, so a reparameterised sample is z = mean up
+    # to exp(-7) noise, whatever the key; the bottleneck model's samples differ by key.
+    import jax
+
+    from recon_jax.models.goal_model import LOG_STD_MIN, sample_latent
+
+    _, log_std = model.encode(obs, obs[::-1])
+    assert np.all(np.asarray(log_std) == LOG_STD_MIN)
+    keys = jax.random.split(jax.random.key(0))
+    draws = [np.asarray(sample_latent(k, mean, log_std)) for k in keys]
+    assert np.abs(draws[0] - draws[1]).max() < 1e-2
+    base, _ = load_model(SHIPPED)
+    b_mean, b_log_std = base.encode(obs, obs[::-1])
+    b_draws = [np.asarray(sample_latent(k, b_mean, b_log_std)) for k in keys]
+    assert np.abs(b_draws[0] - b_draws[1]).max() > 0.1
 
 
 def test_shipped_light_model_loads_with_the_shipped_architecture():
@@ -67,6 +92,15 @@ def test_shipped_light_model_loads_with_the_shipped_architecture():
     mean, _ = light.encode(obs, obs[::-1])
     dec, _ = light.decode(mean, obs)
     assert dec.shape == (2, 3) and np.all(np.isfinite(np.asarray(dec)))
+    # Its own weights: fine-tuning moved them away from the base model's.
+    import jax
+    from flax import nnx
+
+    base, _ = load_model(SHIPPED)
+    moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
+        jax.tree.leaves(nnx.state(light, nnx.Param)), jax.tree.leaves(nnx.state(base, nnx.Param)),
+        strict=True)]  # fmt: skip
+    assert max(moved) > 1e-3
 
 
 def test_shipped_imagenorm_model_reads_a_dimmer_view_as_the_same_place():

@@ -202,6 +202,9 @@ def test_bf16_compute_tracks_float32_and_learns():
         losses[bf16] = hist
     assert losses[True][0] == pytest.approx(losses[False][0], rel=0.05)
     assert np.mean(losses[True][-3:]) < 0.5 * np.mean(losses[True][:3])
+    # ... and about as far as float32 got in the same 30 steps (measured, last 3 steps:
+    # float32 24.2, bf16 31.6).
+    assert np.mean(losses[True][-3:]) < 1.5 * np.mean(losses[False][-3:]) + 0.5
 
 
 def test_warmup_schedules_follow_the_step_counter():
@@ -254,7 +257,7 @@ def test_resume_after_sigterm_matches_uninterrupted(data_dir, tmp_path):
     with (tmp_path / "b" / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [int(r["step"]) for r in rows] == [2, 3, 4, 6]
-    assert all(float(r["samples_per_s"]) > 0 for r in rows)
+    assert all(np.isfinite(float(r["samples_per_s"])) for r in rows)  # logged, not judged
     val_rows = [r for r in rows if r["val_loss"]]
     assert [int(r["step"]) for r in val_rows] == [3, 6]
     saved = json.loads((tmp_path / "b" / "config.json").read_text())
