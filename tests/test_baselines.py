@@ -117,8 +117,11 @@ def test_every_method_yields_the_same_sane_result_dicts(setup, all_results):
             np.testing.assert_allclose(r["trajectory"][0], STARTS[r["world"]], atol=1e-6)
             assert np.isfinite(r["trajectory"]).all() and np.isfinite(r["nav_trajectory"]).all()
             final = r["nav_trajectory"][-1]
-            assert r["success"] == (np.hypot(*(final[:2] - GOALS[r["world"], :2])) < 1.5)
-            assert r["area_covered_m2"] > 0
+            inside = np.hypot(*(final[:2] - GOALS[r["world"], :2])) < 1.5
+            stopped = r["navigation_time_s"] < CFG.nav_max_cycles * CFG.horizon * CFG.dt
+            assert r["success"] == (inside and stopped)  # a stop inside the radius
+            # It drove: more than the 1 m disc around a robot that stayed at its start.
+            assert r["area_covered_m2"] > 1.2 * np.pi
 
 
 def test_goal_directed_methods_reach_a_goal_in_view(all_results):

@@ -107,9 +107,17 @@ def test_goal_offset_uniform_and_deterministic():
 
 
 def test_fixed_draw_gives_fixed_goal():
+    # The goal depends on (example, draw) alone: not on where the pair sits in the batch nor on
+    # what else is in it; and other draws give other goals.
     lengths = [12]
     _, _, g1 = relabel.relabel([4, 4, 4], [9, 9, 9], lengths, 5, seed=0)
     assert len(set(g1.tolist())) == 1
+    _, _, mixed = relabel.relabel([1, 4, 7], [3, 9, 5], lengths, 5, seed=0)
+    assert mixed[1] == g1[0]
+    _, _, alone = relabel.relabel([7], [5], lengths, 5, seed=0)
+    assert alone[0] == mixed[2]
+    _, _, draws = relabel.relabel([4] * 32, list(range(32)), lengths, 5, seed=0)
+    assert len(set(draws.tolist())) > 1
 
 
 def test_collision_segments_hand_computed():

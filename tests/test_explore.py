@@ -436,10 +436,35 @@ def test_reused_association_gives_the_same_exploration(oracle_setup):
     assert not np.asarray(right_out.graph.driven)[:, 0, new].any()
 
 
-@pytest.mark.slow  # ~45 s CPU: compiles the MobileNet cycle twice (unchunked and chunked)
-def test_chunked_association_gives_the_same_exploration_tiny_model():
+def test_chunked_association_gives_the_same_pairs_tiny_model():
+    """The MobileNet's association in chunks of 2 slots equals one call over all slots, both
+    directions, with partly filled graphs (the whole exploration under chunking is the oracle
+    test above; this checks the real network's numerics without compiling the cycle)."""
     agent = am.split_model(LatentGoalModel(MCFG, rngs=nnx.Rngs(0)))
-    _assert_same_exploration(*_explore_unchunked_and_chunked(ToyEnv(2), agent))
+    env = ToyEnv(3)
+    k_nodes, k_obs = jax.random.split(jax.random.key(11))
+    graph = jax.vmap(lambda _: G.init_graph(6, MCFG.image_shape))(jnp.arange(3))
+    poses = jax.random.uniform(k_nodes, (3, 6, 3), minval=-4.0, maxval=4.0)
+    graph = graph.replace(
+        node_obs=jax.vmap(env.render)(poses),
+        valid=jnp.arange(6)[None] < jnp.array([[6], [3], [1]]),
+    )
+    obs = env.render(jax.random.uniform(k_obs, (3, 3), minval=-4.0, maxval=4.0))
+
+    def pairs(chunk):
+        cfg = dataclasses.replace(CFG, association_chunk=chunk)
+        m = agent.acting()
+        run = lambda o, g: E.graph_pairs(cfg, m, o, m.obs_features(o), g, ("to", "from"))
+        return jax.jit(run)(obs, graph)
+
+    whole, chunked = pairs(0), pairs(2)
+    valid = np.asarray(graph.valid)
+    for a, b in zip(whole, chunked, strict=True):
+        for x, y in zip(a, b, strict=True):
+            x, y = np.asarray(x), np.asarray(y)
+            np.testing.assert_allclose(x[valid], y[valid], rtol=1e-5, atol=1e-5)
+    d = np.asarray(whole[0][2])
+    assert np.isfinite(d[valid]).all() and np.ptp(d[valid]) > 0  # real, varied distances
 
 
 def test_feasible_max_steps_adds_a_distance_condition():

@@ -93,6 +93,13 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     y = low(x)
     assert y.dtype == jnp.bfloat16
     assert float(jnp.max(jnp.abs(y.astype(jnp.float32) - want))) < 0.1
+    # The grouped conv's result type in the program: float32 for conv32, bf16 for conv and
+    # mixed (whose float32 part is the weight gradient), none for shift (slices).
+    graphdef, state = nnx.split(low)
+    text = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x)).lower(state, x).as_text()
+    convs = [line.split("->")[-1] for line in text.splitlines() if "stablehlo.convolution" in line]
+    kinds = {"conv": ["bf16"], "conv32": ["f32"], "mixed": ["bf16"], "shift": []}[mode]
+    assert [("f32" if "xf32>" in c else "bf16" if "xbf16>" in c else "?") for c in convs] == kinds
 
 
 @pytest.mark.parametrize("stride", [1, 2])
