@@ -67,7 +67,10 @@ class ExploreState:
     am.NodeFeatures of the graph's nodes for a late-fusion model (with_node_features), or None:
     association then runs the MobileNets on every pair; d_to_nodes: float32 [N, M] d bar from
     obs to each slot (+inf or stale where not valid), trusted where d_fresh: bool [N] is True
-    in every world (ExploreConfig.reuse_association; init_state and mark_stale clear it).
+    in every world (ExploreConfig.reuse_association; init_state and mark_stale clear it);
+    backup: sim.robot.BackupState of the back-up manoeuvre and hit: bool [N] (a collision or
+    stuck at the last step driven), carried so that a manoeuvre begun near a cycle's end runs
+    on into the next cycle (None: each cycle starts without one).
     """
 
     env: Any
@@ -84,6 +87,8 @@ class ExploreState:
     node_feats: am.NodeFeatures | None = None
     d_to_nodes: jax.Array | None = None
     d_fresh: jax.Array | None = None
+    backup: R.BackupState | None = None
+    hit: jax.Array | None = None
 
 
 def mark_stale(s: ExploreState) -> ExploreState:
@@ -140,7 +145,7 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
     done = jnp.zeros(n, bool)
     return ExploreState(
         env_state, obs, goal, pose, g, buf, done, zeros, zeros, zeros, key,
-        d_to_nodes=far, d_fresh=jnp.zeros(n, bool),
+        d_to_nodes=far, d_fresh=jnp.zeros(n, bool), backup=R.backup_init(n), hit=done,
     )  # fmt: skip
 
 
@@ -203,7 +208,7 @@ def turn_in_place(cfg: ExploreConfig, p: ExploreParams, n: int):
 
 def subgoal_navigate(
     env, m, cfg, p, env_state, obs, goal, z, active, key, ext=None, servo=None, streak=None,
-    look=None,
+    look=None, first_tested=False, backup=None, hit=None,
 ):  # fmt: skip
     """SubgoalNavigate for H steps with a fixed latent z [N, L] in all worlds (lax.scan).
 
@@ -216,6 +221,10 @@ def subgoal_navigate(
     worlds with use execute these open-loop actions instead of the policy (random action
     sequences). look [N] (ExploreState.look, default zeros): the look-around's counter; with
     cfg.stop_every_step, a world whose goal seems nearer than p.look_trigger_steps turns in place.
+    first_tested: the caller already ran the stop test on o_0 (and streak counts it), so step 0
+    does not test that frame again: a second draw of the feasibility test would give the same
+    frame a second chance to stop. backup, hit: the back-up manoeuvre's state at step 0
+    (default: none running). Also returns them after the last step.
     Returns (env_state, obs, alive [N], seg_len [N], frames
     [N, H + 1, ...] (o_0 .. o_H), actions [N, H, 2], poses [N, H, 3], moving [N, H], streak [N]
     (through o_{H-1}), look [N]).
@@ -225,7 +234,7 @@ def subgoal_navigate(
     turn_len, turn = turn_in_place(cfg, p, n)
 
     def step(carry, xs):
-        k, ext_t = xs
+        t, k, ext_t = xs
         env_state, obs, alive, seg_ok, seg_len, bs, hit, run, look = carry
         feats = m.obs_features(obs)
         z_t = z
@@ -233,7 +242,11 @@ def subgoal_navigate(
             g_mean, g_log_std, d_goal = am.encode_distance(m, obs, goal, feats)
             if cfg.stop_every_step:
                 _, _, passed = goal_test(g_mean, g_log_std, d_goal, k, p)
-                arrived, run = confirmed(passed, run, p)
+                if first_tested:  # o_0's verdict and streak are the caller's
+                    arrived, run_now = confirmed(passed, run, p)
+                    arrived, run = arrived & (t > 0), jnp.where(t > 0, run_now, run)
+                else:
+                    arrived, run = confirmed(passed, run, p)
                 alive = alive & ~arrived
             if servoing:
                 z_t = jnp.where(servo[:, None], g_mean, z)
@@ -260,15 +273,18 @@ def subgoal_navigate(
     zeros = jnp.zeros((n,), jnp.int32)
     streak = zeros if streak is None else streak
     look = zeros if look is None else look
-    init = (env_state, obs, active, active, zeros, R.backup_init(n), z_n, streak, look)
+    backup = R.backup_init(n) if backup is None else backup
+    hit = z_n if hit is None else hit
+    init = (env_state, obs, active, active, zeros, backup, hit, streak, look)
     keys = jax.random.split(key, cfg.horizon)
     ext_seq = None if ext is None else jnp.moveaxis(ext[0], 1, 0)  # [H, N, 2]
-    final, (frames, actions, poses, moving) = jax.lax.scan(step, init, (keys, ext_seq))
-    env_state, obs_h, alive, _, seg_len, _, _, streak, look = final
+    steps = jnp.arange(cfg.horizon)
+    final, (frames, actions, poses, moving) = jax.lax.scan(step, init, (steps, keys, ext_seq))
+    env_state, obs_h, alive, _, seg_len, backup, hit, streak, look = final
     tm = lambda x: jnp.moveaxis(x, 0, 1)  # [H, N, ...] -> [N, H, ...]
     frames = jnp.concatenate([tm(frames), obs_h[:, None]], axis=1)
     out = (env_state, obs_h, alive, seg_len, frames, tm(actions), tm(poses), tm(moving), streak)
-    return *out, look
+    return *out, look, backup, hit
 
 
 def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: ExploreState):
@@ -303,9 +319,9 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         nb_mean, nb_log_std, _ = am.encode_distance(m_assoc, s.obs, nb_obs, feats)
     else:
         nb_mean, nb_log_std = take(n_mean), take(n_log_std)
-    # Encode the relative goal; the while-loop test "not reached goal".
-    # (Step 0 of SubgoalNavigate tests this frame again; it counts on from s.streak itself,
-    # so the frame is counted once.)
+    # Encode the relative goal; the while-loop test "not reached goal". Step 0 of
+    # SubgoalNavigate does not test this frame again (first_tested): it starts from this
+    # test's streak, so the frame is tested and counted once.
     z_goal, feasible, passed = goal_test(g_mean, g_log_std, d_goal, k_goal, p)
     arrived, streak_now = confirmed(passed, s.streak, p)
     active = ~s.done & ~arrived
@@ -320,9 +336,10 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     if cfg.subgoal_strategy == "random_actions":
         ext = (_random_actions(jax.random.fold_in(k_prior, 1), n, cfg.horizon, p), mode == 1)
     # SubgoalNavigate.
-    env_state, obs_h, alive, seg_len, frames, actions, poses, moving, streak, look = (
+    env_state, obs_h, alive, seg_len, frames, actions, poses, moving, streak, look, bs, hit = (
         subgoal_navigate(env, m, cfg, p, s.env, s.obs, s.goal, z_w, active, k_nav, ext,
-                         servo=mode == 0, streak=s.streak, look=s.look)
+                         servo=mode == 0, streak=streak_now, look=s.look, first_tested=True,
+                         backup=s.backup, hit=s.hit)
     )  # fmt: skip
     if not cfg.stop_every_step:  # the cycle's own test is the only one
         streak = streak_now
@@ -374,6 +391,8 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         node_feats=node_feats,
         d_to_nodes=d_next,
         d_fresh=fresh,
+        backup=bs,
+        hit=hit,
     )
     out = {"poses": poses, "moving": moving, "mode": mode, "d_goal": d_goal, "feasible": feasible}
     return new_state, out

@@ -43,7 +43,8 @@ class NavState:
     spun: bool [N] the final turn was made since the robot last planned a path of 2+ nodes;
     path_cut: bool [N] the plan had more than P nodes and path holds its first P (the robot
     replans when it reaches the last of them; never a silent cut);
-    done: bool [N]; steps: int32 [N]; other fields as in explore.ExploreState."""
+    done: bool [N]; steps: int32 [N]; backup, hit: the back-up manoeuvre, carried across
+    cycles; other fields as in explore.ExploreState."""
 
     env: Any
     obs: jax.Array
@@ -62,6 +63,8 @@ class NavState:
     done: jax.Array
     steps: jax.Array
     key: jax.Array
+    backup: R.BackupState
+    hit: jax.Array
 
 
 def _target(s_path, path_len, pos, cut):
@@ -108,6 +111,8 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
         spin=zeros,
         spun=jnp.zeros((n,), bool),
         path_cut=jnp.zeros((n,), bool),
+        backup=R.backup_init(n),
+        hit=jnp.zeros((n,), bool),
         done=jnp.zeros((n,), bool),
         steps=zeros,
         key=key,
@@ -197,9 +202,9 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
 
     n = s.obs.shape[0]
     init = (s.env, s.obs, ~s.done, pos, s.z, sub_steps0, jnp.ones((n,), bool), s.steps,
-            R.backup_init(n), jnp.zeros((n,), bool), s.spin, spun0)  # fmt: skip
+            s.backup, s.hit, s.spin, spun0)  # fmt: skip
     final, (poses, moving) = jax.lax.scan(step, init, jax.random.split(k_run, cfg.horizon))
-    env_state, obs, alive, pos, z, sub_steps, _, steps, _, _, spin, spun = final
+    env_state, obs, alive, pos, z, sub_steps, _, steps, backup, hit, spin, spun = final
     poses, moving = jnp.moveaxis(poses, 0, 1), jnp.moveaxis(moving, 0, 1)
     drove = jnp.any(moving, axis=1)
     new = s.replace(
@@ -217,6 +222,8 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
         done=~alive,
         steps=steps,
         key=key,
+        backup=backup,
+        hit=hit,
     )
     return new, {"poses": poses, "moving": moving, "replanned": replan, "vertex": v}
 

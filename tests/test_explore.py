@@ -271,6 +271,34 @@ def test_backup_override_reverses_then_turns_after_a_hit():
     np.testing.assert_array_equal(a, policy)
 
 
+def test_a_back_up_begun_at_a_cycles_end_runs_on_into_the_next():
+    # A manoeuvre with 6 of its 8 commands left (2 reversing, then 4 turning) handed to
+    # SubgoalNavigate (as the cycle hands over the one it carries): its first commands are the
+    # manoeuvre's, not the policy's, and what is left comes back for the next cycle.
+    from recon_jax.sim import robot as R
+
+    env = ToyEnv(1)
+    agent = am.split_model(OracleModel(MCFG))
+    m = agent.acting()
+    cfg, p = CFG, CFG.params()
+    state = env.reset(jax.random.key(0), jnp.zeros((1, 3)))
+    obs = env.observe(state)
+    goal = env.render(jnp.array([[3.0, 0.0, 0.0]]))
+    z = jnp.zeros((1, MCFG.latent_dim)).at[0, :2].set(jnp.array([0.3, 0.0]))  # drive to +x
+    carried = R.BackupState(remaining=jnp.array([6]), turn_sign=jnp.array([1.0]))
+    out = E.subgoal_navigate(env, m, cfg, p, state, obs, goal, z, jnp.ones(1, bool),
+                             jax.random.key(1), backup=carried, hit=jnp.zeros(1, bool))  # fmt: skip
+    actions, bs = np.asarray(out[5])[0], out[10]
+    h = cfg.horizon
+    expect = [[-0.5, 0.0]] * 2 + [[0.0, 1.5]] * min(4, h - 2)
+    np.testing.assert_allclose(actions[: len(expect)], expect, atol=1e-6)
+    assert int(bs.remaining[0]) == max(0, 6 - h)
+    # Without a carried manoeuvre the policy drives from the first step.
+    fresh = E.subgoal_navigate(env, m, cfg, p, state, obs, goal, z, jnp.ones(1, bool),
+                               jax.random.key(1))  # fmt: skip
+    assert np.asarray(fresh[5])[0, 0, 0] > 0
+
+
 class CountingOracle(OracleModel):
     """OracleModel that records the batch size of every encoder call the device executes
     (jax.debug.callback runs only in the branch of a lax.cond that is taken)."""
