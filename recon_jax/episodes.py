@@ -28,7 +28,6 @@ import numpy as np
 
 from recon_jax import explore as E
 from recon_jax import explore_run as ER
-from recon_jax import metrics
 from recon_jax import navigate as N
 from recon_jax.errors import UserError
 
@@ -157,12 +156,8 @@ def t_star_windowed(cfg: E.ExploreConfig, occ_map, start, goal, margin_m=T_STAR_
     j0, i0 = (max(0, int((lo[k] - origin[k]) // res)) for k in (0, 1))
     j1 = min(occ.shape[1], int(math.ceil((hi[0] - origin[0]) / res)))
     i1 = min(occ.shape[0], int(math.ceil((hi[1] - origin[1]) / res)))
-    window_origin = (origin[0] + j0 * res, origin[1] + i0 * res)
-    t, border = metrics.t_star(
-        occ[i0:i1, j0:j1], window_origin, res, np.asarray(start, np.float64),
-        np.asarray(goal, np.float64)[:2], v_max=cfg.max_linear, w_max=cfg.max_angular,
-        return_border=True,
-    )  # fmt: skip
+    window = (occ[i0:i1, j0:j1], (origin[0] + j0 * res, origin[1] + i0 * res), res)
+    t, border = N.world_t_star(cfg, window, start, goal, return_border=True)
     # The window's T* is the map's unless its path runs along the window's edge (a faster one
     # may leave it) or there is none inside it: then plan on the whole map.
     cut_short = j0 > 0 or i0 > 0 or j1 < occ.shape[1] or i1 < occ.shape[0]

@@ -242,11 +242,10 @@ def subgoal_navigate(
             g_mean, g_log_std, d_goal = am.encode_distance(m, obs, goal, feats)
             if cfg.stop_every_step:
                 _, _, passed = goal_test(g_mean, g_log_std, d_goal, k, p)
-                if first_tested:  # o_0's verdict and streak are the caller's
-                    arrived, run_now = confirmed(passed, run, p)
-                    arrived, run = arrived & (t > 0), jnp.where(t > 0, run_now, run)
-                else:
-                    arrived, run = confirmed(passed, run, p)
+                arrived, run_now = confirmed(passed, run, p)
+                caller_tested = first_tested & (t == 0)  # o_0's verdict and streak: the caller's
+                arrived = arrived & ~caller_tested
+                run = jnp.where(caller_tested, run, run_now)
                 alive = alive & ~arrived
             if servoing:
                 z_t = jnp.where(servo[:, None], g_mean, z)

@@ -287,8 +287,9 @@ def run_navigation(
     )
 
 
-def world_t_star(cfg: E.ExploreConfig, occ_map, start_pose, goal_pose) -> float:
-    """T* (s) of one world on its true map (occ bool [G_y, G_x], origin, resolution)."""
+def world_t_star(cfg: E.ExploreConfig, occ_map, start_pose, goal_pose, return_border=False):
+    """T* (s) of one world on its true map (occ bool [G_y, G_x], origin, resolution); with
+    return_border also whether its path touches the map's edge (planner.plan_time)."""
     occ, origin, res = occ_map
     return metrics.t_star(
         np.asarray(occ),
@@ -298,6 +299,7 @@ def world_t_star(cfg: E.ExploreConfig, occ_map, start_pose, goal_pose) -> float:
         np.asarray(goal_pose, np.float64)[:2],
         v_max=cfg.max_linear,
         w_max=cfg.max_angular,
+        return_border=return_border,
     )
 
 

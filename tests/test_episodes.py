@@ -163,7 +163,13 @@ def test_t_star_window_path_along_its_edge_is_replanned_on_the_full_map(monkeypa
     m = (occ, (-10.0, -10.0), 0.25)
     start, goal = np.array([-3.0, 5.0, 0.0]), np.array([3.0, 5.0, 0.0])
     calls, full_map = [], N.world_t_star
-    monkeypatch.setattr(N, "world_t_star", lambda *a: calls.append(1) or full_map(*a))
+
+    def counted(*a, **k):  # counts full-map plans (the window's asks for its border flag)
+        if not k.get("return_border"):
+            calls.append(1)
+        return full_map(*a, **k)
+
+    monkeypatch.setattr(N, "world_t_star", counted)
     t = episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
     assert calls == [1] and t == pytest.approx(full_map(cfg, m, start, goal))
     calls.clear()

@@ -464,20 +464,26 @@ def test_reused_association_gives_the_same_exploration(oracle_setup):
     assert not np.asarray(right_out.graph.driven)[:, 0, new].any()
 
 
+def _partly_filled_graphs(image_shape, filled, key):
+    """Toy-world graphs of 6 slots, world i with its first filled[i] valid (random node poses),
+    and one random frame per world: (graph [N, ...], obs [N, h, w, 3])."""
+    env, n = ToyEnv(len(filled)), len(filled)
+    k_nodes, k_obs = jax.random.split(key)
+    graph = jax.vmap(lambda _: G.init_graph(6, image_shape))(jnp.arange(n))
+    poses = jax.random.uniform(k_nodes, (n, 6, 3), minval=-4.0, maxval=4.0)
+    graph = graph.replace(
+        node_obs=jax.vmap(env.render)(poses),
+        valid=jnp.arange(6)[None] < jnp.array(filled)[:, None],
+    )
+    return graph, env.render(jax.random.uniform(k_obs, (n, 3), minval=-4.0, maxval=4.0))
+
+
 def test_chunked_association_gives_the_same_pairs_tiny_model():
     """The MobileNet's association in chunks of 2 slots equals one call over all slots, both
     directions, with partly filled graphs (the whole exploration under chunking is the oracle
     test above; this checks the real network's numerics without compiling the cycle)."""
     agent = am.split_model(LatentGoalModel(MCFG, rngs=nnx.Rngs(0)))
-    env = ToyEnv(3)
-    k_nodes, k_obs = jax.random.split(jax.random.key(11))
-    graph = jax.vmap(lambda _: G.init_graph(6, MCFG.image_shape))(jnp.arange(3))
-    poses = jax.random.uniform(k_nodes, (3, 6, 3), minval=-4.0, maxval=4.0)
-    graph = graph.replace(
-        node_obs=jax.vmap(env.render)(poses),
-        valid=jnp.arange(6)[None] < jnp.array([[6], [3], [1]]),
-    )
-    obs = env.render(jax.random.uniform(k_obs, (3, 3), minval=-4.0, maxval=4.0))
+    graph, obs = _partly_filled_graphs(MCFG.image_shape, (6, 3, 1), jax.random.key(11))
 
     def pairs(chunk):
         cfg = dataclasses.replace(CFG, association_chunk=chunk)
@@ -563,15 +569,7 @@ def test_bfloat16_association_stays_within_its_tolerance():
 
     model, mcfg = load_model(Path(__file__).resolve().parents[1] / "data" / "pretrained")
     agent = am.split_model(model)
-    env = ToyEnv(3)
-    key_nodes, key_obs = jax.random.split(jax.random.key(7))
-    graph = jax.vmap(lambda _: G.init_graph(6, mcfg.image_shape))(jnp.arange(3))
-    poses = jax.random.uniform(key_nodes, (3, 6, 3), minval=-4.0, maxval=4.0)
-    graph = graph.replace(
-        node_obs=jax.vmap(env.render)(poses),
-        valid=jnp.arange(6)[None] < jnp.array([[6], [4], [1]]),
-    )
-    obs = env.render(jax.random.uniform(key_obs, (3, 3), minval=-4.0, maxval=4.0))
+    graph, obs = _partly_filled_graphs(mcfg.image_shape, (6, 4, 1), jax.random.key(7))
 
     def pairs(dtype):
         cfg = dataclasses.replace(CFG, association_dtype=dtype, association_chunk=0)

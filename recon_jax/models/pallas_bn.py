@@ -30,8 +30,6 @@ tests check); that is slow, so use RECON_BATCHNORM=pallas only on a GPU.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
@@ -118,7 +116,6 @@ def channel_grad_sums(g, x, mean, rstd, scale, bias):
     return _call(_grad_kernel, arrays, vectors, rows, channels, tile)
 
 
-@functools.partial(jax.jit, inline=True)
 def _grad_sums_jnp(g, x, mean, rstd, scale, bias):
     axes = tuple(range(x.ndim - 1))
     xhat = (x.astype(jnp.float32) - mean[0]) * rstd[0]
