@@ -243,8 +243,9 @@ def main(argv=None):
     )  # fmt: skip
     p.add_argument(
         "--batchnorm", default="auto",
-        help="comma-separated RECON_BATCHNORM choices: auto (flax) | flax (nnx.BatchNorm + "
-        "relu6, autodiff) | fused (recon_jax/models/fused_bn.py: hand-written gradient) | "
+        help="comma-separated RECON_BATCHNORM choices: auto (pallas for bf16 on one GPU, else "
+        "flax) | flax (nnx.BatchNorm + relu6, autodiff) | fused (recon_jax/models/fused_bn.py: "
+        "hand-written gradient) | "
         "fuseddot (the same, channel sums as matmuls) | pallas (the same, channel sums as "
         "Pallas kernels: recon_jax/models/pallas_bn.py)",
     )  # fmt: skip

@@ -312,6 +312,27 @@ def test_fused_batchnorm_layer_trains_like_flax(fused, monkeypatch, pallas_calls
         batchnorm_mode()
 
 
+def test_batchnorm_auto_is_pallas_for_bfloat16_on_one_gpu_only(monkeypatch):
+    # The default follows run 15's measurement (bf16 on one H100); several devices keep flax's
+    # BatchNorm, because the data-parallel step is partitioned by XLA, which cannot split a
+    # Pallas call; float32 and the CPU keep it too.
+    from recon_jax.models.fused_bn import batchnorm_mode
+
+    monkeypatch.delenv("RECON_BATCHNORM", raising=False)
+    assert batchnorm_mode(jnp.bfloat16) == "flax"  # this CPU
+    for backend, devices, dtype, expected in [
+        ("gpu", 1, jnp.bfloat16, "pallas"),
+        ("gpu", 1, jnp.float32, "flax"),
+        ("gpu", 2, jnp.bfloat16, "flax"),
+        ("cpu", 1, jnp.bfloat16, "flax"),
+    ]:
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        monkeypatch.setattr(jax, "device_count", lambda n=devices: n)
+        assert batchnorm_mode(dtype) == expected, (backend, devices, dtype)
+    monkeypatch.setenv("RECON_BATCHNORM", "fused")  # an explicit choice wins everywhere
+    assert batchnorm_mode(jnp.bfloat16) == "fused"
+
+
 @pytest.fixture(scope="module")
 def late_model():
     from test_export import calibrate_batchnorm, smooth_frames

@@ -19,10 +19,16 @@ The batch mean and variance are returned for the running-average update and are 
 differentiable (their cotangents are ignored; flax also stops their gradient). Results match
 flax's BatchNorm + ReLU6 to float rounding (tests/test_models.py): parameters, checkpoints and
 the ONNX export do not change. Inference (running averages) keeps flax's path.
-RECON_BATCHNORM=flax|fused|fuseddot|pallas picks it; "auto" is "flax" (docs/BENCHMARKS.md says
-what the fused form measured). "pallas" is "fused" with the per-channel sums of the forward (sum
-x, sum x^2) and of the backward (sum dz, sum dz * xhat, with dz's ReLU6 mask computed in the
-kernel) as Pallas kernels (pallas_bn.py). "fuseddot" is "fused" with every per-channel sum
+RECON_BATCHNORM=flax|fused|fuseddot|pallas picks it; "auto" is "pallas" for bfloat16 on a
+single GPU and "flax" everywhere else (docs/BENCHMARKS.md run 15: pallas 1.33x flax and 1.17x
+fused in the bf16 train step at batch 512 on an H100; fused alone was slower than flax in the
+step, runs 6 and 12). Why not on several devices: the train step is data-parallel by shardings
+alone (train_state.py), and XLA's partitioner cannot split a Pallas custom call, so it would
+gather the activations onto every device; a shard_map of the sums with a psum is the way there,
+not built. Why not float32: not measured. The CPU runs Pallas only in its interpreter.
+"pallas" is "fused" with the per-channel sums of the forward (sum x, sum x^2) and of the
+backward (sum dz, sum dz * xhat, with dz's ReLU6 mask computed in the kernel) as Pallas kernels
+(pallas_bn.py). "fuseddot" is "fused" with every per-channel sum
 (mean, E[x^2], dbias, dscale) a matmul with a ones vector, [1, P] @ [P, C] accumulated in
 float32. Why try it: on the H100 the step's reductions moved their bytes at a fraction of the
 copy bandwidth (run 5), and a GEMV over P rows is a shape cuBLAS and XLA's Triton GEMM fusions
@@ -41,11 +47,13 @@ import jax.numpy as jnp
 from recon_jax.models import pallas_bn
 
 
-def batchnorm_mode() -> str:
-    """ "flax" | "fused": RECON_BATCHNORM, else ("auto") flax (module doc)."""
+def batchnorm_mode(dtype=jnp.float32) -> str:
+    """ "flax" | "fused" | "fuseddot" | "pallas": RECON_BATCHNORM, else ("auto") pallas for a
+    bfloat16 compute dtype on a single GPU, flax otherwise (module doc)."""
     choice = os.environ.get("RECON_BATCHNORM", "auto")
     if choice == "auto":
-        return "flax"
+        single_gpu = jax.default_backend() == "gpu" and jax.device_count() == 1
+        return "pallas" if single_gpu and jnp.dtype(dtype) == jnp.bfloat16 else "flax"
     if choice not in ("flax", "fused", "fuseddot", "pallas"):
         raise ValueError(
             f"RECON_BATCHNORM must be auto, flax, fused, fuseddot or pallas, not {choice!r}"
@@ -131,6 +139,6 @@ def batchnorm_relu6(x, scale, bias, epsilon: float = 1e-5):
 
     x: [..., C] any float dtype; scale, bias: [C]. Returns (out [..., C] in x's dtype, batch
     mean [C] float32, biased batch variance [C] float32); the statistics carry no gradient."""
-    sums = {"fuseddot": "dot", "pallas": "pallas"}.get(batchnorm_mode(), "jnp")
+    sums = {"fuseddot": "dot", "pallas": "pallas"}.get(batchnorm_mode(x.dtype), "jnp")
     out, mean, var = _bn_relu6(x, scale, bias, jnp.asarray(epsilon, jnp.float32), sums)
     return out, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(var)

@@ -26,7 +26,7 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
 RECON_DEPTHWISE=conv|shift|conv32|mixed and RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
 a hand-written gradient with the same results (fused_bn.py; =pallas: its per-channel sums as
-Pallas kernels, pallas_bn.py).
+Pallas kernels, pallas_bn.py, the default for bfloat16 on a single GPU since run 15).
 """
 
 from __future__ import annotations
@@ -221,7 +221,7 @@ class ConvBN(nnx.Module):
         else:
             y = conv(x)
         bn = self.bn
-        if bn.use_running_average or batchnorm_mode() == "flax":
+        if bn.use_running_average or batchnorm_mode(y.dtype) == "flax":
             return jax.nn.relu6(bn(y))
         out, mean, var = batchnorm_relu6(y, bn.scale[...], bn.bias[...], bn.epsilon)
         bn.mean[...] = bn.momentum * bn.mean[...] + (1 - bn.momentum) * mean
