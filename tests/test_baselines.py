@@ -222,3 +222,52 @@ def test_step_progress_counts_whole_cycles_up_to_the_limit():
     nav(40, np.zeros(2, bool))
     assert seen[-1][:2] == ("navigate", CFG.nav_max_cycles) and CFG.nav_max_cycles == 3
     step_progress({}, "explore", CFG)(4, np.zeros(2, bool))  # no log: nothing to call
+
+
+def test_ppo_update_learns_to_drive_at_the_goal():
+    # A one-dimensional task without a simulator: each world is d steps of distance away, the
+    # linear command moves it 0.25 a_v closer (clipped to +-1, as the limits do), and the
+    # reward is the progress term alone. PPO (GAE, clipped ratio, Adam) must learn to push a_v
+    # up from the initial ~0; a_w earns nothing either way.
+    pcfg = ppo.PPOConfig(rollout_steps=8, hidden=16, learning_rate=3e-3, bonus_coef=0.0,
+                         ent_coef=0.0)  # fmt: skip
+    n = 32
+    ps = ppo.init_ppo(jax.random.key(0), 3, 3, pcfg, residual=False)
+    update = jax.jit(ppo.make_update(pcfg))
+
+    @jax.jit
+    def rollout(ps, key):
+        def features(d):
+            return jnp.stack([d / 10.0, jnp.ones_like(d), jnp.zeros_like(d)], -1)
+
+        def step(d, k):
+            x = features(d)
+            mean = ppo._mlp(ps.params["pi"], x)
+            std = jnp.exp(ps.params["log_std"])
+            a = mean + std * jax.random.normal(k, mean.shape)
+            logp = jnp.sum(-0.5 * ((a - mean) / std) ** 2 - jnp.log(std), -1)
+            out = {
+                "x": x, "feats": x, "base": jnp.zeros_like(a), "a": a, "logp": logp,
+                "v": ppo._mlp(ps.params["v"], x)[:, 0], "d": d, "arrived": jnp.zeros(n, bool),
+                "alive": jnp.ones(n, bool), "bonus": jnp.zeros(n),
+                "collision": jnp.zeros(n, bool), "mean": mean,
+            }  # fmt: skip
+            return d - 0.25 * jnp.clip(a[:, 0], -1.0, 1.0), out
+
+        d, traj = jax.lax.scan(step, jnp.full(n, 10.0), jax.random.split(key, pcfg.rollout_steps))
+        last = {"v": ppo._mlp(ps.params["v"], features(d))[:, 0], "d": d,
+                "arrived": jnp.zeros(n, bool), "bonus": jnp.zeros(n)}  # fmt: skip
+        return traj, last
+
+    mean_action, rewards = [], []
+    for i in range(20):
+        traj, last = rollout(ps, jax.random.key(100 + i))
+        mean_action.append(np.asarray(traj.pop("mean")).mean(axis=(0, 1)))
+        ps, metrics = update(ps, traj, last, jax.random.key(i))
+        rewards.append(float(metrics["reward"]))
+    print("a_v", [round(float(a[0]), 2) for a in mean_action[::4]], "reward", rewards[::4])
+    first, late = mean_action[0], np.mean(mean_action[-3:], 0)
+    assert abs(first[0]) < 0.1 and late[0] > 0.8
+    assert abs(late[1]) < 0.5 * late[0]
+    # Reward per step = 0.1 * 0.25 * clip(a_v): near 0 at first, near its 0.025 ceiling late.
+    assert rewards[0] < 0.005 and np.mean(rewards[-3:]) > 0.02

@@ -10,6 +10,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from flax import nnx
 from scipy.stats import chi2
@@ -19,6 +20,7 @@ from recon_jax import agent_model as am
 from recon_jax import explore as E
 from recon_jax import explore_run as ER
 from recon_jax import graph as G
+from recon_jax import losses
 from recon_jax import navigate as N
 from recon_jax.config import ModelConfig
 from recon_jax.models.goal_model import LatentGoalModel
@@ -245,6 +247,76 @@ def test_untrained_model_with_finetuning_is_sane():
         inside = np.hypot(*(final[:2] - goals[r["world"], :2])) < 1.5
         stopped = r["navigation_time_s"] < cfg.nav_max_cycles * cfg.horizon * cfg.dt
         assert r["success"] == (inside and stopped)
+
+
+def _bar_buffer(n=2, s=4, h=4, size=32):
+    """Segments whose frames show a bright bar at row 6 t + 2 on a per-segment background: the
+    distance label (length - t) is the bar's offset between o_t and the endpoint, and the action
+    (0.5, +-0.5) follows the background's red channel, so both are learnable from the pixels."""
+    rng = np.random.default_rng(0)
+    frames = np.zeros((n, s, h + 1, size, size, 3), np.uint8)
+    actions = np.zeros((n, s, h, 2), np.float32)
+    length = np.full((n, s), h, np.int32)
+    length[:, 1], length[:, 3] = 2, 3  # cut short (collision / stop): other endpoints
+    for w in range(n):
+        for g in range(s):
+            turn = 1.0 if (w + g) % 2 else -1.0
+            background = np.array([160 if turn > 0 else 40, *rng.integers(30, 90, 2)], np.uint8)
+            frames[w, g] = background
+            for t in range(h + 1):
+                frames[w, g, t, 6 * t + 2 : 6 * t + 5] = 255
+            actions[w, g] = (0.5, 0.5 * turn)
+    return E.SegmentBuffer(
+        jnp.asarray(frames), jnp.asarray(actions), jnp.asarray(length),
+        jnp.zeros(n, jnp.int32), jnp.full(n, s, jnp.int32),
+    )  # fmt: skip
+
+
+@pytest.fixture
+def optimised_compiles():
+    """XLA's full pipeline for one test (conftest turns most of it off): slower to compile, but
+    a test that runs a compiled step hundreds of times gains more than it loses."""
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+@pytest.mark.slow  # ~35 s CPU: compiling the 20-step chunk (500 steps then run in ~6 s)
+def test_finetuning_on_collected_segments_lowers_eq2_on_them(optimised_compiles):
+    buffer = _bar_buffer()
+    model = LatentGoalModel(ModelConfig(image_width=32, image_height=32, width=0.25),
+                            rngs=nnx.Rngs(0))  # fmt: skip
+    agent = am.split_model(model)
+    # Every stored (o_t, o_length, a_t, length - t), scored in one batch by the train-mode
+    # model (batch statistics, as fine-tuning sees them) with one fixed latent draw.
+    length = np.asarray(buffer.length)
+    w, g, t = np.nonzero(np.arange(4)[None, None, :] < length[..., None])
+    stored = {
+        "obs": buffer.frames[w, g, t], "goal": buffer.frames[w, g, length[w, g]],
+        "action": buffer.actions[w, g, t], "distance": jnp.asarray(length[w, g] - t, jnp.float32),
+    }  # fmt: skip
+    assert len(t) == 26
+
+    @jax.jit
+    def on_stored(agent):
+        m = nnx.merge(agent.gd_train, agent.params, agent.rest, copy=True)
+        return losses.recon_loss(m, stored, jax.random.key(0), 0.01)[1]
+
+    optimizer = optax.adam(1e-3)
+    opt_state = optimizer.init(agent.params)
+    ft = am.make_finetune(optimizer, batch_size=8, chunk=20)
+    before, key = jax.device_get(on_stored(agent)), jax.random.key(0)
+    for _ in range(25):
+        key, k = jax.random.split(key)
+        agent, opt_state, _ = ft(agent, opt_state, buffer, k, jnp.float32(0.01))
+    after = jax.device_get(on_stored(agent))
+    # measured (2-core CPU, 500 steps): Eq. 2 26.1 -> 1.9, action MAE 0.94 -> 0.28, distance
+    # MAE 9.1 -> 3.0 steps (2.0-3.1 over the last five chunks: the learned variance lets the
+    # distance error go slowest).
+    assert after["loss"] < 0.15 * before["loss"] and after["nll"] < 0.15 * before["nll"]
+    assert after["action_mae"] < 0.4 * before["action_mae"]
+    assert after["distance_mae_steps"] < 0.5 * before["distance_mae_steps"]
 
 
 def test_backup_override_reverses_then_turns_after_a_hit():
