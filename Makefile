@@ -23,9 +23,14 @@ format: install
 	$(BIN)/ruff check --fix recon_jax tests experiments
 
 # Two workers (the CI machine has 2 cores): most tests are XLA compiles on one thread, so the
-# suite runs in ~9 min instead of ~14 (measured on the 2-core machine).
+# suite runs in ~9 min instead of ~14 (measured on the 2-core machine). --dist loadfile keeps
+# each test file on one worker: with the default scheduling a worker interleaves files, and
+# pytest tears a module-scoped fixture down and builds it again each time it comes back (the
+# collected-data fixture of test_sim_collect was built twice, 31-34 s each). 2026-12-23, 2-core
+# CPU: 349 passed in 14 min 39 s with loadfile; 26 min 19 s with the default, run next (that
+# run's plain tests were also 1.5-3x slower, so the machine was too: not a clean ratio).
 test: lint
-	$(BIN)/python -m pytest -q -n 2
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 demo: install
 	$(BIN)/recon demo --out demo_out
