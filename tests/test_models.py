@@ -371,8 +371,8 @@ def test_late_fusion_is_one_shared_trunk_and_a_pair_head(late_model, late_output
     # The trunk sees 3-channel frames; the pair head: layer norm (F scales, F offsets), a
     # hidden layer 4 F -> F on [n_o, n_g, n_o * n_g, |n_o - n_g|], then F -> 2 L.
     f, head = m.encoder_net.features, m.encoder_head
-    assert head.hidden.kernel.value.shape == (4 * f, f)
-    assert head.out.kernel.value.shape == (f, 2 * m.cfg.latent_dim)
+    assert head.hidden.kernel[...].shape == (4 * f, f)
+    assert head.out.kernel[...].shape == (f, 2 * m.cfg.latent_dim)
     early = nnx.eval_shape(lambda: LatentGoalModel(
         ModelConfig(image_width=64, image_height=48, width=0.25), rngs=nnx.Rngs(0)))  # fmt: skip
     # Parameters: the stem conv loses 3 input channels (9 x 3 x 8 weights); the early head
@@ -386,10 +386,10 @@ def test_late_fusion_is_one_shared_trunk_and_a_pair_head(late_model, late_output
         x = x.astype(np.float64)
         mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
         return (x - mu) / np.sqrt(var + head.norm.epsilon) * np.asarray(
-            head.norm.scale.value) + np.asarray(head.norm.bias.value)  # fmt: skip
+            head.norm.scale[...]) + np.asarray(head.norm.bias[...])  # fmt: skip
 
     def dense(layer, x):
-        return x @ np.asarray(layer.kernel.value, np.float64) + np.asarray(layer.bias.value)
+        return x @ np.asarray(layer.kernel[...], np.float64) + np.asarray(layer.bias[...])
 
     n_o, n_g = norm(out["f_o"]), norm(out["f_g"])
     pair = np.concatenate([n_o, n_g, n_o * n_g, np.abs(n_o - n_g)], -1)
