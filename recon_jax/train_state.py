@@ -25,6 +25,10 @@ from recon_jax.data import photometric
 from recon_jax.models.goal_model import LatentGoalModel
 
 BATCH_KEYS = ("obs", "goal", "action", "distance")
+# Passed on when the data has them: "negative" marks examples with no action target (mined
+# negatives, revisit positives, turned goals: losses.target_weights). Dropping it would fit
+# those examples' recorded commands, which drove toward some other goal.
+OPTIONAL_BATCH_KEYS = ("negative",)
 
 
 @struct.dataclass
@@ -127,9 +131,10 @@ def global_batch(local_batch: dict, mesh: Mesh) -> dict:
     divide evenly over the process's local devices.
     """
     sharding = batch_sharding(mesh)
+    keys = BATCH_KEYS + tuple(k for k in OPTIONAL_BATCH_KEYS if k in local_batch)
     return {
         k: jax.make_array_from_process_local_data(sharding, np.asarray(local_batch[k]))
-        for k in BATCH_KEYS
+        for k in keys
     }
 
 

@@ -32,6 +32,8 @@ def random_batch(seed, b=B, hw=(32, 32)):
         "goal": rng.integers(0, 256, (b, *hw, 3), dtype=np.uint8),
         "action": rng.normal(0, 0.5, (b, 2)).astype(np.float32),
         "distance": rng.integers(0, 20, b).astype(np.float32),
+        # as ReconSource makes them; all False = every example has an action target
+        "negative": np.zeros(b, np.bool_),
     }
 
 
@@ -160,6 +162,40 @@ def test_sharded_step_matches_single_device():
     # 1e-3 (L1-relative) on both machines; elementwise (rtol 1e-4, atol 5e-5) only on the EPYC,
     # the Xeon has entries 5.2e-5 apart, so there only the global check applies.
     assert_updates_close(params_of(s0), params_of(s1), params_of(s4), elementwise=False)
+
+
+def test_negatives_reach_the_train_step_and_carry_no_action_target():
+    # ReconSource marks mined negatives / revisits / turned goals "negative": the sharded train
+    # step must see the flag, so their recorded commands (which drove toward some other goal)
+    # get no gradient. Two batches that differ only in the negatives' actions -> equal gradients;
+    # the same change on examples with an action target changes them.
+    mesh = ts.data_mesh()
+    base = random_batch(7)
+    negative = np.zeros(B, np.bool_)
+    negative[: B // 2] = True
+    other_actions = base["action"].copy()
+    other_actions[: B // 2] += 3.0
+    assert "negative" in ts.global_batch(dict(base, negative=negative), mesh)
+
+    initial = ts.replicate_state(
+        ts.init_train_state(MODEL, TrainConfig(batch_size=B), tx=SGD), mesh
+    )
+
+    def grads_of(action, negative):
+        state = jax.tree.map(jnp.copy, initial)  # the step donates its input state
+        batch = ts.global_batch(dict(base, action=action, negative=negative), mesh)
+        state, _ = sgd_step(mesh)(state, batch, 1.0)
+        return [np.asarray(g) for g in jax.device_get(jax.tree.leaves(state.opt_state))]
+
+    def max_difference(a, b):
+        return max(float(np.max(np.abs(x - y))) for x, y in zip(a, b, strict=True))
+
+    g_base = grads_of(base["action"], negative)
+    scale = max(float(np.max(np.abs(g))) for g in g_base)
+    assert max_difference(g_base, grads_of(other_actions, negative)) <= 1e-6 * scale
+    unflagged = np.zeros(B, np.bool_)
+    g_unflagged = grads_of(base["action"], unflagged)
+    assert max_difference(g_unflagged, grads_of(other_actions, unflagged)) > 1e-3 * scale
 
 
 def test_overfits_a_fixed_batch():
