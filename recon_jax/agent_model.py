@@ -285,7 +285,9 @@ def policy_action(m, z, feats, max_linear, max_angular):
 # Fine-tuning on the collected segments (Alg. 1 line "Step L for gamma epochs").
 
 
-def sample_batch(buffer, key, batch_size, negative_fraction=0.0, negative_distance=40.0):
+def sample_batch(
+    buffer, key, batch_size, negative_fraction=0.0, negative_distance=40.0, negative_min_gap=40
+):
     """Relabelled (o_t, o_H, a_t, H - t) samples from a SegmentBuffer of all worlds.
 
     Segments are drawn with probability proportional to their length, then t uniformly in
@@ -297,6 +299,12 @@ def sample_batch(buffer, key, batch_size, negative_fraction=0.0, negative_distan
     with no action target ("negative": True), as `recon train --same-file-negatives` does
     offline. Segments alone only ever show goals under H steps away, so fine-tuning on them
     teaches that every place of the world is near. A world with one segment so far gets none.
+    negative_min_gap (static, control steps; = TrainConfig.same_file_min_gap): a negative's goal
+    is at least this many steps of driving away from o_t in time. Consecutive segments share a
+    frame (a cycle starts where the last one ended), so without the gap the same (o_t, goal)
+    pair would be a positive labelled length - t and a negative labelled negative_distance. The
+    buffer does not keep times: a segment written d segments later starts >= d * H steps later,
+    so segments ceil(gap / H) + 1 or more apart in write order qualify (every frame of them).
     """
     frames, actions, length = buffer.frames, buffer.actions, buffer.length
     n, s = length.shape
@@ -315,8 +323,14 @@ def sample_batch(buffer, key, batch_size, negative_fraction=0.0, negative_distan
     }
     if not negative_fraction > 0:
         return batch
-    # Another non-empty segment of the same world, uniformly, then a frame 0..length of it.
-    other = (length[w] > 0) & (jnp.arange(s)[None, :] != g[:, None])  # [B, S]
+    # Another non-empty segment of the same world far enough apart in time, uniformly, then a
+    # frame 0..length of it. Write order of slot j: total - 1 - ((cursor - 1 - j) mod S).
+    horizon = frames.shape[2] - 1
+    min_apart = -(-int(negative_min_gap) // horizon) + 1
+    slots = jnp.arange(s)
+    order = buffer.total[:, None] - 1 - jnp.mod(buffer.cursor[:, None] - 1 - slots[None, :], s)
+    apart = jnp.abs(order[w] - jnp.take_along_axis(order[w], g[:, None], axis=1))  # [B, S]
+    other = (length[w] > 0) & (apart >= min_apart)  # [B, S]
     g2 = jax.random.categorical(k_oseg, jnp.where(other, 0.0, -jnp.inf))
     len2 = length[w, g2]
     t2 = jnp.floor(jax.random.uniform(k_ot, (batch_size,)) * (len2 + 1)).astype(jnp.int32)
@@ -335,6 +349,7 @@ def make_finetune(
     chunk: int,
     negative_fraction: float = 0.0,
     negative_distance: float = 40.0,
+    negative_min_gap: int = 40,
 ):
     """A jitted `chunk`-step Adam loop on Eq. 2: (agent, opt_state, buffer, key, beta) ->
     (agent, opt_state, mean loss). Weights are shared across worlds: every step's batch mixes the
@@ -352,7 +367,9 @@ def make_finetune(
         def step(carry, k):
             params, rest, opt = carry
             k_batch, k_loss = jax.random.split(k)
-            batch = sample_batch(buffer, k_batch, batch_size, negative_fraction, negative_distance)
+            batch = sample_batch(
+                buffer, k_batch, batch_size, negative_fraction, negative_distance, negative_min_gap
+            )
             (loss, rest), grads = jax.value_and_grad(loss_fn, has_aux=True)(
                 params, rest, agent.gd_train, batch, k_loss, beta
             )

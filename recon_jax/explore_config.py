@@ -133,6 +133,9 @@ class ExploreConfig:
     # near (measured, RESULTS.md 1e). 0 = the paper's rule.
     finetune_negative_fraction: float = 0.25
     finetune_negative_distance: float = 40.0  # = TrainConfig.negative_distance
+    # control steps in time between o_t and a negative's goal (= TrainConfig.same_file_min_gap):
+    # consecutive segments share a frame, which would otherwise be both a near and a far goal.
+    finetune_negative_min_gap: int = 40
     finetune_epochs: int = 10  # gamma
     finetune_every: int = 1  # cycles between fine-tuning rounds
     finetune_batch: int = 64
@@ -182,13 +185,21 @@ class ExploreConfig:
 
     @classmethod
     def from_env(cls, env_cfg, **overrides) -> ExploreConfig:
-        """Takes control_hz and the action limits from a sim EnvConfig (recon_jax.sim.env)."""
+        """Takes control_hz and the action limits from a sim EnvConfig (recon_jax.sim.env).
+
+        Unless `capacity` is given, the graph holds max_cycles + 1 nodes (the start and one per
+        cycle), so an exploration that runs to its time limit never overflows (a fixed 256
+        would drop nodes after 255 cycles: 21 min at H = 5 s, 8.5 min at H = 2 s).
+        """
         base = {
             "control_hz": float(env_cfg.control_hz),
             "max_linear": float(env_cfg.max_linear),
             "max_angular": float(env_cfg.max_angular),
         }
-        return cls(**{**base, **overrides})
+        cfg = cls(**{**base, **overrides})
+        if "capacity" in overrides:
+            return cfg
+        return dataclasses.replace(cfg, capacity=cfg.max_cycles + 1)
 
     def params(self) -> ExploreParams:
         f = lambda v: jnp.asarray(v, jnp.float32)

@@ -138,6 +138,7 @@ def run_exploration(
             chunk=cfg.finetune_chunk,
             negative_fraction=cfg.finetune_negative_fraction,
             negative_distance=cfg.finetune_negative_distance,
+            negative_min_gap=cfg.finetune_negative_min_gap,
         )
     pieces = [[np.asarray(start_poses[i])[None]] for i in range(obs.shape[0])]
     losses, c = [], 0

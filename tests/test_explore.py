@@ -85,17 +85,20 @@ def test_sample_batch_negatives_come_from_another_segment_of_the_same_world():
     actions = np.ones((2, 3, h, 2), np.float32)
     length = np.array([[4, 0, 0], [2, 3, 4]], np.int32)  # world 0: one segment, no negatives
     buf = _numbered_buffer(actions, length)
-    sample = jax.jit(am.sample_batch, static_argnums=(2, 3, 4))
-    b = sample(buf, jax.random.key(5), 2000, 0.5, 40.0)
+    sample = jax.jit(am.sample_batch, static_argnums=(2, 3, 4, 5))
+    # min gap 4 steps = one horizon: segments >= 2 apart in write order (world 1: 0 and 2; 1 has
+    # none: its neighbours share a frame with it).
+    b = sample(buf, jax.random.key(5), 3000, 0.5, 40.0, 4)
     obs = np.asarray(b["obs"])[:, 0, 0, 0].astype(int)
     goal = np.asarray(b["goal"])[:, 0, 0, 0].astype(int)
     neg = np.asarray(b["negative"])
     seg, gseg, gt = obs // 10, goal // 10, goal % 10
     world, gworld = seg // 3, gseg // 3
     assert not neg[world == 0].any()  # world 0 has no other segment
-    assert abs(neg[world == 1].mean() - 0.5) < 0.05
+    assert not neg[seg == 4].any()  # world 1's middle segment: both others too close in time
+    assert abs(neg[(seg == 3) | (seg == 5)].mean() - 0.5) < 0.05
     np.testing.assert_array_equal(gworld[neg], world[neg])  # the same world ...
-    assert (gseg[neg] != seg[neg]).all()  # ... another segment of it
+    assert (np.abs(gseg[neg] - seg[neg]) == 2).all()  # ... a segment 2 writes away
     assert (gt[neg] <= length.reshape(-1)[gseg[neg]]).all()  # a stored frame of it
     np.testing.assert_array_equal(np.asarray(b["distance"])[neg], 40.0)
     # The positives are unchanged: segment endpoints, H - t.
@@ -104,8 +107,34 @@ def test_sample_batch_negatives_come_from_another_segment_of_the_same_world():
     np.testing.assert_array_equal(goal[pos], 10 * seg[pos] + seg_len)
     np.testing.assert_array_equal(np.asarray(b["distance"])[pos], seg_len - obs[pos] % 10)
     # Without negatives the batch has no flag and equals the paper's relabelling.
-    b0 = sample(buf, jax.random.key(5), 64, 0.0, 40.0)
+    b0 = sample(buf, jax.random.key(5), 64, 0.0, 40.0, 4)
     assert "negative" not in b0
+    # With no gap any other segment qualifies; with a gap of 2 horizons or more, none here.
+    assert np.asarray(sample(buf, jax.random.key(5), 3000, 0.5, 40.0, 0)["negative"])[
+        seg == 4
+    ].any()
+    assert not np.asarray(sample(buf, jax.random.key(5), 3000, 0.5, 40.0, 5)["negative"]).any()
+
+
+def test_sample_batch_negative_gap_follows_the_ring_buffer_write_order():
+    # 4 slots, 6 segments written: slots 0, 1 hold segments 4, 5 (newest), slots 2, 3 hold 2, 3.
+    # With a one-horizon gap (>= 2 writes apart): slot 0 (segment 4) pairs only with slot 2
+    # (segment 2), slot 3 (segment 3) only with slot 1 (segment 5), and the adjacent slots 1
+    # and 2 hold segments 5 and 2, 3 writes apart, so they pair too.
+    h = 4
+    length = np.full((1, 4), 4, np.int32)
+    buf = _numbered_buffer(np.ones((1, 4, h, 2), np.float32), length)
+    buf = buf.replace(cursor=jnp.array([2], jnp.int32), total=jnp.array([6], jnp.int32))
+    b = jax.jit(am.sample_batch, static_argnums=(2, 3, 4, 5))(
+        buf, jax.random.key(0), 4000, 1.0, 40.0, 4
+    )
+    seg = np.asarray(b["obs"])[:, 0, 0, 0].astype(int) // 10
+    gseg = np.asarray(b["goal"])[:, 0, 0, 0].astype(int) // 10
+    written = np.array([4, 5, 2, 3])  # segment number held by each slot
+    assert np.asarray(b["negative"]).all()
+    assert (np.abs(written[seg] - written[gseg]) >= 2).all()
+    pairs = {(int(a), int(c)) for a, c in zip(seg, gseg, strict=True)}
+    assert pairs == {(0, 2), (2, 0), (1, 3), (3, 1), (1, 2), (2, 1)}
 
 
 @pytest.fixture(scope="module")
@@ -775,3 +804,15 @@ def test_look_around_turns_in_place_until_the_goal_is_recognised():
     turns = np.round(np.diff(yaw2) / 0.25).astype(int)
     assert turns[:26].tolist() == [1] * 26 and turns[26:66].tolist() == [0] * 40
     assert turns[66:].tolist() == [1] * len(turns[66:]) and len(turns) == 80
+
+
+def test_from_env_sizes_the_graph_to_the_time_limit():
+    # One node per cycle plus the start: 1200 s at H = 2 s and 4 Hz is 600 cycles, 601 slots (a
+    # fixed 256 would overflow after 255 cycles); an explicit capacity is kept.
+    from recon_jax.sim.env import EnvConfig
+
+    env_cfg = EnvConfig(num_worlds=1)
+    cfg = E.ExploreConfig.from_env(env_cfg, horizon_s=2.0, time_limit_s=1200.0)
+    assert cfg.max_cycles == 600 and cfg.capacity == 601
+    assert E.ExploreConfig.from_env(env_cfg, horizon_s=5.0).capacity == 241
+    assert E.ExploreConfig.from_env(env_cfg, capacity=8, horizon_s=2.0).capacity == 8
