@@ -63,6 +63,10 @@ CASES = [
     ("train-zero-action-weight", train(*SMALL, "--action-weight", "0"), "--action-weight 0.0"),
     ("train-photometric", train(*SMALL, "--photometric-share", "1.5"), "--photometric-share 1.5"),
     ("train-config-garbage", train("--config", "{text}"), "{text}: not a readable JSON"),
+    ("train-config-zero-checkpoint-every", train(*SMALL, "--config", "{ckpt_every0}"),
+     "{ckpt_every0}: train.checkpoint_every 0: must be >= 1"),
+    ("train-config-val-fraction-one", train(*SMALL, "--config", "{val_all}"),
+     "{val_all}: train.val_fraction 1.0: must be in [0, 1)"),
     ("train-workdir-is-a-file", train(*SMALL, workdir="{text}"), "{text}"),
     ("train-resume-other-width", train("--width", "0.5", workdir="{wd}"),
      "--width 0.5 conflicts with the checkpoint"),
@@ -160,6 +164,10 @@ def files(tmp_path_factory):
     synthetic.write_synthetic_dataset(f["data"], sessions=2, files_per_session=1, num_steps=12)
     f["text"] = root / "notes.hdf5"
     f["text"].write_text("not an HDF5 file\n")
+    f["ckpt_every0"] = root / "ckpt_every0.json"
+    f["ckpt_every0"].write_text('{"train": {"checkpoint_every": 0}}')
+    f["val_all"] = root / "val_all.json"
+    f["val_all"].write_text('{"train": {"val_fraction": 1.0}}')
     f["garbage"] = root / "garbage"
     f["garbage"].mkdir()
     (f["garbage"] / "x.hdf5").write_text("not an HDF5 file either\n")

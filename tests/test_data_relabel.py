@@ -155,9 +155,11 @@ def test_split_by_session_invariants():
 def test_split_small_cases():
     assert split_sessions(["only"], 0.5) == (["only"], [])
     for pair in (["a", "b"], ["x", "y"], ["s1", "s2"]):
-        for frac in (0.0, 0.01, 0.99):
+        for frac in (0.01, 0.99):
             train, val = split_sessions(pair, frac)
             assert len(train) == 1 and len(val) == 1
+        # 0: nothing held out (training without validation keeps every session)
+        assert split_sessions(pair, 0.0) == (sorted(pair), [])
 
 
 def test_negative_goals_come_from_other_segments_at_the_asked_rate():

@@ -156,6 +156,21 @@ def test_ros1_raw_bgr_images(tmp_path):
     check_imported(out, (H, W))
 
 
+def test_chunks_of_one_drive_share_a_session_and_never_overwrite(tmp_path):
+    bag = write_ros1(tmp_path / "drive.bag", compressed=True, stamped_cmd=False)
+    kw = dict(image_topic="/cam/compressed", cmd_topic="/cmd_vel",
+              odom_topic="/odometry/filtered", out_dir=tmp_path / "out")  # fmt: skip
+    first = rosbag.import_rosbag(bag, **kw)
+    second = rosbag.import_rosbag(bag, **kw)  # same first-frame second: the next piece
+    assert first.name == "jackal_2019-10-02-07-06-40_0_r00.hdf5"
+    assert second.name == "jackal_2019-10-02-07-06-40_0_r01.hdf5"
+    assert recon_h5.index_file(first).num_steps == 12  # the first file is intact
+    named = rosbag.import_rosbag(bag, session="2020-01-02-03-04-05", **kw)
+    assert recon_h5.session_of(named) == ("2020-01-02-03-04-05", True)
+    with pytest.raises(UserError, match="--session 'drive-1'"):
+        rosbag.import_rosbag(bag, session="drive-1", **kw)
+
+
 def test_ros2_compressed_images_stamped_cmd_resized(tmp_path):
     bag = write_ros2(tmp_path / "drive_ros2", compressed=True, stamped_cmd=True)
     out = rosbag.import_rosbag(

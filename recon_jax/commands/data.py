@@ -41,6 +41,12 @@ def add_parser(subparsers) -> None:
     r.add_argument("--out", required=True, help="output folder")
     r.add_argument("--rate", type=float, default=4.0, help="resampling rate, Hz (default 4)")
     r.add_argument("--image-size", default=None, help="WxH to resize to (default: native)")
+    r.add_argument(
+        "--session",
+        default=None,
+        help="YYYY-MM-DD-HH-MM-SS session name (default: the first frame's UTC time); give the "
+        "chunks of one split drive the same one so they stay on one side of the train/val split",
+    )
     r.set_defaults(func=run, data_func=_import_rosbag)
 
     y = sub.add_parser("synth", help="write a small synthetic RECON-layout dataset")
@@ -120,6 +126,7 @@ def _import_rosbag(args) -> int:
         out_dir=args.out,
         rate=args.rate,
         image_size=_size(args.image_size),
+        session=args.session,
     )
     print(out)
     return 0

@@ -238,6 +238,15 @@ def resolve_configs(args):
         raise UserError(f"--action-weight {train_cfg.action_weight}: must be a finite number > 0")
     if not train_cfg.kl_free_nats >= 0:
         raise UserError(f"--kl-free-nats {train_cfg.kl_free_nats}: must be >= 0")
+    # Settable only in a --config file: name the file and the key.
+    where = str(args.config) if args.config else "the train config"
+    for key in ("checkpoint_every", "log_every", "max_horizon", "val_batches"):
+        if not getattr(train_cfg, key) >= 1:
+            raise UserError(f"{where}: train.{key} {getattr(train_cfg, key)}: must be >= 1")
+    if not train_cfg.val_every >= 0:
+        raise UserError(f"{where}: train.val_every {train_cfg.val_every}: must be >= 0 (0: off)")
+    if not 0 <= train_cfg.val_fraction < 1:
+        raise UserError(f"{where}: train.val_fraction {train_cfg.val_fraction}: must be in [0, 1)")
     if not model_cfg.width > 0:
         raise UserError(f"--width {model_cfg.width}: the width multiplier must be > 0")
     if not train_cfg.learning_rate > 0 or not train_cfg.beta >= 0:
@@ -258,9 +267,21 @@ def _maybe_init_distributed():
     else:
         jax.distributed.initialize(
             coordinator_address=coord,
-            num_processes=int(os.environ["RECON_NUM_PROCESSES"]),
-            process_id=int(os.environ["RECON_PROCESS_ID"]),
+            num_processes=_env_int("RECON_NUM_PROCESSES"),
+            process_id=_env_int("RECON_PROCESS_ID"),
         )
+
+
+def _env_int(name: str) -> int:
+    from recon_jax.errors import UserError
+
+    value = os.environ.get(name)
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise UserError(
+            f"RECON_COORDINATOR is set, so {name} must be an integer (got {value!r})"
+        ) from None
 
 
 # XLA command buffers (CUDA graphs) over fusions, GEMMs and cuDNN/custom calls, for graphs of

@@ -163,9 +163,12 @@ def build_source(
         )
     files = [f for f in good if (f.session in val) == (split == "val")]
     if not files:
-        raise UserError(
-            f"{data_dir}: no {split} files ({summary.sessions} session(s); validation needs >= 2)"
+        why = (
+            "val_fraction 0 holds none out; set val_every 0 to train without validation"
+            if split == "val" and train_cfg.val_fraction == 0
+            else "validation needs >= 2"
         )
+        raise UserError(f"{data_dir}: no {split} files ({summary.sessions} session(s); {why})")
     source = ReconSource(
         data_dir,
         files,

@@ -16,14 +16,18 @@ RECON-layout HDF5 file, with the `rosbags` library (no ROS install).
   through unchanged when no resize is asked).
 - collision/any, collision/physical, collision/close: all False. A bag carries no collision
   labels; every file is one trajectory. Cut the bag yourself if it contains crashes.
-- Output name `jackal_<YYYY-MM-DD-HH-MM-SS of the first frame, UTC>_0_r00.hdf5`, so the session
-  split groups it like a release file.
+- Output name `jackal_<session>_0_r<NN>.hdf5`, so the session split groups it like a release
+  file. The session is the UTC time of the first frame (YYYY-MM-DD-HH-MM-SS) unless `session`
+  names one: give the chunks of one drive (`rosbag record --split`) the same session so that they
+  stay on one side of the train/val split. NN is the first piece number not yet taken, so a
+  second chunk (or a bag starting in the same second) never overwrites an earlier file.
 """
 
 from __future__ import annotations
 
 import datetime
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +39,18 @@ log = logging.getLogger("recon_jax.data")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 CMD_TYPES = ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
+
+
+SESSION_NAME_RE = re.compile(r"^\d{4}-\d{2}-\d{2}-\d{2}-\d{2}-\d{2}$")
+
+
+def _free_piece(out_dir: Path, session: str) -> Path:
+    """out_dir / jackal_<session>_0_r<NN>.hdf5 with the smallest NN not yet on disk."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    piece = 0
+    while (out_dir / f"jackal_{session}_0_r{piece:02d}.hdf5").exists():
+        piece += 1
+    return out_dir / f"jackal_{session}_0_r{piece:02d}.hdf5"
 
 
 def yaw_from_quaternion(x, y, z, w) -> np.ndarray:
@@ -113,8 +129,10 @@ def import_rosbag(
     rate: float = 4.0,
     image_size: tuple[int, int] | None = None,
     cmd_timeout: float = 0.5,
+    session: str | None = None,
 ) -> Path:
-    """Converts one bag; returns the written HDF5 path. image_size is (W, H) or None (native)."""
+    """Converts one bag; returns the written HDF5 path. image_size is (W, H) or None (native);
+    session: YYYY-MM-DD-HH-MM-SS, or None for the first frame's UTC time (module doc)."""
     import h5py
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.typesys import Stores, get_typestore
@@ -126,6 +144,8 @@ def import_rosbag(
         raise UserError(f"{bag}: no such bag file or folder")
     if rate <= 0:
         raise UserError(f"--rate {rate}: must be > 0")
+    if session is not None and not SESSION_NAME_RE.match(session):
+        raise UserError(f"--session {session!r}: expected YYYY-MM-DD-HH-MM-SS")
     try:
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.LATEST))
         reader.open()
@@ -199,10 +219,11 @@ def import_rosbag(
     oi, _ = nearest(odom_a[:, 0].astype(np.int64), frame_times)
     o = odom_a[oi]
     n = len(frame_times)
-    start = datetime.datetime.fromtimestamp(frame_times[0] / 1e9, tz=datetime.UTC)
-    out = Path(out_dir) / f"jackal_{start:%Y-%m-%d-%H-%M-%S}_0_r00.hdf5"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(out, "w") as f:
+    if session is None:
+        start = datetime.datetime.fromtimestamp(frame_times[0] / 1e9, tz=datetime.UTC)
+        session = f"{start:%Y-%m-%d-%H-%M-%S}"
+    out = _free_piece(Path(out_dir), session)
+    with h5py.File(out, "x") as f:  # "x": fails rather than overwrite (a racing import)
         f["images/rgb_left"] = jpeg_dataset_array(jpegs)
         f["commands/linear_velocity"] = commands[:, 0]
         f["commands/angular_velocity"] = commands[:, 1]

@@ -21,16 +21,17 @@ def session_unit(session: str) -> float:
 def split_sessions(sessions: Iterable[str], val_fraction: float) -> tuple[list[str], list[str]]:
     """(train, val) sorted session lists; a session is val iff session_unit < val_fraction.
 
-    With >= 2 sessions both sides get at least one: if the hash put none in val, the session with
-    the smallest unit value moves there; if none in train, the largest moves back. One session:
-    all train (val is empty: the caller reports it).
+    With >= 2 sessions and val_fraction > 0 both sides get at least one: if the hash put none in
+    val, the session with the smallest unit value moves there; if none in train, the largest
+    moves back. val_fraction 0 or one session: all train (val is empty: the caller reports it
+    if validation was asked for).
     """
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     names = sorted(set(sessions))
     units = {s: session_unit(s) for s in names}
     val = {s for s in names if units[s] < val_fraction}
-    if len(names) >= 2:
+    if len(names) >= 2 and val_fraction > 0:
         by_unit = sorted(names, key=lambda s: (units[s], s))
         if not val:
             val = {by_unit[0]}
