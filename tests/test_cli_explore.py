@@ -9,6 +9,7 @@ navigation phase drives too. Everything else is the untrained network.
 import contextlib
 import io
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -125,8 +126,33 @@ def test_navigate_reuses_a_saved_graph(explored, checkpoint, tmp_path):
     assert row["t_star_s"] == pytest.approx(first["t_star_s"])
     assert isinstance(row["success"], bool) and 0 < row["navigation_time_s"] <= 6.0
     assert (tmp_path / "world_1" / "map.png").is_file()
+    # Alg. 2 ran as in the exploration: its H (2 s, no --horizon-s here) and settings.
+    ran = json.loads((tmp_path / "config.json").read_text())["explore"]
+    explored_cfg = json.loads((explored / "config.json").read_text())["explore"]
+    assert ran["horizon_s"] == 2.0 and ran["finetune"] is False
+    for k in ("delta1", "nav_edges", "goal_servo", "final_spin", "stop_confirm_steps", "eps"):
+        assert ran[k] == explored_cfg[k], k
     nav = np.load(tmp_path / "world_1" / "nav_trajectory.npy")
     np.testing.assert_allclose(nav[0], np.load(explored / "world_1" / "trajectory.npy")[0])
+
+
+def test_navigate_takes_the_explorations_settings(explored, checkpoint, tmp_path):
+    # An exploration made with other Alg. 2 settings (its config.json edited): navigate uses
+    # them, and --horizon-s still overrides H.
+    src = explored[0]
+    copy = tmp_path / "explored"
+    shutil.copytree(src / "world_1", copy / "world_1")
+    saved = json.loads((src / "config.json").read_text())
+    saved["explore"].update(nav_edges="driven", delta1=3.0, final_spin=True, capacity=999)
+    (copy / "config.json").write_text(json.dumps(saved))
+    out = tmp_path / "nav"
+    rc = cli.main(["navigate", "--checkpoint", str(checkpoint), "--graph",
+                   str(copy / "world_1" / "graph.npz"), "--world", "1", "--horizon-s", "1",
+                   "--nav-max-minutes", "0.05", "--frames", "2", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    ran = json.loads((out / "config.json").read_text())["explore"]
+    assert ran["nav_edges"] == "driven" and ran["delta1"] == 3.0 and ran["final_spin"] is True
+    assert ran["horizon_s"] == 1.0 and ran["capacity"] == 8  # the flag; the graph's slots
 
 
 def _error(argv, capsys):

@@ -2,7 +2,10 @@
 
 World flags left out are taken from the episode.json written next to the graph by
 `recon explore` (so `--graph OUT/world_3/graph.npz --world 3` is enough); a graph from another
-world, or made with a model of another image size, is refused.
+world, or made with a model of another image size, is refused. The navigation settings of that
+exploration (H, delta1, nav_edges, goal_servo, final_spin, the stop test's thresholds, ...) come
+from its OUT/config.json, so navigating again runs Alg. 2 as `recon explore` did; --horizon-s
+overrides H. Without a config.json the defaults apply.
 """
 
 from __future__ import annotations
@@ -41,6 +44,32 @@ def _saved_episode(graph_path: Path):
         return json.loads(f.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise UserError(f"{f}: unreadable episode record ({e})") from None
+
+
+# Settings a navigation run takes from its own flags, the graph or the env, not the exploration.
+NOT_FROM_EXPLORATION = (
+    "capacity", "time_limit_s", "nav_time_limit_s", "finetune", "horizon_s",
+    "control_hz", "max_linear", "max_angular",
+)  # fmt: skip
+
+
+def saved_exploration(graph_path: Path) -> dict:
+    """The ExploreConfig fields of the `recon explore` run that wrote graph_path (the "explore"
+    object of its OUT/config.json) that this version knows; {} without a config.json."""
+    import dataclasses
+
+    from recon_jax.errors import UserError
+    from recon_jax.explore_config import ExploreConfig
+
+    f = graph_path.parent.parent / "config.json"
+    if not f.is_file():
+        return {}
+    try:
+        saved = json.loads(f.read_text()).get("explore", {})
+    except (OSError, json.JSONDecodeError, AttributeError) as e:
+        raise UserError(f"{f}: unreadable exploration config ({e})") from None
+    known = {x.name for x in dataclasses.fields(ExploreConfig)}
+    return {k: v for k, v in saved.items() if k in known}
 
 
 def load_world_graph(path: Path, image_shape):
@@ -101,7 +130,11 @@ def run(args: argparse.Namespace) -> int:
             f"{graph_path}: graph was made in another world (start pose differs; check "
             "--family/--split/--seed/--goal-distance/--size-m)"
         )
+    explored = saved_exploration(graph_path)
+    if args.horizon_s is None and "horizon_s" in explored:
+        horizon = float(explored["horizon_s"])
     cfg = ep.explore_config(
+        **{k: v for k, v in explored.items() if k not in NOT_FROM_EXPLORATION},
         horizon_s=horizon,
         nav_time_limit_s=60.0 * args.nav_max_minutes,
         capacity=graph.capacity,
