@@ -22,8 +22,8 @@ format: install
 	$(BIN)/ruff format recon_jax tests experiments
 	$(BIN)/ruff check --fix recon_jax tests experiments
 
-# Two workers (the CI machine has 2 cores): most tests are XLA compiles on one thread, so the
-# suite runs in ~9 min instead of ~14 (measured on the 2-core machine). --dist loadfile keeps
+# Two workers (the CI machine has 2 cores): most tests are XLA compiles on one thread, so two
+# run side by side. --dist loadfile keeps
 # each test file on one worker: with the default scheduling a worker interleaves files, and
 # pytest tears a module-scoped fixture down and builds it again each time it comes back (the
 # collected-data fixture of test_sim_collect was built twice, 31-34 s each). 2026-12-23, 2-core

@@ -23,6 +23,7 @@ Choices where the paper is vague (all documented in ExploreConfig):
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -310,7 +311,9 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         k_nb = jax.random.split(jax.random.fold_in(k_front, 1), n)
         nb = jax.vmap(_random_neighbor)(s.graph, v, delta2, k_nb)
     else:
-        nb = jax.vmap(G.least_explored_neighbor)(s.graph, v, delta2)
+        nb = jax.vmap(
+            functools.partial(G.least_explored_neighbor, include_self=cfg.frontier_includes_current)
+        )(s.graph, v, delta2)
     take = lambda x: jnp.take_along_axis(x, nb[:, None, None], axis=1)[:, 0]
     d_nb = jnp.take_along_axis(d_nodes, nb[:, None], axis=1)[:, 0]
     if reuse:  # the frontier's latent: one pair, o_t -> the chosen neighbour's image

@@ -46,6 +46,11 @@ class ExploreConfig:
     # "random_neighbor": pick a uniformly random neighbour within delta2 instead of the least
     # visited one (ViNG: no visitation counts).
     frontier: str = "least_explored"
+    # LeastExploredNeighbor's candidates: False (measured default) excludes the node the robot
+    # is associated with unless it has no neighbour; True is the paper's literal V_n, which
+    # holds v itself (E(v, v) = 0), so a node with the lowest count is its own frontier and the
+    # robot explores from it. Not yet compared on the benchmark (graph.least_explored_neighbor).
+    frontier_includes_current: bool = False
     # False: no memory ("Reactive"): every cycle either rolls out to the goal latent (feasible)
     # or explores from where the robot is; no nodes are added.
     use_graph: bool = True
@@ -140,9 +145,9 @@ class ExploreConfig:
     finetune_every: int = 1  # cycles between fine-tuning rounds
     finetune_batch: int = 64
     finetune_chunk: int = 10  # steps per jitted call
-    finetune_max_steps: int = (
-        100  # cap per round: gamma epochs of a growing buffer grow without bound
-    )
+    # cap per round (gamma epochs of a growing buffer grow without bound); runs in whole chunks,
+    # so it must be a multiple of finetune_chunk (checked)
+    finetune_max_steps: int = 100
     learning_rate: float = 1e-4
 
     def __post_init__(self):
@@ -159,6 +164,13 @@ class ExploreConfig:
                     f"ExploreConfig.{name} must be one of {', '.join(allowed)}, "
                     f"not {getattr(self, name)!r}"
                 )
+        # A cap that is not a whole number of chunks would be overrun by the last chunk.
+        chunk, cap = self.finetune_chunk, self.finetune_max_steps
+        if chunk < 1 or cap < chunk or cap % chunk:
+            raise ValueError(
+                f"ExploreConfig.finetune_max_steps ({cap}) must be a positive multiple of "
+                f"finetune_chunk ({chunk} >= 1)"
+            )
 
     @property
     def horizon(self) -> int:

@@ -158,7 +158,7 @@ def run_exploration(
             # gamma epochs over the stored samples in whole chunks (the unit the step is
             # compiled for): rounded up, within the cap's whole chunks, at least one.
             needed = math.ceil(cfg.finetune_epochs * n_samples / cfg.finetune_batch)
-            cap = max(1, cfg.finetune_max_steps // cfg.finetune_chunk)
+            cap = cfg.finetune_max_steps // cfg.finetune_chunk  # whole chunks (ExploreConfig)
             rounds = min(math.ceil(needed / cfg.finetune_chunk), cap)
             for _ in range(max(1, rounds) if n_samples else 0):
                 k_ft, k = jax.random.split(k_ft)

@@ -151,14 +151,21 @@ def associate(dists_from_obs, g: GraphState):
     return jnp.where(any_valid, idx, -1).astype(jnp.int32), jnp.where(any_valid, d[idx], INF)
 
 
-def least_explored_neighbor(g: GraphState, v, delta2):
+def least_explored_neighbor(g: GraphState, v, delta2, include_self: bool = False):
     """LeastExploredNeighbor: among nodes v' != v with E(v, v') < delta2, the smallest count.
 
     Ties go to the nearest (smallest E(v, v')), then to the lowest slot. With no such neighbour
     the result is v itself (the robot is then at its own frontier). v = -1 (empty graph) -> -1.
+    include_self (static): the paper's literal V_n = {v' : E(v, v') < delta2}, which holds v
+    (E(v, v) = 0): v wins when no neighbour has a lower count, so a fresh node is its own
+    frontier. False (ExploreConfig.frontier_includes_current's default, what the simulated
+    results were measured with) sends a robot at a fresh node back to its least-visited
+    neighbour. The robot runtime's TopoMap.least_explored_neighbor takes the same choice.
     """
     row = g.dist[jnp.maximum(v, 0)]
-    is_nb = g.valid & (row < delta2) & (jnp.arange(g.capacity) != v)
+    is_nb = g.valid & (row < delta2)
+    if not include_self:
+        is_nb = is_nb & (jnp.arange(g.capacity) != v)
     big = jnp.iinfo(jnp.int32).max
     min_count = jnp.min(jnp.where(is_nb, g.counts, big))
     tied = is_nb & (g.counts == min_count)

@@ -5,9 +5,10 @@ Definitions (paper Sec. 5 and reference/recon-family.md section 4):
   believes it is at the goal (or the time limit); navigation time likewise for Alg. 2.
 - Success is judged from ground truth, never from the agent's belief: the robot's final position
   lies within `SUCCESS_RADIUS_M` of the goal position. 1.5 m: RECON stops when the predicted
-  distance drops below delta1 = 4 steps, i.e. ~1 m at 0.25 m per step (reference section 1.1);
-  the extra half metre absorbs the model's distance error without counting a robot that stopped
-  short of the goal as a success.
+  distance drops below delta1 = 4 steps, ~1 m at the release's ~0.25 m per step (reference
+  section 1.1) and 1.5 m at the simulator's full speed (1.5 m/s at 4 Hz: 0.375 m per step), so
+  the radius is what delta1 allows a robot driving at full speed; a slower approach gets slack
+  for the model's distance error.
 - SCT_i = S_i * T*_i / max(C_i, T*_i), with T* from planner.plan_time on the true map, C_i the
   completion time (capped at the time limit on failure; a failure scores 0 anyway). In [0, 1].
 - Closest approach: the least ground-truth distance to the goal over a run, and when it first

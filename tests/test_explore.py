@@ -816,3 +816,12 @@ def test_from_env_sizes_the_graph_to_the_time_limit():
     assert cfg.max_cycles == 600 and cfg.capacity == 601
     assert E.ExploreConfig.from_env(env_cfg, horizon_s=5.0).capacity == 241
     assert E.ExploreConfig.from_env(env_cfg, capacity=8, horizon_s=2.0).capacity == 8
+
+
+def test_finetune_cap_must_be_whole_chunks():
+    # Each round runs whole compiled chunks: a cap of 5 steps with chunks of 10 would run 10.
+    with pytest.raises(ValueError, match="finetune_max_steps"):
+        E.ExploreConfig(finetune_chunk=10, finetune_max_steps=5)
+    with pytest.raises(ValueError, match="finetune_max_steps"):
+        E.ExploreConfig(finetune_chunk=10, finetune_max_steps=25)
+    assert E.ExploreConfig(finetune_chunk=10, finetune_max_steps=30).finetune_max_steps == 30

@@ -112,6 +112,10 @@ def test_least_explored_neighbor_hand_built():
     assert int(least_explored_neighbor(g, 0, 15.0)) == 4
     # Node 3 has no outgoing edges: fallback to itself.
     assert int(least_explored_neighbor(g, 3, 15.0)) == 3
+    # The paper's V_n holds v itself (E(0, 0) = 0): node 0 and node 4 tie at count 1 and node 0
+    # is nearer; once node 0's count is 2 its neighbour 4 is the frontier again.
+    assert int(G.least_explored_neighbor(g, 0, 15.0, include_self=True)) == 0
+    assert int(G.least_explored_neighbor(increment_count(g, 0), 0, 15.0, include_self=True)) == 4
     g2 = increment_count(g, -1)  # no-op
     np.testing.assert_array_equal(np.asarray(g2.counts), np.asarray(g.counts))
     assert G.check_graph(g) == []

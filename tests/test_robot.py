@@ -222,6 +222,30 @@ def test_topomap_save_load_round_trip_and_overflow(tmp_path):
         TopoMap.load(tmp_path / "map")
 
 
+def test_least_explored_neighbor_matches_the_simulated_agents():
+    # The robot's numpy map and the sim's graph pick the same frontier node (the rule, ties,
+    # the no-neighbour case; with and without v itself) on random maps with many tied counts.
+    from recon_jax import graph as G
+
+    rng = np.random.default_rng(11)
+    for trial in range(40):
+        cap, n = 7, int(rng.integers(1, 8))
+        m = TopoMap(cap, (2, 2, 3))
+        for _ in range(n):
+            m.add_node(np.zeros((2, 2, 3), np.uint8), count=int(rng.integers(1, 4)))
+        m.dist[:n, :n] = rng.choice([0.5, 2.0, 9.0, 30.0], size=(n, n)).astype(np.float32)
+        np.fill_diagonal(m.dist, 0.0)
+        g = G.init_graph(cap, (2, 2, 3)).replace(
+            valid=jnp.asarray(m.mask), counts=jnp.asarray(m.counts),
+            dist=jnp.asarray(np.where(m.mask[:, None] & m.mask[None, :], m.dist, np.inf)),
+        )  # fmt: skip
+        for v in range(n):
+            for with_v in (False, True):
+                expected = int(G.least_explored_neighbor(g, v, 15.0, include_self=with_v))
+                got = m.least_explored_neighbor(v, 15.0, include_self=with_v)
+                assert got == expected, (trial, v, with_v)
+
+
 def test_shortest_path_matches_networkx():
     rng = np.random.default_rng(3)
     for trial in range(20):

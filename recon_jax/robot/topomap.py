@@ -73,10 +73,16 @@ class TopoMap:
         """Valid nodes j with dist[v, j] < radius (v itself included): int indices."""
         return np.flatnonzero(self.mask & (self.dist[v] < radius))
 
-    def least_explored_neighbor(self, v: int, radius: float) -> int:
-        """LeastExploredNeighbor: the neighbour of v with the lowest count; ties go to the nearest
-        (so a fresh node, count 1 at distance 0, is its own frontier)."""
+    def least_explored_neighbor(self, v: int, radius: float, include_self: bool = True) -> int:
+        """LeastExploredNeighbor, as graph.least_explored_neighbor: the node within radius of v
+        with the lowest count; ties go to the nearest, then the lowest index. include_self
+        (default, the paper's V_n): v is a candidate (a fresh node, count 1 at distance 0, is its
+        own frontier); False: v only when it has no neighbour (the simulator's default)."""
         nb = self.neighbors(v, radius)
+        if not include_self:
+            nb = nb[nb != v]
+            if len(nb) == 0:
+                return int(v)
         order = np.lexsort((nb, self.dist[v, nb], self.counts[nb]))
         return int(nb[order[0]])
 
