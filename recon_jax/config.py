@@ -112,7 +112,9 @@ class TrainConfig:
     # "another place in this world is far": measured on 12 explored held-out worlds, the
     # predicted node-to-node distances of the graph ranked with the true distances at Spearman
     # 0.10 (experiments/graph_edges.py, docs/RESULTS.md 1d), so plans were noise. 0 = all
-    # negatives from other files.
+    # negatives from other files. same_file_min_gap also bounds every negative drawn from the
+    # example's own recording timeline (another segment of its file after a collision cut, a
+    # neighbouring _rNN piece, a light twin): nearer frames are redrawn (relabel.session_timeline).
     same_file_negatives: float = 0.0
     same_file_min_gap: int = 40
     same_file_min_m: float = 4.0

@@ -6,10 +6,12 @@ A jitted `nav_cycle` advances all N worlds by one horizon H:
   otherwise replan: ShortestPath(v_t, v_g) over predicted-distance edges (graph.shortest_path).
 - Then up to H control steps. The subgoal is the next node on the path (the goal image itself
   once the path is used up, or when the goal vertex is unreachable). Its latent is the encoder
-  MEAN for p(z | o_t, v.o) (the paper samples; the mean is the less noisy controller) taken when
-  the subgoal is adopted and held fixed. The robot moves on to the next node when d bar to the
-  subgoal < delta1 or after H steps on it, and stops for good when d bar to the goal image <
-  delta1 and the goal is feasible (as in exploration). A time limit ends failures.
+  MEAN for p(z | o_t, v.o) (the paper samples; the mean is the less noisy controller), taken at
+  each cycle's first step (Alg. 2 draws a latent per cycle), when a subgoal is adopted and after
+  the final turn, and held fixed in between (goal_servo: every step). The robot moves on to
+  the next node when d bar to the subgoal < delta1 or after H steps on it, and stops for good
+  when d bar to the goal image < delta1 and the goal is feasible (as in exploration). A time
+  limit ends failures.
 - With ExploreConfig.final_spin, reaching the end of the plan first turns the robot in place
   once (the stop test still runs at every step): the goal photo fixes a heading too.
 `run_episodes` chains exploration and navigation and scores both against the true maps.

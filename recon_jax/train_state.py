@@ -232,7 +232,11 @@ def cached_steps(train_cfg: TrainConfig, mesh: Mesh | None = None):
 def make_eval_step(mesh: Mesh | None = None):
     """Returns jitted `eval_step(state, batch, beta) -> metrics` with BatchNorm in eval mode.
 
-    The latent is the encoder mean (no sampling noise), so validation is deterministic.
+    The latent is the encoder mean (no sampling noise), so validation is deterministic. The
+    objective is Eq. 2 as written, at the full beta, unit action weight, no free nats and the
+    learned variance throughout: a fixed yardstick, so validation values compare across steps
+    and across runs with different warm-ups and weights (the train step's "loss" follows those
+    schedules and is not the same number).
     """
 
     def eval_step(state: TrainState, batch, beta):

@@ -237,6 +237,32 @@ def test_negative_mining_pairs_frames_of_different_segments(data_dir, reference)
     assert 12 <= negatives <= 36  # Binomial(48, 0.5): mean 24, sd 3.5
 
 
+def test_negatives_from_the_examples_own_session_are_far_in_time(data_dir, reference):
+    # Each session is two 14-step pieces (r00, r01), each cut at a collision 3 steps before its
+    # end: usable steps 0-10 and 14-24 on the session's timeline. A negative from the example's
+    # own session must be same_file_min_gap steps away on it; nearer draws are redrawn.
+    def timeline_step(path, t):
+        return 14 * int(Path(path).stem.rsplit("_r", 1)[1]) + t
+
+    holders = {}  # goal frame bytes -> {(session, timeline step)}
+    for path, t, frames, _, session in reference.values():
+        holders.setdefault(frames[t].tobytes(), set()).add((session, timeline_step(path, t)))
+    for gap in (20, 1):
+        tc = TrainConfig(batch_size=8, max_horizon=4, val_fraction=0.3, negative_fraction=0.5,
+                         same_file_min_gap=gap)  # fmt: skip
+        apart = []  # steps between o_t and a goal frame that only o_t's session holds
+        for batch in take(pipeline.build_iterator(data_dir, MC, tc, seed=1), 16):
+            for i in np.flatnonzero(batch["negative"]):
+                path, t, _, _, session = reference[tuple(batch["action"][i].tolist())]
+                there = holders[batch["goal"][i].tobytes()]
+                if all(s == session for s, _ in there):
+                    apart.append(min(abs(st - timeline_step(path, t)) for _, st in there))
+        if gap == 20:
+            assert apart and min(apart) >= 20, apart
+        else:  # without the rule, near frames of the session (the test above is not vacuous)
+            assert any(d < 20 for d in apart), apart
+
+
 def test_same_file_negatives_take_far_frames_of_the_examples_own_file(data_dir, reference):
     tc = TrainConfig(
         batch_size=8, max_horizon=4, val_fraction=0.3, negative_fraction=0.5,

@@ -227,3 +227,27 @@ def test_revisit_goals_are_the_same_place_at_another_time():
     assert relabel.revisit_goal(0, 1, 0, frames[:4], positions, 1.0, 3, 1.0) is None
     assert relabel.revisit_goal(0, 1, 4, frames, None, 1.0, 3, 1.0) is None
     assert relabel.revisit_goal(0, 1, 4, frames, positions, 0.0, 3, 1.0) is None
+
+
+def test_session_timeline_puts_pieces_back_to_back_and_twins_together():
+    paths = [
+        "sunny/jackal_2019-08-02-16-23-30_0_r01.hdf5",
+        "sunny/jackal_2019-08-02-16-23-30_0_r00.hdf5",
+        "dusk/jackal_2019-08-02-16-23-30_0_r00.hdf5",  # light twin of the file above
+        "sunny/jackal_2019-08-02-16-23-30_1_r00.hdf5",  # another chunk: its own timeline
+        "mine/run_a.hdf5",
+        "mine/run_b.hdf5",
+    ]
+    timeline, offset = relabel.session_timeline(paths, [7, 30, 30, 12, 5, 9])
+    assert timeline[0] == timeline[1] == timeline[2]
+    assert len({int(timeline[i]) for i in (0, 3, 4, 5)}) == 4
+    # By hand: r00 holds steps 0-29 of the session, r01 starts at 30; twins at the same offset.
+    assert offset.tolist() == [30, 0, 0, 0, 0, 0]
+    # Another attempt redraws the frame, not the decision: 0 is the first draw.
+    seg_len = np.array([5, 30, 14], np.int64)
+    for d in range(300):
+        first = relabel.negative_goal(3, d, 1, seg_len, 0.4)
+        assert first == relabel.negative_goal(3, d, 1, seg_len, 0.4, attempt=0)
+        again = [relabel.negative_goal(3, d, 1, seg_len, 0.4, attempt=a) for a in range(1, 4)]
+        assert all((g is None) == (first is None) for g in again)
+        assert all(g is None or g[0] != 1 for g in again)

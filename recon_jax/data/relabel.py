@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from recon_jax.data import recon_h5
+
 _M64 = 0xFFFFFFFFFFFFFFFF
 _MASK64 = np.uint64(_M64)
 
@@ -126,12 +128,14 @@ class ScalarRelabeler:
 _NEG_SALT = 0x5EED_0F_4E6A  # separates the negative-mining streams from the goal stream
 
 
-def negative_goal(seed: int, draw: int, seg: int, seg_len, fraction: float):
+def negative_goal(seed: int, draw: int, seg: int, seg_len, fraction: float, attempt: int = 0):
     """(segment, step) of a goal frame from a segment other than `seg`, or None (a positive).
 
     A pure function of (seed, draw), like the positive goal: with probability `fraction` the
     example is a negative; its goal is a uniformly drawn frame of the other segments (a frame
-    index over all frames, skipping seg's own). seg_len: int64 [S] segment lengths.
+    index over all frames, skipping seg's own). seg_len: int64 [S] segment lengths. attempt:
+    another draw of the frame for the same example (the decision stays the same), for callers
+    that reject a frame too near in time (ReconSource, session_timeline).
     """
     if fraction <= 0.0:
         return None
@@ -143,11 +147,48 @@ def negative_goal(seed: int, draw: int, seg: int, seg_len, fraction: float):
     others = int(starts[-1] - seg_len[seg])
     if others <= 0:
         return None
-    k = int(splitmix64(h) % np.uint64(others))
+    k = int(splitmix64(h ^ np.uint64(attempt)) % np.uint64(others))
     if k >= starts[seg]:  # skip the example's own segment
         k += int(seg_len[seg])
     nseg = int(np.searchsorted(starts, k, side="right") - 1)
     return nseg, k - int(starts[nseg])
+
+
+NEGATIVE_TRIES = 8
+
+
+def session_timeline(paths, num_steps) -> tuple[np.ndarray, np.ndarray]:
+    """(timeline int64 [F], offset int64 [F]): files on one timeline and each file's first step on
+    it, so that frames (i, a) and (j, b) with timeline[i] == timeline[j] are
+    |offset[i] + a - offset[j] - b| steps apart at most as far as the names tell.
+
+    The release cuts a session into pieces jackal_<stamp>_<n>_rNN, in order: piece NN starts
+    where the pieces before it end (taken as back to back, the nearest they can be, so a gap
+    computed from it is never too large). Files of one name in several folders (light twins)
+    share a timeline at the same offsets: the same walk. Any other name is a timeline of its own.
+    Negatives drawn from another segment of the same timeline must be far from the example in
+    time: consecutive segments of one file, split at a collision, or the end of piece r00 and
+    the start of r01 are a few steps apart (the same place), not negative_distance.
+    """
+    keys = []
+    for path in paths:
+        m = recon_h5.SESSION_RE.match(Path(path).stem)
+        keys.append(
+            ((m.group(1), m.group(2)), int(m.group(3))) if m else (("", Path(path).stem), 0)
+        )
+    steps_of: dict = {}  # (session key, piece) -> steps (twins hold as many steps)
+    for (key, piece), n in zip(keys, num_steps, strict=True):
+        steps_of.setdefault((key, piece), int(n))
+    start: dict = {}
+    for key in sorted({k for k, _ in keys}):
+        at = 0
+        for piece in sorted(p for k, p in steps_of if k == key):
+            start[(key, piece)] = at
+            at += steps_of[(key, piece)]
+    ids = {key: i for i, key in enumerate(sorted({k for k, _ in keys}))}
+    timeline = np.array([ids[k] for k, _ in keys], np.int64)
+    offset = np.array([start[kp] for kp in keys], np.int64)
+    return timeline, offset
 
 
 _SAME_FILE_SALT = 0x5A3E_F11E

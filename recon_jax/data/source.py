@@ -77,6 +77,9 @@ class ReconSource:
             if self.twin_share > 0
             else [()] * len(self.paths)
         )
+        # Files on one recording timeline (pieces of a session, light twins): negatives drawn
+        # from them must be same_file_min_gap steps away in time (relabel.session_timeline).
+        self.timeline, self.timeline_offset = relabel.session_timeline(self.paths, self.num_steps)
         # Each file's usable steps (inside its segments), for same-file negatives.
         self.file_frames = [
             np.concatenate([np.arange(a, b) for a, b in f.segments]).astype(np.int64) for f in files
@@ -165,11 +168,30 @@ class ReconSource:
                 )
         raise UserError(f"{self.data_dir}: {MAX_SUBSTITUTIONS} undecodable examples in a row")
 
+    def _negative(self, draw: int, seg: int, file_id: int, step: int, min_gap: int):
+        """negative_goal's (segment, step), redrawn while it lies on the example's timeline less
+        than min_gap steps from `step` (the frame after a collision cut is the same place);
+        None when the example is a positive or NEGATIVE_TRIES draws all were that near (it
+        stays a positive)."""
+        for attempt in range(relabel.NEGATIVE_TRIES):
+            neg = relabel.negative_goal(
+                self.seed, draw, seg, self.seg_len, self.negative_fraction, attempt
+            )
+            if neg is None:
+                return None
+            nfile = int(self.seg_file[neg[0]])
+            if self.timeline[nfile] != self.timeline[file_id]:
+                return neg
+            there = self.timeline_offset[nfile] + self.seg_start[neg[0]] + neg[1]
+            if abs(int(there) - int(self.timeline_offset[file_id] + step)) >= min_gap:
+                return neg
+        return None
+
     def _example(self, example_id: int, draw: int):
         seg, t, g = self._relabel(example_id, draw)
         file_id, start = int(self.seg_file[seg]), int(self.seg_start[seg])
-        neg = relabel.negative_goal(self.seed, draw, seg, self.seg_len, self.negative_fraction)
         share, gap, min_m = self.same_file
+        neg = self._negative(draw, seg, file_id, start + t, gap)
         own = None  # a same-file goal step; None keeps the other-file negative (or a positive)
         if neg is not None and relabel.is_same_file_negative(self.seed, draw, share):
             own = relabel.same_file_negative(
