@@ -396,6 +396,25 @@ def test_predict_cli(export_dir, tmp_path, capsys):
     assert rc == 2 and "metadata.json" in err and len(err.splitlines()) == 1
 
 
+def test_predict_decodes_files_as_training_does(tmp_path):
+    # A JPEG larger than the model is decoded at the DCT scale training uses (decode_frame), not
+    # at full size and resized: the pixels are the training pipeline's, bit for bit.
+    from recon_jax.data import recon_h5
+
+    rng = np.random.default_rng(4)
+    x, y = np.meshgrid(np.linspace(0, 9, 320), np.linspace(0, 7, 240))
+    base = np.stack([np.sin(x + y), np.cos(2 * x * y / 9), np.sin(3 * y)], -1) * 90 + 128
+    img = (base + rng.normal(0, 15, base.shape)).clip(0, 255).astype(np.uint8)
+    Image.fromarray(img).save(tmp_path / "frame.jpg", quality=90)
+    raw = np.frombuffer((tmp_path / "frame.jpg").read_bytes(), np.uint8)
+    for hw in ((60, 80), (48, 64)):  # a DCT scale (1/4) exactly, and one resized after it
+        want = recon_h5.decode_frame(raw, hw)
+        got = robot_predict.load_image(str(tmp_path / "frame.jpg"), (hw[1], hw[0]))
+        np.testing.assert_array_equal(got, want)
+        full = prepare_image(robot_predict.load_image(str(tmp_path / "frame.jpg")), hw[1], hw[0])
+        assert np.abs(full.astype(int) - want).max() > 0  # the full decode differs
+
+
 @pytest.mark.slow
 def test_closed_loop_through_simulator(tmp_path):
     """The worlds of `recon explore` -> MJX frames -> shim -> commands -> MJX, Alg. 1 then

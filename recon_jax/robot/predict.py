@@ -18,11 +18,23 @@ from recon_jax.robot import prior
 from recon_jax.robot.runtime import ExportedModel
 
 
-def load_image(path: str) -> np.ndarray:
-    """An image file as uint8 RGB (files with alpha or palette are converted to RGB)."""
+def load_image(path: str, size: tuple[int, int] | None = None) -> np.ndarray:
+    """An image file as uint8 RGB (files with alpha or palette are converted to RGB).
+
+    size: (width, height) to decode at, as training decodes its frames
+    (data.recon_h5.decode_frame): a JPEG is first decoded at the smallest DCT scale that still
+    covers the size (Pillow's draft mode), then resized bilinearly. Decoding at full size and
+    resizing gives other pixels (on a 640x480 JPEG at 160x120, 2.4 levels apart on average,
+    up to 14): the model would see frames unlike those it was trained on.
+    """
     try:
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"), np.uint8)
+            if size is not None:
+                im.draft("RGB", tuple(size))
+            im = im.convert("RGB")
+            if size is not None and im.size != tuple(size):
+                im = im.resize(tuple(size), Image.BILINEAR)
+            return np.asarray(im, np.uint8)
     except FileNotFoundError:
         raise ValueError(f"{path}: image file not found") from None
     except (UnidentifiedImageError, OSError) as e:
@@ -51,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         model = ExportedModel(args.export, threads=args.threads)
-        out = predict(model, load_image(args.obs), load_image(args.goal))
+        size = (model.width, model.height)
+        out = predict(model, load_image(args.obs, size), load_image(args.goal, size))
     except (ValueError, FileNotFoundError) as e:
         sys.stderr.write(f"recon_jax.robot.predict: error: {e}\n")
         return 2
