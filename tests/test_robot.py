@@ -399,7 +399,9 @@ def test_predict_cli(export_dir, tmp_path, capsys):
 def test_predict_decodes_files_as_training_does(tmp_path):
     # A JPEG larger than the model is decoded at the DCT scale training uses (decode_frame), not
     # at full size and resized: the pixels are the training pipeline's, bit for bit.
+    from recon_jax.commands.predict import load_image as cli_load_image
     from recon_jax.data import recon_h5
+    from recon_jax.errors import UserError
 
     rng = np.random.default_rng(4)
     x, y = np.meshgrid(np.linspace(0, 9, 320), np.linspace(0, 7, 240))
@@ -413,6 +415,13 @@ def test_predict_decodes_files_as_training_does(tmp_path):
         np.testing.assert_array_equal(got, want)
         full = prepare_image(robot_predict.load_image(str(tmp_path / "frame.jpg")), hw[1], hw[0])
         assert np.abs(full.astype(int) - want).max() > 0  # the full decode differs
+        # The camera's JPEG bytes (a CompressedImage) and `recon predict` decode the same way.
+        np.testing.assert_array_equal(prepare_image(raw.tobytes(), hw[1], hw[0]), want)
+        np.testing.assert_array_equal(cli_load_image(tmp_path / "frame.jpg", hw[1], hw[0]), want)
+    with pytest.raises(ValueError, match="bytes are not a readable image"):
+        prepare_image(b"not a jpeg", 64, 48)
+    with pytest.raises(UserError, match="nothing.png: image file not found"):
+        cli_load_image(tmp_path / "nothing.png", 64, 48)
 
 
 @pytest.mark.slow

@@ -1,8 +1,8 @@
 """`recon predict`: distance and action from an observation to a goal image, with a checkpoint.
 
-Both images are resized to the model resolution (Pillow, bilinear). The latent is the encoder
-mean, so the output is deterministic; prior_logpdf is log r(z) of that mean (the feasibility score
-of the exploration algorithm).
+Both images are decoded at the model resolution as training decodes its frames. The latent is
+the encoder mean, so the output is deterministic; prior_logpdf is log r(z) of that mean (the
+feasibility score of the exploration algorithm).
 """
 
 from __future__ import annotations
@@ -20,22 +20,16 @@ def add_parser(subparsers):
 
 
 def load_image(path, width: int, height: int):
-    """PNG/JPEG -> uint8 [height, width, 3] (RGB, bilinear resize); UserError if unreadable."""
-    import numpy as np
-    from PIL import Image, UnidentifiedImageError
-
+    """PNG/JPEG -> uint8 [height, width, 3] RGB, decoded as training decodes its frames (a JPEG at
+    the smallest DCT scale that covers the size, then bilinear: robot.predict.load_image, the
+    pixels of data.recon_h5.decode_frame); UserError if unreadable."""
     from recon_jax.errors import UserError
+    from recon_jax.robot.predict import load_image as load_like_training
 
     try:
-        with Image.open(path) as im:
-            im = im.convert("RGB")
-            if im.size != (width, height):
-                im = im.resize((width, height), Image.Resampling.BILINEAR)
-            return np.asarray(im, dtype=np.uint8)
-    except FileNotFoundError:
-        raise UserError(f"{path}: image not found") from None
-    except (UnidentifiedImageError, OSError, ValueError) as e:
-        raise UserError(f"{path}: not a readable image ({type(e).__name__})") from None
+        return load_like_training(str(path), (width, height))
+    except ValueError as e:  # robot.predict's one-line error names the file
+        raise UserError(str(e)) from None
 
 
 _FORWARD: dict = {}

@@ -10,7 +10,7 @@ Nothing here may import another recon_jax module except recon_jax.robot.* (tests
 """
 
 from recon_jax.robot.navigator import Navigator
-from recon_jax.robot.runtime import ExportedModel, prepare_image
+from recon_jax.robot.runtime import ExportedModel, decode_image, prepare_image
 from recon_jax.robot.topomap import TopoMap
 
-__all__ = ["ExportedModel", "Navigator", "TopoMap", "prepare_image"]
+__all__ = ["ExportedModel", "Navigator", "TopoMap", "decode_image", "prepare_image"]

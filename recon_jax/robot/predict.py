@@ -12,32 +12,20 @@ import json
 import sys
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import UnidentifiedImageError
 
 from recon_jax.robot import prior
-from recon_jax.robot.runtime import ExportedModel
+from recon_jax.robot.runtime import ExportedModel, decode_image
 
 
 def load_image(path: str, size: tuple[int, int] | None = None) -> np.ndarray:
-    """An image file as uint8 RGB (files with alpha or palette are converted to RGB).
-
-    size: (width, height) to decode at, as training decodes its frames
-    (data.recon_h5.decode_frame): a JPEG is first decoded at the smallest DCT scale that still
-    covers the size (Pillow's draft mode), then resized bilinearly. Decoding at full size and
-    resizing gives other pixels (on a 640x480 JPEG at 160x120, 2.4 levels apart on average,
-    up to 14): the model would see frames unlike those it was trained on.
-    """
+    """An image file as uint8 RGB, at size = (width, height) if given, decoded as training
+    decodes its frames (runtime.decode_image); ValueError naming the file if unreadable."""
     try:
-        with Image.open(path) as im:
-            if size is not None:
-                im.draft("RGB", tuple(size))
-            im = im.convert("RGB")
-            if size is not None and im.size != tuple(size):
-                im = im.resize(tuple(size), Image.BILINEAR)
-            return np.asarray(im, np.uint8)
+        return decode_image(path, size)
     except FileNotFoundError:
         raise ValueError(f"{path}: image file not found") from None
-    except (UnidentifiedImageError, OSError) as e:
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
         raise ValueError(f"{path}: not a readable image ({e})") from None
 
 

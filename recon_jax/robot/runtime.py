@@ -1,11 +1,13 @@
 """Loads an export directory (recon_jax.export) and runs its ONNX graphs with onnxruntime.
 
-Images go in as uint8 RGB [H, W, 3] of any size (or PIL RGB images); they are resized with Pillow
-(bilinear) to the export resolution. Normalisation to [-1, 1] happens inside the graphs.
+Images go in as uint8 RGB [H, W, 3] of any size, PIL RGB images, or JPEG/PNG bytes; they are
+brought to the export resolution with Pillow (bytes decoded as training decodes, prepare_image).
+Normalisation to [-1, 1] happens inside the graphs.
 """
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -18,12 +20,40 @@ FORMAT = "recon_jax-export"
 FORMAT_VERSION = 1
 
 
-def prepare_image(image, width: int, height: int) -> np.ndarray:
-    """uint8 RGB array [h, w, 3] or PIL RGB image -> uint8 [height, width, 3].
+def decode_image(source, size: tuple[int, int] | None = None) -> np.ndarray:
+    """An encoded image (a file path, or bytes such as a ROS CompressedImage's data) -> uint8
+    RGB [H, W, 3] (alpha or palette converted), at size = (width, height) if given.
 
-    Raises ValueError (one line) for anything else: wrong rank, not 3 channels, not uint8,
-    a PIL image whose mode is not RGB.
+    Decoded as training decodes its frames (data.recon_h5.decode_frame): a JPEG at the smallest
+    DCT scale that still covers the size (Pillow's draft mode), then a bilinear resize. A full
+    decode resized to the model's size gives other pixels (on a 640x480 JPEG at 160x120, 2.4
+    levels apart on average, up to 14): frames unlike those the model was trained on. Raises
+    OSError / PIL.UnidentifiedImageError on bytes that are not an image.
     """
+    fp = io.BytesIO(bytes(source)) if isinstance(source, (bytes, bytearray, memoryview)) else source
+    with Image.open(fp) as im:
+        if size is not None:
+            im.draft("RGB", tuple(size))
+        im = im.convert("RGB")
+        if size is not None and im.size != tuple(size):
+            im = im.resize(tuple(size), Image.BILINEAR)
+        return np.asarray(im, np.uint8)
+
+
+def prepare_image(image, width: int, height: int) -> np.ndarray:
+    """uint8 RGB array [h, w, 3], PIL RGB image, or encoded bytes (JPEG/PNG, decoded as
+    training decodes: decode_image) -> uint8 [height, width, 3].
+
+    An array from a camera is resized with Pillow's bilinear filter; where the camera gives
+    JPEG (a CompressedImage), pass the bytes: the pixels then match training's exactly.
+    Raises ValueError (one line) for anything else: wrong rank, not 3 channels, not uint8,
+    a PIL image whose mode is not RGB, bytes that are not an image.
+    """
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        try:
+            return decode_image(image, (width, height))
+        except (OSError, ValueError, SyntaxError) as e:  # PIL's UnidentifiedImageError: OSError
+            raise ValueError(f"image: bytes are not a readable image ({e})") from None
     if isinstance(image, Image.Image):
         if image.mode != "RGB":
             raise ValueError(f"image: PIL mode {image.mode!r} is not RGB (convert('RGB') it first)")
