@@ -33,8 +33,10 @@ from recon_jax.metrics import bootstrap_ci  # noqa: E402  (also imported from he
 # Maps handed to the methods for T* and coverage: 0.5 m cells (T* on the whole 100 m map costs
 # ~0.35 s per world instead of ~1.9 s at 0.25 m; the lattice planner's T* differs by < 1%).
 MAP_RESOLUTION_M = 0.5
-METRICS = ("exploration_time_s", "navigation_time_s", "sct", "success", "explore_success",
-           "found_within_20min")  # fmt: skip
+# *_goal_time_s: the time to reach the goal, a failure counting as the time limit (the paper's
+# time columns; metrics.episode_metrics); *_time_s: how long each run took, false stops included
+METRICS = ("exploration_time_s", "navigation_time_s", "explore_goal_time_s", "nav_goal_time_s",
+           "sct", "success", "explore_success", "found_within_20min")  # fmt: skip
 # Issue 4's target: goals found while exploring within 20 simulated minutes.
 TARGET_S = 20 * 60.0
 

@@ -218,7 +218,8 @@ def write_table_outputs(
              f"{len(distances)} goal distances ({', '.join(f'{d:g}' for d in distances)} m), "
              f"95% bootstrap CIs in brackets, paper numbers from the RECON paper. "
              f"{device_note(devices)}", "",
-             "Found: exploration reached the goal; Success: navigation reached it again.", "",
+             "Found: exploration reached the goal; Success: navigation reached it again. "
+             "Times: to reach the goal, a failure counting as the time limit.", "",
              "| Method | n | Found | Success | Expl. time | Expl. (paper) | Nav. time "
              "| Nav. (paper) | SCT | SCT (paper) |",
              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -228,17 +229,18 @@ def write_table_outputs(
         lines.append(
             f"| {m} | {s['n']} | {fmt_ci(s['explore_success'], 'frac')} | "
             f"{fmt_ci(s['success'], 'frac')} | "
-            f"{fmt_ci(s['exploration_time_s'], 'time')} | {pe} | "
-            f"{fmt_ci(s['navigation_time_s'], 'time')} | {pn} | {fmt_ci(s['sct'], 'frac')} | {ps} |"
+            f"{fmt_ci(s['explore_goal_time_s'], 'time')} | {pe} | "
+            f"{fmt_ci(s['nav_goal_time_s'], 'time')} | {pn} | {fmt_ci(s['sct'], 'frac')} | {ps} |"
         )
     lines += ["", "Per goal distance: found while exploring / found within 20 simulated minutes "
-              "/ navigation success / mean exploration time (mm:ss):", "",
+              "/ navigation success / mean time to find the goal (mm:ss, a failure at the "
+              "limit):", "",
               "| Method | " + " | ".join(f"{d:g} m" for d in distances) + " |",
               "|---|" + "---|" * len(distances)]  # fmt: skip
     for m in methods:
         cells = [" / ".join([*(f"{by_dist[m][f'{d:g}'][k]['mean']:.2f}" for k in
                                 ("explore_success", "found_within_20min", "success")),
-                              mmss(by_dist[m][f"{d:g}"]["exploration_time_s"]["mean"])])
+                              mmss(by_dist[m][f"{d:g}"]["explore_goal_time_s"]["mean"])])
                  for d in distances]  # fmt: skip
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     for m, why in skipped.items():

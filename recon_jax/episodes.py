@@ -147,8 +147,9 @@ def build_episodes(
     return Episodes(spec, worlds, env, occ, np.asarray(origin, np.float64), res)
 
 
-def t_star_windowed(cfg: E.ExploreConfig, occ_map, start, goal, margin_m=T_STAR_MARGIN_M):
-    """T* (s) on the window of the true map spanning start, goal and margin_m around them."""
+def _map_window(occ_map, start, goal, margin_m):
+    """(window map, whether it is cut from the map): the true map's cells spanning start and
+    goal with margin_m around them."""
     occ, origin, res = occ_map
     occ = np.asarray(occ)
     lo = np.minimum(start[:2], goal[:2]) - margin_m
@@ -157,13 +158,31 @@ def t_star_windowed(cfg: E.ExploreConfig, occ_map, start, goal, margin_m=T_STAR_
     j1 = min(occ.shape[1], int(math.ceil((hi[0] - origin[0]) / res)))
     i1 = min(occ.shape[0], int(math.ceil((hi[1] - origin[1]) / res)))
     window = (occ[i0:i1, j0:j1], (origin[0] + j0 * res, origin[1] + i0 * res), res)
-    t, border = N.world_t_star(cfg, window, start, goal, return_border=True)
-    # The window's T* is the map's unless its path runs along the window's edge (a faster one
-    # may leave it) or there is none inside it: then plan on the whole map.
-    cut_short = j0 > 0 or i0 > 0 or j1 < occ.shape[1] or i1 < occ.shape[0]
-    if math.isfinite(t) and not (border and cut_short):
+    return window, (j0 > 0 or i0 > 0 or j1 < occ.shape[1] or i1 < occ.shape[0])
+
+
+def t_star_windowed(cfg: E.ExploreConfig, occ_map, start, goal, margin_m=T_STAR_MARGIN_M):
+    """T* (s) of the true map, planned on the window spanning start, goal and a margin.
+
+    Exact, not a heuristic: every point outside the window is at least margin_m from the
+    segment start-goal (d long), so a path that leaves it is at least 2 * hypot(d / 2, margin_m)
+    long and takes at least that over max_linear seconds. A window plan no slower than that is
+    the map's T*. Otherwise the window's time t is still an upper bound on T*, and one more plan
+    on a window whose margin makes the bound t holds every faster path. No path inside the
+    window (a wall with its gap outside): the whole map.
+    """
+    v = float(cfg.max_linear)
+    d = float(np.hypot(*(np.asarray(goal[:2], float) - np.asarray(start[:2], float))))
+    window, cut_short = _map_window(occ_map, start, goal, margin_m)
+    t = N.world_t_star(cfg, window, start, goal)
+    if not math.isfinite(t):
+        return N.world_t_star(cfg, occ_map, start, goal)
+    if not cut_short or t * v <= 2.0 * math.hypot(d / 2.0, margin_m):
         return t
-    return N.world_t_star(cfg, occ_map, start, goal)
+    wide = math.sqrt(max((t * v / 2.0) ** 2 - (d / 2.0) ** 2, 0.0)) + occ_map[2]
+    return N.world_t_star(
+        cfg, _map_window(occ_map, start, goal, max(wide, margin_m))[0], start, goal
+    )
 
 
 def t_stars(ep: Episodes, cfg: E.ExploreConfig) -> list[float]:

@@ -172,12 +172,16 @@ def episode_metrics(
     Success is a stop inside the radius: a run the time limit ends is a failure wherever it
     is (the issue: "the agent stops when it believes it is at the goal ... a time limit ends
     failures"), so driving through the goal's radius as time runs out does not count.
+    time_s: how long the run took (to its stop or the limit); goal_time_s: the time to reach
+    the goal, i.e. time_s on success and the time limit on failure (a run that stopped early
+    somewhere else did not reach the goal sooner): what the paper's time columns average.
     """
     if stopped is None:
         stopped = int(steps) < int(time_limit_steps)
     ok = bool(stopped) and is_success(np.asarray(positions)[-1], goal_xy, success_radius)
     c = min(int(steps), int(time_limit_steps)) * float(dt)
-    return {"success": ok, "time_s": c, "sct": sct(ok, c, t_star_s)}
+    goal_time = c if ok else int(time_limit_steps) * float(dt)
+    return {"success": ok, "time_s": c, "goal_time_s": goal_time, "sct": sct(ok, c, t_star_s)}
 
 
 def bootstrap_ci(values, *, stat=None, n_boot: int = 10_000, level: float = 0.95, seed: int = 0):

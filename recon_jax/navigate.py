@@ -316,7 +316,8 @@ def navigation_result(cfg: E.ExploreConfig, nav: NavRun, i, start_pose, goal_pos
         t_star_s=t_star,
         stopped=bool(nav.stopped[i]),
     )
-    return {"success": bool(m["success"]), "navigation_time_s": m["time_s"], "sct": m["sct"]}
+    return {"success": bool(m["success"]), "navigation_time_s": m["time_s"],
+            "nav_goal_time_s": m["goal_time_s"], "sct": m["sct"]}  # fmt: skip
 
 
 def episode_result(
@@ -359,6 +360,7 @@ def episode_result(
         **navigation_result(cfg, nav, i, start_pose, goal_pose, t_star),
         "explore_success": bool(me["success"]),
         "exploration_time_s": me["time_s"],
+        "explore_goal_time_s": me["goal_time_s"],
         "explore_sct": me["sct"],
         "believed_at_goal": bool(ex.stopped[i]),
         **metrics.closest_approach(ex.trajectories[i], goal_pose[:2], cfg.dt),

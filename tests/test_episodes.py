@@ -152,30 +152,34 @@ def test_t_star_window_falls_back_to_the_full_map():
     assert t > (2 * math.hypot(3.0, 14.4) - 3.0) / 1.0  # had to detour through the gap
 
 
-def test_t_star_window_path_along_its_edge_is_replanned_on_the_full_map(monkeypatch):
+def test_t_star_window_is_exact_past_its_bound(monkeypatch):
     # A wall across the window whose only gap is in the window's first row (y in [3, 3.25)):
-    # the window's fastest path runs along its edge, where a faster one might leave it, so the
-    # whole map is planned too (one full-map call); a path inside the window is not.
+    # the window's path detours to its edge and is slower than a path that leaves the window
+    # could be (2 * hypot(3, 2) = 7.2 m at 1 m/s), so a second, wider window is planned; it
+    # holds every faster path, and its T* is the whole map's.
     occ = np.zeros((80, 80), bool)  # 20 m x 20 m at 0.25 m, origin (-10, -10)
     occ[:, 40] = True
     occ[52, 40] = False  # the window spans rows 52 ... (y >= 3.0 with margin 2 around y = 5)
+    occ[20, 40] = False  # a second gap outside the first window (y = -5): not faster
     cfg = N.E.ExploreConfig(max_linear=1.0, max_angular=1.0)
     m = (occ, (-10.0, -10.0), 0.25)
     start, goal = np.array([-3.0, 5.0, 0.0]), np.array([3.0, 5.0, 0.0])
-    calls, full_map = [], N.world_t_star
+    planned, plan = [], N.world_t_star
 
-    def counted(*a, **k):  # counts full-map plans (the window's asks for its border flag)
-        if not k.get("return_border"):
-            calls.append(1)
-        return full_map(*a, **k)
+    def counted(cfg, occ_map, *a, **k):  # the shape of every map planned on
+        planned.append(np.asarray(occ_map[0]).shape)
+        return plan(cfg, occ_map, *a, **k)
 
     monkeypatch.setattr(N, "world_t_star", counted)
     t = episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
-    assert calls == [1] and t == pytest.approx(full_map(cfg, m, start, goal))
-    calls.clear()
-    occ[52:60, 40] = False  # a wide gap inside the window: its plan stands
-    episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
-    assert calls == []
+    assert t == pytest.approx(plan(cfg, m, start, goal)) and t > 7.2
+    assert len(planned) == 2 and (80, 80) not in planned  # two windows, never the whole map
+    assert planned[1][0] > planned[0][0]
+    planned.clear()
+    occ[52:60, 40] = False  # a wide gap inside the window: its plan is within the bound
+    t = episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
+    assert len(planned) == 1 and t <= 2 * math.hypot(3.0, 2.0)
+    assert t == pytest.approx(plan(cfg, m, start, goal))
 
 
 def test_json_ready_splits_scalars_and_arrays():

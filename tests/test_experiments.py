@@ -163,7 +163,8 @@ def test_table1_mixed_distances_share_chunks(ckpt, tmp_path, monkeypatch):
     def fake_recon(env, agent, cfg, key, starts, goals, maps, *, params=None, options=None):
         seen.append((options["worlds"], np.hypot(*(goals[:, :2] - starts[:, :2]).T)))
         return [{"method": "recon", "world": w, "family": f, "exploration_time_s": 60.0 * w,
-                 "navigation_time_s": 1.0, "sct": 0.0, "success": False,
+                 "explore_goal_time_s": 60.0 * w if w < 3 else 1500.0,
+                 "navigation_time_s": 1.0, "nav_goal_time_s": 300.0, "sct": 0.0, "success": False,
                  "explore_success": w < 3, "goal_distance_m": 0.0}
                 for w, f in zip(options["worlds"], options["families"], strict=True)]  # fmt: skip
 
@@ -184,7 +185,8 @@ def test_table1_mixed_distances_share_chunks(ckpt, tmp_path, monkeypatch):
     by = res["by_distance"]["recon"]
     assert by["10"]["explore_success"]["mean"] == 1.0 and by["14"]["explore_success"]["mean"] == 0.5
     assert res["summary"]["recon"]["found_within_20min"]["mean"] == 0.75
-    assert "| recon | 1.00 / 1.00 / 0.00 / 01:00 | 0.50 / 0.50 / 0.00 / 02:00 |" in (
+    # 14 m: world 1 found in 1 minute, world 3 not found: it counts the 25-minute limit
+    assert "| recon | 1.00 / 1.00 / 0.00 / 01:00 | 0.50 / 0.50 / 0.00 / 13:00 |" in (
         out / "table1.md").read_text()  # fmt: skip
     seen.clear()  # a rerun reads both chunks back
     assert table1.main(argv) == 0 and seen == []

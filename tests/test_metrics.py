@@ -147,11 +147,16 @@ def test_episode_metrics_success_and_failure():
     ok = metrics.episode_metrics(
         positions=pos, goal_xy=(5.0, 0.0), steps=20, dt=0.25, time_limit_steps=100, t_star_s=4.0
     )
-    assert ok == {"success": True, "time_s": 5.0, "sct": pytest.approx(0.8)}
+    assert ok == {"success": True, "time_s": 5.0, "goal_time_s": 5.0, "sct": pytest.approx(0.8)}
     fail = metrics.episode_metrics(
         positions=pos, goal_xy=(9.0, 0.0), steps=500, dt=0.25, time_limit_steps=100, t_star_s=4.0
     )
-    assert fail == {"success": False, "time_s": 25.0, "sct": 0.0}
+    assert fail == {"success": False, "time_s": 25.0, "goal_time_s": 25.0, "sct": 0.0}
+    # A false stop after 5 s: it took 5 s, and did not reach the goal within the limit's 25 s.
+    false_stop = metrics.episode_metrics(
+        positions=pos, goal_xy=(9.0, 0.0), steps=20, dt=0.25, time_limit_steps=100, t_star_s=4.0
+    )
+    assert false_stop == {"success": False, "time_s": 5.0, "goal_time_s": 25.0, "sct": 0.0}
     # Inside the radius when the time limit ends the run: a failure (it never stopped).
     late = dict(positions=pos, goal_xy=(4.5, 0.0), dt=0.25, time_limit_steps=100, t_star_s=4.0)
     assert not metrics.episode_metrics(steps=100, **late)["success"]

@@ -54,13 +54,15 @@ def test_resume_file_round_trip_and_bad_input(tmp_path):
 
 
 def test_mean_and_plot(tmp_path):
+    # the second run stopped after 30 s of a 60 s limit, not at the goal
     rows = [{"success": True, "sct": 0.5, "exploration_time_s": 10.0, "navigation_time_s": 2.0,
-             "explore_success": True},
+             "explore_goal_time_s": 10.0, "explore_success": True},
             {"success": False, "sct": 0.0, "exploration_time_s": 30.0, "navigation_time_s": 4.0,
-             "explore_success": False}]  # fmt: skip
+             "explore_goal_time_s": 60.0, "explore_success": False}]  # fmt: skip
     m = S.mean_row(rows)
     assert m == {"success": 0.5, "sct": 0.25, "exploration_time_s": 20.0,
-                 "navigation_time_s": 3.0, "explore_success": 0.5}  # fmt: skip
+                 "navigation_time_s": 3.0, "explore_goal_time_s": 35.0,
+                 "explore_success": 0.5}  # fmt: skip
     # Two swept settings, one of them with an infinite value (stored as null); the points have
     # no stop_confirm_steps (written before it existed): its default, 1, is assumed.
     grid = {"delta1": [2.0, 4.0], "delta2": [15.0], "eps": [0.01],
@@ -81,7 +83,8 @@ def test_table_counts_episode_ends_and_plot_draws_intervals(tmp_path):
     def row(found, believed, close, success):
         return {"explore_success": found, "believed_at_goal": believed or found,
                 "closest_approach_m": close, "success": success, "sct": 0.5 * success,
-                "exploration_time_s": 60.0, "navigation_time_s": 10.0}  # fmt: skip
+                "exploration_time_s": 60.0, "navigation_time_s": 10.0,
+                "explore_goal_time_s": 30.0 if found else 60.0}  # fmt: skip
 
     # delta2 = 5: found, false stop, passed (0.8 m, drove on), near (2 m), far (9 m)
     a = [row(True, False, 0.2, True), row(False, True, 7.0, False), row(False, False, 0.8, False),
@@ -101,7 +104,8 @@ def test_table_counts_episode_ends_and_plot_draws_intervals(tmp_path):
     assert md[0] == ("| method | delta2 | eps | n | found | false stop | passed | near | far | "
                      "nav. success | SCT | expl. time (s) |")  # fmt: skip
     assert len(md) == 2 + 4
-    assert md[2] == "| recon | 5 | 0.001 | 5 | 1 | 1 | 1 | 1 | 1 | 2/5 | 0.200 | 60.0 |"
+    # expl. time: found in 30 s once, the others at the 60 s limit: (30 + 4 * 60) / 5
+    assert md[2] == "| recon | 5 | 0.001 | 5 | 1 | 1 | 1 | 1 | 1 | 2/5 | 0.200 | 54.0 |"
     assert md[5] == "| recon | 30 | 0.1 | 5 | 0 | 0 | 0 | 0 | 5 | 0/5 | 0.000 | 60.0 |"
     lo, hi = S._ci95([0.0, 1.0] * 50)
     assert lo < 0.5 < hi and hi - lo < 0.3

@@ -36,6 +36,8 @@ RESULT_KEYS = (
     "explore_success",
     "exploration_time_s",
     "navigation_time_s",
+    "explore_goal_time_s",
+    "nav_goal_time_s",
     "sct",
     "explore_sct",
     "believed_at_goal",
@@ -117,6 +119,8 @@ def score_episodes(
     believed: [N] bool, exploration ended because the agent believed it was at the goal
     (default: it stopped before the limit).
     """
+    from recon_jax import episodes  # episodes -> navigate -> explore: imported when used
+
     start_poses = np.asarray(start_poses, np.float32)
     goal_poses = np.asarray(goal_poses, np.float32)
     limit_ex, limit_nav = explore_limit_steps(cfg), nav_limit_steps(cfg)
@@ -126,15 +130,8 @@ def score_episodes(
     for i in range(len(start_poses)):
         occ, origin, res = maps[i]
         occ = np.asarray(occ)
-        t_star = metrics.t_star(
-            occ,
-            origin,
-            res,
-            start_poses[i],
-            goal_poses[i, :2],
-            v_max=cfg.max_linear,
-            w_max=cfg.max_angular,
-        )
+        # The same T* as RECON's episodes (exact, planned on a window of the map: cheaper)
+        t_star = episodes.t_star_windowed(cfg, (occ, origin, res), start_poses[i], goal_poses[i])
         common = {"goal_xy": goal_poses[i, :2], "dt": cfg.dt, "t_star_s": t_star}
         me = metrics.episode_metrics(
             positions=explore_traj[i],
@@ -157,6 +154,8 @@ def score_episodes(
                 "explore_success": bool(me["success"]),
                 "exploration_time_s": me["time_s"],
                 "navigation_time_s": mn["time_s"],
+                "explore_goal_time_s": me["goal_time_s"],
+                "nav_goal_time_s": mn["goal_time_s"],
                 "sct": mn["sct"],
                 "explore_sct": me["sct"],
                 "believed_at_goal": bool(believed[i]),

@@ -173,10 +173,12 @@ def print_table(rows, title, *, explore=True, limit=64) -> None:
     if explore:
         # found: stopped at the goal while exploring; closest: how near exploration came to it
         cols += [("explore_success", "found", "{}"),
-                 ("exploration_time_s", "explore (s)", "{:.1f}"),
+                 ("explore_goal_time_s", "explore (s)", "{:.1f}"),
                  ("closest_approach_m", "closest (m)", "{:.1f}"),
                  ("graph_nodes", "nodes", "{}")]  # fmt: skip
-    cols += [("navigation_time_s", "navigate (s)", "{:.1f}"), ("sct", "SCT", "{:.2f}"),
+    # Times to reach the goal: a failure shows (and averages as) the time limit, so a false stop
+    # does not look fast; results.json keeps each run's own length in *_time_s.
+    cols += [("nav_goal_time_s", "navigate (s)", "{:.1f}"), ("sct", "SCT", "{:.2f}"),
              ("t_star_s", "T* (s)", "{:.1f}")]  # fmt: skip
     if explore and all("explore_success" in r for r in rows):  # metrics.episode_end
         cols.insert(5, ("end", "ended", "{}"))

@@ -85,6 +85,8 @@ METRICS = (
     "sct",
     "exploration_time_s",
     "navigation_time_s",
+    "explore_goal_time_s",
+    "nav_goal_time_s",
     "explore_success",
     "closest_approach_m",
 )
@@ -175,6 +177,8 @@ def table(data: dict, grid: dict) -> str:
     from recon_jax.metrics import EPISODE_ENDS, episode_end
 
     swept = swept_keys(grid)
+    # expl. time: the mean time to find the goal, a failure counting as the time limit (a
+    # false stop does not find the goal sooner)
     head = ["method", *swept, "n", *EPISODE_ENDS, "nav. success", "SCT", "expl. time (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in sorted(data["points"].values(),
@@ -186,9 +190,15 @@ def table(data: dict, grid: dict) -> str:
         cells = [p["method"], *(f"{_setting(p, k):g}" for k in swept), str(len(rows)),
                  *(str(ends.count(e)) for e in EPISODE_ENDS),
                  f"{sum(bool(r['success']) for r in rows)}/{len(rows)}",
-                 f"{p['mean']['sct']:.3f}", f"{p['mean']['exploration_time_s']:.1f}"]  # fmt: skip
+                 f"{p['mean']['sct']:.3f}", f"{_goal_time(p['mean']):.1f}"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _goal_time(mean: dict) -> float:
+    """A point's mean time to find the goal while exploring (failures at the time limit:
+    metrics.episode_metrics' goal_time_s); NaN for points saved before it was recorded."""
+    return float(mean.get("explore_goal_time_s", float("nan")))
 
 
 def _ci95(values: list[float]) -> tuple[float, float]:
@@ -209,9 +219,13 @@ def plot(data: dict, grid: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     swept = swept_keys(grid)
-    shown = ("explore_success", "success", "sct", "exploration_time_s")
-    fig, axes = plt.subplots(len(shown), len(swept), figsize=(4 * len(swept), 11), squeeze=False)
     pts = list(data["points"].values())
+    # the time to find the goal (failures at the limit); points of a sweep.json written before
+    # it was recorded have only each run's own length
+    timed = all("explore_goal_time_s" in p["mean"] for p in pts)
+    shown = ("explore_success", "success", "sct",
+             "explore_goal_time_s" if timed else "exploration_time_s")  # fmt: skip
+    fig, axes = plt.subplots(len(shown), len(swept), figsize=(4 * len(swept), 11), squeeze=False)
     for j, k in enumerate(swept):
         for method in sorted({p["method"] for p in pts}):
             mine = sorted((p for p in pts if p["method"] == method), key=lambda p: _setting(p, k))
