@@ -254,7 +254,9 @@ def subgoal_navigate(
         if ext is not None:
             action = jnp.where(ext[1][:, None], ext_t, action)
         if cfg.stop_every_step:  # the look-around: its turn needs the per-step stop test
-            look = jnp.where(alive & (look == 0) & (d_goal < p.look_trigger_steps), turn_len, look)
+            # look_trigger_steps 0 is off: d_goal is a linear head's output and can be < 0
+            trigger = (p.look_trigger_steps > 0) & (d_goal < p.look_trigger_steps)
+            look = jnp.where(alive & (look == 0) & trigger, turn_len, look)
             action = jnp.where((look > 0)[:, None], turn, action)
             # turning: count down, then the cool-down (negative) counts up to 0 (ready).
             after = jnp.where(look == 1, -cfg.look_cooldown, look - 1)

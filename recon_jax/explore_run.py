@@ -98,7 +98,8 @@ class ExploreRun:
     steps: np.ndarray  # [N] control steps until the agent stopped (or the time limit)
     stopped: np.ndarray  # [N] bool: the agent believed it reached the goal
     cycles: int
-    finetune_losses: list
+    finetune_losses: list  # Eq. 2 after each jitted chunk of finetune_chunk steps
+    finetune_rounds: int = 0  # fine-tuning rounds (each of one or more chunks)
 
 
 def run_exploration(
@@ -141,7 +142,7 @@ def run_exploration(
             negative_min_gap=cfg.finetune_negative_min_gap,
         )
     pieces = [[np.asarray(start_poses[i])[None]] for i in range(obs.shape[0])]
-    losses, c = [], 0
+    losses, c, finetuned = [], 0, 0
     was_done = np.zeros(len(pieces), bool)
     for c in range(1, cfg.max_cycles + 1):
         s, out = step_fn(agent, p, s)
@@ -160,6 +161,7 @@ def run_exploration(
             needed = math.ceil(cfg.finetune_epochs * n_samples / cfg.finetune_batch)
             cap = cfg.finetune_max_steps // cfg.finetune_chunk  # whole chunks (ExploreConfig)
             rounds = min(math.ceil(needed / cfg.finetune_chunk), cap)
+            finetuned += bool(n_samples)
             for _ in range(max(1, rounds) if n_samples else 0):
                 k_ft, k = jax.random.split(k_ft)
                 agent, opt_state, loss = ft(agent, opt_state, s.buffer, k, jnp.float32(cfg.beta))
@@ -174,4 +176,5 @@ def run_exploration(
         stopped=np.asarray(s.done),
         cycles=c,
         finetune_losses=losses,
+        finetune_rounds=finetuned,
     )

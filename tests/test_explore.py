@@ -253,6 +253,8 @@ def test_untrained_model_with_finetuning_is_sane():
     occ = env.occupancy()
     results, ex, nav = N.run_episodes(env, agent, cfg, jax.random.key(2), starts, goals, [occ] * 2)
     assert ex.finetune_losses and all(np.isfinite(ex.finetune_losses))
+    # a round is one chunk here (finetune_max_steps = finetune_chunk), at most one per cycle
+    assert ex.finetune_rounds == len(ex.finetune_losses) and 1 <= ex.finetune_rounds <= ex.cycles
     # Fine-tuning changed the shared weights.
     moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), ex.agent.params, agent.params)
     assert max(jax.tree.leaves(moved)) > 0
@@ -804,6 +806,31 @@ def test_look_around_turns_in_place_until_the_goal_is_recognised():
     turns = np.round(np.diff(yaw2) / 0.25).astype(int)
     assert turns[:26].tolist() == [1] * 26 and turns[26:66].tolist() == [0] * 40
     assert turns[66:].tolist() == [1] * len(turns[66:]) and len(turns) == 80
+
+
+class _BelowZeroOracle(_HeadingOracle):
+    """The heading oracle with its distance 100 steps lower: below 0 everywhere (a linear head
+    can predict that)."""
+
+    def decode_features(self, z, features):
+        mean, log_std = super().decode_features(z, features)
+        return mean.at[:, 2].add(-100.0 / self.cfg.distance_scale), log_std
+
+
+def test_look_trigger_zero_is_off_even_below_zero():
+    # Predicted distances below 0 with the stop test switched off (delta1 far below): world 0
+    # (look_trigger_steps 0, off) never turns; world 1 (trigger 1 step) does.
+    cfg = dataclasses.replace(CFG, capacity=24, time_limit_s=4.0)
+    agent = am.split_model(_BelowZeroOracle(MCFG))
+    starts = np.tile(np.array([[0.0, 0.0, -math.pi / 2]], np.float32), (2, 1))
+    goals = np.tile(np.array([[0.0, 0.0, math.pi / 2]], np.float32), (2, 1))
+    p = cfg.params().replace(
+        look_trigger_steps=jnp.array([0.0, 1.0]), delta1=jnp.array([-1e3, -1e3])
+    )
+    run = ER.run_exploration(ToyEnv(2), agent, cfg, jax.random.key(0), starts, goals, params=p)
+    yaw0, yaw1 = (tr[:, 2] for tr in run.trajectories)
+    np.testing.assert_allclose(yaw0, -math.pi / 2, atol=1e-6)
+    assert np.abs(np.diff(yaw1)).max() == pytest.approx(0.25, abs=1e-4)
 
 
 def test_from_env_sizes_the_graph_to_the_time_limit():

@@ -305,7 +305,8 @@ def run(args: argparse.Namespace) -> int:
         "model": dataclasses.asdict(mcfg),
         "env": dataclasses.asdict(ep.env.cfg),
         "cycles": ex.cycles,
-        "finetune_rounds": len(ex.finetune_losses),
+        "finetune_rounds": ex.finetune_rounds,
+        "finetune_chunks": len(ex.finetune_losses),  # jitted calls of finetune_chunk steps
     }
     if ex.finetune_losses:  # the weights navigation used: keep them for `recon navigate`
         from recon_jax.checkpoint import save_agent
