@@ -65,6 +65,10 @@ DEFAULT_EXPLORATION = {
     "max_angular": 1.0,  # rad/s
     "map_capacity": 512,  # nodes in the robot's topological map
     "final_spin": False,  # navigate: one turn in place at the goal's node (ExploreConfig)
+    # LeastExploredNeighbor's candidates include the associated node (the paper's V_n). True
+    # here, unlike the simulated agent's default: the robot adds only novel frames as nodes
+    # (graph.least_explored_neighbor says why the two differ).
+    "frontier_includes_current": True,
 }
 
 VERSION_PACKAGES = ("recon_jax", "jax", "jaxlib", "flax", "numpy", "onnx", "onnxruntime")

@@ -160,7 +160,11 @@ def least_explored_neighbor(g: GraphState, v, delta2, include_self: bool = False
     (E(v, v) = 0): v wins when no neighbour has a lower count, so a fresh node is its own
     frontier. False (ExploreConfig.frontier_includes_current's default, what the simulated
     results were measured with) sends a robot at a fresh node back to its least-visited
-    neighbour. The robot runtime's TopoMap.least_explored_neighbor takes the same choice.
+    neighbour: the simulated agent adds every cycle's endpoint as a fresh node (count 1) and
+    is associated with it next cycle, so with v included it would always explore from where it
+    is and never go to a frontier. The robot runtime (robot.Navigator) adds only frames
+    delta1 or more from every node and counts revisits, so a fresh node there is new ground: it
+    includes v by default (export hparam frontier_includes_current, TopoMap's include_self).
     """
     row = g.dist[jnp.maximum(v, 0)]
     is_nb = g.valid & (row < delta2)

@@ -374,6 +374,13 @@ def test_explore_branches_and_graph_growth():
     nav.step(frame(70))  # z_g = 3: P(chi2_4 >= 9) = 0.061 > eps -> go to the goal
     assert nav.subgoal_kind == "goal" and nav.map.size == 3
     assert nav.step(frame(98)) == (0.0, 0.0) and nav.status == "reached"
+    # Without the associated node among the candidates (the simulated agent's default), the
+    # fresh node 1 sends the robot back to node 0 (count 2, 8 steps away): a frontier.
+    nav = Navigator(FakeModel(), mode="explore", seed=0, frontier_includes_current=False)
+    nav.set_goal(frame(100))
+    for i in (0, 2, 8):
+        nav.step(frame(i))
+    assert nav.current_node == 1 and nav.subgoal_node == 0 and nav.subgoal_kind == "frontier"
 
 
 def test_predict_cli(export_dir, tmp_path, capsys):

@@ -12,7 +12,9 @@ explore (Alg. 1 without fine-tuning):
     node is closer than delta1 its count goes up, otherwise the frame becomes a new node (count 1)
     with edges in both directions to every node (ExpandGraph). Adding only novel frames keeps the
     map compact; the paper adds every endpoint, which revisits would fill with duplicates.
-  * o_n = the least-explored node within delta2 of the associated node; then
+  * o_n = the least-explored node within delta2 of the associated node (that node included:
+    frontier_includes_current, the paper's V_n; graph.least_explored_neighbor says why the
+    simulated agent excludes it by default); then
     goal feasible (chi-square tail of ||z_g||^2 > eps, z_g ~ p(z | o_t, o_g)) -> z_w = z_g;
     else at frontier (d(o_t, o_n) < delta1) -> z_w ~ r(z); else z_w ~ p(z | o_t, o_n).
 navigate (Alg. 2): associate o_t; if that node is not on the current plan, replan the shortest
@@ -58,6 +60,7 @@ class Navigator:
         threads: int | None = None,
         clock=time.monotonic,
         final_spin: bool | None = None,
+        frontier_includes_current: bool | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"Navigator: mode must be one of {MODES}, got {mode!r}")
@@ -73,6 +76,10 @@ class Navigator:
         self.watchdog_s = float(watchdog_s)
         self.final_spin = bool(
             final_spin if final_spin is not None else hp.get("final_spin", False)
+        )
+        fic = frontier_includes_current
+        self.frontier_includes_current = bool(
+            fic if fic is not None else hp.get("frontier_includes_current", True)
         )
         # One full turn at max_angular, in control steps (as navigate.nav_cycle).
         self.spin_steps = math.ceil(2 * math.pi / (self.max_angular / self.rate_hz))
@@ -219,7 +226,7 @@ class Navigator:
         else:
             self.map.counts[v] += 1  # the subgoal ended at node v
         self.current_node = v
-        n = self.map.least_explored_neighbor(v, self.delta2)
+        n = self.map.least_explored_neighbor(v, self.delta2, self.frontier_includes_current)
         self.subgoal_node = n
         if zg_mean is not None:
             zg = self._sample(zg_mean, zg_log_std)
