@@ -353,7 +353,9 @@ def make_finetune(
 ):
     """A jitted `chunk`-step Adam loop on Eq. 2: (agent, opt_state, buffer, key, beta) ->
     (agent, opt_state, mean loss). Weights are shared across worlds: every step's batch mixes the
-    data of all worlds (one model for the whole sweep). negative_*: see sample_batch."""
+    data of all worlds (one model for the whole sweep). negative_*: see sample_batch.
+    The objective is Eq. 2 as written (unit action weight, no free nats, the learned variance),
+    whatever the pretraining's TrainConfig used: the paper fine-tunes with Eq. 2."""
 
     def loss_fn(params, rest, gd, batch, key, beta):
         # copy=True: fresh Variables at this trace level, so train-mode BatchNorm may update them.

@@ -52,6 +52,19 @@ def action_mae(dec_mean, y, weight):
     return jnp.sum(jnp.abs(dec_mean[:, :2] - y[:, :2]) * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
+def distance_metrics(cfg: ModelConfig, dec_mean, y, weight) -> dict:
+    """Mean |distance error| in steps: over every example ("distance_mae_steps": with negative
+    mining dominated by how well unrelated goals come out at negative_distance) and over the
+    examples with an action target ("positive_distance_mae_steps": the recorded hindsight pairs
+    t -> t + d, the paper's labels; 0 when the batch has none)."""
+    err = jnp.abs(dec_mean[:, 2] - y[:, 2]) * cfg.distance_scale
+    pos = weight[:, 0]
+    return {
+        "distance_mae_steps": jnp.mean(err),
+        "positive_distance_mae_steps": jnp.sum(err * pos) / jnp.maximum(jnp.sum(pos), 1.0),
+    }
+
+
 def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0, action_weight=1.0):
     """Eq. 2 on a batch {"obs", "goal": [B,H,W,3] uint8, "action": [B,2], "distance": [B]}.
 
@@ -81,7 +94,7 @@ def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0, action_weig
         "loss": loss,
         "nll": jnp.mean(nll),
         "kl": jnp.mean(kl),
-        "distance_mae_steps": jnp.mean(jnp.abs(dec_mean[:, 2] - y[:, 2])) * cfg.distance_scale,
+        **distance_metrics(cfg, dec_mean, y, dim_weight),
         "action_mae": action_mae(dec_mean, y, dim_weight),
     }
     return loss, metrics

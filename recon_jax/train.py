@@ -41,8 +41,10 @@ from recon_jax import train_state as ts
 from recon_jax.config import ModelConfig, TrainConfig
 from recon_jax.errors import UserError
 
-TRAIN_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "action_mae", "grad_norm", "beta")
-VAL_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "action_mae")
+TRAIN_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "positive_distance_mae_steps",
+              "action_mae", "grad_norm", "beta")  # fmt: skip
+VAL_KEYS = ("loss", "nll", "kl", "distance_mae_steps", "positive_distance_mae_steps",
+            "action_mae")  # fmt: skip
 CSV_FIELDS = ("step",) + TRAIN_KEYS + ("samples_per_s",) + tuple(f"val_{k}" for k in VAL_KEYS)
 
 

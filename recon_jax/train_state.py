@@ -63,6 +63,12 @@ def make_optimizer(train_cfg: TrainConfig) -> optax.GradientTransformation:
     return optax.adam(train_cfg.learning_rate)
 
 
+# The training key's fold-in from the seed. nnx.Rngs(seed) draws the init's keys as
+# fold_in(key(seed), 0, 1, 2, ...), one per initialised array, so a small number (1 was used)
+# is also one of the init's keys; this one is far beyond any model's count of arrays.
+TRAIN_STREAM = 0x7EC0_57AE
+
+
 def init_train_state(model_cfg: ModelConfig, train_cfg: TrainConfig, tx=None) -> TrainState:
     """Fresh state from train_cfg.seed (the model init and the sampling key share the seed).
 
@@ -77,7 +83,7 @@ def init_train_state(model_cfg: ModelConfig, train_cfg: TrainConfig, tx=None) ->
         batch_stats=batch_stats,
         opt_state=tx.init(params),
         step=jnp.zeros((), jnp.int32),
-        rng=jax.random.fold_in(jax.random.key(train_cfg.seed), 1),
+        rng=jax.random.fold_in(jax.random.key(train_cfg.seed), TRAIN_STREAM),
     )
 
 
@@ -256,8 +262,7 @@ def make_eval_step(mesh: Mesh | None = None):
             "loss": jnp.mean(nll + beta * kl),
             "nll": jnp.mean(nll),
             "kl": jnp.mean(kl),
-            "distance_mae_steps": jnp.mean(jnp.abs(dec_mean[:, 2] - y[:, 2]))
-            * model.cfg.distance_scale,
+            **losses.distance_metrics(model.cfg, dec_mean, y, weight),
             "action_mae": losses.action_mae(dec_mean, y, weight),
         }
 

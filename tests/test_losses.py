@@ -181,3 +181,17 @@ def test_action_weight_scales_only_the_action_terms():
     np.testing.assert_allclose(m3["nll"], distance + 3.0 * action, rtol=1e-5)
     np.testing.assert_allclose(loss3 - loss1, 2.0 * action, rtol=1e-4)
     np.testing.assert_allclose(m3["kl"], m1["kl"], rtol=1e-6)
+
+
+def test_distance_metrics_by_hand():
+    # Errors 1, 2, 30, 4 steps (scale 10); examples 2 and 3 have no action target (negatives):
+    # over all (1 + 2 + 30 + 4) / 4 = 9.25, over the positives (1 + 2) / 2 = 1.5.
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, distance_scale=10.0)
+    y = jnp.array([[0.0, 0.0, 0.5], [0.0, 0.0, 1.0], [0.0, 0.0, 4.0], [0.0, 0.0, 0.2]])
+    pred = y.at[:, 2].add(jnp.array([0.1, -0.2, -3.0, 0.4]))
+    weight = losses.target_weights({"negative": jnp.array([False, False, True, True])}, y)
+    m = losses.distance_metrics(cfg, pred, y, weight)
+    assert float(m["distance_mae_steps"]) == pytest.approx(9.25, rel=1e-5)
+    assert float(m["positive_distance_mae_steps"]) == pytest.approx(1.5, rel=1e-5)
+    none = losses.target_weights({"negative": jnp.ones(4, bool)}, y)
+    assert float(losses.distance_metrics(cfg, pred, y, none)["positive_distance_mae_steps"]) == 0

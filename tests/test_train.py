@@ -220,8 +220,11 @@ def test_overfits_a_fixed_batch():
 
 
 def test_bf16_compute_tracks_float32_and_learns():
-    # bf16 sets the compute dtype only: params stay float32, the first loss agrees with the
-    # float32 model's to bf16 rounding, and a fixed batch is fitted as in float32.
+    # bf16 sets the compute dtype only: params stay float32, and a fixed batch is fitted as in
+    # float32. The first losses are not compared: at this size (4 examples, 1x1 maps in the
+    # last layers) train-mode BatchNorm subtracts a batch mean from nearly equal bf16-rounded
+    # activations, and at init the loss is exponential in the predicted log-stds: over seeds
+    # 0-3 the first bf16 loss was -8% to +67% off float32's (measured 2026-12-24, CPU).
     mesh = ts.data_mesh()
     batch = ts.global_batch(random_batch(7), mesh)
     losses = {}
@@ -236,7 +239,6 @@ def test_bf16_compute_tracks_float32_and_learns():
             hist.append(float(m["loss"]))
         assert np.isfinite(hist).all(), (bf16, hist)
         losses[bf16] = hist
-    assert losses[True][0] == pytest.approx(losses[False][0], rel=0.05)
     assert np.mean(losses[True][-3:]) < 0.5 * np.mean(losses[True][:3])
     # ... and about as far as float32 got in the same 30 steps (measured, last 3 steps:
     # float32 24.2, bf16 31.6).

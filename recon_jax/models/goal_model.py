@@ -67,7 +67,8 @@ class PairHead(nnx.Module):
     def __init__(self, features: int, out: int, *, rngs: nnx.Rngs, dtype=jnp.float32):
         self.norm = nnx.LayerNorm(features, dtype=dtype, rngs=rngs)
         self.hidden = nnx.Linear(4 * features, features, dtype=dtype, rngs=rngs)
-        self.out = nnx.Linear(features, out, dtype=dtype, rngs=rngs)
+        # float32 output layer (as LatentGoalModel's heads): bf16 would round the latent
+        self.out = nnx.Linear(features, out, dtype=jnp.float32, rngs=rngs)
 
     def __call__(self, f_obs, f_goal):
         n_obs, n_goal = self.norm(f_obs), self.norm(f_goal)
@@ -88,10 +89,14 @@ class LatentGoalModel(nnx.Module):
         if late:
             self.encoder_head = PairHead(feats, out, rngs=rngs, dtype=dtype)
         else:
-            self.encoder_head = nnx.Linear(feats, out, dtype=dtype, rngs=rngs)
+            self.encoder_head = nnx.Linear(feats, out, dtype=jnp.float32, rngs=rngs)
         self.decoder_net = MobileNetV1(3, cfg.width, rngs=rngs, dtype=dtype)
+        # The output layers compute in float32 whatever the compute dtype: their outputs are the
+        # loss's inputs, and bf16 (8 bits of mantissa) would round them first: a distance of 40
+        # steps (4.0 scaled) to 0.03 (0.3 steps), a log-std by ~3%. They are tiny (1024 x 128,
+        # 1088 x 6), so the cost is nothing.
         self.decoder_head = nnx.Linear(
-            self.decoder_net.features + cfg.latent_dim, 6, dtype=dtype, rngs=rngs
+            self.decoder_net.features + cfg.latent_dim, 6, dtype=jnp.float32, rngs=rngs
         )
 
     def _normalize(self, images):
