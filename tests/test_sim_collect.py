@@ -231,6 +231,31 @@ def test_resume_with_other_settings_is_refused(tmp_path):
     C._check_same_collection(tmp_path / "collection.json", dict(base, lighting="sunny"))
     with pytest.raises(UserError, match=r"other settings \(lighting\)"):
         C._check_same_collection(tmp_path / "collection.json", dict(base, lighting="varied"))
+    # Another --family under the same seed: the same file names, other worlds: refused. More
+    # worlds (a session the old run did not have) pass, and the old sessions are returned.
+    one = {"2019-01-01-00-00-00": {"family": "farmland", "world_index": 0, "world_seed": 5}}
+    (tmp_path / "collection.json").write_text(json.dumps(dict(base, sessions=one)))
+    swapped = {k: dict(v, family="junkyard", world_seed=9) for k, v in one.items()}
+    with pytest.raises(UserError, match=r"worlds of 1 sessions, e.g. 2019-01-01-00-00-00"):
+        C._check_same_collection(tmp_path / "collection.json", dict(base, sessions=swapped))
+    more = {**one, "2019-01-01-01-00-00": {"family": "junkyard", "world_index": 1,
+                                           "world_seed": 9}}  # fmt: skip
+    assert C._check_same_collection(tmp_path / "collection.json", dict(base, sessions=more)) == one
+
+
+def test_session_names_are_unique_and_bounded():
+    from types import SimpleNamespace
+
+    from recon_jax.sim import collect as C
+
+    names = {C.session_name(SimpleNamespace(index=[i], split=split), 0, seed)
+             for i in (0, 1, C.MAX_NAMED_WORLDS - 1) for split in ("train", "heldout")
+             for seed in (0, 1)}  # fmt: skip
+    assert len(names) == 12
+    from recon_jax.errors import UserError
+
+    with pytest.raises(UserError, match="at most 12000 worlds"):
+        C.session_name(SimpleNamespace(index=[C.MAX_NAMED_WORLDS], split="train"), 0, 0)
 
 
 def test_another_lighting_drives_the_same_trajectories(runs, tmp_path):

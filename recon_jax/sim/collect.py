@@ -164,8 +164,19 @@ def world_keys(worlds: WorldBatch, seed: int, chunk: int) -> jax.Array:
     return jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(base, s), chunk))(ws)
 
 
+MAX_NAMED_WORLDS = 500 * 24
+
+
 def session_name(worlds: WorldBatch, i: int, seed: int) -> str:
-    """Timestamp of world i's session (unique per split, seed and world index)."""
+    """Timestamp of world i's session (unique per split, seed and world index below
+    MAX_NAMED_WORLDS: one hour per world, 500 days per split, 1000 days per seed)."""
+    if int(worlds.index[i]) >= MAX_NAMED_WORLDS:
+        from recon_jax.errors import UserError
+
+        raise UserError(
+            f"world index {int(worlds.index[i])}: collections name at most {MAX_NAMED_WORLDS} "
+            "worlds per split and seed (the next would reuse another world's session name)"
+        )
     days = 1000 * seed + (500 if worlds.split == "heldout" else 0)
     t = BASE_DATE + dt.timedelta(days=days, hours=int(worlds.index[i]))
     return t.strftime("%Y-%m-%d-%H-%M-%S")
@@ -235,14 +246,15 @@ def write_file(path: Path, rec: dict, i: int, meta: dict, quality: int = 90) -> 
     os.replace(tmp, path)
 
 
-def _check_same_collection(path: Path, manifest: dict) -> None:
-    """Resuming into a folder collected with other settings would mix two datasets."""
+def _check_same_collection(path: Path, manifest: dict) -> dict:
+    """Resuming into a folder collected with other settings would mix two datasets. Returns
+    the sessions the old manifest lists ({} when there is none)."""
     if not path.exists():
-        return
+        return {}
     try:
         old = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
-        return  # unreadable manifest: rewritten below; the files themselves are checked by name
+        return {}  # unreadable manifest: rewritten below; the files are checked by name
     keys = [k for k in manifest if k != "sessions" and k in old]
     if "walk" in manifest and "walk" not in old:
         keys.append("walk")  # made before the walk was recorded: default walk
@@ -253,6 +265,15 @@ def _check_same_collection(path: Path, manifest: dict) -> None:
     if "walk" in old:  # fields added since (spin_share, spin_frac) had their defaults
         old = dict(old, walk={**dataclasses.asdict(WalkConfig()), **old["walk"]})
     changed = [k for k in keys if json.loads(json.dumps(manifest[k])) != old[k]]
+    # Sessions of both: the same world (file names depend on seed, split and world index only,
+    # so another --family would fill the missing chunks from other worlds under the same names).
+    mine, theirs = manifest.get("sessions", {}), old.get("sessions") or {}
+    other = [s for s in mine if isinstance(mine[s], dict) and isinstance(theirs.get(s), dict)
+             and any(theirs[s][k] != mine[s][k] for k in ("family", "world_seed")
+                     if k in theirs[s] and k in mine[s])]  # fmt: skip
+    if other:
+        changed.append(f"worlds of {len(other)} sessions, e.g. {other[0]}: "
+                       f"{theirs[other[0]]} != {mine[other[0]]}")  # fmt: skip
     if changed:
         from recon_jax.errors import UserError
 
@@ -260,6 +281,7 @@ def _check_same_collection(path: Path, manifest: dict) -> None:
             f"{path.parent}: already holds a collection with other settings "
             f"({', '.join(changed)}); use a new --out"
         )
+    return dict(old.get("sessions") or {})
 
 
 def collect(
@@ -316,7 +338,9 @@ def collect(
             for i in range(n)
         },
     }
-    _check_same_collection(out / "collection.json", manifest)
+    old_sessions = _check_same_collection(out / "collection.json", manifest)
+    # a smaller rerun keeps the sessions of the files already there in the manifest
+    manifest["sessions"] = {**old_sessions, **manifest["sessions"]}
     (out / ".collection.json.tmp").write_text(json.dumps(manifest, indent=1))
     os.replace(out / ".collection.json.tmp", out / "collection.json")
     todo = [k for k in range(n_chunks) if not all(p.exists() for p in names[k])]
