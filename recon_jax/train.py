@@ -145,6 +145,31 @@ def _check_resume_config(
     ]
 
 
+def _check_data_order(workdir: Path, start: int, order_now: dict | None, lead: bool) -> None:
+    """workdir/data_order.json records what the train iterator's saved position means (number
+    of examples, global batch, seed: pipeline.build_iterator). Resuming with other values would
+    read a different epoch order from the saved batch count and skip or repeat examples without
+    a sign, so it is a UserError; a fresh run (or one saved before the file existed) writes it."""
+    if order_now is None:  # a caller's own iterator_fn: nothing to compare
+        return
+    path = workdir / "data_order.json"
+    if start and path.exists():
+        try:
+            saved = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"{path}: unreadable ({e})") from None
+        if saved != order_now:
+            diff = ", ".join(f"{k} {saved.get(k)} -> {v}" for k, v in order_now.items()
+                             if saved.get(k) != v)  # fmt: skip
+            raise UserError(
+                f"{path}: the data changed since the checkpoint ({diff}): resuming would skip or "
+                f"repeat examples; train into a new --workdir with --init-from {workdir}"
+            )
+        return
+    if lead:
+        path.write_text(json.dumps(order_now, indent=1, sort_keys=True))
+
+
 def _check_init_config(checkpoint_dir, model_cfg: ModelConfig) -> None:
     """UserError unless checkpoint_dir (--init-from) holds a model of exactly model_cfg, or the
     same model without the bottleneck (a deterministic model whose bottleneck is opened), or
@@ -294,6 +319,7 @@ def train(
             json.dumps(ckpt.configs_dict(model_cfg, train_cfg), indent=2, sort_keys=True)
         )
     train_it = iterator_fn("train", train_cfg.seed)
+    _check_data_order(workdir, start, getattr(train_it, "data_order", None), lead)
     val_it = iterator_fn("val", train_cfg.seed) if train_cfg.val_every > 0 else None
     val_state0 = val_it.get_state() if val_it is not None else None
 

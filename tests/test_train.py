@@ -345,6 +345,13 @@ def test_cli_train_and_conflicting_resume(data_dir, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--width 0.5" in err and "0.25" in err
     assert ckpt.latest_step(tmp_path / "w") == 3
+    # Another batch size: the saved position (a count of batches) would land elsewhere in the
+    # epoch, skipping examples; refused in one line naming the record, nothing trained.
+    assert json.loads((tmp_path / "w" / "data_order.json").read_text())["global_batch"] == 8
+    assert cli.main(args + ["--steps", "4", "--batch-size", "4", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "data_order.json" in err and "global_batch 8 -> 4" in err
+    assert ckpt.latest_step(tmp_path / "w") == 3
 
 
 def test_cli_init_from_starts_at_the_given_weights(data_dir, tmp_path, capsys):

@@ -248,7 +248,12 @@ def build_iterator(
         it_ds = it_ds.mp_prefetch(
             grain.MultiprocessingOptions(num_workers=num_workers, per_worker_buffer_size=2)
         )
-    return iter(it_ds)
+    it = iter(it_ds)
+    # What the iterator's saved position (a count of batches) means: a resumed run with other
+    # values would read another order from there (train.py checks it against the workdir's).
+    it.data_order = {"split": split, "examples": len(source), "global_batch": train_cfg.batch_size,
+                     "seed": int(seed)}  # fmt: skip
+    return it
 
 
 def _absl_flags_parsed():
