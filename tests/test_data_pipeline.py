@@ -182,6 +182,26 @@ def test_cache_gives_identical_batches(data_dir, tmp_path):
             np.testing.assert_array_equal(x[k], y[k])
 
 
+def test_cache_names_cannot_collide_and_a_replaced_source_is_not_read_from_it(tmp_path):
+    # '/' -> '__' alone named a/b__c.hdf5 and a__b/c.hdf5 the same; the path hash keeps them
+    # apart. A source replaced by another file with an OLDER mtime (cp -p, rsync -a) passed the
+    # old "cache newer than source" rule; its size and mtime no longer match the stamp.
+    import os
+
+    one = synthetic.write_recon_file(tmp_path / "a" / "b__c.hdf5", 6, image_hw=HW, seed=1)
+    two = synthetic.write_recon_file(tmp_path / "a__b" / "c.hdf5", 6, image_hw=HW, seed=2)
+    assert cache.cache_path(tmp_path, one, HW) != cache.cache_path(tmp_path, two, HW)
+    assert cache.write_cache(tmp_path, HW) == (2, [])
+    with h5py.File(two, "r") as f:
+        np.testing.assert_array_equal(cache.open_cache(tmp_path, two, 6, HW),
+                                      recon_h5.read_frames(f, range(6), HW))  # fmt: skip
+    old_ns = os.stat(one).st_mtime_ns - 10**9
+    synthetic.write_recon_file(one, 6, image_hw=HW, seed=3)  # other frames ...
+    os.utime(one, ns=(old_ns, old_ns))  # ... under an older mtime
+    assert cache.open_cache(tmp_path, one, 6, HW) is None
+    assert cache.open_cache(tmp_path, two, 6, HW) is not None  # untouched
+
+
 def test_cache_in_worker_processes_writes_the_same_arrays(data_dir, tmp_path):
     import shutil
 

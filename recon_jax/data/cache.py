@@ -1,14 +1,19 @@
 """Optional pre-decoded frame cache: one uint8 [T, H, W, 3] .npy per data file and resolution.
 
-Layout: `<data_dir>/.recon_cache/<W>x<H>/<relative path, '/' -> '__'>.npy`. The pipeline memory-maps
-these (no JPEG decode, no h5py in the hot path) when one exists for the model resolution, has the
-file's T steps, and is newer than the source file; otherwise it decodes the JPEGs. The dot folder
-keeps the cache out of `list_files`. Files are written to a temporary name and renamed, so an
-interrupted `recon data cache` never leaves a truncated cache that looks valid.
+Layout: `<data_dir>/.recon_cache/<W>x<H>/<relative path, '/' -> '__'>.<path hash>.npy`, with a
+`.src.json` beside it recording the source file's size and mtime when it was decoded. The
+pipeline memory-maps these (no JPEG decode, no h5py in the hot path) when one exists for the
+model resolution, has the file's T steps and its source is unchanged (same size and mtime: a
+copy with an older mtime, `cp -p` or `rsync -a`, is not mistaken for the cached one); otherwise
+it decodes the JPEGs. The hash of the relative path keeps `a/b__c.h5` and `a__b/c.h5` apart.
+The dot folder keeps the cache out of `list_files`. Files are written to a temporary name and
+renamed, so an interrupted `recon data cache` never leaves a truncated cache that looks valid.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
 from pathlib import Path
@@ -32,9 +37,20 @@ def cache_path(data_dir: str | Path, file: str | Path, image_hw: tuple[int, int]
     try:
         rel = file.relative_to(data_dir)
     except ValueError:  # a file outside data_dir: its whole path names it
-        rel = Path(*file.parts[1:])
+        rel = Path("/", *file.parts[1:])  # absolute: another name space than the relative paths
     h, w = image_hw
-    return data_dir / CACHE_DIRNAME / f"{w}x{h}" / ("__".join(rel.parts) + ".npy")
+    tag = hashlib.sha256(rel.as_posix().encode()).hexdigest()[:12]
+    readable = "__".join(p for p in rel.parts[-8:] if p != "/")  # the hash keeps names unique
+    return data_dir / CACHE_DIRNAME / f"{w}x{h}" / f"{readable}.{tag}.npy"
+
+
+def _source_stamp(file) -> dict:
+    st = Path(file).stat()
+    return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+
+
+def _stamp_path(cache_file: Path) -> Path:
+    return cache_file.with_name(cache_file.name[: -len(".npy")] + ".src.json")
 
 
 def open_cache(
@@ -53,8 +69,12 @@ def open_cache(
     if arr.dtype != np.uint8 or arr.shape != want:
         log.warning("%s: ignoring cache of shape %s, expected %s", path, arr.shape, want)
         return None
-    if path.stat().st_mtime_ns < Path(file).stat().st_mtime_ns:
-        log.warning("%s: ignoring cache older than its source file", path)
+    try:
+        stamp = json.loads(_stamp_path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        stamp = None
+    if stamp != _source_stamp(file):
+        log.warning("%s: ignoring cache of another version of %s (size or mtime)", path, file)
         return None
     return arr
 
@@ -75,6 +95,7 @@ def write_file_cache(
     out = cache_path(data_dir, file, image_hw)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+    stamp = _source_stamp(file)  # before reading: a file changed meanwhile reads as stale
     try:
         with h5py.File(file, "r", locking=False) as f:
             images = f[recon_h5.IMAGE_KEY]
@@ -90,7 +111,11 @@ def write_file_cache(
                     arr[t] = 0
             arr.flush()
             del arr
+        _stamp_path(out).unlink(missing_ok=True)  # no stamp while the frames are replaced
         os.replace(tmp, out)
+        stamp_tmp = out.with_name(out.name + f".src.tmp{os.getpid()}")
+        stamp_tmp.write_text(json.dumps(stamp))
+        os.replace(stamp_tmp, _stamp_path(out))
     finally:
         tmp.unlink(missing_ok=True)
     return out
