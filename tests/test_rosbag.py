@@ -135,8 +135,11 @@ def check_imported(path, image_hw):
     assert frames.shape == (12, *image_hw, 3)
     # image k (value 10 k) was taken at k / 8 s, so frame j is image 2 j.
     np.testing.assert_allclose(frames.mean(axis=(1, 2, 3)), 20 * np.arange(12), atol=2.0)
-    # nearest command at 10 Hz: linear.x = its own time, within half a command period
-    assert np.all(np.abs(idx.commands[:, 0] - stamps) <= 0.05 + 1e-6)
+    # the last command (10 Hz) at or before each frame, the one being executed: linear.x = its
+    # own time, from 0 to 0.1 s before the frame (frame 0.25 s -> the command of 0.2 s)
+    lag = stamps - idx.commands[:, 0]
+    assert np.all(lag >= -1e-6) and np.all(lag < 0.1 + 1e-6)
+    np.testing.assert_allclose(idx.commands[:, 0], np.floor(stamps * 10 + 1e-6) / 10, atol=1e-6)
     np.testing.assert_allclose(idx.commands[:, 1], -0.5)
     # nearest odometry (10 Hz, offset 25 ms): x = time, yaw = 0.1 time
     assert np.all(np.abs(pos[:, 0] - stamps) <= 0.05 + 1e-6)
@@ -169,6 +172,26 @@ def test_chunks_of_one_drive_share_a_session_and_never_overwrite(tmp_path):
     assert recon_h5.session_of(named) == ("2020-01-02-03-04-05", True)
     with pytest.raises(UserError, match="--session 'drive-1'"):
         rosbag.import_rosbag(bag, session="drive-1", **kw)
+
+
+def test_stale_odometry_is_nan_and_chunks_out_of_time_order_warn(tmp_path, caplog):
+    import h5py
+
+    bag = write_ros1(tmp_path / "drive.bag", compressed=True, stamped_cmd=False)
+    kw = dict(image_topic="/cam/compressed", cmd_topic="/cmd_vel",
+              odom_topic="/odometry/filtered", out_dir=tmp_path / "out")  # fmt: skip
+    # odometry is 25 ms from every frame: within 30 ms it is kept, within 10 ms it is not
+    first = rosbag.import_rosbag(bag, odom_timeout=0.03, **kw)
+    assert np.isfinite(recon_h5.index_file(first).positions).all()
+    stale = rosbag.import_rosbag(bag, odom_timeout=0.01, **kw)
+    assert np.isnan(recon_h5.index_file(stale).positions).all()
+    assert "12 of 12 frames have no odometry within 0.01 s" in caplog.text
+    # r00 made to start an hour later: the next chunk, recorded before it, is flagged
+    with h5py.File(first, "r+") as f:
+        f["time/stamp_ns"][...] += 3600 * 10**9
+    caplog.clear()
+    rosbag.import_rosbag(bag, **kw)
+    assert "import a session's chunks in time order" in caplog.text
 
 
 def test_ros2_compressed_images_stamped_cmd_resized(tmp_path):
@@ -237,6 +260,11 @@ def test_resample_and_nearest_hand_values():
     assert rosbag.resample_indices(times, 4.0).tolist() == [0, 2, 3]
     idx, dt = rosbag.nearest(np.array([0, 100, 200]) * ms, np.array([40, 60, 1000]) * ms)
     assert idx.tolist() == [0, 1, 2] and np.allclose(dt, [0.04, 0.04, 0.8])
+    # the last time at or before: 40 ms -> 0 (40 ms old), 60 -> 0, 100 -> 100 (same time),
+    # 1000 -> 200; before the first time there is none (age inf)
+    idx, age = rosbag.latest(np.array([0, 100, 200]) * ms, np.array([40, 60, 100, 1000, -5]) * ms)
+    assert idx.tolist()[:4] == [0, 0, 1, 2]
+    assert np.allclose(age[:4], [0.04, 0.06, 0.0, 0.8]) and age[4] == np.inf
     assert np.isclose(rosbag.yaw_from_quaternion(0, 0, np.sin(0.4), np.cos(0.4)), 0.8)
 
 

@@ -6,11 +6,15 @@ RECON-layout HDF5 file, with the `rosbags` library (no ROS install).
 - Resampling: a grid t0 + k / rate from the first to the last image; each grid point takes the
   image nearest to it (an image is used at most once; grid points farther than half a period
   from every image are dropped, so a camera dropout leaves a gap rather than repeated frames).
-- For each kept frame: the nearest cmd_vel (geometry_msgs/Twist or TwistStamped) gives
-  commands/{linear,angular}_velocity = (linear.x, angular.z); if the nearest command is more than
-  `cmd_timeout` s away the command is 0 (a base controller's watchdog would have stopped the
+- For each kept frame: the last cmd_vel (geometry_msgs/Twist or TwistStamped) at or before it
+  gives commands/{linear,angular}_velocity = (linear.x, angular.z): the command the base was
+  executing when the frame was taken (a zero-order hold; the nearest one could be a later
+  command, a step early at low command rates). If that command is more than `cmd_timeout` s old
+  (or there is none yet) the command is 0 (a base controller's watchdog would have stopped the
   robot). The nearest nav_msgs/Odometry gives jackal/position (pose xyz), jackal/yaw (from the
-  quaternion) and jackal/{linear,angular}_velocity (twist linear.x, angular.z).
+  quaternion) and jackal/{linear,angular}_velocity (twist linear.x, angular.z); farther than
+  `odom_timeout` s from the frame they are NaN (a stale pose would pass for the robot's own, and
+  same-file negatives and revisits compare positions: NaN matches nothing).
 - Images: sensor_msgs/Image (rgb8, bgr8, mono8, rgba8, bgra8) and sensor_msgs/CompressedImage
   (JPEG/PNG); resized to --image-size if given and stored as JPEG (a compressed JPEG is copied
   through unchanged when no resize is asked).
@@ -20,7 +24,10 @@ RECON-layout HDF5 file, with the `rosbags` library (no ROS install).
   file. The session is the UTC time of the first frame (YYYY-MM-DD-HH-MM-SS) unless `session`
   names one: give the chunks of one drive (`rosbag record --split`) the same session so that they
   stay on one side of the train/val split. NN is the first piece number not yet taken, so a
-  second chunk (or a bag starting in the same second) never overwrites an earlier file.
+  second chunk (or a bag starting in the same second) never overwrites an earlier file. Import
+  the chunks of a session in time order: training takes piece NN + 1 to follow piece NN
+  (relabel.session_timeline); a chunk older than a piece already there is imported with a
+  warning.
 """
 
 from __future__ import annotations
@@ -42,6 +49,22 @@ ODOM_TYPES = ("nav_msgs/msg/Odometry",)
 
 
 SESSION_NAME_RE = re.compile(r"^\d{4}-\d{2}-\d{2}-\d{2}-\d{2}-\d{2}$")
+
+
+def _warn_if_out_of_order(out: Path, first_ns: int) -> None:
+    """Log a warning when an earlier piece of out's session starts after first_ns."""
+    import h5py
+
+    for other in sorted(out.parent.glob(out.name.rsplit("_r", 1)[0] + "_r*.hdf5")):
+        try:
+            with h5py.File(other, "r", locking=False) as f:
+                later = "time/stamp_ns" in f and int(f["time/stamp_ns"][0]) > first_ns
+        except OSError:
+            continue
+        if later:
+            msg = "%s: recorded before %s, which holds an earlier piece number: import a "
+            log.warning(msg + "session's chunks in time order", out.name, other.name)
+            return
 
 
 def _free_piece(out_dir: Path, session: str) -> Path:
@@ -80,6 +103,14 @@ def nearest(times_ns: np.ndarray, query_ns: np.ndarray) -> tuple[np.ndarray, np.
     dl, dr = np.abs(times_ns[left] - query_ns), np.abs(times_ns[right] - query_ns)
     idx = np.where(dl <= dr, left, right)
     return idx, np.minimum(dl, dr) / 1e9
+
+
+def latest(times_ns: np.ndarray, query_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(index of the last time <= the query in sorted times_ns, its age in s) for each query
+    time; age inf where no time is at or before the query (index 0 then)."""
+    idx = np.searchsorted(times_ns, query_ns, side="right") - 1
+    age = np.where(idx >= 0, (query_ns - times_ns[np.maximum(idx, 0)]) / 1e9, np.inf)
+    return np.maximum(idx, 0), age
 
 
 def image_to_array(msg, msgtype: str, topic: str) -> np.ndarray:
@@ -130,6 +161,7 @@ def import_rosbag(
     image_size: tuple[int, int] | None = None,
     cmd_timeout: float = 0.5,
     session: str | None = None,
+    odom_timeout: float = 0.5,
 ) -> Path:
     """Converts one bag; returns the written HDF5 path. image_size is (W, H) or None (native);
     session: YYYY-MM-DD-HH-MM-SS, or None for the first frame's UTC time (module doc)."""
@@ -214,15 +246,19 @@ def import_rosbag(
         reader.close()
     cmd_a = np.asarray(sorted(cmd), np.float64)
     odom_a = np.asarray(sorted(odom), np.float64)
-    ci, cdt = nearest(cmd_a[:, 0].astype(np.int64), frame_times)
-    commands = np.where((cdt <= cmd_timeout)[:, None], cmd_a[ci, 1:3], 0.0).astype(np.float32)
-    oi, _ = nearest(odom_a[:, 0].astype(np.int64), frame_times)
-    o = odom_a[oi]
+    ci, age = latest(cmd_a[:, 0].astype(np.int64), frame_times)
+    commands = np.where((age <= cmd_timeout)[:, None], cmd_a[ci, 1:3], 0.0).astype(np.float32)
+    oi, odt = nearest(odom_a[:, 0].astype(np.int64), frame_times)
+    o = np.where((odt <= odom_timeout)[:, None], odom_a[oi], np.nan)
+    if not np.all(odt <= odom_timeout):
+        log.warning("%s: %d of %d frames have no odometry within %g s (stored as NaN)",
+                    bag, int(np.sum(odt > odom_timeout)), len(odt), odom_timeout)  # fmt: skip
     n = len(frame_times)
     if session is None:
         start = datetime.datetime.fromtimestamp(frame_times[0] / 1e9, tz=datetime.UTC)
         session = f"{start:%Y-%m-%d-%H-%M-%S}"
     out = _free_piece(Path(out_dir), session)
+    _warn_if_out_of_order(out, int(frame_times[0]))
     with h5py.File(out, "x") as f:  # "x": fails rather than overwrite (a racing import)
         f["images/rgb_left"] = jpeg_dataset_array(jpegs)
         f["commands/linear_velocity"] = commands[:, 0]
