@@ -124,6 +124,10 @@ class TrainConfig:
     # by the straight drive there (metres / revisit_m_per_step; 0.375 = 1.5 m/s at 4 Hz) with
     # no action target. Temporal labels alone teach that a goal is near only when seen from
     # about the heading it was taken at (docs/RESULTS.md 1f). 0 = the paper's relabelling.
+    # The label ignores the heading change: a pair less than max_horizon steps apart (a turn in
+    # place) can also be drawn as a temporal positive labelled g - t; revisit_min_gap >=
+    # max_horizon keeps the two labellings apart. revisit_m_per_step is the simulator's full
+    # speed; set the robot's for real logs (the RECON release: ~0.25 m per step, reference 1.1).
     revisit_positives: float = 0.0
     revisit_min_gap: int = 3
     revisit_max_m: float = 1.0
