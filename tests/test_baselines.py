@@ -271,3 +271,20 @@ def test_ppo_update_learns_to_drive_at_the_goal():
     assert abs(late[1]) < 0.5 * late[0]
     # Reward per step = 0.1 * 0.25 * clip(a_v): near 0 at first, near its 0.025 ceiling late.
     assert rewards[0] < 0.005 and np.mean(rewards[-3:]) > 0.02
+
+
+def test_trajectories_end_where_a_stopped_robot_came_to_rest():
+    # World 0 drives 2 steps of the first chunk, stops and coasts 0.1 m on; world 1 drives all
+    # 6 steps. Like RECON's record_poses, world 0's trajectory ends at its rest pose.
+    from recon_jax.baselines.common import trajectories_from
+
+    x = np.arange(1, 7, dtype=np.float32)
+    poses = np.zeros((2, 6, 3), np.float32)
+    poses[:, :, 0] = x
+    poses[0, 2:, 0] = 2.1  # coasting after the stop
+    moving = np.ones((2, 6), bool)
+    moving[0, 2:] = False
+    starts = np.zeros((2, 3), np.float32)
+    tr = trajectories_from(starts, [poses[:, :3], poses[:, 3:]], [moving[:, :3], moving[:, 3:]])
+    np.testing.assert_allclose(tr[0][:, 0], [0.0, 1.0, 2.0, 2.1])  # start, 2 driven, rest
+    np.testing.assert_allclose(tr[1][:, 0], [0.0, *x])

@@ -180,11 +180,17 @@ def summary_row(r: dict) -> dict:
 
 
 def trajectories_from(start_poses, poses_chunks, moving_chunks) -> list[np.ndarray]:
-    """Per-world [T_i + 1, 3] trajectories from per-call (poses [N, T, 3], moving [N, T])."""
+    """Per-world trajectories from per-call (poses [N, T, 3], moving [N, T]): the start, the
+    driven poses, and for a world that stopped the pose it came to rest at, as RECON's
+    (explore_run.record_poses): success is judged where the robot stands, not at its last
+    pose while still driving."""
+    from recon_jax.explore_run import record_poses
+
     start_poses = np.asarray(start_poses, np.float32)
     pieces = [[start_poses[i][None]] for i in range(len(start_poses))]
+    alive = np.ones(len(pieces), bool)
     for poses, moving in zip(poses_chunks, moving_chunks, strict=True):
         poses, moving = np.asarray(poses), np.asarray(moving, bool)
-        for i in range(len(pieces)):
-            pieces[i].append(poses[i][moving[i]])
+        record_poses(pieces, poses, moving, alive & ~moving[:, -1])
+        alive &= moving[:, -1]
     return [np.concatenate(p) for p in pieces]
