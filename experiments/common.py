@@ -165,6 +165,11 @@ def write_json(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
+# Settings recorded only since 2026-12-24: a chunk written before holds none of them, and is
+# compared on the others (as then).
+LATE_SETTINGS = ("checkpoint_step", "vanilla_checkpoint", "goal_distances")
+
+
 class ChunkStore:
     """OUT/chunks/<name>.json per finished chunk, each holding the settings it ran with."""
 
@@ -190,6 +195,7 @@ class ChunkStore:
         diff = sorted(
             k for k in set(data["settings"]) | set(self.settings)
             if data["settings"].get(k) != self.settings.get(k)
+            and not (k in LATE_SETTINGS and k not in data["settings"])
         )  # fmt: skip
         if diff:
             k = diff[0]
@@ -201,6 +207,13 @@ class ChunkStore:
 
     def save(self, name: str, payload: dict) -> None:
         write_json(self.path(name), {"settings": self.settings, "payload": payload})
+
+
+def checkpoint_step(path) -> str:
+    """The step directory a checkpoint path resolves to, as checkpoint_setting writes paths."""
+    from recon_jax.checkpoint import resolve_step_dir
+
+    return checkpoint_setting(resolve_step_dir(path))
 
 
 def checkpoint_setting(path) -> str:

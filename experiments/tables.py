@@ -16,6 +16,7 @@ from common import (
     auto_size_m,
     check_run_args,
     checkpoint_setting,
+    checkpoint_step,
     chunk_episodes,
     chunk_ranges,
     device_line,
@@ -114,6 +115,13 @@ def run_table(args, *, name: str, title: str, paper: dict) -> int:
     size_m = auto_size_m(args, distances)
     settings = {
         "checkpoint": checkpoint_setting(args.checkpoint),
+        # recorded since 2026-12-24 (ChunkStore compares them only where a chunk has them):
+        # the model's step (a workdir trained further is another model), the vanilla model and
+        # the distance list (a distance's worlds are seeded by its place in the list)
+        "checkpoint_step": checkpoint_step(args.checkpoint),
+        "vanilla_checkpoint": (checkpoint_step(args.vanilla_checkpoint)
+                               if getattr(args, "vanilla_checkpoint", None) else None),
+        "goal_distances": distances,
         "split": args.split, "family": args.family, "seed": args.seed, "size_m": size_m,
         "horizon_s": args.horizon_s, "max_minutes": args.max_minutes,
         "nav_max_minutes": args.nav_max_minutes, "finetune": not args.no_finetune,

@@ -28,6 +28,7 @@ import numpy as np
 
 from recon_jax import explore as E
 from recon_jax import explore_run as ER
+from recon_jax import metrics
 from recon_jax import navigate as N
 from recon_jax.errors import UserError
 
@@ -165,21 +166,22 @@ def t_star_windowed(cfg: E.ExploreConfig, occ_map, start, goal, margin_m=T_STAR_
     """T* (s) of the true map, planned on the window spanning start, goal and a margin.
 
     Exact, not a heuristic: every point outside the window is at least margin_m from the
-    segment start-goal (d long), so a path that leaves it is at least 2 * hypot(d / 2, margin_m)
-    long and takes at least that over max_linear seconds. A window plan no slower than that is
-    the map's T*. Otherwise the window's time t is still an upper bound on T*, and one more plan
-    on a window whose margin makes the bound t holds every faster path. No path inside the
+    segment start-goal (d long), so a path that leaves it and then ends in the success disk
+    (radius r: T* is the time into it, metrics.t_star) is at least 2 * hypot(d / 2, margin_m)
+    - r long and takes at least that over max_linear seconds. A window plan no slower than that
+    is the map's T*. Otherwise the window's time t is still an upper bound on T*, and one more
+    plan on a window whose margin makes the bound t holds every faster path. No path inside the
     window (a wall with its gap outside): the whole map.
     """
-    v = float(cfg.max_linear)
+    v, r = float(cfg.max_linear), metrics.SUCCESS_RADIUS_M
     d = float(np.hypot(*(np.asarray(goal[:2], float) - np.asarray(start[:2], float))))
     window, cut_short = _map_window(occ_map, start, goal, margin_m)
     t = N.world_t_star(cfg, window, start, goal)
     if not math.isfinite(t):
         return N.world_t_star(cfg, occ_map, start, goal)
-    if not cut_short or t * v <= 2.0 * math.hypot(d / 2.0, margin_m):
+    if not cut_short or t * v <= 2.0 * math.hypot(d / 2.0, margin_m) - r:
         return t
-    wide = math.sqrt(max((t * v / 2.0) ** 2 - (d / 2.0) ** 2, 0.0)) + occ_map[2]
+    wide = math.sqrt(max(((t * v + r) / 2.0) ** 2 - (d / 2.0) ** 2, 0.0)) + occ_map[2]
     return N.world_t_star(
         cfg, _map_window(occ_map, start, goal, max(wide, margin_m))[0], start, goal
     )
@@ -353,13 +355,13 @@ def write_results(out_dir, ep: Episodes, results, *, frames=8, max_pictures=None
     from pathlib import Path
 
     from recon_jax import graph as G
-    from recon_jax import viz
+    from recon_jax import jsonsafe, viz
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, arrays = zip(*(json_ready(r) for r in results), strict=True)
     if extra is not None:
-        (out / "config.json").write_text(json.dumps(extra, indent=1))
+        (out / "config.json").write_text(jsonsafe.dumps(extra, indent=1))
     n_pic = len(rows) if max_pictures is None else min(len(rows), max(0, max_pictures))
     goal_imgs = render_at(ep.env, ep.goals) if n_pic else None
     strips = {}

@@ -28,11 +28,14 @@ import sys
 import threading
 from pathlib import Path
 
+from recon_jax import jsonsafe
 from recon_jax.errors import UserError
 
 CHILD = [sys.executable, "-m", "recon_jax.cli"]  # how a shard is started (tests swap it)
 ERROR_PREFIX = "recon explore: error: "  # a child's one-line error, folded into the parent's
-SHARD_KEYS = ("shard", "shard_worlds")  # shard-0-only entries left out of the merged config
+# shard-0-only entries left out of the merged config (finetuned_checkpoint: each shard tunes
+# its own copy of the weights on its worlds; the merged config maps worlds to them)
+SHARD_KEYS = ("shard", "shard_worlds", "finetuned_checkpoint")
 
 
 def parse_shard(text: str, num_worlds: int) -> tuple[int, int]:
@@ -232,8 +235,13 @@ def merge(out: Path, d: int, num_worlds: int) -> tuple[list[dict], dict]:
                 src.rename(dst)
             elif not dst.is_dir():
                 raise UserError(f"{src}: missing (world {r['world']} of {sd})")
-    cfg = {k: v for k, v in _read_json(shards[0] / "config.json").items() if k not in SHARD_KEYS}
+    configs = [_read_json(sd / "config.json") for sd in shards]
+    cfg = {k: v for k, v in configs[0].items() if k not in SHARD_KEYS}
     cfg.update(shards=d, shard_configs=[str(sd.relative_to(out) / "config.json") for sd in shards])
-    (out / "results.json").write_text(json.dumps(rows, indent=1))
-    (out / "config.json").write_text(json.dumps(cfg, indent=1))
+    tuned = {str(w): c["finetuned_checkpoint"] for c in configs if c.get("finetuned_checkpoint")
+             for w in c.get("shard_worlds") or []}  # fmt: skip
+    if tuned:  # world -> the weights its shard fine-tuned (navigate world i with those)
+        cfg["finetuned_checkpoint_of_world"] = tuned
+    (out / "results.json").write_text(jsonsafe.dumps(rows, indent=1))
+    (out / "config.json").write_text(jsonsafe.dumps(cfg, indent=1))
     return rows, cfg

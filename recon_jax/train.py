@@ -87,7 +87,10 @@ class _StopFlag:
         self._old = None
 
     def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
+        # One process only: with several, jax.distributed's preemption notifier owns SIGTERM
+        # (the loop asks mngr.reached_preemption), and replacing its handler would swallow the
+        # signal: no checkpoint before the kill.
+        if threading.current_thread() is threading.main_thread() and jax.process_count() == 1:
             self._old = signal.signal(signal.SIGTERM, self._handle)
         return self
 
@@ -314,12 +317,13 @@ def train(
         changed = _check_resume_config(workdir, start, model_cfg, train_cfg)
     elif init_from is not None:
         _check_init_config(init_from, model_cfg)  # before anything is written to workdir
+    train_it = iterator_fn("train", train_cfg.seed)
+    # before config.json is rewritten: a refused resume leaves the workdir as it was
+    _check_data_order(workdir, start, getattr(train_it, "data_order", None), lead)
     if lead:
         (workdir / "config.json").write_text(
             json.dumps(ckpt.configs_dict(model_cfg, train_cfg), indent=2, sort_keys=True)
         )
-    train_it = iterator_fn("train", train_cfg.seed)
-    _check_data_order(workdir, start, getattr(train_it, "data_order", None), lead)
     val_it = iterator_fn("val", train_cfg.seed) if train_cfg.val_every > 0 else None
     val_state0 = val_it.get_state() if val_it is not None else None
 

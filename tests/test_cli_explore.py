@@ -66,7 +66,10 @@ def test_explore_writes_sane_results(explored):
     explored, printed_out, printed_err = explored
     rows = json.loads((explored / "results.json").read_text())
     assert [r["world"] for r in rows] == [0, 1]
-    cfg = json.loads((explored / "config.json").read_text())
+    text = (explored / "config.json").read_text()
+    cfg = json.loads(text)
+    # strict JSON: feasible_max_steps off (inf) is null, and navigate reads it back as inf
+    assert "Infinity" not in text and cfg["explore"]["feasible_max_steps"] is None
     assert cfg["explore"]["max_linear"] == 1.5 and cfg["explore"]["control_hz"] == 4.0
     assert cfg["env"]["image_width"] == 64 and cfg["env"]["image_height"] == 48
     assert cfg["explore"]["association_dtype"] == "float32"  # the default
@@ -130,7 +133,15 @@ def test_navigate_reuses_a_saved_graph(explored, checkpoint, tmp_path):
     ran = json.loads((tmp_path / "config.json").read_text())["explore"]
     explored_cfg = json.loads((explored / "config.json").read_text())["explore"]
     assert ran["horizon_s"] == 2.0 and ran["finetune"] is False
-    for k in ("delta1", "nav_edges", "goal_servo", "final_spin", "stop_confirm_steps", "eps"):
+    for k in (
+        "delta1",
+        "nav_edges",
+        "goal_servo",
+        "final_spin",
+        "stop_confirm_steps",
+        "eps",
+        "feasible_max_steps",
+    ):
         assert ran[k] == explored_cfg[k], k
     nav = np.load(tmp_path / "world_1" / "nav_trajectory.npy")
     np.testing.assert_allclose(nav[0], np.load(explored / "world_1" / "trajectory.npy")[0])
@@ -153,6 +164,9 @@ def test_navigate_takes_the_explorations_settings(explored, checkpoint, tmp_path
     ran = json.loads((out / "config.json").read_text())["explore"]
     assert ran["nav_edges"] == "driven" and ran["delta1"] == 3.0 and ran["final_spin"] is True
     assert ran["horizon_s"] == 1.0 and ran["capacity"] == 8  # the flag; the graph's slots
+    from recon_jax.commands.navigate import saved_exploration
+
+    assert saved_exploration(copy / "world_1" / "graph.npz")["feasible_max_steps"] == float("inf")
 
 
 def _error(argv, capsys):

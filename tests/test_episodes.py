@@ -155,8 +155,8 @@ def test_t_star_window_falls_back_to_the_full_map():
 def test_t_star_window_is_exact_past_its_bound(monkeypatch):
     # A wall across the window whose only gap is in the window's first row (y in [3, 3.25)):
     # the window's path detours to its edge and is slower than a path that leaves the window
-    # could be (2 * hypot(3, 2) = 7.2 m at 1 m/s), so a second, wider window is planned; it
-    # holds every faster path, and its T* is the whole map's.
+    # could be (2 * hypot(3, 2) - 1.5 = 5.7 m at 1 m/s into the 1.5 m success disk), so a
+    # second, wider window is planned; it holds every faster path, and its T* is the map's.
     occ = np.zeros((80, 80), bool)  # 20 m x 20 m at 0.25 m, origin (-10, -10)
     occ[:, 40] = True
     occ[52, 40] = False  # the window spans rows 52 ... (y >= 3.0 with margin 2 around y = 5)
@@ -172,13 +172,13 @@ def test_t_star_window_is_exact_past_its_bound(monkeypatch):
 
     monkeypatch.setattr(N, "world_t_star", counted)
     t = episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
-    assert t == pytest.approx(plan(cfg, m, start, goal)) and t > 7.2
+    assert t == pytest.approx(plan(cfg, m, start, goal)) and t > 2 * math.hypot(3, 2) - 1.5
     assert len(planned) == 2 and (80, 80) not in planned  # two windows, never the whole map
     assert planned[1][0] > planned[0][0]
     planned.clear()
     occ[52:60, 40] = False  # a wide gap inside the window: its plan is within the bound
     t = episodes.t_star_windowed(cfg, m, start, goal, margin_m=2.0)
-    assert len(planned) == 1 and t <= 2 * math.hypot(3.0, 2.0)
+    assert len(planned) == 1 and t <= 2 * math.hypot(3.0, 2.0) - 1.5
     assert t == pytest.approx(plan(cfg, m, start, goal))
 
 

@@ -138,7 +138,7 @@ for i in worlds:
 rows = [{"world": i, "family": "f", "goal_distance_m": 1.0 * i, "success": True} for i in worlds]
 (out / "results.json").write_text(json.dumps(rows))
 cfg = {"spec": {"split": "heldout", "seed": 0}, "shard": f"{k}/{d}", "shard_worlds": worlds,
-       "shard_argv": strip_flags(argv)}
+       "shard_argv": strip_flags(argv), "finetuned_checkpoint": str(out / "finetuned")}
 (out / "config.json").write_text(json.dumps(cfg))
 """
 
@@ -191,6 +191,10 @@ def test_launcher_relays_fails_resumes_and_merges(tmp_path):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["shards"] == 3 and "shard" not in cfg and "shard_worlds" not in cfg
     assert cfg["shard_configs"] == [f"shards/{k}/config.json" for k in range(3)]
+    # each world's fine-tuned weights are its own shard's (shard 0's were shown for all)
+    assert "finetuned_checkpoint" not in cfg
+    assert cfg["finetuned_checkpoint_of_world"] == {
+        str(i): str(out / "shards" / str(i % 3) / "finetuned") for i in range(5)}  # fmt: skip
     assert "mean (5)" in res.stdout
 
     res = parent()  # everything finished: merges again, same file

@@ -280,3 +280,21 @@ def test_another_lighting_drives_the_same_trajectories(runs, tmp_path):
             sunny = recon_h5.read_frames(a, range(12), (48, 64)).astype(float)
             dusk = recon_h5.read_frames(b, range(12), (48, 64)).astype(float)
         assert dusk.mean() < 0.75 * sunny.mean()
+
+
+def test_the_walk_restarts_from_rest_after_a_back_up():
+    import jax.numpy as jnp
+
+    from recon_jax.sim import collect as C
+
+    ws = C.WalkState(command=jnp.array([[1.4, 0.5], [1.4, 0.5]]),
+                     target=jnp.array([[1.5, 0.2], [1.5, 0.2]]))  # fmt: skip
+    drawn = C.WalkState(command=jnp.full((2, 2), 9.0), target=jnp.full((2, 2), 7.0))
+    out = C.restart_after_backup(ws, drawn, jnp.array([True, False]))
+    np.testing.assert_array_equal(out.command, [[0.0, 0.0], [9.0, 9.0]])  # world 0 backing
+    np.testing.assert_allclose(out.target, [[1.5, 0.2], [7.0, 7.0]], rtol=1e-6)
+    # The first walk step after it starts from rest: theta * target plus noise, far below 1.5.
+    cfg = C.WalkConfig(switch_prob=0.0, sigma_linear=0.0, sigma_angular=0.0)
+    keys = jax.random.split(jax.random.key(0), 2)
+    cmd, _ = C.walk_step(out, keys, 1.5, 2.0, cfg)
+    np.testing.assert_allclose(cmd[0], cfg.theta * np.array([1.5, 0.2]), rtol=1e-6)

@@ -31,7 +31,10 @@ def test_new_obstacles_near_line_and_reachable(worlds):
             p = new.pos[i, slot, :2] - s
             along, across = p @ u, abs(p @ np.array([-u[1], u[0]]))
             assert -0.1 <= along <= 20.1 and across < 7.0
-            assert np.linalg.norm(new.pos[i, slot, :2] - g) >= 2.5
+            # 2.5 m from the obstacle's surface (its farthest point: a car's half-diagonal)
+            name = {v: k for k, v in KIND.items()}[int(new.kind[i, slot])]
+            for end in (s, g):
+                assert np.linalg.norm(new.pos[i, slot, :2] - end) >= 2.5 + conditions.REACH[name]
         assert conditions._connected(new, i)
     kinds = set(new.kind[added].tolist())
     assert {KIND["cone"], KIND["bin"]} <= kinds

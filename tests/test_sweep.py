@@ -51,6 +51,27 @@ def test_resume_file_round_trip_and_bad_input(tmp_path):
         S.load(path)
     with pytest.raises(UserError, match="--eps"):
         S.floats("0.1,x", "eps")
+    # Non-finite values (an unreachable goal's T*) are written as null: strict JSON.
+    S.save(path, {"points": {"k": {"t_star_s": math.inf}}})
+    assert "Infinity" not in path.read_text() and S.load(path)["points"]["k"]["t_star_s"] is None
+
+
+def test_resume_refuses_other_run_settings(tmp_path):
+    # A point's key holds only the swept settings: another model or other worlds under the same
+    # OUT would be skipped as done and shown as the new results. The run settings are recorded
+    # and a rerun with others is refused; adding a vanilla checkpoint later is allowed.
+    path = tmp_path / "sweep.json"
+    run = {"worlds": 4, "seed": 0, "checkpoint": "/w/checkpoints/100"}
+    data = {"points": {}}
+    S.check_run(path, data, run)
+    assert data["run"] == run
+    S.check_run(path, data, dict(run))  # the same: passes
+    S.check_run(path, data, dict(run, vanilla_checkpoint="/v/checkpoints/50"))
+    assert data["run"]["vanilla_checkpoint"] == "/v/checkpoints/50"
+    with pytest.raises(UserError, match=r"checkpoint '/w/checkpoints/100' -> '/w/checkpoints/200'"):
+        S.check_run(path, data, dict(data["run"], checkpoint="/w/checkpoints/200"))
+    with pytest.raises(UserError, match=r"sweep.json: its points were run with other settings"):
+        S.check_run(path, data, dict(data["run"], worlds=8))
 
 
 def test_mean_and_plot(tmp_path):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 
@@ -68,8 +69,10 @@ def saved_exploration(graph_path: Path) -> dict:
         saved = json.loads(f.read_text()).get("explore", {})
     except (OSError, json.JSONDecodeError, AttributeError) as e:
         raise UserError(f"{f}: unreadable exploration config ({e})") from None
-    known = {x.name for x in dataclasses.fields(ExploreConfig)}
-    return {k: v for k, v in saved.items() if k in known}
+    fields = {x.name: x for x in dataclasses.fields(ExploreConfig)}
+    # config.json is strict JSON (jsonsafe): an infinite float setting was written as null
+    off = {k for k, x in fields.items() if isinstance(x.default, float)}
+    return {k: (math.inf if v is None and k in off else v) for k, v in saved.items() if k in fields}
 
 
 def load_world_graph(path: Path, image_shape):

@@ -25,6 +25,8 @@ import math
 import os
 from pathlib import Path
 
+from recon_jax import jsonsafe
+
 
 def add_parser(subparsers):
     p = subparsers.add_parser("sweep", help="sweep exploration settings and methods in sim")
@@ -154,9 +156,45 @@ def load(path: Path) -> dict:
     return data
 
 
+# What a point's key leaves out: the run's worlds, model and limits. A resumed sweep with
+# other values would skip its points as done and show the old results as the new ones.
+RUN_FLAGS = ("worlds", "family", "split", "seed", "goal_distance", "size_m", "time_limit_s",
+             "nav_time_limit_s", "no_finetune")  # fmt: skip
+
+
+def run_settings(args) -> dict:
+    """The settings every point of a sweep.json shares (flags, and the checkpoints' resolved
+    step directories: a workdir trained further is another model)."""
+    from recon_jax import checkpoint as ckpt
+
+    models = {"checkpoint": str(ckpt.resolve_step_dir(args.checkpoint))}
+    if args.vanilla_checkpoint:
+        models["vanilla_checkpoint"] = str(ckpt.resolve_step_dir(args.vanilla_checkpoint))
+    return jsonsafe.plain({**{k: getattr(args, k) for k in RUN_FLAGS}, **models})
+
+
+def check_run(path: Path, data: dict, run: dict) -> None:
+    """Records run in data; UserError when data's points were made with other run settings.
+    A vanilla checkpoint may be added later (a sweep of more methods into the same OUT)."""
+    from recon_jax.errors import UserError
+
+    old = data.get("run")
+    if old is None:
+        if data["points"]:  # written before the record existed: nothing to compare
+            print(f"{path}: no run settings recorded; taking this run's", flush=True)
+        data["run"] = run
+        return
+    changed = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in run.items()
+               if old.get(k) != v and not (k == "vanilla_checkpoint" and k not in old)]  # fmt: skip
+    if changed:
+        raise UserError(f"{path}: its points were run with other settings ({', '.join(changed)}); "
+                        "use a new --out")  # fmt: skip
+    data["run"] = {**old, **run}
+
+
 def save(path: Path, data: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    tmp.write_text(jsonsafe.dumps(data, indent=1, sort_keys=True))
     os.replace(tmp, path)
 
 
@@ -283,6 +321,7 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "sweep.json"
     data = load(path)
+    check_run(path, data, run_settings(args))
     model, mcfg = ckpt.load_model(args.checkpoint)[:2]
     agents = {True: am.split_model(model)}
     if any(not m.bottleneck for m in methods):

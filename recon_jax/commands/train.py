@@ -120,10 +120,36 @@ def _build(cls, base, updates: dict, source: str):
     unknown = sorted(set(updates) - names)
     if unknown:
         raise UserError(f"{source}: unknown {cls.__name__} keys {unknown}")
+    typed = {}
+    for k, v in updates.items():  # a JSON file can hold any type: "100" for steps raised later
+        want = getattr(base, k)
+        ok, v2 = _as_type(want, v)
+        if not ok:
+            raise UserError(
+                f"{source}: {cls.__name__}.{k} must be {type(want).__name__}, got {v!r}"
+            )
+        typed[k] = v2
     try:
-        return dataclasses.replace(base, **updates)
+        return dataclasses.replace(base, **typed)
     except TypeError as e:
         raise UserError(f"{source}: {e}") from None
+
+
+def _as_type(want, v):
+    """(whether v fits the type of the default `want`, v converted: int -> float, list ->
+    tuple). Booleans are not numbers here; a None default takes anything."""
+    if isinstance(want, bool):
+        return isinstance(v, bool), v
+    if isinstance(want, int):
+        return isinstance(v, int) and not isinstance(v, bool), v
+    if isinstance(want, float):
+        ok = isinstance(v, int | float) and not isinstance(v, bool)
+        return ok, float(v) if ok else v
+    if isinstance(want, str):
+        return isinstance(v, str), v
+    if isinstance(want, tuple):
+        return isinstance(v, list | tuple), tuple(v) if isinstance(v, list | tuple) else v
+    return True, v
 
 
 def resolve_configs(args):

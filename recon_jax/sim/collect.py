@@ -109,6 +109,16 @@ def walk_step(ws: WalkState, keys, max_linear, max_angular, cfg: WalkConfig = Wa
     return cmd, WalkState(command=cmd, target=target)
 
 
+def restart_after_backup(ws: WalkState, ws_next: WalkState, backing) -> WalkState:
+    """The walk restarts from rest after a back-up: while backing [N] the command is 0 and the
+    target held, so the first walk step after it eases from 0 towards the target (before
+    2026-12-24 the command was set to the target: the speed that had caused the collision)."""
+    return WalkState(
+        command=jnp.where(backing[:, None], 0.0, ws_next.command),
+        target=jnp.where(backing[:, None], ws.target, ws_next.target),
+    )
+
+
 def rollout_fn(env, steps: int, walk_cfg: WalkConfig = WalkConfig(), bcfg=robot.BackupConfig()):
     """jit-able (state, key) -> (state, record) running the random walk with back-ups for
     `steps` commands. record: obs [T,N,H,W,3] (before each command), pose [T,N,3],
@@ -123,10 +133,7 @@ def rollout_fn(env, steps: int, walk_cfg: WalkConfig = WalkConfig(), bcfg=robot.
         bs = robot.backup_trigger(bs, phys | stuck, k_back, bcfg)
         a_bk, active, bs_next = robot.backup_action(bs, bcfg)
         a_walk, ws_next = walk_step(ws, k_walk, cfg.max_linear, cfg.max_angular, walk_cfg)
-        # the walk restarts from rest after a back-up
-        ws_next = jax.tree.map(
-            lambda x: jnp.where(active[:, None], 0.0 * x + ws.target, x), ws_next
-        )
+        ws_next = restart_after_backup(ws, ws_next, active)
         action = env.clip_action(jnp.where(active[:, None], a_bk, a_walk))
         pose, vel = env.pose(state), _velocity(state)
         new_state, new_obs, info = env.step(state, action)

@@ -117,6 +117,12 @@ def _connected(wb: WorldBatch, i: int) -> bool:
     return lab[a] != 0 and lab[a] == lab[b]
 
 
+# New obstacles keep this far from the start and the goal (surface to point), and each kind's
+# farthest point from its centre: cone and bin radii, the car's half-diagonal.
+CLEARANCE_M = 2.5
+REACH = {"cone": 0.18, "bin": 0.3, "car": float(np.hypot(2.2, 0.9))}
+
+
 def _new_obstacles(worlds: WorldBatch, rngs) -> WorldBatch:
     fields = ("active", "kind", "pos", "size", "yaw", "quat", "lying", "rgba", "mat")
     w = {f: getattr(worlds, f).copy() for f in fields}
@@ -132,7 +138,9 @@ def _new_obstacles(worlds: WorldBatch, rngs) -> WorldBatch:
             for _ in range(20):  # retry placements that land on start/goal or cut the path
                 t = rng.uniform(2.5, max(length - 2.5, 2.6))
                 p = s + along * t + side * rng.normal(0, 1.5)
-                if min(np.linalg.norm(p - s), np.linalg.norm(p - g)) < 2.5:
+                # CLEARANCE_M from the object's surface, not its centre (a car's centre 2.5 m
+                # away left its end ~0.3 m from the goal): its centre at clearance + reach
+                if min(np.linalg.norm(p - s), np.linalg.norm(p - g)) < CLEARANCE_M + REACH[kind]:
                     continue
                 yaw = float(np.arctan2(along[1], along[0]) + rng.normal(0, 0.3))
                 if kind == "cone":
