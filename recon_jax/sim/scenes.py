@@ -27,6 +27,10 @@ TRAIN_FAMILIES = tuple(f.name for f in FAMILY_SPECS if not f.heldout_only)
 HELDOUT_FAMILIES = tuple(f.name for f in FAMILY_SPECS if f.heldout_only)
 SPLITS = ("train", "heldout")
 
+# The true map is conservative (free cells never touch an obstacle; some blocked ones could be
+# driven): inflation by the circumscribed radius, not the 0.43 m width; boxes inflated with
+# square corners (up to 0.48 m at a corner); and ROBOT_TOP above the chassis top (0.32 m), so a
+# canopy 0.32-0.5 m up blocks. All make T* a little slower in narrow gaps, never faster.
 ROBOT_RADIUS = 0.34  # half-diagonal of the 0.51 x 0.43 m Jackal-like chassis
 ROBOT_TOP = 0.5  # obstacles whose bottom is below this height block the robot
 
