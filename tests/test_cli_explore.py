@@ -73,6 +73,11 @@ def test_explore_writes_sane_results(explored):
     assert cfg["explore"]["max_linear"] == 1.5 and cfg["explore"]["control_hz"] == 4.0
     assert cfg["env"]["image_width"] == 64 and cfg["env"]["image_height"] == 48
     assert cfg["explore"]["association_dtype"] == "float32"  # the default
+    assert cfg["explore"]["frontier_includes_current"] is False  # the default (flag absent)
+    args = cli.build_parser().parse_args(
+        ["explore", "--checkpoint", "c", "--out", "o", "--frontier-includes-current"]
+    )
+    assert args.frontier_includes_current is True
     for r in rows:
         for k in ("world", "family", "goal_distance_m", "success", "exploration_time_s",
                   "navigation_time_s", "sct", "graph_nodes", "explore_success", "explore_sct",

@@ -69,6 +69,11 @@ def add_parser(subparsers) -> None:
         help="navigation: turn in place once at the end of the plan, stop test on (default: off)",
     )  # fmt: skip
     p.add_argument(
+        "--frontier-includes-current", action="store_true",
+        help="LeastExploredNeighbor may pick the robot's own node (the paper's V_n; default: "
+        "its neighbours only, ExploreConfig.frontier_includes_current)",
+    )  # fmt: skip
+    p.add_argument(
         "--nav-edges", choices=("all", "driven"), default="all",
         help="navigation plans over all edges (paper) or only those driven while exploring",
     )  # fmt: skip
@@ -280,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
         goal_servo=args.goal_servo,
         final_spin=args.final_spin,
         nav_edges=args.nav_edges,
+        frontier_includes_current=args.frontier_includes_current,
         **overrides,
     )
     cfg = dataclasses.replace(
