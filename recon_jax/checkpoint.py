@@ -264,10 +264,22 @@ def save_agent(agent, cfg: ModelConfig, directory: str | Path, *, overwrite: boo
     """save_model_only for a split AgentModel (e.g. the weights exploration fine-tuned), so
     `recon navigate`, the export and the experiments can load it like any checkpoint.
 
-    overwrite: replace an existing directory (a rerun of the command that wrote it)."""
+    overwrite: replace an existing directory (a rerun of the command that wrote it). The new
+    weights are written beside it and swapped in by renames, so a kill midway leaves the old
+    or the new checkpoint, never none."""
     import shutil
 
-    directory = Path(directory)
-    if overwrite and directory.exists():
-        shutil.rmtree(directory)
-    return save_model_only(nnx.merge(agent.gd_eval, agent.params, agent.rest), cfg, directory)
+    directory = Path(directory).absolute()
+    model = nnx.merge(agent.gd_eval, agent.params, agent.rest)
+    if not (overwrite and directory.exists()):
+        return save_model_only(model, cfg, directory)
+    fresh = directory.with_name(f".{directory.name}.new")
+    old = directory.with_name(f".{directory.name}.old")
+    for stale in (fresh, old):  # left by a killed earlier swap
+        if stale.exists():
+            shutil.rmtree(stale)
+    save_model_only(model, cfg, fresh)
+    directory.rename(old)
+    fresh.rename(directory)
+    shutil.rmtree(old)
+    return directory

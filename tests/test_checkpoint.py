@@ -65,6 +65,7 @@ def test_save_agent_round_trip_and_overwrite(model_dir, tmp_path):
     with pytest.raises(ValueError):  # orbax refuses to overwrite unless asked
         ckpt.save_agent(agent, MODEL, path)
     ckpt.save_agent(agent, MODEL, path, overwrite=True)
+    assert [p.name for p in tmp_path.iterdir()] == ["finetuned"]  # swapped in, nothing left
     loaded, cfg = ckpt.load_model(path)
     assert cfg == MODEL
     want = leaves(agent.params)
