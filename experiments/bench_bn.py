@@ -13,6 +13,8 @@ at their shapes in one MobileNet at 160x120, in bf16, for each RECON_BATCHNORM f
 and reports milliseconds and the bandwidth of a floor of 8 passes over each activation (forward:
 read x twice, write the output; backward: read the cotangent and x twice each, write dx), so
 the achieved fraction of the GPU's bandwidth says how far each form is from a fused kernel.
+Each step returns the layers' outputs and their gradients (since 2026-12-24: runs 12 and 15
+timed gradients alone, which let fused and pallas skip writing their outputs).
 
     python experiments/bench_bn.py --batch-sizes 128,512 --modes flax,fused,pallas --out bn.json
 """
@@ -80,11 +82,18 @@ def make_step(mode: str, batch: int, shapes):
     # The cotangents are an argument, not closed over: a closed-over array is baked into the
     # executable as a constant (batch 512: 2.9 GB, which JAX's persistent cache refused to
     # write in run 12, "GpuExecutableProto ... must be smaller than 2GiB").
-    def loss(xs, params, gs):
-        outs = [layer(x, sc, b) for x, (sc, b) in zip(xs, params, strict=True)]
-        return sum(jnp.vdot(o, g).astype(jnp.float32) for o, g in zip(outs, gs, strict=True))
+    def forward(xs, params):
+        return [layer(x, sc, b) for x, (sc, b) in zip(xs, params, strict=True)]
 
-    return jax.jit(jax.grad(loss, argnums=(0, 1))), (xs, params, gs)
+    # The outputs are returned with the gradients, as in a train step where they feed the next
+    # layer. Gradients alone (jax.grad of a dot with the cotangents, runs 12 and 15) let XLA drop
+    # the normalise + ReLU6 + output write of fused and pallas, whose hand-written backward does
+    # not read the output: their forward was the statistics pass alone, flax's was whole.
+    def step(xs, params, gs):
+        outs, vjp = jax.vjp(forward, xs, params)
+        return outs, vjp(gs)
+
+    return jax.jit(step), (xs, params, gs)
 
 
 def measure(mode: str, batch: int, shapes, steps: int):

@@ -627,7 +627,10 @@ def test_bench_bn_passes_its_arrays_as_arguments_and_its_modes_agree(monkeypatch
     grads = {}
     for mode in ("flax", "fused", "fuseddot", "pallas"):
         step, args = bench_bn.make_step(mode, 4, shapes)
-        grads[mode] = jax.tree.leaves(step(*args))
+        grads[mode] = jax.tree.leaves(step(*args))  # the outputs and their gradients
+        # the forward's ReLU6 survives compilation (with gradients alone XLA dropped it from
+        # the hand-written forms, whose backward does not need the output)
+        assert "clamp" in step.lower(*args).compile().as_text(), mode
     for mode in ("fused", "fuseddot", "pallas"):
         for a, b in zip(grads["flax"], grads[mode], strict=True):
             a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
