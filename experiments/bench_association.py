@@ -78,7 +78,10 @@ def measure(n, size, args) -> dict:
                 m, o, m.obs_features(o), node_obs, valid, args.association_chunk, dirs,
                 args.association_max_pixels,
             )  # fmt: skip
-            return chunked(obs, ("to",)), chunked(obs, ("to", "from"))
+            # one cycle's association as explore.cycle does it: with reuse_association (the
+            # default) only the endpoint's "to" and "from" pass, the start's being carried
+            end = chunked(obs, ("to", "from"))
+            return end if args.reuse_association else (chunked(obs, ("to",)), end)
 
         row[fusion] = _timed(jax.jit(pairs), state, obs, node_obs, valid, repeats=args.repeats)
         if fusion != "late":
@@ -122,6 +125,11 @@ def main() -> int:
     )
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument(
+        "--no-reuse-association", dest="reuse_association", action="store_false",
+        help="time the start's 'to' pass too (ExploreConfig.reuse_association False; runs before "
+        "2026-12-24 timed it always)",
+    )  # fmt: skip
     p.add_argument("--out", help="write the rows as JSON here (after every size)")
     args = p.parse_args()
 

@@ -205,8 +205,10 @@ def measure(n, size, args, fusion="early"):
         m = a.acting()
         cfg_c = dataclasses.replace(cfg, association_chunk=chunk)
         nodes = E.node_scorer(cfg_c, m, s)  # as explore.cycle: cached for late fusion
-        start = nodes(s.obs, m.obs_features(s.obs), ("to",))
-        return start, nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
+        end = nodes(s.obs, m.obs_features(s.obs), ("to", "from"))
+        if cfg.reuse_association:  # the cycle's start distances are the last cycle's end's
+            return end
+        return nodes(s.obs, m.obs_features(s.obs), ("to",)), end
 
     fills = {"early": s.graph.valid, "half": half_fill, "full": jnp.ones(m_slots, bool)}
     fills = {k: v for k, v in fills.items() if k in args.fills}
