@@ -4,7 +4,8 @@
     python experiments/bench_sim.py --worlds 1024,4096,16384 --steps 32   # on a GPU
 
 Each figure: one jitted lax.scan of T env steps (5 physics substeps + one render each), timed
-after a warm-up call; steps/s = worlds * T / seconds.
+after a warm-up call; steps/s = worlds * T / seconds. Every frame's pixels are summed, so the
+uint8 frames are really produced (runs before 2026-12-24 summed one pixel: XLA skipped the rest).
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ def main() -> None:
             def run(state, env=env, action=action):
                 def body(s, _):
                     s, obs, info = env.step(s, action)
-                    return s, obs[:, 0, 0, 0].sum() + info["collision"].sum()
+                    # every pixel enters the sum: with one pixel read XLA dropped the unpacking
+                    # of the rest into uint8 frames (the time a policy's input costs)
+                    return s, obs.astype(jnp.uint32).sum() + info["collision"].sum()
 
                 return jax.lax.scan(body, state, None, length=args.steps)
 
