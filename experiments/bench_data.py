@@ -3,13 +3,17 @@
     python experiments/bench_data.py [--dir DIR] [--batches 30] [--stored 640x480] [--model 160x120]
 
 Without --dir it synthesises release-sized frames (640x480 JPEG, as the release stores) in a temp
-folder. Prints one line per configuration: samples/s overall and per CPU core in use
-(workers + the main process, capped at the machine's cores).
+folder. Prints one line per configuration: samples/s overall, per CPU core in use (workers +
+the main process, capped at the machine's cores) and per CPU-second actually spent (the main
+process, its grain read threads and the worker processes, from psutil over the timed batches):
+the process count understates the cores used, since grain reads with 2 threads per process and
+Pillow's decode releases the GIL, so samples per CPU-second is the per-core figure to trust.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import tempfile
@@ -25,14 +29,31 @@ def measure(data_dir, model_cfg, train_cfg, *, workers: int, use_cache: bool, ba
     try:
         for _ in range(3):  # warm-up: worker start, file opens, first prefetch
             next(it)
+        cpu0 = _cpu_seconds()
         start = time.perf_counter()
         for _ in range(batches):
             next(it)
         elapsed = time.perf_counter() - start
+        cpu = _cpu_seconds() - cpu0
     finally:
         if hasattr(it, "close"):
             it.close()
-    return batches * train_cfg.batch_size / elapsed
+    samples = batches * train_cfg.batch_size
+    return samples / elapsed, (samples / cpu if cpu > 0 else float("nan"))
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its live children (grain's workers)."""
+    try:
+        import psutil
+    except ImportError:  # no psutil: the per-CPU-second figure is NaN
+        return float("nan")
+    me = psutil.Process()
+    total = sum(me.cpu_times()[:2])
+    for child in me.children(recursive=True):
+        with contextlib.suppress(psutil.Error):  # a worker that exited meanwhile
+            total += sum(child.cpu_times()[:2])
+    return total
 
 
 def main() -> None:
@@ -70,7 +91,7 @@ def main() -> None:
                 cache.write_cache(data_dir, (mh, mw))
                 print(f"cache written in {time.perf_counter() - t:.1f} s")
             for workers in (int(w) for w in args.workers.split(",")):
-                rate = measure(
+                rate, per_cpu_s = measure(
                     data_dir,
                     model_cfg,
                     train_cfg,
@@ -81,7 +102,8 @@ def main() -> None:
                 used = min(cores, workers + 1)
                 print(
                     f"workers={workers} cache={'yes' if use_cache else 'no '} "
-                    f"{rate:8.0f} samples/s  {rate / used:8.0f} samples/s/core ({used} core(s))",
+                    f"{rate:8.0f} samples/s  {rate / used:8.0f} samples/s/core ({used} core(s))  "
+                    f"{per_cpu_s:8.0f} samples per CPU-second",
                     flush=True,
                 )
     finally:
