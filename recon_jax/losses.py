@@ -89,7 +89,10 @@ def recon_loss(model, batch, key, beta, fit_std=True, free_nats=0.0, action_weig
     y = labels(cfg, batch["action"], batch["distance"])
     dim_weight = target_weights(batch, y)
     nll = gaussian_nll(y, dec_mean, dec_log_std, dim_weight.at[:, :2].multiply(action_weight))
-    loss = jnp.mean(nll + beta * jnp.maximum(kl, free_nats))
+    # free nats floor a KL that exists: without the bottleneck there is none (the floor would
+    # add a constant beta * free_nats to the loss, with no gradient)
+    kl_cost = jnp.maximum(kl, free_nats) if cfg.bottleneck else kl
+    loss = jnp.mean(nll + beta * kl_cost)
     metrics = {
         "loss": loss,
         "nll": jnp.mean(nll),

@@ -86,6 +86,12 @@ def test_no_bottleneck_has_zero_kl_and_deterministic_z():
     assert float(m_a["kl"]) == 0.0
     np.testing.assert_array_equal(loss_a, loss_b)  # different keys, same z = encoder mean
     np.testing.assert_allclose(loss_a, m_a["nll"], rtol=1e-6)
+    # free nats floor a KL the model has: without the bottleneck the loss stays the nll
+    graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
+    loss_fn_nats = jax.jit(lambda s, b, k: losses.recon_loss(
+        nnx.merge(graphdef, s, copy=True), b, k, 1.0, free_nats=3.0))  # fmt: skip
+    loss_c, m_c = loss_fn_nats(state, batch, jax.random.key(0))
+    np.testing.assert_allclose(loss_c, m_c["nll"], rtol=1e-6)
 
 
 def test_variance_warmup_is_squared_error_on_the_means():
