@@ -194,3 +194,18 @@ def test_area_covered_disc_and_stripe():
     )
     a = metrics.area_covered([[-3.95, 5.05], [2.05, 5.05]], shape, origin, RES, 0.5)
     assert a == pytest.approx(741 * RES * RES)
+
+
+def test_jsonsafe_writes_strict_json():
+    import json
+
+    from recon_jax import jsonsafe
+
+    data = {"t": math.inf, "n": float("nan"), "k": np.int64(3), "b": np.bool_(True),
+            "a": np.array([1.5, np.inf]), "nested": [{"x": np.float32(0.5)}]}  # fmt: skip
+    text = jsonsafe.dumps(data, sort_keys=True)
+    assert "Infinity" not in text and "NaN" not in text
+    assert json.loads(text) == {"t": None, "n": None, "k": 3, "b": True, "a": [1.5, None],
+                                "nested": [{"x": 0.5}]}  # fmt: skip
+    with pytest.raises(TypeError):  # anything else still not JSON is refused, not written
+        jsonsafe.dumps({"obj": object()})
