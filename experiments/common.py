@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as `python experiments/x.py` from anywhere
     sys.path.insert(0, str(REPO))
 
+from recon_jax import jsonsafe  # noqa: E402
 from recon_jax.errors import UserError  # noqa: E402
 from recon_jax.metrics import bootstrap_ci  # noqa: E402  (also imported from here by the scripts)
 
@@ -140,21 +141,8 @@ def entry(main) -> None:
 
 
 # -- resumable chunks --------------------------------------------------------------------------
-def plain(v):
-    """JSON-safe copy of nested results: numpy scalars/arrays to Python, non-finite to None."""
-    if isinstance(v, dict):
-        return {str(k): plain(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [plain(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return plain(v.tolist())
-    if isinstance(v, bool | np.bool_):
-        return bool(v)
-    if isinstance(v, int | np.integer):
-        return int(v)
-    if isinstance(v, float | np.floating):
-        return float(v) if math.isfinite(v) else None
-    return v
+# JSON-safe copy of nested results: numpy scalars/arrays to Python, non-finite to None
+plain = jsonsafe.plain
 
 
 def write_json(path: Path, data) -> None:

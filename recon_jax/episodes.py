@@ -253,17 +253,12 @@ def json_ready(result: dict) -> tuple[dict, dict]:
     """(JSON-safe scalars: Python bool / int / float / str, non-finite floats as None; the
     arrays of ARRAY_KEYS) of one result."""
 
+    from recon_jax import jsonsafe
+
     def plain(v):
-        if v is None:  # a measure with no value (first_within_radius_s of a far run)
-            return None
-        if isinstance(v, bool | np.bool_):
-            return bool(v)
-        if isinstance(v, int | np.integer):
-            return int(v)
-        if isinstance(v, float | np.floating):
-            return float(v) if math.isfinite(v) else None
-        if isinstance(v, str):
-            return v
+        # None: a measure with no value (first_within_radius_s of a far run)
+        if v is None or isinstance(v, bool | int | float | str | np.bool_ | np.number):
+            return jsonsafe.plain(v)
         raise TypeError(f"result field of type {type(v).__name__} is not a JSON scalar")
 
     scalars = {k: plain(v) for k, v in result.items() if k not in ARRAY_KEYS}

@@ -128,14 +128,18 @@ class ScalarRelabeler:
 _NEG_SALT = 0x5EED_0F_4E6A  # separates the negative-mining streams from the goal stream
 
 
-def negative_goal(seed: int, draw: int, seg: int, seg_len, fraction: float, attempt: int = 0):
+def negative_goal(
+    seed: int, draw: int, seg: int, seg_len, fraction: float, attempt: int = 0, starts=None
+):
     """(segment, step) of a goal frame from a segment other than `seg`, or None (a positive).
 
     A pure function of (seed, draw), like the positive goal: with probability `fraction` the
     example is a negative; its goal is a uniformly drawn frame of the other segments (a frame
     index over all frames, skipping seg's own). seg_len: int64 [S] segment lengths. attempt:
     another draw of the frame for the same example (the decision stays the same), for callers
-    that reject a frame too near in time (ReconSource, session_timeline).
+    that reject a frame too near in time (ReconSource, session_timeline). starts: int64 [S + 1]
+    the segments' first frame indices (0, then the running sum of seg_len); callers drawing many
+    examples pass it once instead of its being summed on every call.
     """
     if fraction <= 0.0:
         return None
@@ -143,7 +147,8 @@ def negative_goal(seed: int, draw: int, seg: int, seg_len, fraction: float, atte
     if float(h >> np.uint64(11)) / float(1 << 53) >= fraction:
         return None
     seg_len = np.asarray(seg_len, np.int64)
-    starts = np.concatenate([[0], np.cumsum(seg_len)])
+    if starts is None:
+        starts = np.concatenate([[0], np.cumsum(seg_len)])
     others = int(starts[-1] - seg_len[seg])
     if others <= 0:
         return None

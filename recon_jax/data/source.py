@@ -57,6 +57,7 @@ class ReconSource:
         self.seg_file = np.array([s[0] for s in segs], np.int64)
         self.seg_start = np.array([s[1] for s in segs], np.int64)
         self.seg_len = np.array([s[2] - s[1] for s in segs], np.int64)
+        self.seg_frame0 = np.concatenate([[0], np.cumsum(self.seg_len)])  # for negative_goal
         self.image_hw = tuple(image_hw)
         self.max_horizon = int(max_horizon)
         self.seed = int(seed)
@@ -175,8 +176,9 @@ class ReconSource:
         stays a positive)."""
         for attempt in range(relabel.NEGATIVE_TRIES):
             neg = relabel.negative_goal(
-                self.seed, draw, seg, self.seg_len, self.negative_fraction, attempt
-            )
+                self.seed, draw, seg, self.seg_len, self.negative_fraction, attempt,
+                starts=self.seg_frame0,
+            )  # fmt: skip
             if neg is None:
                 return None
             nfile = int(self.seg_file[neg[0]])
