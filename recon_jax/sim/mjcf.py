@@ -6,7 +6,9 @@ material, bounding volumes, light) and in the mocap poses of the pool bodies (se
 Robot (Clearpath Jackal: 0.51 x 0.43 x 0.25 m, 17 kg): planar joints (slide x, slide y, hinge
 yaw) driven by velocity actuators (world-frame x/y velocity along the heading, and yaw rate), so
 no wheel contacts are needed (reference/simulation.md 7.3). The x/y servos lag (kv 200 on 17 kg:
-~0.085 s), so while turning the velocity trails the heading: measured 2026-12-24 on CPU at 1.5
+~0.085 s), so while turning the velocity trails the heading: measured 2026-12-24 on the 2-core
+CPU (one train world from its start, BatchedEnv at 16x12, 12 commands of 1.5 m/s and w; the
+angle between each step's displacement and its mid-step heading over the last 4 steps) at 1.5
 m/s, 6 degrees of side-slip at 1 rad/s and 12 at 2 rad/s, and the first command from rest
 covers 0.26 m instead of 0.375. Stiffer servos remove it (kv 2000, force range x10: 1 degree,
 0.36 m) but push the chassis 15 cm into a wall on impact (8 cm at kv 800); a force range near
