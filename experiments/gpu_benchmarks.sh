@@ -34,6 +34,12 @@
 # mixed       bf16 with the depthwise layers as conv32 and as mixed (bf16 grouped conv, float32
 #             weight gradient), batch 128 and 512, 30 steps for the NaN check, command buffers
 #             on, beside the PyTorch reference with CUDA graphs
+# autotune128 run 16's suspect (docs/BENCHMARKS.md): the default bf16 step at batch 128 was slower
+#             per step than at 512 after XLA printed "Delay kernel timed out" while autotuning.
+#             The same step with autotuning off (--xla_gpu_autotune_level=0) beside the default,
+#             command buffers on, then the PyTorch reference: is the slowness the autotuner's?
+# vstorch512  the default bf16 step at batch 512 beside the PyTorch reference with CUDA graphs
+#             (run 16's call was cut before PyTorch at 512), command buffers on
 # bnlayers    BatchNorm + ReLU6 alone over the MobileNet's 27 BN shapes, fwd+bwd, flax / fused /
 #             fuseddot (channel sums as matmuls), batch 128 and 512 (bench_bn.py, JAX only)
 # trainnext   bnlayers, then the step at batch 512 with depthwise mixed and conv32 beside PyTorch
@@ -121,6 +127,11 @@ for section in "$@"; do
     assoc) run assoc python -u experiments/bench_association.py --worlds 1024 --image-size 64x48 --out "$OUT/assoc64.json" &&
         run assoc python -u experiments/bench_association.py --worlds 256 --image-size 160x120 --out "$OUT/assoc160.json" ;;
     explorefusion) run explorefusion python -u experiments/bench_explore.py --worlds 1024 --image-size 64x48 --fills early,half --encoder-fusion early,late --out "$OUT/explorefusion.json" ;;
+    autotune128) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
+        XLA_FLAGS="$XLA_FLAGS --xla_gpu_autotune_level=0" run autotune128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --out "$OUT/autotune0_128.json"
+        run autotune128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/autotune_default_128.json" ;;
+    vstorch512) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        run vstorch512 python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/vstorch512.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
