@@ -10,6 +10,9 @@
 # table2/ with Table 2 once its four methods are done).
 #
 #   OUT=out METHODS=recon,ecr EXTRA=--no-finetune bash experiments/gpu_table1.sh
+#
+# CKPT (default data/pretrained) is the RECON-family methods' model, e.g. CKPT=data/pretrained_negfix
+# with its own WORK (the chunks record the checkpoint and a mixed table is refused).
 #   OUT=out PARALLEL=3 bash experiments/gpu_table1.sh   # three methods at a time
 #   # resuming a run kept in the repository: SEED names it, its chunks are copied into WORK
 #   # (outside the repository, default /tmp/table1_gpu) and skipped:
@@ -62,6 +65,7 @@ NAV=${NAV:-5}
 DEADLINE=${DEADLINE:-560}
 EXTRA=${EXTRA:-}
 SEED=${SEED:-}
+CKPT=${CKPT:-data/pretrained}
 mkdir -p "$OUT" "$WORK/chunks"
 if [ -n "$SEED" ]; then
   # cp -n: a chunk this machine already finished is not replaced by the seed's copy.
@@ -94,7 +98,7 @@ run_method() {  # method, seconds left
   local m=$1 left=$2 rc
   # TERM, not INT: a background job of a script starts with SIGINT ignored.
   # shellcheck disable=SC2086
-  timeout -s TERM -k 15 "$left" python experiments/table1.py --checkpoint data/pretrained \
+  timeout -s TERM -k 15 "$left" python experiments/table1.py --checkpoint "$CKPT" \
     --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$m" --mix-distances \
     --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" --nav-max-minutes "$NAV" \
     $EXTRA > "$WORK/logs/$m.log" 2>&1
@@ -130,7 +134,7 @@ for m in recon ecr ving reactive vanilla_sampling infobot ppo_rnd ans; do  # the
 done
 if [ -n "$done_methods" ]; then
   # shellcheck disable=SC2086
-  python experiments/table1.py --checkpoint data/pretrained \
+  python experiments/table1.py --checkpoint "$CKPT" \
     --vanilla-checkpoint data/pretrained_vanilla --out "$WORK" --methods "$done_methods" \
     --mix-distances --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" \
     --nav-max-minutes "$NAV" $EXTRA 2>&1 | grep -v -i "warn" | tail -3 | tee -a "$LOG"
@@ -147,7 +151,7 @@ if (( t2 == 4 )); then
     cp "$WORK/chunks/${m}"_mix_c*.json "$WORK/table2/chunks/"
   done
   # shellcheck disable=SC2086
-  python experiments/table2.py --checkpoint data/pretrained \
+  python experiments/table2.py --checkpoint "$CKPT" \
     --vanilla-checkpoint data/pretrained_vanilla --out "$WORK/table2" \
     --mix-distances --goals "$GOALS" --worlds "$WORLDS" --max-minutes "$MINUTES" \
     --nav-max-minutes "$NAV" $EXTRA 2>&1 | grep -v -i "warn" | tail -3 | tee -a "$LOG"

@@ -103,6 +103,28 @@ def test_shipped_light_model_loads_with_the_shipped_architecture():
     assert max(moved) > 1e-3
 
 
+def test_shipped_negfix_model_is_the_shipped_architecture_with_its_own_weights():
+    # data/pretrained_negfix: the shipped model trained on for 7,017 steps on an H200 with the
+    # train step's negative flag passed through (data/README.md). Same architecture; its
+    # weights moved away from the base model's; its outputs are finite.
+    import jax
+    from flax import nnx
+
+    model, cfg = load_model(SHIPPED.parent / "pretrained_negfix")
+    base, base_cfg = load_model(SHIPPED)
+    assert cfg == base_cfg
+    rng = np.random.default_rng(3)
+    obs = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
+    mean, _ = model.encode(obs, obs[::-1])
+    dec, _ = model.decode(mean, obs)
+    dec = np.asarray(dec)
+    assert dec.shape == (2, 3) and np.all(np.isfinite(dec))
+    moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
+        jax.tree.leaves(nnx.state(model, nnx.Param)), jax.tree.leaves(nnx.state(base, nnx.Param)),
+        strict=True)]  # fmt: skip
+    assert max(moved) > 1e-3
+
+
 def test_shipped_imagenorm_model_reads_a_dimmer_view_as_the_same_place():
     # data/pretrained_imagenorm: fine-tuned with ModelConfig.input_norm "image" (data/README.md;
     # recognition across lights in docs/RESULTS.md 3f). Its inputs are standardised per picture,
