@@ -72,17 +72,31 @@ def runs(tmp_path_factory):
     watcher = threading.Thread(target=_kill_after_first_file, args=(b, resumed, at_kill))
     watcher.start()
     worlds = scenes.generate_worlds(2, seed=3)
+    spent: dict = {}
     collect.collect(
-        full, worlds, steps=36, chunk_steps=12, seed=3, image_size=(64, 48), progress=False
-    )
+        full, worlds, steps=36, chunk_steps=12, seed=3, image_size=(64, 48), progress=False,
+        timings=spent,
+    )  # fmt: skip
     watcher.join()
     c = _cli(resumed, cache)
-    assert c.wait() == 0, c.stdout.read().decode()[-2000:]
-    return full, resumed, at_kill
+    out = c.stdout.read().decode()
+    assert c.wait() == 0, out[-2000:]
+    return full, resumed, at_kill, spent, out
+
+
+def test_timings_account_for_every_chunk(runs):
+    # The three chunks of 12 steps ran with the next chunk simulated while the last one's files
+    # were written (the byte-for-byte test below covers that this changes no file).
+    spent, cli_out = runs[3], runs[4]
+    assert spent["chunks"] == 3
+    assert all(spent[k] >= 0 for k in ("build_s", "compile_s", "simulate_s", "write_s"))
+    assert spent["compile_s"] > 0 and spent["write_s"] > 0
+    # the resumed CLI run reports its own (the chunks it had left) on one line
+    assert "collect: " in cli_out and "for the device" in cli_out
 
 
 def test_kill_and_resume_gives_identical_files(runs):
-    full, resumed, at_kill = runs
+    full, resumed, at_kill = runs[:3]
     assert 1 <= len(at_kill) < N_FILES  # really interrupted mid-collection
     names = sorted(p.name for p in full.glob("jackal_*.hdf5"))
     assert len(names) == N_FILES
@@ -93,7 +107,7 @@ def test_kill_and_resume_gives_identical_files(runs):
 
 
 def test_layout_and_labels(runs):
-    full, _, _ = runs
+    full = runs[0]
     from PIL import Image
 
     sessions = set()
@@ -132,7 +146,7 @@ def test_layout_and_labels(runs):
 
 
 def test_reader_reads_collected_files(runs):
-    full, _, _ = runs
+    full = runs[0]
     from recon_jax.data import recon_h5
 
     files = recon_h5.list_files(full)
@@ -264,7 +278,7 @@ def test_another_lighting_drives_the_same_trajectories(runs, tmp_path):
     # before a change pairs the two: experiments/eval_distance.py --goal-data).
     from recon_jax.data import recon_h5
 
-    full, _, _ = runs
+    full = runs[0]
     worlds = scenes.generate_worlds(2, seed=3)
     collect.collect(
         tmp_path, worlds, steps=12, chunk_steps=12, seed=3, image_size=(64, 48), progress=False,

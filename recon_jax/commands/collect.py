@@ -91,6 +91,13 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         walk=WalkConfig(angular_frac=args.turn_frac, spin_share=args.spin_share),
         lighting=args.lighting,
+        timings=(spent := {}),
     )
+    if spent.get("chunks"):
+        print(
+            f"collect: {spent['chunks']} chunk(s); env built in {spent['build_s']:.1f} s, first "
+            f"rollout compiled in {spent['compile_s']:.1f} s, waited {spent['simulate_s']:.1f} s "
+            f"for the device, wrote files for {spent['write_s']:.1f} s"
+        )
     print(f"{len(paths)} files in {args.out}")
     return 0

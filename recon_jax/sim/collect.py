@@ -28,6 +28,7 @@ import datetime as dt
 import io
 import json
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -303,9 +304,16 @@ def collect(
     env_overrides: dict | None = None,
     walk: WalkConfig = WalkConfig(),
     lighting: str = "sunny",
+    timings: dict | None = None,
 ) -> list[Path]:
     """Collect `steps` commands per world in chunks; returns the paths of all files (new and
     already present). Writes `collection.json` describing sessions and settings (walk included).
+
+    The device simulates chunk k + 1 while the host encodes and writes chunk k's files (JAX
+    dispatches the rollout asynchronously). timings, if given, receives where the wall time
+    went, in seconds: build_s (env construction), compile_s (tracing and compiling the first
+    rollout), simulate_s (waiting for the device's chunks), write_s (JPEG encoding and HDF5
+    writes), chunks (how many ran). MuJoCo Warp may build its kernels in either of the first two.
 
     lighting: "sunny" (the worlds as generated), "varied" (each world its own mix of the light
     presets) or a condition name (sim/conditions.py collection_lighting). The random walk does
@@ -351,16 +359,28 @@ def collect(
     (out / ".collection.json.tmp").write_text(json.dumps(manifest, indent=1))
     os.replace(out / ".collection.json.tmp", out / "collection.json")
     todo = [k for k in range(n_chunks) if not all(p.exists() for p in names[k])]
+    spent = {"build_s": 0.0, "compile_s": 0.0, "simulate_s": 0.0, "write_s": 0.0, "chunks": 0}
     if todo:
+        t = time.perf_counter()
         env = BatchedEnv(cfg, worlds)
         run = jax.jit(rollout_fn(env, chunk_steps, walk))
         reset = jax.jit(env.reset)
+        spent["build_s"] = time.perf_counter() - t
+
+        def launch(k):  # returns at once: the device runs the chunk while the host goes on
+            state = reset(jax.random.key(0), jnp.asarray(chunk_starts(worlds, seed, k)))
+            return run(state, world_keys(worlds, seed, k))[1]
+
         bar = _progress(len(todo) * n, progress, "collect")
+        t = time.perf_counter()
+        in_flight = launch(todo[0])
+        spent["compile_s"] = time.perf_counter() - t
         with ThreadPoolExecutor(max(1, min(16, os.cpu_count() or 1))) as pool:
-            for k in todo:
-                state = reset(jax.random.key(0), jnp.asarray(chunk_starts(worlds, seed, k)))
-                _, rec = run(state, world_keys(worlds, seed, k))
-                rec = jax.device_get(rec)
+            for j, k in enumerate(todo):
+                t = time.perf_counter()
+                rec = jax.device_get(in_flight)
+                spent["simulate_s"] += time.perf_counter() - t
+                in_flight = launch(todo[j + 1]) if j + 1 < len(todo) else None
                 length = min(chunk_steps, steps - k * chunk_steps)
                 rec = {a: b[:length] for a, b in rec.items()}
 
@@ -380,9 +400,14 @@ def collect(
                 # Threads: Pillow's JPEG encoder releases the GIL (the bulk of the host time; h5py
                 # serialises its own calls), and each file is a function of (rec, i) alone, so the
                 # files are the same in any order.
+                t = time.perf_counter()
                 for _ in pool.map(write, range(n)):
                     bar.update(1)
+                spent["write_s"] += time.perf_counter() - t
+                spent["chunks"] += 1
         bar.close()
+    if timings is not None:
+        timings.update(spent)
     return [p for row in names for p in row]
 
 
