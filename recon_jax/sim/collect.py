@@ -380,7 +380,10 @@ def collect(
                 t = time.perf_counter()
                 rec = jax.device_get(in_flight)
                 spent["simulate_s"] += time.perf_counter() - t
-                in_flight = launch(todo[j + 1]) if j + 1 < len(todo) else None
+                # drop the device copy first, so at most one chunk's output is on the device
+                in_flight = None
+                if j + 1 < len(todo):
+                    in_flight = launch(todo[j + 1])
                 length = min(chunk_steps, steps - k * chunk_steps)
                 rec = {a: b[:length] for a, b in rec.items()}
 
