@@ -81,6 +81,16 @@ def test_shipped_vanilla_model_is_deterministic_and_loads():
     assert np.abs(b_draws[0] - b_draws[1]).max() > 0.1
 
 
+def _max_weight_change(model, base) -> float:
+    """The largest absolute difference between two models' parameters (same architecture)."""
+    import jax
+    from flax import nnx
+
+    pairs = zip(jax.tree.leaves(nnx.state(model, nnx.Param)),
+                jax.tree.leaves(nnx.state(base, nnx.Param)), strict=True)  # fmt: skip
+    return max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in pairs)
+
+
 def test_shipped_light_model_loads_with_the_shipped_architecture():
     # data/pretrained_light: the shipped model fine-tuned with photometric jitter (data/README.md;
     # its recognition across lights is measured in docs/RESULTS.md 3e, not here).
@@ -93,23 +103,13 @@ def test_shipped_light_model_loads_with_the_shipped_architecture():
     dec, _ = light.decode(mean, obs)
     assert dec.shape == (2, 3) and np.all(np.isfinite(np.asarray(dec)))
     # Its own weights: fine-tuning moved them away from the base model's.
-    import jax
-    from flax import nnx
-
-    base, _ = load_model(SHIPPED)
-    moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
-        jax.tree.leaves(nnx.state(light, nnx.Param)), jax.tree.leaves(nnx.state(base, nnx.Param)),
-        strict=True)]  # fmt: skip
-    assert max(moved) > 1e-3
+    assert _max_weight_change(light, load_model(SHIPPED)[0]) > 1e-3
 
 
 def test_shipped_negfix_model_is_the_shipped_architecture_with_its_own_weights():
     # data/pretrained_negfix: the shipped model trained on for 7,017 steps on an H200 with the
     # train step's negative flag passed through (data/README.md). Same architecture; its
     # weights moved away from the base model's; its outputs are finite.
-    import jax
-    from flax import nnx
-
     model, cfg = load_model(SHIPPED.parent / "pretrained_negfix")
     base, base_cfg = load_model(SHIPPED)
     assert cfg == base_cfg
@@ -119,10 +119,7 @@ def test_shipped_negfix_model_is_the_shipped_architecture_with_its_own_weights()
     dec, _ = model.decode(mean, obs)
     dec = np.asarray(dec)
     assert dec.shape == (2, 3) and np.all(np.isfinite(dec))
-    moved = [float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
-        jax.tree.leaves(nnx.state(model, nnx.Param)), jax.tree.leaves(nnx.state(base, nnx.Param)),
-        strict=True)]  # fmt: skip
-    assert max(moved) > 1e-3
+    assert _max_weight_change(model, base) > 1e-3
 
 
 def test_shipped_imagenorm_model_reads_a_dimmer_view_as_the_same_place():
