@@ -4,7 +4,8 @@
 # folders, 64 MiB in all, and the tree (tracked + untracked files, ~22 MB since session 25's
 # shipped checkpoints) plus a 47 MB folder no longer fits. Keeps one warp part in each of .dw1 ..
 # .dw4 (install.sh and warp.name stay in .dw4) and moves every other wheel into .dw5, .dw6, ...
-# of at most BUDGET_MB each (default: 64 MiB minus the tree minus 4 MB). Run from the repository
+# of at most BUDGET_MB each (default: 64 MiB minus the tree minus 2 MB; session 32: with a 24 MB
+# tree the old 4 MB margin left no room for a 35 MB warp part). Run from the repository
 # root after device-wheels; it prints the copy calls to make, one per folder, the .dw4 one last:
 #
 #   ../shared/tools/device-wheels && bash experiments/split_wheels.sh
@@ -17,7 +18,7 @@ for d in .dw1 .dw2 .dw3 .dw4; do
   [ -d "$d" ] || { echo "split_wheels: $d missing: run ../shared/tools/device-wheels first" >&2; exit 2; }
 done
 tree_kb=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | du -c -k --files0-from=- 2>/dev/null | tail -1 | cut -f1)
-budget_kb=$(( ${BUDGET_MB:-$(( 64 - 4 - tree_kb / 1024 ))} * 1024 ))
+budget_kb=$(( ${BUDGET_MB:-$(( 64 - 2 - tree_kb / 1024 ))} * 1024 ))
 # The warp parts alone must fit.
 part_kb=$(du -k .dw1/warp.part.a? | cut -f1)
 if (( part_kb + 2048 > budget_kb )); then
