@@ -81,7 +81,11 @@ class EpisodeSpec:
             if not (math.isfinite(dist) and dist > 0):
                 raise UserError(f"--goal-distance: must be > 0 m, got {dist}")
             if dist > 0.8 * self.size_m - 8:
-                raise UserError(f"--goal-distance: {dist} m does not fit a {self.size_m} m map")
+                need = math.ceil((dist + 8) / 0.8)
+                raise UserError(
+                    f"--goal-distance: {dist} m does not fit a {self.size_m} m map "
+                    f"(goal <= 0.8 x map - 8 m: pass --size-m {need} or more)"
+                )
 
 
 @dataclasses.dataclass

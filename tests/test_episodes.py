@@ -197,6 +197,8 @@ def test_episode_spec_rejects_bad_values():
         (episodes.EpisodeSpec(0), "--worlds"),
         (episodes.EpisodeSpec(1, goal_distance_m=-2.0), "--goal-distance"),
         (episodes.EpisodeSpec(1, goal_distance_m=500.0), "--goal-distance"),
+        # 80 m needs (80 + 8) / 0.8 = 110 m: the message names the map that would fit
+        (episodes.EpisodeSpec(1, goal_distance_m=80.0, size_m=100.0), "--size-m 110 or more"),
         (episodes.EpisodeSpec(1, seed=-1), "--seed"),
     ]:
         with pytest.raises(UserError, match=msg):
