@@ -14,7 +14,8 @@
 # PYTHONPATH=/tmp/site:$PWD). Rerunning with the same DATA and WORK resumes: collection and
 # cache skip what exists, training resumes from each run's last checkpoint. DEADLINE (default
 # 560 s from the start) cuts training short so the call ends in time; each model gets half of
-# what is left after collection. Not yet run on a GPU; checked end to end on the 2-core CPU with
+# what is left after collection. Run on an H100 in session 32 (two calls: 512 s, cut at steps
+# 2,903 and 953; then 292 s to 3,000 each; docs/RESULTS.md section 1g). Checked on the 2-core CPU with
 # `WORLDS=4 STEPS=10 DEADLINE=900` (183 s: collection 50 s, each training ~65 s, both
 # checkpoints loadable from the tarball).
 set -u
@@ -52,6 +53,9 @@ c['train']['steps']=$STEPS; json.dump(c, open('$CFG','w'))"
     --config "$CFG" --no-progress > "$OUT/train_$FUSION.log" 2>&1
   echo "train $FUSION rc=$?" | tee -a "$LOG"
   grep -v -i "warn" "$OUT/train_$FUSION.log" | tail -2 | tee -a "$LOG"
+  # A resumed call packs the model anew (session 32: the first call's model stayed, since
+  # save_model_only refuses an existing folder).
+  rm -rf "$PK/$FUSION/model"
   mkdir -p "$PK/$FUSION"
   cp "$WORK/$FUSION/metrics.csv" "$CFG" "$PK/$FUSION/" 2>/dev/null
   JAX_PLATFORMS=cpu python -c "
