@@ -9,6 +9,11 @@
 #       --split heldout --goal-distance 6 --radius 6 --scan-headings 12 --out runs/landscape
 #
 #   OUT=out WORLDS=384 bash experiments/gpu_fusion.sh
+#   # a long late-fusion run over several sessions: FUSIONS picks the encoders (default "early
+#   # late"); each call leaves $OUT/work_<fusion>.tar.gz, the last checkpoint's whole training
+#   # state; put those in an untracked folder of the repository (it travels with the tree) and
+#   # name it in the next session's call (the data is collected again from the same seed: the same worlds and files):
+#   OUT=out FUSIONS=late STEPS=30000 RESUME_DIR=runs/fusion_work bash experiments/gpu_fusion.sh
 #
 # Needs MuJoCo, MJX, Warp and Grain (device image: ../shared/tools/device-wheels, then
 # PYTHONPATH=/tmp/site:$PWD). Rerunning with the same DATA and WORK resumes: collection and
@@ -17,7 +22,9 @@
 # what is left after collection. Run on an H100 in session 32 (two calls: 512 s, cut at steps
 # 2,903 and 953; then 292 s to 3,000 each; docs/RESULTS.md section 1g). Checked on the 2-core CPU with
 # `WORLDS=4 STEPS=10 DEADLINE=900` (183 s: collection 50 s, each training ~65 s, both
-# checkpoints loadable from the tarball).
+# checkpoints loadable from the tarball); RESUME_DIR checked the same way in session 32:
+# `WORLDS=2 STEPS=10 FUSIONS=late` (67 s), then fresh DATA and WORK, `STEPS=20 RESUME_DIR=` the
+# first OUT: "resumed from .../checkpoints/10", done at step 20 (63 s).
 set -u
 OUT=${OUT:-gpu_fusion_out}
 DATA=${DATA:-/tmp/gpu_spin}
@@ -26,6 +33,8 @@ WORLDS=${WORLDS:-384}
 SEED=${SEED:-41}
 STEPS=${STEPS:-3000}
 DEADLINE=${DEADLINE:-560}
+FUSIONS=${FUSIONS:-early late}
+RESUME_DIR=${RESUME_DIR:-}
 mkdir -p "$OUT"
 LOG="$OUT/fusion.log"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
@@ -41,10 +50,16 @@ stage "cache"
 recon data cache "$DATA" --image-size 64x48 --workers "$(nproc)" --no-progress | tail -2 | tee -a "$LOG"
 PK=/tmp/fusion_gpu
 mkdir -p "$PK"
-for FUSION in early late; do
+set -- $FUSIONS
+FIRST=$1 NF=$#
+for FUSION in $FUSIONS; do
   LEFT=$(( DEADLINE - ($(date +%s) - T0) - 40 ))
-  [ "$FUSION" = early ] && LEFT=$(( LEFT / 2 ))
+  [ "$NF" -gt 1 ] && [ "$FUSION" = "$FIRST" ] && LEFT=$(( LEFT / 2 ))
   [ "$LEFT" -lt 30 ] && { stage "no time left to train $FUSION"; break; }
+  if [ -n "$RESUME_DIR" ] && [ ! -d "$WORK/$FUSION" ] && [ -f "$RESUME_DIR/work_$FUSION.tar.gz" ]; then
+    mkdir -p "$WORK" && tar xzf "$RESUME_DIR/work_$FUSION.tar.gz" -C "$WORK"
+    stage "unpacked $FUSION's training state from $RESUME_DIR/work_$FUSION.tar.gz"
+  fi
   stage "train $FUSION for at most $LEFT s ($STEPS steps)"
   CFG=/tmp/fusion_$FUSION.json
   python -c "import json,sys; c=json.load(open('experiments/configs/fusion_$FUSION.json')); \
@@ -62,6 +77,12 @@ c['train']['steps']=$STEPS; json.dump(c, open('$CFG','w'))"
 from recon_jax.checkpoint import load_model, save_model_only
 m, c = load_model('$WORK/$FUSION'); save_model_only(m, c, '$PK/$FUSION/model')" 2>&1 \
     | grep -v -i warn | tail -1
+  # The whole training state of the last checkpoint (weights, BatchNorm statistics, Adam),
+  # ~9 MB a model at width 0.25, so a later session can train on where this one stopped
+  # (RESUME_DIR): the machine's /tmp does not outlive the session.
+  LAST=$(ls "$WORK/$FUSION/checkpoints" 2>/dev/null | sort -n | tail -1)
+  [ -n "$LAST" ] && tar czf "$OUT/work_$FUSION.tar.gz" -C "$WORK" "$FUSION/config.json" \
+    "$FUSION/metrics.csv" "$FUSION/data_order.json" "$FUSION/checkpoints/$LAST"
 done
 cp "$DATA/collection.json" "$PK/" 2>/dev/null
 tar czf "$OUT/fusion_gpu.tar.gz" -C /tmp fusion_gpu
