@@ -113,11 +113,13 @@ def floats(text: str, flag: str) -> list[float]:
 
 def auto_size_m(args, goal_distances=()) -> float:
     """--size-m, else the smallest map >= 100 m that fits the longest goal distance
-    (episodes.EpisodeSpec needs goal <= 0.8 * size - 8)."""
+    (episodes.min_map_size_m)."""
     if args.size_m is not None:
         return float(args.size_m)
     longest = max(goal_distances, default=0.0)
-    return float(max(100.0, math.ceil((longest + 8.0) / 0.8)))
+    from recon_jax.episodes import min_map_size_m  # imports JAX: not at common's import
+
+    return float(max(100.0, min_map_size_m(longest)))
 
 
 def device_line() -> str:

@@ -51,10 +51,11 @@ recon data cache "$DATA" --image-size 64x48 --workers "$(nproc)" --no-progress |
 PK=/tmp/fusion_gpu
 mkdir -p "$PK"
 set -- $FUSIONS
-FIRST=$1 NF=$#
-for FUSION in $FUSIONS; do
+FIRST=$1
+for FUSION in "$@"; do
   LEFT=$(( DEADLINE - ($(date +%s) - T0) - 40 ))
-  [ "$NF" -gt 1 ] && [ "$FUSION" = "$FIRST" ] && LEFT=$(( LEFT / 2 ))
+  # the first of two gets half of what is left, the second the rest
+  [ $# -gt 1 ] && [ "$FUSION" = "$FIRST" ] && LEFT=$(( LEFT / 2 ))
   [ "$LEFT" -lt 30 ] && { stage "no time left to train $FUSION"; break; }
   if [ -n "$RESUME_DIR" ] && [ ! -d "$WORK/$FUSION" ] && [ -f "$RESUME_DIR/work_$FUSION.tar.gz" ]; then
     mkdir -p "$WORK" && tar xzf "$RESUME_DIR/work_$FUSION.tar.gz" -C "$WORK"

@@ -37,6 +37,12 @@ T_STAR_MARGIN_M = 10.0
 ARRAY_KEYS = ("trajectory", "nav_trajectory", "graph")
 
 
+def min_map_size_m(goal_distance_m: float) -> int:
+    """The smallest whole map side (m) that fits a goal this far away: EpisodeSpec.validate
+    wants goal <= 0.8 * size - 8 (start and goal keep clear of the map's edge)."""
+    return math.ceil((goal_distance_m + 8.0) / 0.8)
+
+
 @dataclasses.dataclass(frozen=True)
 class EpisodeSpec:
     """Which worlds (recon_jax.sim.scenes.generate_worlds arguments). family None cycles
@@ -81,10 +87,9 @@ class EpisodeSpec:
             if not (math.isfinite(dist) and dist > 0):
                 raise UserError(f"--goal-distance: must be > 0 m, got {dist}")
             if dist > 0.8 * self.size_m - 8:
-                need = math.ceil((dist + 8) / 0.8)
                 raise UserError(
                     f"--goal-distance: {dist} m does not fit a {self.size_m} m map "
-                    f"(goal <= 0.8 x map - 8 m: pass --size-m {need} or more)"
+                    f"(goal <= 0.8 x map - 8 m: pass --size-m {min_map_size_m(dist)} or more)"
                 )
 
 
