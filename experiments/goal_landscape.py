@@ -41,6 +41,7 @@ import numpy as np
 from common import device_line, entry, say
 
 SUCCESS_RADIUS_M = 1.5
+RING_EDGES_M = (0.0, 1.5, 3.0, 6.0, 10.0, 15.0, 20.0, 30.0, 1e9)  # mean_by_ring_m
 
 
 def grid_poses(goal, occ, origin, res, radius, spacing):
@@ -264,6 +265,14 @@ def distance_stats(d, true, delta1, per_world=False, tail=None, eps=1e-2) -> dic
         )
     if per_world:
         out.update(d_near=mean_or_none(d[near]), d_beyond_3m=float(np.mean(d[far])))
+    else:
+        # The mean prediction per ring of true distance: a basin that reaches farther out is what
+        # lets the goal policy home in from farther away (a wide --radius shows it).
+        rings = {
+            f"{lo:g}-{hi:g}": ((true > lo) | (lo == 0)) & (true <= hi)  # the first holds 0 m
+            for lo, hi in zip(RING_EDGES_M[:-1], RING_EDGES_M[1:], strict=True)
+        }
+        out["mean_by_ring_m"] = {k: mean_or_none(d[m]) for k, m in rings.items() if m.any()}
     return out
 
 
@@ -309,11 +318,14 @@ def plot_world(path, rec, ep, i, xy, res, goal_img, start, args):
     r = args.radius + 1
     ext = [ep.origin[0], ep.origin[0] + occ.shape[1] * ep.resolution,
            ep.origin[1], ep.origin[1] + occ.shape[0] * ep.resolution]  # fmt: skip
+    # 25 steps spans a model trained on goals up to 20 steps ahead; one trained on longer
+    # horizons gets a scale that reaches its far predictions.
+    vmax = max(25.0, float(np.percentile(np.concatenate([res[n][:, 0] for n in res]), 95)))
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.6))
     for ax, name in zip(axes[:2], ("goal_heading", "facing_goal"), strict=True):
         ax.imshow(occ, origin="lower", extent=ext, cmap="Greys", vmin=0, vmax=1.5)
         sc = ax.scatter(xy[:, 0], xy[:, 1], c=res[name][:, 0], s=30, cmap="viridis_r",
-                        vmin=0, vmax=25, marker="s")  # fmt: skip
+                        vmin=0, vmax=vmax, marker="s")  # fmt: skip
         stop = res[name][:, 0] < args.delta1
         ax.scatter(xy[stop, 0], xy[stop, 1], s=60, facecolors="none", edgecolors="red")
         ax.add_patch(plt.Circle(g[:2], 1.5, fill=False, color="red", ls="--"))

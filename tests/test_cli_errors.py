@@ -67,6 +67,8 @@ CASES = [
      "{ckpt_every0}: train.checkpoint_every 0: must be >= 1"),
     ("train-config-val-fraction-one", train(*SMALL, "--config", "{val_all}"),
      "{val_all}: train.val_fraction 1.0: must be in [0, 1)"),
+    ("train-config-negatives-inside-horizon", train(*SMALL, "--config", "{neg_near}"),
+     "{neg_near}: train.negative_distance 40.0 must exceed train.max_horizon 60"),
     ("train-config-string-steps", train(*SMALL, "--config", "{steps_str}"),
      "{steps_str}: TrainConfig.steps must be int, got '100'"),
     ("train-workdir-is-a-file", train(*SMALL, workdir="{text}"), "{text}"),
@@ -170,6 +172,8 @@ def files(tmp_path_factory):
     f["ckpt_every0"].write_text('{"train": {"checkpoint_every": 0}}')
     f["val_all"] = root / "val_all.json"
     f["val_all"].write_text('{"train": {"val_fraction": 1.0}}')
+    f["neg_near"] = root / "neg_near.json"
+    f["neg_near"].write_text('{"train": {"max_horizon": 60, "negative_fraction": 0.25}}')
     f["steps_str"] = root / "steps_str.json"
     f["steps_str"].write_text('{"train": {"steps": "100"}}')
     f["garbage"] = root / "garbage"

@@ -366,7 +366,7 @@ def test_stop_test_report_by_hand():
 
 def test_goal_landscape_stop_test_by_hand():
     # 3 poses within the success radius, 2 beyond 3 m (1 between, counted in neither).
-    true = np.array([0.5, 1.0, 1.4, 2.0, 4.0, 8.0])
+    true = np.array([0.0, 1.0, 1.4, 2.0, 4.0, 8.0])  # the first pose on the goal itself
     d = np.array([2.0, 3.0, 9.0, 1.0, 3.5, 20.0])  # fires near at 0 and 1, beyond 3 m at 4
     tail = np.array([0.5, 0.001, 0.5, 0.5, 0.5, 0.5])  # pose 1's latent is infeasible
     s = goal_landscape.distance_stats(d, true, 4.0, per_world=True, tail=tail, eps=1e-2)
@@ -376,6 +376,9 @@ def test_goal_landscape_stop_test_by_hand():
     assert s["d_near"] == pytest.approx(14 / 3) and s["d_beyond_3m"] == pytest.approx(11.75)
     # ranks of d 2 3 5 1 4 6 against 1..6: sum of squared differences 16, 1 - 6 * 16 / 210
     assert s["spearman"] == pytest.approx(19 / 35)
+    # Pooled, the mean prediction per ring of true distance (empty rings left out).
+    rings = goal_landscape.distance_stats(d, true, 4.0)["mean_by_ring_m"]
+    assert rings == {"0-1.5": pytest.approx(14 / 3), "1.5-3": 1.0, "3-6": 3.5, "6-10": 20.0}
 
 
 def test_goal_landscape_scan_by_hand():

@@ -269,6 +269,13 @@ def resolve_configs(args):
     for key in ("checkpoint_every", "log_every", "max_horizon", "val_batches"):
         if not getattr(train_cfg, key) >= 1:
             raise UserError(f"{where}: train.{key} {getattr(train_cfg, key)}: must be >= 1")
+    # A negative is "farther than any positive": labelled at or under max_horizon it would sit
+    # among the temporal labels and teach that an unrelated image is a reachable goal.
+    if train_cfg.negative_fraction > 0 and not train_cfg.negative_distance > train_cfg.max_horizon:
+        raise UserError(
+            f"{where}: train.negative_distance {train_cfg.negative_distance} must exceed "
+            f"train.max_horizon {train_cfg.max_horizon} when negatives are mined"
+        )
     if not train_cfg.val_every >= 0:
         raise UserError(f"{where}: train.val_every {train_cfg.val_every}: must be >= 0 (0: off)")
     if not 0 <= train_cfg.val_fraction < 1:
