@@ -122,6 +122,24 @@ def test_shipped_negfix_model_is_the_shipped_architecture_with_its_own_weights()
     assert _max_weight_change(model, base) > 1e-3
 
 
+def test_shipped_horizon60_model_is_the_shipped_architecture_with_its_own_weights():
+    # data/pretrained_horizon60: the shipped model trained on with goals up to 60 steps ahead
+    # and negatives labelled 80 (data/README.md, docs/RESULTS.md 3c5). Same architecture, its
+    # own weights, finite outputs; its training config says the horizon it was trained on.
+    model, cfg = load_model(SHIPPED.parent / "pretrained_horizon60")
+    base, base_cfg = load_model(SHIPPED)
+    assert cfg == base_cfg
+    log = SHIPPED.parent / "pretrained_horizon60_log" / "config_long.json"
+    train = json.loads(log.read_text())["train"]
+    assert (train["max_horizon"], train["negative_distance"]) == (60, 80.0)
+    rng = np.random.default_rng(4)
+    obs = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
+    mean, _ = model.encode(obs, obs[::-1])
+    dec, _ = model.decode(mean, obs)
+    assert np.all(np.isfinite(np.asarray(dec)))
+    assert _max_weight_change(model, base) > 1e-3
+
+
 def test_shipped_imagenorm_model_reads_a_dimmer_view_as_the_same_place():
     # data/pretrained_imagenorm: fine-tuned with ModelConfig.input_norm "image" (data/README.md;
     # recognition across lights in docs/RESULTS.md 3f). Its inputs are standardised per picture,
