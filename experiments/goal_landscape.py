@@ -268,11 +268,12 @@ def distance_stats(d, true, delta1, per_world=False, tail=None, eps=1e-2) -> dic
     else:
         # The mean prediction per ring of true distance: a basin that reaches farther out is what
         # lets the goal policy home in from farther away (a wide --radius shows it).
-        rings = {
-            f"{lo:g}-{hi:g}": ((true > lo) | (lo == 0)) & (true <= hi)  # the first holds 0 m
-            for lo, hi in zip(RING_EDGES_M[:-1], RING_EDGES_M[1:], strict=True)
+        # ring i holds edge[i] < true <= edge[i + 1] (the first also 0 m itself)
+        ring = np.searchsorted(RING_EDGES_M[1:], true)
+        out["mean_by_ring_m"] = {
+            f"{RING_EDGES_M[i]:g}-{RING_EDGES_M[i + 1]:g}": float(np.mean(d[ring == i]))
+            for i in np.unique(ring)
         }
-        out["mean_by_ring_m"] = {k: mean_or_none(d[m]) for k, m in rings.items() if m.any()}
     return out
 
 

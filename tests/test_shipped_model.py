@@ -110,33 +110,30 @@ def test_shipped_negfix_model_is_the_shipped_architecture_with_its_own_weights()
     # data/pretrained_negfix: the shipped model trained on for 7,017 steps on an H200 with the
     # train step's negative flag passed through (data/README.md). Same architecture; its
     # weights moved away from the base model's; its outputs are finite.
-    model, cfg = load_model(SHIPPED.parent / "pretrained_negfix")
-    base, base_cfg = load_model(SHIPPED)
-    assert cfg == base_cfg
-    rng = np.random.default_rng(3)
-    obs = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
-    mean, _ = model.encode(obs, obs[::-1])
-    dec, _ = model.decode(mean, obs)
-    dec = np.asarray(dec)
-    assert dec.shape == (2, 3) and np.all(np.isfinite(dec))
-    assert _max_weight_change(model, base) > 1e-3
+    _assert_shipped_architecture_own_weights("pretrained_negfix", seed=3)
 
 
 def test_shipped_horizon60_model_is_the_shipped_architecture_with_its_own_weights():
     # data/pretrained_horizon60: the shipped model trained on with goals up to 60 steps ahead
     # and negatives labelled 80 (data/README.md, docs/RESULTS.md 3c5). Same architecture, its
     # own weights, finite outputs; its training config says the horizon it was trained on.
-    model, cfg = load_model(SHIPPED.parent / "pretrained_horizon60")
-    base, base_cfg = load_model(SHIPPED)
-    assert cfg == base_cfg
+    _assert_shipped_architecture_own_weights("pretrained_horizon60", seed=4)
     log = SHIPPED.parent / "pretrained_horizon60_log" / "config_long.json"
     train = json.loads(log.read_text())["train"]
     assert (train["max_horizon"], train["negative_distance"]) == (60, 80.0)
-    rng = np.random.default_rng(4)
+
+
+def _assert_shipped_architecture_own_weights(name, seed):
+    """data/<name> has the shipped model's config, weights moved away from it, finite outputs."""
+    model, cfg = load_model(SHIPPED.parent / name)
+    base, base_cfg = load_model(SHIPPED)
+    assert cfg == base_cfg
+    rng = np.random.default_rng(seed)
     obs = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
     mean, _ = model.encode(obs, obs[::-1])
     dec, _ = model.decode(mean, obs)
-    assert np.all(np.isfinite(np.asarray(dec)))
+    dec = np.asarray(dec)
+    assert dec.shape == (2, 3) and np.all(np.isfinite(dec))
     assert _max_weight_change(model, base) > 1e-3
 
 
