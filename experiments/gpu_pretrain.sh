@@ -14,7 +14,8 @@
 # DEADLINE (default 560 s) shortens training so the whole script ends by then. INIT=none trains
 # from scratch (needed when CONFIG changes the architecture, e.g. experiments/configs/
 # gpu_w05_imagenorm.json: width 0.5, per-picture input standardisation and photometric jitter,
-# the next candidate for the shipped model). SPIN (default 0) is `recon collect --spin-share`.
+# the next candidate for the shipped model). SPIN (default 0) is `recon collect --spin-share`,
+# CHUNK (default 120) its `--chunk-steps`.
 # Checked end to end on the 2-core CPU (session 26, before "bf16": true was added to that
 # config): WORLDS=4 STEPS=120 TRAIN_S=120 INIT=none SPIN=0.1 CONFIG=that file, 203 s, trained
 # from scratch to step 74 (stopped by the signal, checkpoint saved), a 7.1 MB archive.
@@ -32,6 +33,7 @@ DEADLINE=${DEADLINE:-560}  # seconds from the start: training is cut short to en
 CONFIG=${CONFIG:-experiments/configs/gpu_stage3.json}
 INIT=${INIT:-data/pretrained_stage2}
 SPIN=${SPIN:-0}
+CHUNK=${CHUNK:-120}  # commands per file; the horizon-60 recipe needs files longer than its 80-step negatives
 mkdir -p "$OUT"
 LOG="$OUT/pretrain.log"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
@@ -41,7 +43,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$LOG"
 recon() { python -m recon_jax.cli "$@" 2>&1 | grep -v -i "warn\|module .* load on device"; }
 
 stage "collect $WORLDS worlds x $STEPS commands"
-recon collect --out "$DATA" --worlds "$WORLDS" --steps "$STEPS" --chunk-steps 120 \
+recon collect --out "$DATA" --worlds "$WORLDS" --steps "$STEPS" --chunk-steps "$CHUNK" \
   --image-size 64x48 --split train --seed "$SEED" --size-m 60 --spin-share "$SPIN" --no-progress \
   | tail -3 | tee -a "$LOG"
 cp "$DATA/collection.json" "$OUT/collection.json"

@@ -19,20 +19,29 @@ for d in .dw1 .dw2 .dw3 .dw4; do
 done
 tree_kb=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | du -c -k --files0-from=- 2>/dev/null | tail -1 | cut -f1)
 budget_kb=$(( ${BUDGET_MB:-$(( 64 - 2 - tree_kb / 1024 ))} * 1024 ))
-# The warp parts alone must fit.
+# Each warp part must fit a folder with 2 MB to spare. When the tree has grown past that
+# (session 34: a 27 MB tree left 36 MB for parts of 35.6 MB), the parts are joined and cut
+# again smaller: .dw1 .. .dw4 keep one each and the rest travel like wheels (install.sh joins
+# warp.part.a? in name order, whichever folder brought them).
 part_kb=$(du -k .dw1/warp.part.a? | cut -f1)
+stage=.dw_stage
+mkdir -p "$stage"
 if (( part_kb + 2048 > budget_kb )); then
-  echo "split_wheels: a warp part is $((part_kb / 1024)) MB, the budget $((budget_kb / 1024)) MB:" \
-    "the tree is too large to carry any part" >&2
-  exit 2
+  (( budget_kb > 8192 )) || { echo "split_wheels: the tree leaves $((budget_kb / 1024)) MB a call: too little" >&2; exit 2; }
+  cat $(ls .dw[1-9]/warp.part.a? | sort -t/ -k2) > "$stage/warp.whole"
+  rm -f .dw[1-9]/warp.part.a?
+  (cd "$stage" && split -b $(( (budget_kb - 2048) * 1024 )) -a 2 warp.whole warp.part. && rm warp.whole)
+  k=1
+  for part in $(ls "$stage"/warp.part.a? | sort); do
+    (( k <= 4 )) && { mv "$part" ".dw$k/"; k=$((k + 1)); }
+  done
 fi
 # Wheels out of .dw1 .. .dw4, largest first, into .dw5, .dw6, ... (first fit).
 # A second run re-packs: wheels already in .dw5 ... are gathered first, then those folders go.
-stage=.dw_stage
-mkdir -p "$stage"
+mv .dw[5-9]/warp.part.a? "$stage/" 2>/dev/null || true
 mv .dw[1-9]/*.whl "$stage/" 2>/dev/null || true
 rm -rf .dw[5-9]
-wheels=$(ls -S "$stage"/*.whl 2>/dev/null || true)
+wheels=$(ls -S "$stage"/*.whl "$stage"/warp.part.a? 2>/dev/null || true)
 n=5
 for w in $wheels; do
   size=$(du -k "$w" | cut -f1)

@@ -213,8 +213,9 @@ def test_bad_input_is_one_line_exit_2(explored, checkpoint, tmp_path, capsys):
 
 
 def test_association_dtype_reaches_the_explore_config(checkpoint, tmp_path, monkeypatch):
-    """--association-dtype bfloat16 is the ExploreConfig the exploration runs with (the run
-    itself is stopped there: its numerics are tests/test_explore.py's tolerance test)."""
+    """--association-dtype bfloat16 and --look-trigger-steps are in the ExploreConfig the
+    exploration runs with (the run itself is stopped there: the numerics are tests/
+    test_explore.py's tolerance test, the look-around its heading-aware oracle test)."""
     from recon_jax import episodes
 
     seen = []
@@ -228,7 +229,10 @@ def test_association_dtype_reaches_the_explore_config(checkpoint, tmp_path, monk
 
     monkeypatch.setattr(episodes, "run_recon", stop)
     argv = ["explore", "--checkpoint", str(checkpoint), *EXPLORE_ARGS,
-            "--association-dtype", "bfloat16", "--out", str(tmp_path)]  # fmt: skip
+            "--association-dtype", "bfloat16", "--look-trigger-steps", "16",
+            "--out", str(tmp_path)]  # fmt: skip
     with pytest.raises(Stop):
         cli.main(argv)
     assert seen[0].association_dtype == "bfloat16"
+    assert seen[0].look_trigger_steps == 16.0
+    assert float(seen[0].params().look_trigger_steps) == 16.0

@@ -61,6 +61,11 @@ def add_parser(subparsers) -> None:
         "(default 1: at the first pass, the paper)",
     )  # fmt: skip
     p.add_argument(
+        "--look-trigger-steps", type=float, default=None,
+        help="turn in place once, stop test on, when the goal is predicted under this many "
+        "steps away but the stop test fails (default 0: off, the paper; RESULTS.md 3d)",
+    )  # fmt: skip
+    p.add_argument(
         "--goal-servo", action="store_true",
         help="re-encode an image subgoal's latent at every step (default: fixed, paper)",
     )  # fmt: skip
@@ -251,6 +256,9 @@ def run(args: argparse.Namespace) -> int:
     confirm = args.stop_confirm_steps
     if confirm is not None and not (math.isfinite(confirm) and confirm >= 1):
         raise UserError(f"--stop-confirm-steps: must be >= 1 step, got {confirm}")
+    look = args.look_trigger_steps
+    if look is not None and not (math.isfinite(look) and look >= 0):
+        raise UserError(f"--look-trigger-steps: must be a finite number >= 0 steps, got {look}")
     thresholds = {"delta1": args.delta1, "edge_threshold": args.edge_threshold}
     for name, value in thresholds.items():
         if value is not None and not (math.isfinite(value) and value > 0):
@@ -269,6 +277,7 @@ def run(args: argparse.Namespace) -> int:
             **thresholds,
             "feasible_max_steps": fmax,
             "stop_confirm_steps": confirm,
+            "look_trigger_steps": look,
             "association_dtype": args.association_dtype,
             **finetune,
         }.items()  # fmt: skip
