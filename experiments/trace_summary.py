@@ -29,8 +29,20 @@ KERNEL_CLASSES = (
 )
 
 
+# XLA's own kernels are named after their fusion (loop_convert_pad_fusion_7, input_reduce_...):
+# classed by that before the library substrings, or "convert" would read as a convolution
+# (it did until session 34: run 18's first summary counted two convert + pad fusions as such).
+XLA_FUSION_PREFIXES = ("loop_", "input_", "fusion", "wrapped_")
+# Pallas kernels are named after their Python function (models/pallas_bn.py).
+PALLAS_KERNELS = ("_stats_kernel", "_grad_kernel")
+
+
 def kernel_class(name: str) -> str:
     low = name.lower()
+    if low.startswith(XLA_FUSION_PREFIXES):
+        return "reduction" if "reduce" in low else "fusion"
+    if low.startswith(PALLAS_KERNELS):
+        return "pallas"
     for cls, keys in KERNEL_CLASSES:
         if any(k in low for k in keys):
             return cls

@@ -25,6 +25,7 @@ import eval_distance  # noqa: E402
 import goal_landscape  # noqa: E402
 import graph_edges  # noqa: E402
 import light_pairs  # noqa: E402
+import look_turns  # noqa: E402
 import nonstationary  # noqa: E402
 import table1  # noqa: E402
 import table2  # noqa: E402
@@ -507,6 +508,11 @@ def test_trace_summary_by_hand():
     ]  # fmt: skip
     assert [k["share"] for k in top] == pytest.approx([2 / 4.5, 1.5 / 4.5, 1 / 4.5])
     assert trace_summary.kernel_class("memcpy32_post") == "copy"
+    # XLA's fusions by their own names, whatever op names they hold; Pallas kernels apart.
+    assert trace_summary.kernel_class("loop_convert_pad_fusion_7") == "fusion"
+    assert trace_summary.kernel_class("input_reduce_select_fusion_3") == "reduction"
+    assert trace_summary.kernel_class("_grad_kernel__2") == "pallas"
+    assert trace_summary.kernel_class("conv2d_c1_k1_nhwc_specialized") == "convolution"
     assert "35%" in trace_summary.format_summary(s)
 
 
@@ -708,3 +714,35 @@ def test_plot_train_trace_reads_bench_train_rows_and_finds_the_first_nan(tmp_pat
     (tmp_path / "bad.json").write_text("{")
     with pytest.raises(SystemExit, match="bad.json: not a bench_train JSON"):
         plot_train_trace.load_traces([tmp_path / "bad.json"])
+
+
+def test_look_turns_by_hand(tmp_path):
+    # World 0: drives 10 steps east at 0.4 m a step, turns in place a full turn over 12 steps
+    # (0.55 rad a step) 1 m from the goal, drives on; then a driving turn (moves 0.4 m a step
+    # while turning as fast), which is no turn in place. World 1: straight, never within the
+    # radius. Worked out: world 0 has one turn in place, inside the radius; it passed (closest
+    # 0.5 m, not found) with a turn inside.
+    drive = [(0.4 * t, 0.0, 0.0) for t in range(10)]
+    x0 = drive[-1][0]
+    spin = [(x0, 0.0, 0.55 * k) for k in range(1, 13)]
+    yaw0 = spin[-1][2]
+    arc = [(x0 + 0.4 * k, 0.0, yaw0 + 0.55 * k) for k in range(1, 20)]
+    runs = tmp_path / "run"
+    worlds = {
+        0: (drive + spin + arc, [x0 + 1.0, 0.0, 0.0], 0.5),
+        1: (drive * 3, [50.0, 0, 0], 40.0),
+    }
+    rows = []
+    for w, (traj, goal, closest) in worlds.items():
+        d = runs / f"world_{w}"
+        d.mkdir(parents=True)
+        np.save(d / "trajectory.npy", np.array(traj, np.float32))
+        (d / "episode.json").write_text(json.dumps({"goal": goal}))
+        rows.append({"world": w, "closest_approach_m": closest, "explore_success": False})
+    (runs / "results.json").write_text(json.dumps(rows))
+    assert look_turns.turns_in_place(np.array(spin * 1, np.float32)) == []  # shorter than a window
+    s = look_turns.summarize(runs)
+    assert s == {
+        "runs": 2, "turns": 1, "turns_per_run": 0.5, "turns_within_3m": 1,
+        "turns_within_radius": 1, "passed_runs": 1, "passed_runs_with_a_turn_inside": 1,
+    }  # fmt: skip
