@@ -19,9 +19,10 @@ import argparse
 import json
 from pathlib import Path
 
+import common  # noqa: F401  (puts the repo on sys.path)
 import numpy as np
 
-SUCCESS_RADIUS_M = 1.5
+from recon_jax.metrics import SUCCESS_RADIUS_M
 
 
 def turns_in_place(traj, window=12, max_move_m=0.5, min_turn_rad=5.5):
@@ -41,9 +42,8 @@ def turns_in_place(traj, window=12, max_move_m=0.5, min_turn_rad=5.5):
     return starts
 
 
-def summarize(run_dir: Path, **kw) -> dict:
+def summarize(run_dir: Path, window=12, max_move_m=0.5, min_turn_rad=5.5) -> dict:
     rows = json.loads((run_dir / "results.json").read_text())
-    window = kw.get("window", 12)
     total = within_3m = within_radius = passed = passed_with_turn = 0
     for r in rows:
         world = run_dir / f"world_{r['world']}"
@@ -51,7 +51,7 @@ def summarize(run_dir: Path, **kw) -> dict:
         goal = np.array(json.loads((world / "episode.json").read_text())["goal"][:2])
         dists = [
             float(np.linalg.norm(traj[s + window // 2, :2] - goal))
-            for s in turns_in_place(traj, **kw)
+            for s in turns_in_place(traj, window, max_move_m, min_turn_rad)
         ]
         total += len(dists)
         within_3m += sum(d < 3.0 for d in dists)
@@ -77,12 +77,11 @@ def main() -> int:
     p.add_argument("--max-move-m", type=float, default=0.5)
     p.add_argument("--min-turn-rad", type=float, default=5.5)
     args = p.parse_args()
-    kw = dict(window=args.window, max_move_m=args.max_move_m, min_turn_rad=args.min_turn_rad)
     for d in args.runs:
         path = Path(d)
         if not (path / "results.json").is_file():
             raise SystemExit(f"{path}: no results.json (not a `recon explore --out` directory)")
-        print(d, json.dumps(summarize(path, **kw)))
+        print(d, json.dumps(summarize(path, args.window, args.max_move_m, args.min_turn_rad)))
     return 0
 
 
