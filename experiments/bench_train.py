@@ -35,7 +35,8 @@ def bench_step(
     profile_steps=0,
     batchnorm="auto",
 ):
-    """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32 | mixed),
+    """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32 | mixed |
+    mixedtaps | mixedpallas),
     RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused | fuseddot |
     pallas)
     for this configuration; the model reads them when the step is traced,
@@ -234,7 +235,9 @@ def main(argv=None):
         "--depthwise", default="auto",
         help="comma-separated RECON_DEPTHWISE choices to time: auto (shift on CPU; elsewhere "
         "conv, conv32 in bf16) | conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in "
-        "float32) | mixed (bf16 grouped conv, float32 weight gradient) | shift (shifted slices)",
+        "float32) | mixed (bf16 grouped conv, float32 weight gradient by cuDNN) | mixedtaps "
+        "(its weight gradient as 9 tap sums in XLA) | mixedpallas (as a Pallas kernel) | shift "
+        "(shifted slices)",
     )  # fmt: skip
     p.add_argument(
         "--pointwise", default="auto",

@@ -646,6 +646,28 @@ def test_bench_bn_passes_its_arrays_as_arguments_and_its_modes_agree(monkeypatch
             assert np.abs(a - b).max() <= 0.05 * np.abs(a).max() + 1e-3, mode
 
 
+def test_bench_depthwise_shapes_by_hand_and_its_forms_agree(tmp_path, monkeypatch):
+    import bench_depthwise
+
+    monkeypatch.setenv("RECON_DEPTHWISE", "mixed")  # main sets it; restored after the test
+    # 64x48 at width 0.25: the stem halves to 32x24 with 8 channels; block 2 (stride 2) halves.
+    shapes = bench_depthwise.depthwise_shapes(48, 64, 0.25)
+    assert len(shapes) == 13
+    assert shapes[:3] == [(24, 32, 8, 1), (24, 32, 16, 2), (12, 16, 32, 1)]
+    assert shapes[-1] == (2, 2, 256, 1)
+    out = tmp_path / "dw.json"
+    rows = bench_depthwise.main(
+        ["--batch-sizes", "1", "--image-size", "64x48", "--width", "0.25", "--steps", "1",
+         "--full-modes", "mixed,mixedtaps", "--out", str(out)]
+    )  # fmt: skip
+    assert [(r["part"], r["mode"]) for r in rows] == [
+        ("wgrad", "conv32"), ("wgrad", "taps"), ("wgrad", "pallas"),
+        ("full", "mixed"), ("full", "mixedtaps"),
+    ]  # fmt: skip
+    assert all(r["max_rel_diff_vs_first"] < 1e-5 for r in rows if r["part"] == "wgrad")
+    assert json.loads(out.read_text()) == rows
+
+
 def test_pixel_pairs_is_blind_to_exposure_and_sees_inversion(tmp_path):
     import h5py
     import pixel_pairs

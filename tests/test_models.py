@@ -79,7 +79,7 @@ def test_shifted_depthwise_equals_the_grouped_conv(hw, stride):
     assert float(jnp.max(jnp.abs(got - want))) < 1e-5
 
 
-@pytest.mark.parametrize("mode", ["conv", "shift", "conv32", "mixed"])
+@pytest.mark.parametrize("mode", ["conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas"])
 def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     layer = mobilenet.ConvBN(8, 8, 3, 2, groups=8, rngs=nnx.Rngs(1))
     x = jax.random.normal(jax.random.key(2), (2, 9, 11, 8))
@@ -98,15 +98,23 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     graphdef, state = nnx.split(low)
     text = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x)).lower(state, x).as_text()
     convs = [line.split("->")[-1] for line in text.splitlines() if "stablehlo.convolution" in line]
-    kinds = {"conv": ["bf16"], "conv32": ["f32"], "mixed": ["bf16"], "shift": []}[mode]
+    kinds = {"conv32": ["f32"], "shift": []}.get(mode, ["bf16"])
     assert [("f32" if "xf32>" in c else "bf16" if "xbf16>" in c else "?") for c in convs] == kinds
 
 
+@pytest.mark.parametrize("weight_grad", ["conv32", "taps", "pallas"])
 @pytest.mark.parametrize("stride", [1, 2])
-def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride):
+def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride, weight_grad, monkeypatch):
+    from recon_jax.models import depthwise_grad
+
+    kernels = []
+    pallas = depthwise_grad.pallas_weight_grad
+    monkeypatch.setattr(
+        depthwise_grad, "pallas_weight_grad", lambda *a, **k: kernels.append(1) or pallas(*a, **k)
+    )
     kx, kk, kc = jax.random.split(jax.random.key(4), 3)
-    x = jax.random.normal(kx, (3, 9, 11, 6))
-    kernel = jax.random.normal(kk, (3, 3, 1, 6))
+    x = jax.random.normal(kx, (3, 9, 11, 8))
+    kernel = jax.random.normal(kk, (3, 3, 1, 8))
     cotangent = jax.random.normal(kc, _grouped_conv(x, kernel, stride).shape)
 
     def loss(fn, x, k):
@@ -115,12 +123,11 @@ def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride):
     want = jax.grad(lambda x, k: loss(lambda a, b: _grouped_conv(a, b, stride), x, k), (0, 1))(
         x, kernel
     )
-    mixed = jax.jit(
-        jax.grad(
-            lambda x, k: loss(lambda a, b: mobilenet.mixed_depthwise(a, b, (stride, stride)), x, k),
-            (0, 1),
-        )
-    )
+
+    def depthwise(a, b):
+        return mobilenet.mixed_depthwise(a, b, (stride, stride), weight_grad)
+
+    mixed = jax.jit(jax.grad(lambda x, k: loss(depthwise, x, k), (0, 1)))
     got = mixed(x, kernel)
     for g, w in zip(got, want, strict=True):
         assert g.dtype == jnp.float32
@@ -130,6 +137,7 @@ def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride):
     dx, dk = mixed(x.astype(jnp.bfloat16), kernel)
     assert dx.dtype == jnp.bfloat16 and dk.dtype == jnp.float32
     assert float(jnp.max(jnp.abs(dk - want[1])) / jnp.max(jnp.abs(want[1]))) < 0.02
+    assert len(kernels) == (2 if weight_grad == "pallas" else 0)  # traced once per dtype
 
 
 def test_auto_modes_by_backend_and_dtype(monkeypatch):
@@ -147,6 +155,9 @@ def test_auto_modes_by_backend_and_dtype(monkeypatch):
     assert mobilenet.pointwise_mode() == "dot"
     monkeypatch.setenv("RECON_DEPTHWISE", "conv")
     assert mobilenet.depthwise_mode(jnp.bfloat16) == "conv"  # the override wins
+    monkeypatch.setenv("RECON_DEPTHWISE", "pallas")
+    with pytest.raises(ValueError, match="RECON_DEPTHWISE must be"):
+        mobilenet.depthwise_mode(jnp.bfloat16)
 
 
 def test_pointwise_as_dot_computes_the_same_layer(monkeypatch):

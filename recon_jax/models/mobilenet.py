@@ -23,7 +23,12 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
 - Pointwise (1x1, stride 1) convolutions run as matmuls ("dot"): as fast as cuDNN's 1x1 conv
   without command buffers and 1.43x faster with them (XLA captures GEMMs in its CUDA graphs,
   not cuDNN's custom calls).
-RECON_DEPTHWISE=conv|shift|conv32|mixed and RECON_POINTWISE=conv|dot override these.
+- "mixedtaps" and "mixedpallas" (issue #7, session 35) keep mixed's bf16 forward and input
+  gradient and accumulate the weight gradient in float32 straight from the bf16 tensors, as 9
+  tap sums in XLA or as a Pallas kernel (depthwise_grad.py), instead of cuDNN's f32 wgrad over
+  f32 copies (~3.9 ms of run 18's 25.3 ms kernel time on an H200 at batch 512).
+RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas and RECON_POINTWISE=conv|dot
+override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
 a hand-written gradient with the same results (fused_bn.py; =pallas: its per-channel sums as
 Pallas kernels, pallas_bn.py, the default for bfloat16 on a single GPU since run 15).
@@ -39,6 +44,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jax import lax
 
+from recon_jax.models import depthwise_grad
 from recon_jax.models.fused_bn import batchnorm_mode, batchnorm_relu6
 
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
@@ -83,13 +89,20 @@ def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1
     return total
 
 
+DEPTHWISE_MODES = ("conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas")
+
+
 def depthwise_mode(dtype=jnp.float32) -> str:
-    """ "shift" | "conv" | "conv32" | "mixed": RECON_DEPTHWISE, else ("auto") by backend and compute
-    dtype: shift on CPU; elsewhere mixed for bfloat16, conv32 for float16, conv for float32
+    """One of DEPTHWISE_MODES: RECON_DEPTHWISE, else ("auto") by backend and compute dtype:
+    shift on CPU; elsewhere mixed for bfloat16, conv32 for float16, conv for float32
     (module doc)."""
     choice = os.environ.get("RECON_DEPTHWISE", "auto")
-    if choice in ("conv", "shift", "conv32", "mixed"):
+    if choice in DEPTHWISE_MODES:
         return choice
+    if choice != "auto":
+        raise ValueError(
+            f"RECON_DEPTHWISE must be auto or one of {DEPTHWISE_MODES}, not {choice!r}"
+        )
     if jax.default_backend() == "cpu":
         return "shift"
     if jnp.dtype(dtype) == jnp.bfloat16:
@@ -150,21 +163,32 @@ def _grouped_conv(x, kernel, strides):
     )
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _mixed_depthwise(x, kernel, strides):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _mixed_depthwise(x, kernel, strides, weight_grad):
     return _grouped_conv(x, kernel.astype(x.dtype), strides)
 
 
-def _mixed_fwd(x, kernel, strides):
-    return _mixed_depthwise(x, kernel, strides), (x, kernel)
+def _mixed_fwd(x, kernel, strides, weight_grad):
+    return _mixed_depthwise(x, kernel, strides, weight_grad), (x, kernel)
 
 
-def _mixed_bwd(strides, residuals, dy):
+def _mixed_bwd(strides, weight_grad, residuals, dy):
     x, kernel = residuals
     # Input gradient in the compute dtype: the transposed grouped conv, as conv would run it.
     _, input_vjp = jax.vjp(lambda a: _grouped_conv(a, kernel.astype(x.dtype), strides), x)
     (dx,) = input_vjp(dy.astype(x.dtype))
-    # Weight gradient in float32: a sum over batch x pixels per tap and channel.
+    # Weight gradient accumulated in float32: a sum over batch x pixels per tap and channel.
+    kernel_hw, stride = kernel.shape[:2], strides[0]
+    ho, wo = dy.shape[1:3]
+    if weight_grad == "pallas" and strides[0] == strides[1]:
+        if depthwise_grad.blocks(wo, x.shape[-1]) is not None:
+            dk = depthwise_grad.pallas_weight_grad(x, dy, kernel_hw, stride)
+            return dx, dk.astype(kernel.dtype)
+        weight_grad = "taps"
+    if weight_grad == "taps" and strides[0] == strides[1]:
+        dk = depthwise_grad.tap_sums_weight_grad(x, dy, kernel_hw, stride)
+        return dx, dk.astype(kernel.dtype)
+    # cuDNN's float32 wgrad, from float32 copies of x and dy ("mixed").
     _, kernel_vjp = jax.vjp(
         lambda k: _grouped_conv(x.astype(jnp.float32), k, strides), kernel.astype(jnp.float32)
     )
@@ -174,11 +198,16 @@ def _mixed_bwd(strides, residuals, dy):
 
 _mixed_depthwise.defvjp(_mixed_fwd, _mixed_bwd)
 
+# RECON_DEPTHWISE mode -> how the mixed forms compute the weight gradient.
+MIXED_WEIGHT_GRADS = {"mixed": "conv32", "mixedtaps": "taps", "mixedpallas": "pallas"}
 
-def mixed_depthwise(x, kernel, strides: tuple[int, int]):
+
+def mixed_depthwise(x, kernel, strides: tuple[int, int], weight_grad: str = "conv32"):
     """Depthwise conv (SAME, NHWC; kernel [kh, kw, 1, C]) in x's dtype, whose weight gradient
-    is computed in float32 ("mixed" mode, module doc). Same values as the plain grouped conv."""
-    return _mixed_depthwise(x, kernel, tuple(strides))
+    is accumulated in float32 ("mixed" modes, module doc) by cuDNN from float32 copies
+    ("conv32"), by 9 tap sums in XLA ("taps") or by a Pallas kernel reading x and dy once
+    ("pallas", depthwise_grad.py). Same values as the plain grouped conv."""
+    return _mixed_depthwise(x, kernel, tuple(strides), weight_grad)
 
 
 class ConvBN(nnx.Module):
@@ -212,8 +241,13 @@ class ConvBN(nnx.Module):
             y = jnp.dot(x.astype(dtype), conv.kernel[0, 0].astype(dtype))
         elif mode == "shift":
             y = shifted_depthwise(x.astype(conv.dtype), conv.kernel[...], conv.strides[0])
-        elif mode == "mixed":
-            y = mixed_depthwise(x.astype(conv.dtype or x.dtype), conv.kernel[...], conv.strides)
+        elif mode in MIXED_WEIGHT_GRADS:
+            y = mixed_depthwise(
+                x.astype(conv.dtype or x.dtype),
+                conv.kernel[...],
+                conv.strides,
+                MIXED_WEIGHT_GRADS[mode],
+            )
         elif mode == "conv32":
             y = _grouped_conv(
                 x.astype(jnp.float32), conv.kernel[...].astype(jnp.float32), conv.strides

@@ -1,0 +1,208 @@
+"""The 13 depthwise 3x3 layers of one paper-size MobileNet alone: forward and backward, and the
+weight gradient alone, for each way the bf16 step can compute them (issue #7).
+
+Why: on an H200 at batch 512 the depthwise layers' cuDNN kernels were ~6.3 ms of 25.3 ms of
+kernel time in the bf16 train step, the float32 weight gradient and the copies it needs ~3.9 ms
+of that (docs/BENCHMARKS.md run 18). This times just those layers, at their shapes in one
+MobileNet at 160x120 (the train step has two MobileNets, 26 layers):
+
+  full      y = depthwise(x, k) and (dx, dk) from a cotangent, per RECON_DEPTHWISE mode
+            (mixed: cuDNN's float32 wgrad over float32 copies; mixedtaps: 9 tap sums in XLA;
+            mixedpallas: the Pallas kernel of recon_jax/models/depthwise_grad.py; conv32: all
+            float32), as in the train step (outputs and both gradients returned)
+  wgrad     the weight gradient alone from bf16 x and dy: conv32 (cuDNN, converting first),
+            taps, pallas
+
+and reports milliseconds and bandwidth against a floor: for `full` one read of x and one write
+of y forward, one read of dy and of x and one write of dx backward (5 passes); for `wgrad` one
+read of x and of dy (2 passes). The Pallas and tap results are checked against cuDNN's float32
+gradient (largest difference relative to the largest entry, printed).
+
+    python experiments/bench_depthwise.py --batch-sizes 512 --out depthwise.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+FULL_MODES = ("mixed", "mixedtaps", "mixedpallas", "conv32")
+WEIGHT_GRADS = ("conv32", "taps", "pallas")
+
+
+def depthwise_shapes(height: int, width_px: int, width: float = 1.0):
+    """(H, W, C, stride) of the input of every depthwise layer of one MobileNet v1."""
+    from recon_jax.models.mobilenet import MOBILENET_V1_BLOCKS, STEM_CHANNELS, scaled
+
+    c = scaled(STEM_CHANNELS, width)
+    h, w = -(-height // 2), -(-width_px // 2)
+    shapes = []
+    for cout_full, stride in MOBILENET_V1_BLOCKS:
+        shapes.append((h, w, c, stride))
+        h, w = -(-h // stride), -(-w // stride)
+        c = scaled(cout_full, width)
+    return shapes
+
+
+def _arrays(batch, shapes):
+    import jax
+    import jax.numpy as jnp
+
+    keys = jax.random.split(jax.random.key(0), 3 * len(shapes))
+    xs, ks, dys = [], [], []
+    for i, (h, w, c, s) in enumerate(shapes):
+        xs.append(jax.random.normal(keys[3 * i], (batch, h, w, c), jnp.bfloat16))
+        ks.append(0.3 * jax.random.normal(keys[3 * i + 1], (3, 3, 1, c)))
+        dys.append(
+            jax.random.normal(keys[3 * i + 2], (batch, -(-h // s), -(-w // s), c), jnp.bfloat16)
+        )
+    return xs, ks, dys
+
+
+def make_full(mode: str, shapes):
+    import jax
+    import jax.numpy as jnp
+
+    from recon_jax.models import mobilenet
+
+    def layer(x, k, s):
+        if mode == "conv32":
+            y = mobilenet._grouped_conv(x.astype(jnp.float32), k, (s, s))
+            return y.astype(x.dtype)
+        return mobilenet.mixed_depthwise(x, k, (s, s), mobilenet.MIXED_WEIGHT_GRADS[mode])
+
+    def forward(xs, ks):
+        return [layer(x, k, s) for x, k, (*_, s) in zip(xs, ks, shapes, strict=True)]
+
+    def step(xs, ks, dys):
+        outs, vjp = jax.vjp(forward, xs, ks)
+        return outs, vjp(dys)
+
+    return jax.jit(step)
+
+
+def make_wgrad(kind: str, shapes):
+    import jax
+    import jax.numpy as jnp
+
+    from recon_jax.models import depthwise_grad, mobilenet
+
+    def one(x, dy, s):
+        if kind == "conv32":
+            zero = jnp.zeros((3, 3, 1, x.shape[-1]), jnp.float32)
+            _, vjp = jax.vjp(
+                lambda k: mobilenet._grouped_conv(x.astype(jnp.float32), k, (s, s)), zero
+            )
+            return vjp(dy.astype(jnp.float32))[0]
+        if kind == "pallas" and depthwise_grad.blocks(dy.shape[2], x.shape[-1]) is not None:
+            return depthwise_grad.pallas_weight_grad(x, dy, (3, 3), s)
+        return depthwise_grad.tap_sums_weight_grad(x, dy, (3, 3), s)
+
+    def grads(xs, dys):
+        return [one(x, dy, s) for x, dy, (*_, s) in zip(xs, dys, shapes, strict=True)]
+
+    return jax.jit(grads)
+
+
+def _time(fn, args, steps):
+    import jax
+
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / steps * 1e3, compile_s, out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--batch-sizes", default="128,512")
+    ap.add_argument("--image-size", default="160x120")
+    ap.add_argument("--width", type=float, default=1.0)
+    ap.add_argument("--full-modes", default=",".join(FULL_MODES))
+    ap.add_argument("--weight-grads", default=",".join(WEIGHT_GRADS))
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--out", help="write the rows as JSON here")
+    args = ap.parse_args(argv)
+    import jax
+    import jax.numpy as jnp
+
+    from recon_jax.config import parse_image_size
+
+    w, h = parse_image_size(args.image_size)
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", dev.platform)
+    print(f"device: {dev.platform} {kind}  jax {jax.__version__}", flush=True)
+    shapes = depthwise_shapes(h, w, args.width)
+    rows = []
+
+    def record(row):
+        row["device"] = kind
+        rows.append(row)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(rows, f, indent=1)
+
+    for batch in [int(b) for b in args.batch_sizes.split(",")]:
+        xs, ks, dys = _arrays(batch, shapes)
+        x_bytes = sum(x.size * 2 for x in xs)
+        y_bytes = sum(dy.size * 2 for dy in dys)
+        reference = None
+        for weight_grad in [m for m in args.weight_grads.split(",") if m]:
+            ms, compile_s, out = _time(make_wgrad(weight_grad, shapes), (xs, dys), args.steps)
+            if reference is None:
+                reference = out
+            error = max(
+                float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+                for a, b in zip(out, reference, strict=True)
+            )
+            floor = x_bytes + y_bytes
+            record(
+                {
+                    "part": "wgrad",
+                    "mode": weight_grad,
+                    "batch": batch,
+                    "ms": ms,
+                    "compile_s": compile_s,
+                    "floor_bytes": floor,
+                    "floor_bandwidth_tbs": floor / (ms * 1e-3) / 1e12,
+                    "max_rel_diff_vs_first": error,
+                }
+            )
+            print(
+                f"batch {batch:4d} wgrad {weight_grad:11s}: {ms:7.2f} ms for {len(shapes)} "
+                f"layers, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 2-pass floor, rel. diff "
+                f"{error:.1e} (compile {compile_s:.1f} s)",
+                flush=True,
+            )
+        for mode in [m for m in args.full_modes.split(",") if m]:
+            os.environ["RECON_DEPTHWISE"] = mode
+            ms, compile_s, _ = _time(make_full(mode, shapes), (xs, ks, dys), args.steps)
+            floor = 3 * x_bytes + 2 * y_bytes
+            record(
+                {
+                    "part": "full",
+                    "mode": mode,
+                    "batch": batch,
+                    "ms": ms,
+                    "compile_s": compile_s,
+                    "floor_bytes": floor,
+                    "floor_bandwidth_tbs": floor / (ms * 1e-3) / 1e12,
+                }
+            )
+            print(
+                f"batch {batch:4d} full  {mode:11s}: {ms:7.2f} ms for {len(shapes)} layers "
+                f"fwd+bwd, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 5-pass floor "
+                f"(compile {compile_s:.1f} s)",
+                flush=True,
+            )
+    return rows
+
+
+if __name__ == "__main__":
+    main()
