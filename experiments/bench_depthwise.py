@@ -8,15 +8,19 @@ MobileNet at 160x120 (the train step has two MobileNets, 26 layers):
 
   full      y = depthwise(x, k) and (dx, dk) from a cotangent, per RECON_DEPTHWISE mode
             (mixed: cuDNN's float32 wgrad over float32 copies; mixedtaps: 9 tap sums in XLA;
-            mixedpallas: the Pallas kernel of recon_jax/models/depthwise_grad.py; conv32: all
+            mixedpallas: the Pallas kernel of recon_jax/models/pallas_depthwise.py; conv32: all
             float32), as in the train step (outputs and both gradients returned)
   wgrad     the weight gradient alone from bf16 x and dy: conv32 (cuDNN, converting first),
             taps, pallas
+  forward   y and BatchNorm's per-channel sum(y), sum(y^2): cudnn (the bf16 grouped conv,
+            then pallas_bn.channel_stats reading y again) against pallas (one kernel,
+            pallas_depthwise.pallas_depthwise_forward)
 
 and reports milliseconds and bandwidth against a floor: for `full` one read of x and one write
 of y forward, one read of dy and of x and one write of dx backward (5 passes); for `wgrad` one
-read of x and of dy (2 passes). The Pallas and tap results are checked against cuDNN's float32
-gradient (largest difference relative to the largest entry, printed).
+read of x and of dy (2 passes); for `forward` one read of x and one write of y. Each form is
+checked against the first of its part (cuDNN's): the largest difference relative to the
+largest entry, printed.
 
     python experiments/bench_depthwise.py --batch-sizes 512 --out depthwise.json
 """
@@ -30,6 +34,7 @@ import time
 
 FULL_MODES = ("mixed", "mixedtaps", "mixedpallas", "conv32")
 WEIGHT_GRADS = ("conv32", "taps", "pallas")
+FORWARDS = ("cudnn", "pallas")
 
 
 def depthwise_shapes(height: int, width_px: int, width: float = 1.0):
@@ -87,7 +92,7 @@ def make_wgrad(kind: str, shapes):
     import jax
     import jax.numpy as jnp
 
-    from recon_jax.models import depthwise_grad, mobilenet
+    from recon_jax.models import mobilenet, pallas_depthwise
 
     def one(x, dy, s):
         if kind == "conv32":
@@ -96,14 +101,32 @@ def make_wgrad(kind: str, shapes):
                 lambda k: mobilenet._grouped_conv(x.astype(jnp.float32), k, (s, s)), zero
             )
             return vjp(dy.astype(jnp.float32))[0]
-        if kind == "pallas" and depthwise_grad.blocks(dy.shape[2], x.shape[-1]) is not None:
-            return depthwise_grad.pallas_weight_grad(x, dy, (3, 3), s)
-        return depthwise_grad.tap_sums_weight_grad(x, dy, (3, 3), s)
+        if kind == "pallas" and pallas_depthwise.blocks(dy.shape[2], x.shape[-1]) is not None:
+            return pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), s)
+        return pallas_depthwise.tap_sums_weight_grad(x, dy, (3, 3), s)
 
     def grads(xs, dys):
         return [one(x, dy, s) for x, dy, (*_, s) in zip(xs, dys, shapes, strict=True)]
 
     return jax.jit(grads)
+
+
+def make_forward(kind: str, shapes):
+    import jax
+
+    from recon_jax.models import mobilenet, pallas_bn, pallas_depthwise
+
+    def one(x, k, s):
+        out_width = -(-x.shape[2] // s)
+        if kind == "pallas" and pallas_depthwise.blocks(out_width, x.shape[-1]) is not None:
+            return pallas_depthwise.pallas_depthwise_forward(x, k, s)
+        y = mobilenet._grouped_conv(x, k.astype(x.dtype), (s, s))
+        return (y, *pallas_bn.channel_stats(y))
+
+    def forward(xs, ks):
+        return [one(x, k, s) for x, k, (*_, s) in zip(xs, ks, shapes, strict=True)]
+
+    return jax.jit(forward)
 
 
 def _time(fn, args, steps):
@@ -126,6 +149,7 @@ def main(argv=None):
     ap.add_argument("--width", type=float, default=1.0)
     ap.add_argument("--full-modes", default=",".join(FULL_MODES))
     ap.add_argument("--weight-grads", default=",".join(WEIGHT_GRADS))
+    ap.add_argument("--forwards", default=",".join(FORWARDS))
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--out", help="write the rows as JSON here")
     args = ap.parse_args(argv)
@@ -177,6 +201,29 @@ def main(argv=None):
             print(
                 f"batch {batch:4d} wgrad {weight_grad:11s}: {ms:7.2f} ms for {len(shapes)} "
                 f"layers, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 2-pass floor, rel. diff "
+                f"{error:.1e} (compile {compile_s:.1f} s)",
+                flush=True,
+            )
+        reference = None
+        for kind in [m for m in args.forwards.split(",") if m]:
+            ms, compile_s, out = _time(make_forward(kind, shapes), (xs, ks), args.steps)
+            if reference is None:
+                reference = out
+            error = max(
+                float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
+                      / jnp.max(jnp.abs(b.astype(jnp.float32))))
+                for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(reference), strict=True)
+            )  # fmt: skip
+            floor = x_bytes + y_bytes
+            record(
+                {"part": "forward", "mode": kind, "batch": batch, "ms": ms,
+                 "compile_s": compile_s, "floor_bytes": floor,
+                 "floor_bandwidth_tbs": floor / (ms * 1e-3) / 1e12,
+                 "max_rel_diff_vs_first": error}
+            )  # fmt: skip
+            print(
+                f"batch {batch:4d} fwd   {kind:11s}: {ms:7.2f} ms for {len(shapes)} layers with "
+                f"BN sums, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 2-pass floor, rel. diff "
                 f"{error:.1e} (compile {compile_s:.1f} s)",
                 flush=True,
             )

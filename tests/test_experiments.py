@@ -662,9 +662,12 @@ def test_bench_depthwise_shapes_by_hand_and_its_forms_agree(tmp_path, monkeypatc
     )  # fmt: skip
     assert [(r["part"], r["mode"]) for r in rows] == [
         ("wgrad", "conv32"), ("wgrad", "taps"), ("wgrad", "pallas"),
+        ("forward", "cudnn"), ("forward", "pallas"),
         ("full", "mixed"), ("full", "mixedtaps"),
     ]  # fmt: skip
     assert all(r["max_rel_diff_vs_first"] < 1e-5 for r in rows if r["part"] == "wgrad")
+    # bf16 outputs: one rounding step apart at most (the sums agree closer)
+    assert all(r["max_rel_diff_vs_first"] < 2**-7 for r in rows if r["part"] == "forward")
     assert json.loads(out.read_text()) == rows
 
 

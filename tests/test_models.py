@@ -104,13 +104,13 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
 
 @pytest.mark.parametrize("weight_grad", ["conv32", "taps", "pallas"])
 @pytest.mark.parametrize("stride", [1, 2])
-def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride, weight_grad, monkeypatch):
-    from recon_jax.models import depthwise_grad
+def test_mixed_pallas_depthwiseients_equal_the_grouped_conv(stride, weight_grad, monkeypatch):
+    from recon_jax.models import pallas_depthwise
 
     kernels = []
-    pallas = depthwise_grad.pallas_weight_grad
+    pallas = pallas_depthwise.pallas_weight_grad
     monkeypatch.setattr(
-        depthwise_grad, "pallas_weight_grad", lambda *a, **k: kernels.append(1) or pallas(*a, **k)
+        pallas_depthwise, "pallas_weight_grad", lambda *a, **k: kernels.append(1) or pallas(*a, **k)
     )
     kx, kk, kc = jax.random.split(jax.random.key(4), 3)
     x = jax.random.normal(kx, (3, 9, 11, 8))

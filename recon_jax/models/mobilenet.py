@@ -25,7 +25,7 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   not cuDNN's custom calls).
 - "mixedtaps" and "mixedpallas" (issue #7, session 35) keep mixed's bf16 forward and input
   gradient and accumulate the weight gradient in float32 straight from the bf16 tensors, as 9
-  tap sums in XLA or as a Pallas kernel (depthwise_grad.py), instead of cuDNN's f32 wgrad over
+  tap sums in XLA or as a Pallas kernel (pallas_depthwise.py), instead of cuDNN's f32 wgrad over
   f32 copies (~3.9 ms of run 18's 25.3 ms kernel time on an H200 at batch 512).
 RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas and RECON_POINTWISE=conv|dot
 override these.
@@ -44,7 +44,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jax import lax
 
-from recon_jax.models import depthwise_grad
+from recon_jax.models import pallas_depthwise
 from recon_jax.models.fused_bn import batchnorm_mode, batchnorm_relu6
 
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
@@ -181,12 +181,12 @@ def _mixed_bwd(strides, weight_grad, residuals, dy):
     kernel_hw, stride = kernel.shape[:2], strides[0]
     ho, wo = dy.shape[1:3]
     if weight_grad == "pallas" and strides[0] == strides[1]:
-        if depthwise_grad.blocks(wo, x.shape[-1]) is not None:
-            dk = depthwise_grad.pallas_weight_grad(x, dy, kernel_hw, stride)
+        if pallas_depthwise.blocks(wo, x.shape[-1]) is not None:
+            dk = pallas_depthwise.pallas_weight_grad(x, dy, kernel_hw, stride)
             return dx, dk.astype(kernel.dtype)
         weight_grad = "taps"
     if weight_grad == "taps" and strides[0] == strides[1]:
-        dk = depthwise_grad.tap_sums_weight_grad(x, dy, kernel_hw, stride)
+        dk = pallas_depthwise.tap_sums_weight_grad(x, dy, kernel_hw, stride)
         return dx, dk.astype(kernel.dtype)
     # cuDNN's float32 wgrad, from float32 copies of x and dy ("mixed").
     _, kernel_vjp = jax.vjp(
@@ -206,7 +206,7 @@ def mixed_depthwise(x, kernel, strides: tuple[int, int], weight_grad: str = "con
     """Depthwise conv (SAME, NHWC; kernel [kh, kw, 1, C]) in x's dtype, whose weight gradient
     is accumulated in float32 ("mixed" modes, module doc) by cuDNN from float32 copies
     ("conv32"), by 9 tap sums in XLA ("taps") or by a Pallas kernel reading x and dy once
-    ("pallas", depthwise_grad.py). Same values as the plain grouped conv."""
+    ("pallas", pallas_depthwise.py). Same values as the plain grouped conv."""
     return _mixed_depthwise(x, kernel, tuple(strides), weight_grad)
 
 

@@ -1,0 +1,317 @@
+"""The depthwise convolution as Pallas kernels: its weight gradient without float32 copies, and
+its forward with BatchNorm's channel sums (issue #7).
+
+Why: in the bf16 train step ("mixed" depthwise, mobilenet.py) the weight gradient of the 26
+depthwise layers runs as cuDNN's float32 wgrad, after XLA has converted the bf16 input and
+output gradient to float32 and padded them: on an H200 at batch 512 those kernels took ~3.9 ms
+of 25.3 ms of kernel time (docs/BENCHMARKS.md run 18), for a gradient of 9 x C numbers per
+layer. Its floor is one read of x and of dy in bf16.
+
+    dk[i, j, c] = sum over b, h, w of  x[b, s*h + i - pt, s*w + j - pl, c] * dy[b, h, w, c]
+
+(SAME padding: pt, pl as XLA pads; taps outside the image read zero). Two forms, both
+accumulating in float32 from inputs read in their own dtype:
+
+  tap_sums_weight_grad     the 9 sums written in jnp over strided slices (XLA fuses the
+                           converts into its reductions); the reference and the CPU path
+  pallas_weight_grad       a Pallas (Triton) kernel: one program per (group of images,
+                           channel block, block of output rows) walks 32 output rows (of
+                           one image, or of several where an image has fewer), loads each
+                           dy row once and the kh x kw shifted x rows (neighbouring taps hit
+                           the cache), and keeps the 9 per-channel sums in registers; XLA
+                           then adds the [programs, 9, C] partial sums
+
+  pallas_depthwise_forward the forward y = depthwise(x, k) in x's dtype (float32 products and
+                           sums, as cuDNN's bf16 kernel), with the per-channel sum(y) and
+                           sum(y^2) of the rounded y that training-mode BatchNorm reads
+                           next, in the same pass (pallas_bn.channel_stats reads y again)
+
+The kernels index the unpadded arrays and mask what lies outside the image, so nothing is
+copied on the GPU. Pallas's interpreter (the CPU tests) cannot read out of bounds, so there
+the wrapper pads x and dy first and the kernel is told where the image starts (the same
+masks, the same arithmetic).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+MAX_BLOCK_CHANNELS = 64
+MAX_TILE_ELEMENTS = 4096
+ROW_ITERATIONS = 32  # output rows (of one or more images) one program sums
+
+
+def same_pads(size: int, kernel: int, stride: int) -> tuple[int, int, int]:
+    """(low pad, high pad, output size) of XLA's SAME padding along one axis."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2, out
+
+
+def tap_sums_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int):
+    """dk [kh, kw, 1, C] float32 of a SAME depthwise conv, as kh*kw sums in jnp.
+
+    x: [B, H, W, C]; dy: [B, Ho, Wo, C] (any float dtypes)."""
+    b, h, w, c = x.shape
+    kh, kw = kernel_hw
+    pt, pb, ho = same_pads(h, kh, stride)
+    pleft, pright, wo = same_pads(w, kw, stride)
+    xp = jnp.pad(x, ((0, 0), (pt, pb), (pleft, pright), (0, 0)))
+    dy32 = dy.astype(jnp.float32)
+    rows = []
+    for i in range(kh):
+        taps = []
+        for j in range(kw):
+            tap = lax.slice(
+                xp,
+                (0, i, j, 0),
+                (b, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, c),
+                (1, stride, stride, 1),
+            )
+            taps.append(jnp.sum(tap.astype(jnp.float32) * dy32, axis=(0, 1, 2)))
+        rows.append(jnp.stack(taps))
+    return jnp.stack(rows)[:, :, None, :]
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(n - 1, 0).bit_length()
+
+
+def blocks(out_width: int, channels: int) -> tuple[int, int] | None:
+    """(block_w, block_c) of the kernel's [columns, channels] tiles, or None where Triton's
+    power-of-two blocks cannot cover the layer (C not divisible by one, or an output row too
+    wide for a tile of at least 8 channels): use tap_sums_weight_grad there."""
+    block_w = _next_pow2(out_width)
+    largest_pow2_divisor = channels & -channels
+    block_c = min(largest_pow2_divisor, MAX_BLOCK_CHANNELS, max(MAX_TILE_ELEMENTS // block_w, 1))
+    if block_c < min(8, channels):
+        return None
+    return block_w, block_c
+
+
+class Layout(NamedTuple):
+    """How one SAME depthwise layer is cut into programs (all static ints)."""
+
+    kh: int
+    kw: int
+    stride: int
+    pt: int  # SAME's top and left pads
+    pleft: int
+    b: int
+    h: int
+    w: int
+    c: int
+    ho: int
+    wo: int
+    block_w: int  # output columns a tile (a power of two >= wo)
+    block_c: int
+    rows: int  # output rows and images one program walks
+    images: int
+    row_blocks: int
+    groups: int
+    origin: tuple[int, int]  # where the image starts in the padded arrays (interpreter only)
+
+
+def layout(x_shape, kernel_hw, stride: int, rows_per_program: int | None = None) -> Layout:
+    b, h, w, c = x_shape
+    kh, kw = kernel_hw
+    pt, _, ho = same_pads(h, kh, stride)
+    pleft, _, wo = same_pads(w, kw, stride)
+    tiles = blocks(wo, c)
+    if tiles is None:
+        raise ValueError(f"{c} channels, {wo} output columns: no tile fits (see blocks)")
+    rows, images = work_split(b, ho, rows_per_program)
+    row_blocks, groups = -(-ho // rows), -(-b // images)
+    origin = (pt, -((0 - pleft) // stride)) if _interpret() else (0, 0)
+    return Layout(kh, kw, stride, pt, pleft, b, h, w, c, ho, wo, *tiles, rows, images,
+                  row_blocks, groups, origin)  # fmt: skip
+
+
+def _phased_input(x, lay: Layout):
+    """x as [B', H', W' / s, s * C]: columns split into s phases, so that a strided tap is a
+    contiguous load (a free reshape; odd widths are padded to whole groups). In the
+    interpreter, which clamps out-of-bounds reads, padded so every read lies inside."""
+    s = lay.stride
+    if lay.w % s:
+        x = jnp.pad(x, ((0, 0), (0, 0), (0, s - lay.w % s), (0, 0)))
+    phased = x.reshape(lay.b, lay.h, x.shape[2] // s, s * lay.c)
+    if not _interpret():
+        return phased
+    rows_needed = (lay.row_blocks * lay.rows - 1) * s + lay.kh
+    low = lay.origin[1]  # phase groups before column 0
+    groups_needed = lay.block_w + (lay.kw - 1 - lay.pleft) // s + low
+    return jnp.pad(
+        phased,
+        (
+            (0, lay.groups * lay.images - lay.b),
+            (lay.pt, max(rows_needed - lay.pt - lay.h, 0)),
+            (low, max(groups_needed - low - phased.shape[2], 0)),
+            (0, 0),
+        ),
+    )
+
+
+def _output_padding(lay: Layout):
+    """Pads of an output-shaped array [B, Ho, Wo, C] to whole programs (interpreter only)."""
+    return (
+        (0, lay.groups * lay.images - lay.b),
+        (0, lay.row_blocks * lay.rows - lay.ho),
+        (0, lay.block_w - lay.wo),
+        (0, 0),
+    )
+
+
+def _walk(lay: Layout, x_ref, step, carry):
+    """Folds step over the program's output rows: step(carry, out_tile, out_mask, load_tap)
+    -> carry, where out_tile indexes the [block_w, block_c] tile of an output-shaped array
+    ([B, Ho, Wo, C]: dy or y), out_mask marks its columns and rows inside the output, and
+    load_tap(i, j) is the float32 tile of x under tap (i, j) of each output column (zero
+    outside the image). Returns (carry, the program's first channel)."""
+    group, channel_block, row_block = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    c0 = channel_block * lay.block_c
+    cols = jnp.arange(lay.block_w)
+    # Tap j reads column s*w + j - pleft = s*(w + shift) + phase of output column w.
+    shifts = [(j - lay.pleft) // lay.stride for j in range(lay.kw)]
+    phases = [(j - lay.pleft) % lay.stride for j in range(lay.kw)]
+    in_cols = [cols * lay.stride + j - lay.pleft for j in range(lay.kw)]
+    in_col_ok = [(col >= 0) & (col < lay.w) for col in in_cols]
+    # Column starts as traced values: Pallas checks static slices against the array's bounds,
+    # and these may start before column 0 or end past the last (the mask covers both).
+    traced_zero = group * 0
+
+    def row_step(n, carry):
+        image = group * lay.images + n // lay.rows
+        out_row = row_block * lay.rows + n % lay.rows
+        row_ok = (out_row < lay.ho) & (image < lay.b)
+
+        def load_tap(i, j):
+            in_row = out_row * lay.stride + (i - lay.pt)
+            ok = row_ok & (in_row >= 0) & (in_row < lay.h)
+            return plgpu.load(
+                x_ref.at[
+                    image,
+                    in_row + lay.origin[0],
+                    pl.ds(traced_zero + (shifts[j] + lay.origin[1]), lay.block_w),
+                    pl.ds(c0 + phases[j] * lay.c, lay.block_c),
+                ],
+                mask=(in_col_ok[j] & ok)[:, None],
+                other=0.0,
+            ).astype(jnp.float32)
+
+        out_tile = (image, out_row, pl.ds(traced_zero, lay.block_w), pl.ds(c0, lay.block_c))
+        out_mask = ((cols < lay.wo) & row_ok)[:, None]
+        return step(carry, out_tile, out_mask, load_tap)
+
+    return lax.fori_loop(0, lay.images * lay.rows, row_step, carry), c0
+
+
+def _grad_kernel(x_ref, dy_ref, out_ref, *, lay: Layout):
+    """out_ref [programs, kh * kw, C] float32: each program's 9 per-channel sums of x * dy."""
+    taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
+
+    def step(sums, out_tile, out_mask, load_tap):
+        dy = plgpu.load(dy_ref.at[out_tile], mask=out_mask, other=0.0).astype(jnp.float32)
+        return tuple(
+            total + jnp.sum(load_tap(i, j) * dy, axis=0)
+            for total, (i, j) in zip(sums, taps, strict=True)
+        )
+
+    zeros = tuple(jnp.zeros((lay.block_c,), jnp.float32) for _ in taps)
+    sums, c0 = _walk(lay, x_ref, step, zeros)
+    program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
+    for t in range(len(taps)):
+        out_ref[program, t, pl.ds(c0, lay.block_c)] = sums[t]
+
+
+def _forward_kernel(x_ref, k_ref, y_ref, stats_ref, *, lay: Layout):
+    """y_ref: the output; stats_ref [programs, 2, C] float32: each program's sum(y), sum(y^2)."""
+    c0 = pl.program_id(1) * lay.block_c
+    taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
+    weights = [k_ref[t, pl.ds(c0, lay.block_c)].astype(jnp.float32) for t in range(len(taps))]
+
+    def step(sums, out_tile, out_mask, load_tap):
+        acc = None
+        for weight, (i, j) in zip(weights, taps, strict=True):
+            term = load_tap(i, j) * weight[None, :]
+            acc = term if acc is None else acc + term
+        y = acc.astype(y_ref.dtype)
+        plgpu.store(y_ref.at[out_tile], y, mask=out_mask)
+        # Columns past Wo still see the image's last columns: keep them out of the sums.
+        y32 = jnp.where(out_mask, y.astype(jnp.float32), 0.0)
+        return sums[0] + jnp.sum(y32, axis=0), sums[1] + jnp.sum(y32 * y32, axis=0)
+
+    zeros = (jnp.zeros((lay.block_c,), jnp.float32),) * 2
+    (total, total_sq), c0 = _walk(lay, x_ref, step, zeros)
+    program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
+    stats_ref[program, 0, pl.ds(c0, lay.block_c)] = total
+    stats_ref[program, 1, pl.ds(c0, lay.block_c)] = total_sq
+
+
+def _interpret() -> bool:
+    return jax.default_backend() != "gpu"
+
+
+def work_split(batch: int, out_rows: int, rows_per_program: int | None = None):
+    """(rows, images) a program walks: ROW_ITERATIONS output rows, from several images where
+    one has fewer rows, so that the [programs, 9, C] partial sums stay small beside x."""
+    rows = min(rows_per_program or ROW_ITERATIONS, out_rows)
+    images = 1 if rows < out_rows else max(1, min(batch, ROW_ITERATIONS // out_rows))
+    return rows, images
+
+
+def _grid(lay: Layout):
+    return (lay.groups, lay.c // lay.block_c, lay.row_blocks)
+
+
+@functools.partial(jax.jit, static_argnames=("kernel_hw", "stride", "rows_per_program"))
+def pallas_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int, rows_per_program=None):
+    """dk [kh, kw, 1, C] float32 of a SAME depthwise conv, as a Pallas kernel (module doc).
+
+    x: [B, H, W, C]; dy: [B, Ho, Wo, C]; `blocks(Wo, C)` not None."""
+    lay = layout(x.shape, kernel_hw, stride, rows_per_program)
+    if dy.shape != (lay.b, lay.ho, lay.wo, lay.c):
+        raise ValueError(
+            f"dy shape {dy.shape} is not the SAME output {(lay.b, lay.ho, lay.wo, lay.c)}"
+        )
+    if _interpret():
+        dy = jnp.pad(dy, _output_padding(lay))
+    programs = lay.groups * lay.row_blocks
+    partial = pl.pallas_call(
+        functools.partial(_grad_kernel, lay=lay),
+        out_shape=jax.ShapeDtypeStruct((programs, lay.kh * lay.kw, lay.c), jnp.float32),
+        grid=_grid(lay),
+        interpret=_interpret(),
+    )(_phased_input(x, lay), dy)
+    return jnp.sum(partial, axis=0).reshape(lay.kh, lay.kw, 1, lay.c)
+
+
+@functools.partial(jax.jit, static_argnames=("stride", "rows_per_program"))
+def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None):
+    """(y [B, Ho, Wo, C] in x's dtype, sum(y) [C], sum(y^2) [C] float32) of a SAME depthwise
+    conv with kernel [kh, kw, 1, C], as a Pallas kernel (module doc); `blocks(Wo, C)` not None."""
+    lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program)
+    programs = lay.groups * lay.row_blocks
+    y_shape = (lay.b, lay.ho, lay.wo, lay.c)
+    if _interpret():
+        padded = [
+            n + low + high for n, (low, high) in zip(y_shape, _output_padding(lay), strict=True)
+        ]
+        y_shape = tuple(padded)
+    y, stats = pl.pallas_call(
+        functools.partial(_forward_kernel, lay=lay),
+        out_shape=(
+            jax.ShapeDtypeStruct(y_shape, x.dtype),
+            jax.ShapeDtypeStruct((programs, 2, lay.c), jnp.float32),
+        ),
+        grid=_grid(lay),
+        interpret=_interpret(),
+    )(_phased_input(x, lay), kernel.reshape(lay.kh * lay.kw, lay.c).astype(jnp.float32))
+    totals = jnp.sum(stats, axis=0)
+    return y[: lay.b, : lay.ho, : lay.wo], totals[0], totals[1]

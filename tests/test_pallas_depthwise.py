@@ -1,0 +1,94 @@
+"""The depthwise weight gradient without float32 copies (recon_jax/models/pallas_depthwise.py)
+against the float32 grouped convolution's own gradient, in Pallas's interpreter."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from recon_jax.models import pallas_depthwise
+from recon_jax.models.mobilenet import _grouped_conv
+
+
+def _reference(x, dy, kernel_hw, stride):
+    kernel = jnp.zeros((*kernel_hw, 1, x.shape[-1]), jnp.float32)
+    _, vjp = jax.vjp(lambda k: _grouped_conv(x.astype(jnp.float32), k, (stride, stride)), kernel)
+    return vjp(dy.astype(jnp.float32))[0]
+
+
+def test_same_pads_match_xla_by_hand():
+    # 3 taps, stride 2 over 15 rows: 8 outputs need (8-1)*2+3 = 17 rows, one pad each side.
+    assert pallas_depthwise.same_pads(15, 3, 2) == (1, 1, 8)
+    assert pallas_depthwise.same_pads(20, 3, 2) == (0, 1, 10)  # (10-1)*2+3-20 = 1: high side
+    assert pallas_depthwise.same_pads(60, 3, 1) == (1, 1, 60)
+
+
+def test_work_split_by_hand():
+    assert pallas_depthwise.work_split(512, 60) == (32, 1)  # 2 row blocks an image
+    assert pallas_depthwise.work_split(512, 4) == (4, 8)  # 8 images of 4 rows a program
+    assert pallas_depthwise.work_split(3, 4) == (4, 3)  # no more images than the batch
+    assert pallas_depthwise.work_split(2, 7, rows_per_program=2) == (2, 1)
+
+
+def test_blocks_cover_channels_by_powers_of_two():
+    assert pallas_depthwise.blocks(60, 32) == (64, 32)
+    assert pallas_depthwise.blocks(5, 1024) == (8, 64)
+    assert pallas_depthwise.blocks(10, 96) == (16, 32)  # largest power of two dividing 96
+    assert pallas_depthwise.blocks(160, 64) == (256, 16)  # wide rows: fewer channels a tile
+    assert pallas_depthwise.blocks(10, 6) is None  # 2 channels a tile: no
+
+
+# (B, H, W, C, stride, rows a program): odd widths (padded to whole phase groups), rows not a
+# multiple of the row block, several channel blocks, 96 channels, a wide row.
+SHAPES = [
+    (2, 7, 9, 8, 1, None),
+    (2, 7, 9, 8, 2, 2),
+    (1, 15, 20, 32, 2, 3),
+    (3, 5, 4, 128, 1, None),  # 3 images of 5 rows in one program
+    (20, 3, 4, 16, 2, None),  # 2 rows: groups of 16 images, the second past the batch masked
+    (1, 12, 10, 96, 1, 5),
+    (1, 3, 150, 64, 1, None),
+]
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_weight_grads_match_the_grouped_conv(shape):
+    b, h, w, c, stride, rows = shape
+    rng = np.random.default_rng(sum(shape[:5]))
+    x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.bfloat16)
+    ho, wo = -(-h // stride), -(-w // stride)
+    dy = jnp.asarray(rng.normal(size=(b, ho, wo, c)), jnp.bfloat16)
+    want = _reference(x, dy, (3, 3), stride)
+    scale = float(jnp.max(jnp.abs(want)))
+    taps = pallas_depthwise.tap_sums_weight_grad(x, dy, (3, 3), stride)
+    kernel = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, rows_per_program=rows)
+    for got in (taps, kernel):
+        assert got.shape == (3, 3, 1, c) and got.dtype == jnp.float32
+        # Same bf16 products summed in float32 in another order.
+        assert float(jnp.max(jnp.abs(got - want))) < 1e-5 * scale + 1e-5
+
+
+def test_pallas_weight_grad_rejects_a_wrong_cotangent():
+    x = jnp.zeros((1, 8, 8, 8))
+    with pytest.raises(ValueError, match="SAME output"):
+        pallas_depthwise.pallas_weight_grad(x, jnp.zeros((1, 8, 8, 8)), (3, 3), 2)
+
+
+@pytest.mark.parametrize("shape", SHAPES[:5], ids=str)
+def test_forward_matches_the_grouped_conv_and_sums_its_rounded_output(shape):
+    b, h, w, c, stride, rows = shape
+    rng = np.random.default_rng(sum(shape[:5]) + 1)
+    x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.bfloat16)
+    kernel = jnp.asarray(0.3 * rng.normal(size=(3, 3, 1, c)), jnp.float32)
+    y, total, total_sq = pallas_depthwise.pallas_depthwise_forward(
+        x, kernel, stride, rows_per_program=rows
+    )
+    want = _grouped_conv(x.astype(jnp.float32), kernel, (stride, stride))
+    assert y.shape == want.shape and y.dtype == jnp.bfloat16
+    # float32 sums rounded once to bf16: within a bf16 rounding step of the float32 conv
+    assert float(jnp.max(jnp.abs(y.astype(jnp.float32) - want))) <= 2**-7 * float(
+        jnp.max(jnp.abs(want))
+    )
+    y32 = np.asarray(y, np.float64)
+    np.testing.assert_allclose(total, y32.sum(axis=(0, 1, 2)), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(total_sq, (y32**2).sum(axis=(0, 1, 2)), rtol=1e-5, atol=1e-3)
