@@ -8,8 +8,9 @@ MobileNet at 160x120 (the train step has two MobileNets, 26 layers):
 
   full      y = depthwise(x, k) and (dx, dk) from a cotangent, per RECON_DEPTHWISE mode
             (mixed: cuDNN's float32 wgrad over float32 copies; mixedtaps: 9 tap sums in XLA;
-            mixedpallas: the Pallas kernel of recon_jax/models/pallas_depthwise.py; conv32: all
-            float32), as in the train step (outputs and both gradients returned)
+            mixedpallas: the Pallas kernel of recon_jax/models/pallas_depthwise.py; pallas: the
+            forward as a kernel too, which also sums y for BatchNorm (work the others skip
+            here); conv32: all float32), outputs and both gradients returned
   wgrad     the weight gradient alone from bf16 x and dy: conv32 (cuDNN, converting first),
             taps, pallas
   forward   y and BatchNorm's per-channel sum(y), sum(y^2): cudnn (the bf16 grouped conv,
@@ -32,7 +33,7 @@ import json
 import os
 import time
 
-FULL_MODES = ("mixed", "mixedtaps", "mixedpallas", "conv32")
+FULL_MODES = ("mixed", "mixedtaps", "mixedpallas", "pallas", "conv32")
 WEIGHT_GRADS = ("conv32", "taps", "pallas")
 FORWARDS = ("cudnn", "pallas")
 
@@ -76,6 +77,8 @@ def make_full(mode: str, shapes):
         if mode == "conv32":
             y = mobilenet._grouped_conv(x.astype(jnp.float32), k, (s, s))
             return y.astype(x.dtype)
+        if mode == "pallas":
+            return mobilenet.pallas_depthwise_with_sums(x, k, s)
         return mobilenet.mixed_depthwise(x, k, (s, s), mobilenet.MIXED_WEIGHT_GRADS[mode])
 
     def forward(xs, ks):

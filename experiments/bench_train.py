@@ -36,7 +36,7 @@ def bench_step(
     batchnorm="auto",
 ):
     """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32 | mixed |
-    mixedtaps | mixedpallas),
+    mixedtaps | mixedpallas | pallas),
     RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused | fuseddot |
     pallas)
     for this configuration; the model reads them when the step is traced,
@@ -236,8 +236,8 @@ def main(argv=None):
         help="comma-separated RECON_DEPTHWISE choices to time: auto (shift on CPU; elsewhere "
         "conv, conv32 in bf16) | conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in "
         "float32) | mixed (bf16 grouped conv, float32 weight gradient by cuDNN) | mixedtaps "
-        "(its weight gradient as 9 tap sums in XLA) | mixedpallas (as a Pallas kernel) | shift "
-        "(shifted slices)",
+        "(its weight gradient as 9 tap sums in XLA) | mixedpallas (as a Pallas kernel) | pallas "
+        "(the forward as a Pallas kernel too, with BatchNorm's sums) | shift (shifted slices)",
     )  # fmt: skip
     p.add_argument(
         "--pointwise", default="auto",

@@ -60,8 +60,9 @@
 #             (recon_jax/models/fused_bn.py), bf16 and f32, batch 128 and 512, with profiles
 # dwgrad      the depthwise weight gradient from bf16 without float32 copies (session 35): the
 #             13 depthwise layers alone (bench_depthwise.py, batch 128 and 512: cuDNN f32 wgrad,
-#             9 tap sums in XLA, the Pallas kernel), then the bf16 train step at batch 512 with
-#             depthwise mixed / mixedtaps / mixedpallas, 30 steps, command buffers on
+#             9 tap sums in XLA, the Pallas kernel; the forward with BN's sums by cuDNN + Pallas
+#             sums or by one Pallas kernel), then the bf16 train step at batch 512 with depthwise
+#             mixed / mixedtaps / mixedpallas / pallas, 30 steps, command buffers on
 # dwgrad128   the same step at batch 128, then both batch sizes beside PyTorch with CUDA graphs
 #             for the best form (DW=mixedpallas by default), and a 5-step profile at 512
 set -u
@@ -140,9 +141,9 @@ for section in "$@"; do
         run vstorch512 python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/vstorch512.json" ;;
     dwgrad) run dwgrad python -u experiments/bench_depthwise.py --batch-sizes 128,512 --out "$OUT/dwlayers.json"
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
-        run dwgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas --steps 30 --out "$OUT/dwgrad512.json" ;;
+        run dwgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas,pallas --steps 30 --out "$OUT/dwgrad512.json" ;;
     dwgrad128) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
-        run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas --steps 30 --out "$OUT/dwgrad128.json"
+        run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas,pallas --steps 30 --out "$OUT/dwgrad128.json"
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise "${DW:-mixedpallas}" --torch --torch-modes reduce-overhead --profile-steps 5 --out "$OUT/dwgrad_vstorch.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;

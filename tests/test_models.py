@@ -79,7 +79,9 @@ def test_shifted_depthwise_equals_the_grouped_conv(hw, stride):
     assert float(jnp.max(jnp.abs(got - want))) < 1e-5
 
 
-@pytest.mark.parametrize("mode", ["conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas"])
+@pytest.mark.parametrize(
+    "mode", ["conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas", "pallas"]
+)
 def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     layer = mobilenet.ConvBN(8, 8, 3, 2, groups=8, rngs=nnx.Rngs(1))
     x = jax.random.normal(jax.random.key(2), (2, 9, 11, 8))
@@ -98,7 +100,7 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     graphdef, state = nnx.split(low)
     text = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x)).lower(state, x).as_text()
     convs = [line.split("->")[-1] for line in text.splitlines() if "stablehlo.convolution" in line]
-    kinds = {"conv32": ["f32"], "shift": []}.get(mode, ["bf16"])
+    kinds = {"conv32": ["f32"], "shift": [], "pallas": []}.get(mode, ["bf16"])
     assert [("f32" if "xf32>" in c else "bf16" if "xbf16>" in c else "?") for c in convs] == kinds
 
 
@@ -138,6 +140,40 @@ def test_mixed_pallas_depthwiseients_equal_the_grouped_conv(stride, weight_grad,
     assert dx.dtype == jnp.bfloat16 and dk.dtype == jnp.float32
     assert float(jnp.max(jnp.abs(dk - want[1])) / jnp.max(jnp.abs(want[1]))) < 0.02
     assert len(kernels) == (2 if weight_grad == "pallas" else 0)  # traced once per dtype
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, monkeypatch):
+    # "pallas": the forward kernel's channel sums feed BatchNorm (its statistics pass skipped);
+    # outputs, every gradient and the running statistics must match the grouped conv's layer.
+    from recon_jax.models import pallas_depthwise
+
+    monkeypatch.setenv("RECON_BATCHNORM", "fused")
+    x = jax.random.normal(jax.random.key(5), (3, 9, 11, 16))
+    cotangent = jax.random.normal(jax.random.key(6), (3, -(-9 // stride), -(-11 // stride), 16))
+    results, calls = {}, []
+    forward = pallas_depthwise.pallas_depthwise_forward
+    monkeypatch.setattr(
+        pallas_depthwise,
+        "pallas_depthwise_forward",
+        lambda *a, **k: calls.append(1) or forward(*a, **k),
+    )
+    for mode in ("conv", "pallas"):
+        monkeypatch.setenv("RECON_DEPTHWISE", mode)
+        layer = mobilenet.ConvBN(16, 16, 3, stride, groups=16, rngs=nnx.Rngs(1))
+        graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
+
+        def loss(params, x, rest=rest, graphdef=graphdef):
+            model = nnx.merge(graphdef, params, rest, copy=True)
+            out = model(x)
+            return jnp.sum(out * cotangent), (out, nnx.state(model, nnx.BatchStat))
+
+        calls.clear()
+        grads, (out, stats) = jax.grad(loss, argnums=(0, 1), has_aux=True)(params, x)
+        assert len(calls) == (mode == "pallas")
+        results[mode] = (out, grads, stats)
+    for want, got in zip(jax.tree.leaves(results["conv"]), jax.tree.leaves(results["pallas"])):
+        assert float(jnp.max(jnp.abs(want - got))) < 1e-4 * (1 + float(jnp.max(jnp.abs(want))))
 
 
 def test_auto_modes_by_backend_and_dtype(monkeypatch):

@@ -134,6 +134,44 @@ def _bn_relu6_bwd(sums, res, cotangents):
 _bn_relu6.defvjp(_bn_relu6_fwd, _bn_relu6_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
+def _bn_relu6_given(x, mean, var, scale, bias, epsilon, sums):
+    rstd = jax.lax.rsqrt(var + epsilon)
+    z = (x.astype(jnp.float32) - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(
+        jnp.float32
+    )
+    return jnp.clip(z, 0.0, 6.0).astype(x.dtype)
+
+
+def _bn_relu6_given_fwd(x, mean, var, scale, bias, epsilon, sums):
+    out = _bn_relu6_given(x, mean, var, scale, bias, epsilon, sums)
+    return out, (x, mean, jax.lax.rsqrt(var + epsilon), scale, bias, epsilon)
+
+
+def _bn_relu6_given_bwd(sums, res, g):
+    # The full BatchNorm gradient (its path through the batch mean and variance included), so
+    # mean and var, computed from x by the caller, get no cotangent of their own.
+    dx, dscale, dbias, depsilon = _bn_relu6_bwd(sums, res, (g, None, None))
+    mean = res[1]
+    return dx, jnp.zeros_like(mean), jnp.zeros_like(mean), dscale, dbias, depsilon
+
+
+_bn_relu6_given.defvjp(_bn_relu6_given_fwd, _bn_relu6_given_bwd)
+
+
+def batchnorm_relu6_from_sums(x, total, total_sq, scale, bias, epsilon: float = 1e-5):
+    """batchnorm_relu6 with the batch's per-channel sum(x) and sum(x^2) (float32 [C]) already
+    computed, e.g. by the convolution that wrote x (pallas_depthwise.pallas_depthwise_forward),
+    so the statistics pass over x is skipped; the backward sums as batchnorm_mode says (flax's
+    counts as fused here). Same returns."""
+    sums = {"fuseddot": "dot", "pallas": "pallas"}.get(batchnorm_mode(x.dtype), "jnp")
+    count = x.size // x.shape[-1]
+    mean = jax.lax.stop_gradient(total) / count
+    var = jnp.maximum(0.0, jax.lax.stop_gradient(total_sq) / count - jnp.square(mean))
+    out = _bn_relu6_given(x, mean, var, scale, bias, jnp.asarray(epsilon, jnp.float32), sums)
+    return out, mean, var
+
+
 def batchnorm_relu6(x, scale, bias, epsilon: float = 1e-5):
     """relu6(batch_norm(x)) with batch statistics over all axes but the last.
 

@@ -27,8 +27,11 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   gradient and accumulate the weight gradient in float32 straight from the bf16 tensors, as 9
   tap sums in XLA or as a Pallas kernel (pallas_depthwise.py), instead of cuDNN's f32 wgrad over
   f32 copies (~3.9 ms of run 18's 25.3 ms kernel time on an H200 at batch 512).
-RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas and RECON_POINTWISE=conv|dot
-override these.
+- "pallas" (session 35): mixedpallas with the forward as a Pallas kernel too, which also sums
+  sum(y) and sum(y^2) for the BatchNorm after it (fused_bn.batchnorm_relu6_from_sums), so that
+  BatchNorm's statistics pass over y is skipped; the input gradient stays cuDNN's.
+RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas|pallas and
+RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
 a hand-written gradient with the same results (fused_bn.py; =pallas: its per-channel sums as
 Pallas kernels, pallas_bn.py, the default for bfloat16 on a single GPU since run 15).
@@ -45,7 +48,11 @@ from flax import nnx
 from jax import lax
 
 from recon_jax.models import pallas_depthwise
-from recon_jax.models.fused_bn import batchnorm_mode, batchnorm_relu6
+from recon_jax.models.fused_bn import (
+    batchnorm_mode,
+    batchnorm_relu6,
+    batchnorm_relu6_from_sums,
+)
 
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
 MOBILENET_V1_BLOCKS = (
@@ -89,7 +96,7 @@ def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1
     return total
 
 
-DEPTHWISE_MODES = ("conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas")
+DEPTHWISE_MODES = ("conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas", "pallas")
 
 
 def depthwise_mode(dtype=jnp.float32) -> str:
@@ -202,6 +209,32 @@ _mixed_depthwise.defvjp(_mixed_fwd, _mixed_bwd)
 MIXED_WEIGHT_GRADS = {"mixed": "conv32", "mixedtaps": "taps", "mixedpallas": "pallas"}
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def pallas_depthwise_with_sums(x, kernel, stride: int):
+    """(y, sum(y), sum(y^2)) of a SAME depthwise conv (kernel [kh, kw, 1, C]) in x's dtype, as
+    Pallas kernels ("pallas" mode): the forward with BatchNorm's channel sums in one pass, the
+    input gradient by cuDNN in x's dtype, the weight gradient by the Pallas kernel. The sums
+    carry no gradient (BatchNorm's backward accounts for them). Needs
+    pallas_depthwise.blocks(Wo, C)."""
+    return pallas_depthwise.pallas_depthwise_forward(x, kernel, stride)
+
+
+def _pallas_with_sums_fwd(x, kernel, stride):
+    return pallas_depthwise_with_sums(x, kernel, stride), (x, kernel)
+
+
+def _pallas_with_sums_bwd(stride, residuals, cotangents):
+    x, kernel = residuals
+    dy = cotangents[0]
+    _, input_vjp = jax.vjp(lambda a: _grouped_conv(a, kernel.astype(x.dtype), (stride, stride)), x)
+    (dx,) = input_vjp(dy.astype(x.dtype))
+    dk = pallas_depthwise.pallas_weight_grad(x, dy, kernel.shape[:2], stride)
+    return dx, dk.astype(kernel.dtype)
+
+
+pallas_depthwise_with_sums.defvjp(_pallas_with_sums_fwd, _pallas_with_sums_bwd)
+
+
 def mixed_depthwise(x, kernel, strides: tuple[int, int], weight_grad: str = "conv32"):
     """Depthwise conv (SAME, NHWC; kernel [kh, kw, 1, C]) in x's dtype, whose weight gradient
     is accumulated in float32 ("mixed" modes, module doc) by cuDNN from float32 copies
@@ -228,36 +261,52 @@ class ConvBN(nnx.Module):
         # Flax momentum 0.9 == PyTorch momentum 0.1 (the usual MobileNet setting).
         self.bn = nnx.BatchNorm(cout, momentum=0.9, epsilon=1e-5, dtype=dtype, rngs=rngs)
 
-    def __call__(self, x):
+    def _convolve(self, x):
+        """(y, (sum(y), sum(y^2)) where the convolution computed them, else None)."""
         conv = self.conv
+        dtype = conv.dtype or x.dtype
         if conv.feature_group_count > 1:
-            mode = depthwise_mode(conv.dtype or x.dtype)
+            mode = depthwise_mode(dtype)
         elif conv.kernel_size == (1, 1) and conv.strides == (1, 1):
             mode = pointwise_mode()
         else:
             mode = "conv"
+        if mode == "pallas":
+            wo = -(-x.shape[2] // conv.strides[1])
+            square = conv.strides[0] == conv.strides[1]
+            if square and pallas_depthwise.blocks(wo, x.shape[-1]) is not None:
+                y, total, total_sq = pallas_depthwise_with_sums(
+                    x.astype(dtype), conv.kernel[...], conv.strides[0]
+                )
+                return y, (total, total_sq)
+            mode = "mixedpallas"  # the weight gradient's kernel, or its tap-sum fallback
         if mode == "dot":
-            dtype = conv.dtype or x.dtype
-            y = jnp.dot(x.astype(dtype), conv.kernel[0, 0].astype(dtype))
-        elif mode == "shift":
-            y = shifted_depthwise(x.astype(conv.dtype), conv.kernel[...], conv.strides[0])
-        elif mode in MIXED_WEIGHT_GRADS:
-            y = mixed_depthwise(
-                x.astype(conv.dtype or x.dtype),
-                conv.kernel[...],
-                conv.strides,
-                MIXED_WEIGHT_GRADS[mode],
-            )
-        elif mode == "conv32":
+            return jnp.dot(x.astype(dtype), conv.kernel[0, 0].astype(dtype)), None
+        if mode == "shift":
+            return shifted_depthwise(x.astype(conv.dtype), conv.kernel[...], conv.strides[0]), None
+        if mode in MIXED_WEIGHT_GRADS:
+            weight_grad = MIXED_WEIGHT_GRADS[mode]
+            return mixed_depthwise(
+                x.astype(dtype), conv.kernel[...], conv.strides, weight_grad
+            ), None
+        if mode == "conv32":
             y = _grouped_conv(
                 x.astype(jnp.float32), conv.kernel[...].astype(jnp.float32), conv.strides
-            ).astype(conv.dtype or x.dtype)
-        else:
-            y = conv(x)
+            )
+            return y.astype(dtype), None
+        return conv(x), None
+
+    def __call__(self, x):
+        y, sums = self._convolve(x)
         bn = self.bn
         if bn.use_running_average or batchnorm_mode(y.dtype) == "flax":
             return jax.nn.relu6(bn(y))
-        out, mean, var = batchnorm_relu6(y, bn.scale[...], bn.bias[...], bn.epsilon)
+        if sums is None:
+            out, mean, var = batchnorm_relu6(y, bn.scale[...], bn.bias[...], bn.epsilon)
+        else:
+            out, mean, var = batchnorm_relu6_from_sums(
+                y, *sums, bn.scale[...], bn.bias[...], bn.epsilon
+            )
         bn.mean[...] = bn.momentum * bn.mean[...] + (1 - bn.momentum) * mean
         bn.var[...] = bn.momentum * bn.var[...] + (1 - bn.momentum) * var
         return out
