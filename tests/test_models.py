@@ -172,7 +172,8 @@ def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, monkeypatch
         grads, (out, stats) = jax.grad(loss, argnums=(0, 1), has_aux=True)(params, x)
         assert len(calls) == (mode == "pallas")
         results[mode] = (out, grads, stats)
-    for want, got in zip(jax.tree.leaves(results["conv"]), jax.tree.leaves(results["pallas"])):
+    pairs = zip(jax.tree.leaves(results["conv"]), jax.tree.leaves(results["pallas"]), strict=True)
+    for want, got in pairs:
         assert float(jnp.max(jnp.abs(want - got))) < 1e-4 * (1 + float(jnp.max(jnp.abs(want))))
 
 
