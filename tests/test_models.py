@@ -192,7 +192,7 @@ def test_auto_modes_by_backend_and_dtype(monkeypatch):
     assert mobilenet.pointwise_mode() == "dot"
     monkeypatch.setenv("RECON_DEPTHWISE", "conv")
     assert mobilenet.depthwise_mode(jnp.bfloat16) == "conv"  # the override wins
-    monkeypatch.setenv("RECON_DEPTHWISE", "pallas")
+    monkeypatch.setenv("RECON_DEPTHWISE", "cudnn")
     with pytest.raises(ValueError, match="RECON_DEPTHWISE must be"):
         mobilenet.depthwise_mode(jnp.bfloat16)
 
