@@ -170,7 +170,8 @@ def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, monkeypatch
 
         calls.clear()
         grads, (out, stats) = jax.grad(loss, argnums=(0, 1), has_aux=True)(params, x)
-        assert len(calls) == (mode == "pallas")
+        # the forward, and at stride 1 the input gradient too
+        assert len(calls) == (0 if mode == "conv" else 2 if stride == 1 else 1)
         results[mode] = (out, grads, stats)
     pairs = zip(jax.tree.leaves(results["conv"]), jax.tree.leaves(results["pallas"]), strict=True)
     for want, got in pairs:

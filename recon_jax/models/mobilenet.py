@@ -29,7 +29,8 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   f32 copies (~3.9 ms of run 18's 25.3 ms kernel time on an H200 at batch 512).
 - "pallas" (session 35): mixedpallas with the forward as a Pallas kernel too, which also sums
   sum(y) and sum(y^2) for the BatchNorm after it (fused_bn.batchnorm_relu6_from_sums), so that
-  BatchNorm's statistics pass over y is skipped; the input gradient stays cuDNN's.
+  BatchNorm's statistics pass over y is skipped, and the input gradient of the stride-1 layers
+  as the same kernel (cuDNN's at stride 2).
 RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas|pallas and
 RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
@@ -213,7 +214,8 @@ MIXED_WEIGHT_GRADS = {"mixed": "conv32", "mixedtaps": "taps", "mixedpallas": "pa
 def pallas_depthwise_with_sums(x, kernel, stride: int):
     """(y, sum(y), sum(y^2)) of a SAME depthwise conv (kernel [kh, kw, 1, C]) in x's dtype, as
     Pallas kernels ("pallas" mode): the forward with BatchNorm's channel sums in one pass, the
-    input gradient by cuDNN in x's dtype, the weight gradient by the Pallas kernel. The sums
+    input gradient by the same kernel at stride 1 (by cuDNN in x's dtype at stride 2), the
+    weight gradient by the Pallas kernel. The sums
     carry no gradient (BatchNorm's backward accounts for them). Needs
     pallas_depthwise.blocks(Wo, C)."""
     return pallas_depthwise.pallas_depthwise_forward(x, kernel, stride)
@@ -225,10 +227,18 @@ def _pallas_with_sums_fwd(x, kernel, stride):
 
 def _pallas_with_sums_bwd(stride, residuals, cotangents):
     x, kernel = residuals
-    dy = cotangents[0]
-    _, input_vjp = jax.vjp(lambda a: _grouped_conv(a, kernel.astype(x.dtype), (stride, stride)), x)
-    (dx,) = input_vjp(dy.astype(x.dtype))
-    dk = pallas_depthwise.pallas_weight_grad(x, dy, kernel.shape[:2], stride)
+    dy = cotangents[0].astype(x.dtype)
+    kh, kw = kernel.shape[:2]
+    if stride == 1 and kh % 2 and kw % 2:
+        # Stride 1, odd taps: SAME pads both sides alike, so the input gradient is the same
+        # depthwise conv of dy with the kernel turned by 180 degrees (its sums unused).
+        dx, _, _ = pallas_depthwise.pallas_depthwise_forward(dy, kernel[::-1, ::-1], 1)
+    else:
+        _, input_vjp = jax.vjp(
+            lambda a: _grouped_conv(a, kernel.astype(x.dtype), (stride, stride)), x
+        )
+        (dx,) = input_vjp(dy)
+    dk = pallas_depthwise.pallas_weight_grad(x, dy, (kh, kw), stride)
     return dx, dk.astype(kernel.dtype)
 
 
