@@ -153,6 +153,11 @@ def main(argv=None):
     ap.add_argument("--full-modes", default=",".join(FULL_MODES))
     ap.add_argument("--weight-grads", default=",".join(WEIGHT_GRADS))
     ap.add_argument("--forwards", default=",".join(FORWARDS))
+    ap.add_argument(
+        "--tiles", default="",
+        help="semicolon-separated RECON_PALLAS_DW_TILES values (C,R,W: channels a tile, output "
+        "rows a program, warps) to time each Pallas form with; empty: the defaults",
+    )  # fmt: skip
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--out", help="write the rows as JSON here")
     args = ap.parse_args(argv)
@@ -175,12 +180,25 @@ def main(argv=None):
             with open(args.out, "w") as f:
                 json.dump(rows, f, indent=1)
 
+    tile_choices = [t for t in args.tiles.split(";") if t] or [""]
+
+    def variants(names):
+        """(label, name) per form, the Pallas ones once per tiling (set in the environment,
+        read when the form is traced)."""
+        for name in [m for m in names.split(",") if m]:
+            for tiles in tile_choices if name == "pallas" else [""]:
+                if tiles:
+                    os.environ["RECON_PALLAS_DW_TILES"] = tiles
+                else:
+                    os.environ.pop("RECON_PALLAS_DW_TILES", None)
+                yield (f"{name}@{tiles}" if tiles else name), name
+
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
         xs, ks, dys = _arrays(batch, shapes)
         x_bytes = sum(x.size * 2 for x in xs)
         y_bytes = sum(dy.size * 2 for dy in dys)
         reference = None
-        for weight_grad in [m for m in args.weight_grads.split(",") if m]:
+        for label, weight_grad in variants(args.weight_grads):
             ms, compile_s, out = _time(make_wgrad(weight_grad, shapes), (xs, dys), args.steps)
             if reference is None:
                 reference = out
@@ -192,7 +210,7 @@ def main(argv=None):
             record(
                 {
                     "part": "wgrad",
-                    "mode": weight_grad,
+                    "mode": label,
                     "batch": batch,
                     "ms": ms,
                     "compile_s": compile_s,
@@ -202,14 +220,14 @@ def main(argv=None):
                 }
             )
             print(
-                f"batch {batch:4d} wgrad {weight_grad:11s}: {ms:7.2f} ms for {len(shapes)} "
+                f"batch {batch:4d} wgrad {label:11s}: {ms:7.2f} ms for {len(shapes)} "
                 f"layers, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 2-pass floor, rel. diff "
                 f"{error:.1e} (compile {compile_s:.1f} s)",
                 flush=True,
             )
         reference = None
-        for kind in [m for m in args.forwards.split(",") if m]:
-            ms, compile_s, out = _time(make_forward(kind, shapes), (xs, ks), args.steps)
+        for label, form in variants(args.forwards):
+            ms, compile_s, out = _time(make_forward(form, shapes), (xs, ks), args.steps)
             if reference is None:
                 reference = out
             error = max(
@@ -219,17 +237,18 @@ def main(argv=None):
             )  # fmt: skip
             floor = x_bytes + y_bytes
             record(
-                {"part": "forward", "mode": kind, "batch": batch, "ms": ms,
+                {"part": "forward", "mode": label, "batch": batch, "ms": ms,
                  "compile_s": compile_s, "floor_bytes": floor,
                  "floor_bandwidth_tbs": floor / (ms * 1e-3) / 1e12,
                  "max_rel_diff_vs_first": error}
             )  # fmt: skip
             print(
-                f"batch {batch:4d} fwd   {kind:11s}: {ms:7.2f} ms for {len(shapes)} layers with "
+                f"batch {batch:4d} fwd   {label:11s}: {ms:7.2f} ms for {len(shapes)} layers with "
                 f"BN sums, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 2-pass floor, rel. diff "
                 f"{error:.1e} (compile {compile_s:.1f} s)",
                 flush=True,
             )
+        os.environ.pop("RECON_PALLAS_DW_TILES", None)
         for mode in [m for m in args.full_modes.split(",") if m]:
             os.environ["RECON_DEPTHWISE"] = mode
             ms, compile_s, _ = _time(make_full(mode, shapes), (xs, ks, dys), args.steps)

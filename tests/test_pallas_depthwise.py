@@ -92,3 +92,25 @@ def test_forward_matches_the_grouped_conv_and_sums_its_rounded_output(shape):
     y32 = np.asarray(y, np.float64)
     np.testing.assert_allclose(total, y32.sum(axis=(0, 1, 2)), rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(total_sq, (y32**2).sum(axis=(0, 1, 2)), rtol=1e-5, atol=1e-3)
+
+
+def test_tiling_from_the_environment_changes_the_cut_not_the_result(monkeypatch):
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(3, 10, 12, 32)), jnp.bfloat16)
+    dy = jnp.asarray(rng.normal(size=(3, 5, 6, 32)), jnp.bfloat16)
+    default = depthwise_grad_and_layout(x, dy)
+    monkeypatch.setenv("RECON_PALLAS_DW_TILES", "8,2,2")
+    assert pallas_depthwise.tiling() == (8, 2, 2)
+    other = depthwise_grad_and_layout(x, dy)
+    assert (default[1].block_c, default[1].rows) == (32, 5)
+    assert (other[1].block_c, other[1].rows, other[1].num_warps) == (8, 2, 2)
+    np.testing.assert_allclose(other[0], default[0], rtol=1e-5, atol=1e-4)
+    for bad in ("8,2", "8,3,2", "a,b,c"):
+        monkeypatch.setenv("RECON_PALLAS_DW_TILES", bad)
+        with pytest.raises(ValueError, match="RECON_PALLAS_DW_TILES"):
+            pallas_depthwise.tiling()
+
+
+def depthwise_grad_and_layout(x, dy):
+    lay = pallas_depthwise.layout(x.shape, (3, 3), 2)
+    return pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), 2), lay

@@ -35,6 +35,7 @@ masks, the same arithmetic).
 from __future__ import annotations
 
 import functools
+import os
 from typing import NamedTuple
 
 import jax
@@ -46,6 +47,22 @@ from jax.experimental.pallas import triton as plgpu
 MAX_BLOCK_CHANNELS = 64
 MAX_TILE_ELEMENTS = 4096
 ROW_ITERATIONS = 32  # output rows (of one or more images) one program sums
+NUM_WARPS = 4
+
+
+def tiling() -> tuple[int, int, int]:
+    """(channels a tile at most, output rows a program, Triton warps): the defaults above, or
+    RECON_PALLAS_DW_TILES="C,R,W" (powers of two; read when a step is traced) for sweeps."""
+    text = os.environ.get("RECON_PALLAS_DW_TILES", "")
+    if not text:
+        return MAX_BLOCK_CHANNELS, ROW_ITERATIONS, NUM_WARPS
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or any(v < 1 or v & (v - 1) for v in values):
+        raise ValueError(f"RECON_PALLAS_DW_TILES={text!r}: expected three powers of two C,R,W")
+    return values
 
 
 def same_pads(size: int, kernel: int, stride: int) -> tuple[int, int, int]:
@@ -84,13 +101,15 @@ def _next_pow2(n: int) -> int:
     return 1 << max(n - 1, 0).bit_length()
 
 
-def blocks(out_width: int, channels: int) -> tuple[int, int] | None:
+def blocks(out_width: int, channels: int, max_channels: int | None = None):
     """(block_w, block_c) of the kernel's [columns, channels] tiles, or None where Triton's
     power-of-two blocks cannot cover the layer (C not divisible by one, or an output row too
-    wide for a tile of at least 8 channels): use tap_sums_weight_grad there."""
+    wide for a tile of at least 8 channels): use tap_sums_weight_grad there. max_channels:
+    tiling()'s by default."""
     block_w = _next_pow2(out_width)
     largest_pow2_divisor = channels & -channels
-    block_c = min(largest_pow2_divisor, MAX_BLOCK_CHANNELS, max(MAX_TILE_ELEMENTS // block_w, 1))
+    max_channels = max_channels or tiling()[0]
+    block_c = min(largest_pow2_divisor, max_channels, max(MAX_TILE_ELEMENTS // block_w, 1))
     if block_c < min(8, channels):
         return None
     return block_w, block_c
@@ -117,21 +136,24 @@ class Layout(NamedTuple):
     row_blocks: int
     groups: int
     origin: tuple[int, int]  # where the image starts in the padded arrays (interpreter only)
+    num_warps: int
 
 
-def layout(x_shape, kernel_hw, stride: int, rows_per_program: int | None = None) -> Layout:
+def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None) -> Layout:
+    """tiles: (channels a tile at most, output rows a program, warps), tiling()'s by default."""
     b, h, w, c = x_shape
     kh, kw = kernel_hw
+    max_channels, iterations, num_warps = tiles or tiling()
     pt, _, ho = same_pads(h, kh, stride)
     pleft, _, wo = same_pads(w, kw, stride)
-    tiles = blocks(wo, c)
-    if tiles is None:
+    fitted = blocks(wo, c, max_channels)
+    if fitted is None:
         raise ValueError(f"{c} channels, {wo} output columns: no tile fits (see blocks)")
-    rows, images = work_split(b, ho, rows_per_program)
+    rows, images = work_split(b, ho, rows_per_program, iterations)
     row_blocks, groups = -(-ho // rows), -(-b // images)
     origin = (pt, -((0 - pleft) // stride)) if _interpret() else (0, 0)
-    return Layout(kh, kw, stride, pt, pleft, b, h, w, c, ho, wo, *tiles, rows, images,
-                  row_blocks, groups, origin)  # fmt: skip
+    return Layout(kh, kw, stride, pt, pleft, b, h, w, c, ho, wo, *fitted, rows, images,
+                  row_blocks, groups, origin, num_warps)  # fmt: skip
 
 
 def _phased_input(x, lay: Layout):
@@ -258,24 +280,32 @@ def _interpret() -> bool:
     return jax.default_backend() != "gpu"
 
 
-def work_split(batch: int, out_rows: int, rows_per_program: int | None = None):
-    """(rows, images) a program walks: ROW_ITERATIONS output rows, from several images where
-    one has fewer rows, so that the [programs, 9, C] partial sums stay small beside x."""
-    rows = min(rows_per_program or ROW_ITERATIONS, out_rows)
-    images = 1 if rows < out_rows else max(1, min(batch, ROW_ITERATIONS // out_rows))
+def work_split(batch: int, out_rows: int, rows_per_program=None, iterations=ROW_ITERATIONS):
+    """(rows, images) a program walks: `iterations` output rows, from several images where one
+    has fewer rows, so that the [programs, 9, C] partial sums stay small beside x."""
+    rows = min(rows_per_program or iterations, out_rows)
+    images = 1 if rows < out_rows else max(1, min(batch, iterations // out_rows))
     return rows, images
+
+
+def _compiler_params(lay: Layout):
+    return None if _interpret() else plgpu.CompilerParams(num_warps=lay.num_warps)
 
 
 def _grid(lay: Layout):
     return (lay.groups, lay.c // lay.block_c, lay.row_blocks)
 
 
-@functools.partial(jax.jit, static_argnames=("kernel_hw", "stride", "rows_per_program"))
 def pallas_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int, rows_per_program=None):
     """dk [kh, kw, 1, C] float32 of a SAME depthwise conv, as a Pallas kernel (module doc).
 
     x: [B, H, W, C]; dy: [B, Ho, Wo, C]; `blocks(Wo, C)` not None."""
-    lay = layout(x.shape, kernel_hw, stride, rows_per_program)
+    return _weight_grad(x, dy, tuple(kernel_hw), stride, rows_per_program, tiling())
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles):
+    lay = layout(x.shape, kernel_hw, stride, rows_per_program, tiles)
     if dy.shape != (lay.b, lay.ho, lay.wo, lay.c):
         raise ValueError(
             f"dy shape {dy.shape} is not the SAME output {(lay.b, lay.ho, lay.wo, lay.c)}"
@@ -288,15 +318,20 @@ def pallas_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int, rows_per_
         out_shape=jax.ShapeDtypeStruct((programs, lay.kh * lay.kw, lay.c), jnp.float32),
         grid=_grid(lay),
         interpret=_interpret(),
+        compiler_params=_compiler_params(lay),
     )(_phased_input(x, lay), dy)
     return jnp.sum(partial, axis=0).reshape(lay.kh, lay.kw, 1, lay.c)
 
 
-@functools.partial(jax.jit, static_argnames=("stride", "rows_per_program"))
 def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None):
     """(y [B, Ho, Wo, C] in x's dtype, sum(y) [C], sum(y^2) [C] float32) of a SAME depthwise
     conv with kernel [kh, kw, 1, C], as a Pallas kernel (module doc); `blocks(Wo, C)` not None."""
-    lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program)
+    return _forward(x, kernel, stride, rows_per_program, tiling())
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _forward(x, kernel, stride, rows_per_program, tiles):
+    lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program, tiles)
     programs = lay.groups * lay.row_blocks
     y_shape = (lay.b, lay.ho, lay.wo, lay.c)
     if _interpret():
@@ -312,6 +347,7 @@ def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None):
         ),
         grid=_grid(lay),
         interpret=_interpret(),
+        compiler_params=_compiler_params(lay),
     )(_phased_input(x, lay), kernel.reshape(lay.kh * lay.kw, lay.c).astype(jnp.float32))
     totals = jnp.sum(stats, axis=0)
     return y[: lay.b, : lay.ho, : lay.wo], totals[0], totals[1]
