@@ -59,10 +59,10 @@
 # bn          BatchNorm + ReLU6 by autodiff (flax) against the hand-written gradient
 #             (recon_jax/models/fused_bn.py), bf16 and f32, batch 128 and 512, with profiles
 # dwgrad      the depthwise weight gradient from bf16 without float32 copies (session 35): the
-#             13 depthwise layers alone (bench_depthwise.py, batch 512, five Pallas tilings: cuDNN f32 wgrad,
+#             13 depthwise layers alone (bench_depthwise.py, batch 512, Pallas tilings $TILES: cuDNN f32 wgrad,
 #             9 tap sums in XLA, the Pallas kernel; the forward with BN's sums by cuDNN + Pallas
 #             sums or by one Pallas kernel), then the bf16 train step at batch 512 with depthwise
-#             mixed / mixedtaps / mixedpallas / pallas, 30 steps, command buffers on
+#             $DWMODES (default mixed / mixedpallas / pallas), 30 steps, command buffers on
 # dwgrad128   the same step at batch 128, then both batch sizes beside PyTorch with CUDA graphs
 #             for the best form (DW=mixedpallas by default), and a 5-step profile at 512
 set -u
@@ -139,9 +139,9 @@ for section in "$@"; do
         run autotune128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/autotune_default_128.json" ;;
     vstorch512) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run vstorch512 python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/vstorch512.json" ;;
-    dwgrad) run dwgrad python -u experiments/bench_depthwise.py --batch-sizes 512 --tiles "64,32,4;128,32,4;32,32,4;64,8,4;64,32,8" --out "$OUT/dwlayers.json"
+    dwgrad) run dwgrad python -u experiments/bench_depthwise.py --batch-sizes 512 --tiles "${TILES:-64,32,4;128,32,4;64,8,4}" --out "$OUT/dwlayers.json"
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
-        run dwgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas,pallas --steps 30 --out "$OUT/dwgrad512.json" ;;
+        run dwgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise "${DWMODES:-mixed,mixedpallas,pallas}" --steps 30 --out "$OUT/dwgrad512.json" ;;
     dwgrad128) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas,pallas --steps 30 --out "$OUT/dwgrad128.json"
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise "${DW:-mixedpallas}" --torch --torch-modes reduce-overhead --profile-steps 5 --out "$OUT/dwgrad_vstorch.json" ;;
