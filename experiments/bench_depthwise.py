@@ -150,6 +150,9 @@ def main(argv=None):
     ap.add_argument("--batch-sizes", default="128,512")
     ap.add_argument("--image-size", default="160x120")
     ap.add_argument("--width", type=float, default=1.0)
+    ap.add_argument(
+        "--layers", default="", help="indices of the layers to time, e.g. 0,1,11 (default all)"
+    )
     ap.add_argument("--full-modes", default=",".join(FULL_MODES))
     ap.add_argument("--weight-grads", default=",".join(WEIGHT_GRADS))
     ap.add_argument("--forwards", default=",".join(FORWARDS))
@@ -171,6 +174,8 @@ def main(argv=None):
     kind = getattr(dev, "device_kind", dev.platform)
     print(f"device: {dev.platform} {kind}  jax {jax.__version__}", flush=True)
     shapes = depthwise_shapes(h, w, args.width)
+    if args.layers:
+        shapes = [shapes[int(i)] for i in args.layers.split(",")]
     rows = []
 
     def record(row):
