@@ -114,3 +114,29 @@ def test_tiling_from_the_environment_changes_the_cut_not_the_result(monkeypatch)
 def depthwise_grad_and_layout(x, dy):
     lay = pallas_depthwise.layout(x.shape, (3, 3), 2)
     return pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), 2), lay
+
+
+def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch):
+    # The CPU runs the kernels in Pallas's interpreter; this lowers them as the GPU would
+    # (Triton), with no GPU: session 35's first GPU call failed there ("_mod: i32 vs i1", jnp's
+    # // and % inside the kernel), which the interpreter had not shown.
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import bench_depthwise
+
+    monkeypatch.setattr(pallas_depthwise, "_interpret", lambda: False)
+    for h, w, c, stride in bench_depthwise.depthwise_shapes(120, 160):
+        x = jax.ShapeDtypeStruct((4, h, w, c), jnp.bfloat16)
+        dy = jax.ShapeDtypeStruct((4, -(-h // stride), -(-w // stride), c), jnp.bfloat16)
+        kernel = jax.ShapeDtypeStruct((3, 3, 1, c), jnp.float32)
+        for fn, args in (
+            (lambda a, b, s=stride: pallas_depthwise.pallas_weight_grad(a, b, (3, 3), s), (x, dy)),
+            (
+                lambda a, k, s=stride: pallas_depthwise.pallas_depthwise_forward(a, k, s),
+                (x, kernel),
+            ),
+        ):
+            text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+            assert "custom_call @__gpu$xla.gpu.triton" in text

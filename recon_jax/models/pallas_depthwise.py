@@ -209,8 +209,10 @@ def _walk(lay: Layout, x_ref, step, carry):
     traced_zero = group * 0
 
     def row_step(n, carry):
-        image = group * lay.images + n // lay.rows
-        out_row = row_block * lay.rows + n % lay.rows
+        # lax's div/rem (n >= 0): Triton's lowering of jnp's floor // and % failed on the GPU
+        # (jax 0.11.2: "_mod: i32 vs i1" from their sign fix-ups).
+        image = group * lay.images + lax.div(n, jnp.int32(lay.rows))
+        out_row = row_block * lay.rows + lax.rem(n, jnp.int32(lay.rows))
         row_ok = (out_row < lay.ho) & (image < lay.b)
 
         def load_tap(i, j):
