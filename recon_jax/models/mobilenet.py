@@ -31,6 +31,9 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   sum(y) and sum(y^2) for the BatchNorm after it (fused_bn.batchnorm_relu6_from_sums), so that
   BatchNorm's statistics pass over y is skipped, and the input gradient of the stride-1 layers
   as the same kernel (cuDNN's at stride 2).
+  All are opt-in: their Triton compile was not yet timed on a GPU (docs/BENCHMARKS.md run 19),
+  and like RECON_BATCHNORM=pallas they are for one device (XLA's partitioner cannot split a
+  Pallas call, so a data-parallel step would gather the activations onto every device).
 RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas|pallas and
 RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
