@@ -198,83 +198,54 @@ def main(argv=None):
                     os.environ.pop("RECON_PALLAS_DW_TILES", None)
                 yield (f"{name}@{tiles}" if tiles else name), name
 
+    def rel_diff(out, reference):
+        """Largest |out - reference| over each array's largest |reference| entry."""
+        return max(
+            float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
+                  / jnp.max(jnp.abs(b.astype(jnp.float32))))
+            for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(reference), strict=True)
+        )  # fmt: skip
+
+    def time_part(part, forms, make, arrays, batch, floor, what, check=True):
+        """Times each (label, form) of one part, records its row and prints it; with check,
+        each result is compared with the part's first."""
+        reference = None
+        for label, form in forms:
+            ms, compile_s, out = _time(make(form, shapes), arrays, args.steps)
+            bandwidth = floor / (ms * 1e-3) / 1e12
+            row = {"part": part, "mode": label, "batch": batch, "ms": ms,
+                   "compile_s": compile_s, "floor_bytes": floor,
+                   "floor_bandwidth_tbs": bandwidth}  # fmt: skip
+            diff = ""
+            if check:
+                reference = out if reference is None else reference
+                row["max_rel_diff_vs_first"] = rel_diff(out, reference)
+                diff = f", rel. diff {row['max_rel_diff_vs_first']:.1e}"
+            record(row)
+            print(
+                f"batch {batch:4d} {part:7s} {label:11s}: {ms:7.2f} ms for {len(shapes)} "
+                f"layers {what}, {bandwidth:.3f} TB/s of the floor{diff} (compile "
+                f"{compile_s:.1f} s)",
+                flush=True,
+            )
+
+    def full_modes():
+        os.environ.pop("RECON_PALLAS_DW_TILES", None)
+        for mode in [m for m in args.full_modes.split(",") if m]:
+            os.environ["RECON_DEPTHWISE"] = mode
+            yield mode, mode
+
     for batch in [int(b) for b in args.batch_sizes.split(",")]:
         xs, ks, dys = _arrays(batch, shapes)
         x_bytes = sum(x.size * 2 for x in xs)
         y_bytes = sum(dy.size * 2 for dy in dys)
-        reference = None
-        for label, weight_grad in variants(args.weight_grads):
-            ms, compile_s, out = _time(make_wgrad(weight_grad, shapes), (xs, dys), args.steps)
-            if reference is None:
-                reference = out
-            error = max(
-                float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
-                for a, b in zip(out, reference, strict=True)
-            )
-            floor = x_bytes + y_bytes
-            record(
-                {
-                    "part": "wgrad",
-                    "mode": label,
-                    "batch": batch,
-                    "ms": ms,
-                    "compile_s": compile_s,
-                    "floor_bytes": floor,
-                    "floor_bandwidth_tbs": floor / (ms * 1e-3) / 1e12,
-                    "max_rel_diff_vs_first": error,
-                }
-            )
-            print(
-                f"batch {batch:4d} wgrad {label:11s}: {ms:7.2f} ms for {len(shapes)} "
-                f"layers, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 2-pass floor, rel. diff "
-                f"{error:.1e} (compile {compile_s:.1f} s)",
-                flush=True,
-            )
-        reference = None
-        for label, form in variants(args.forwards):
-            ms, compile_s, out = _time(make_forward(form, shapes), (xs, ks), args.steps)
-            if reference is None:
-                reference = out
-            error = max(
-                float(jnp.max(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)))
-                      / jnp.max(jnp.abs(b.astype(jnp.float32))))
-                for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(reference), strict=True)
-            )  # fmt: skip
-            floor = x_bytes + y_bytes
-            record(
-                {"part": "forward", "mode": label, "batch": batch, "ms": ms,
-                 "compile_s": compile_s, "floor_bytes": floor,
-                 "floor_bandwidth_tbs": floor / (ms * 1e-3) / 1e12,
-                 "max_rel_diff_vs_first": error}
-            )  # fmt: skip
-            print(
-                f"batch {batch:4d} fwd   {label:11s}: {ms:7.2f} ms for {len(shapes)} layers with "
-                f"BN sums, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 2-pass floor, rel. diff "
-                f"{error:.1e} (compile {compile_s:.1f} s)",
-                flush=True,
-            )
-        os.environ.pop("RECON_PALLAS_DW_TILES", None)
-        for mode in [m for m in args.full_modes.split(",") if m]:
-            os.environ["RECON_DEPTHWISE"] = mode
-            ms, compile_s, _ = _time(make_full(mode, shapes), (xs, ks, dys), args.steps)
-            floor = 3 * x_bytes + 2 * y_bytes
-            record(
-                {
-                    "part": "full",
-                    "mode": mode,
-                    "batch": batch,
-                    "ms": ms,
-                    "compile_s": compile_s,
-                    "floor_bytes": floor,
-                    "floor_bandwidth_tbs": floor / (ms * 1e-3) / 1e12,
-                }
-            )
-            print(
-                f"batch {batch:4d} full  {mode:11s}: {ms:7.2f} ms for {len(shapes)} layers "
-                f"fwd+bwd, {floor / (ms * 1e-3) / 1e12:.3f} TB/s of the 5-pass floor "
-                f"(compile {compile_s:.1f} s)",
-                flush=True,
-            )
+        two_pass, five_pass = x_bytes + y_bytes, 3 * x_bytes + 2 * y_bytes
+        time_part("wgrad", variants(args.weight_grads), make_wgrad, (xs, dys), batch, two_pass,
+                  "(weight gradient, 2-pass floor)")  # fmt: skip
+        time_part("forward", variants(args.forwards), make_forward, (xs, ks), batch, two_pass,
+                  "with BN sums (2-pass floor)")  # fmt: skip
+        time_part("full", full_modes(), make_full, (xs, ks, dys), batch, five_pass,
+                  "fwd+bwd (5-pass floor)", check=False)  # fmt: skip
     return rows
 
 

@@ -89,14 +89,17 @@ def _stats(x, sums="jnp"):
     return mean, jnp.maximum(0.0, mean_sq - jnp.square(mean))
 
 
-def _forward(x, scale, bias, epsilon, sums="jnp"):
-    mean, var = _stats(x, sums)
-    rstd = jax.lax.rsqrt(var + epsilon)
+def _normalize_relu6(x, mean, rstd, scale, bias):
     z = (x.astype(jnp.float32) - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(
         jnp.float32
     )
-    out = jnp.clip(z, 0.0, 6.0).astype(x.dtype)
-    return out, mean, var, rstd
+    return jnp.clip(z, 0.0, 6.0).astype(x.dtype)
+
+
+def _forward(x, scale, bias, epsilon, sums="jnp"):
+    mean, var = _stats(x, sums)
+    rstd = jax.lax.rsqrt(var + epsilon)
+    return _normalize_relu6(x, mean, rstd, scale, bias), mean, var, rstd
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
@@ -136,11 +139,7 @@ _bn_relu6.defvjp(_bn_relu6_fwd, _bn_relu6_bwd)
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
 def _bn_relu6_given(x, mean, var, scale, bias, epsilon, sums):
-    rstd = jax.lax.rsqrt(var + epsilon)
-    z = (x.astype(jnp.float32) - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(
-        jnp.float32
-    )
-    return jnp.clip(z, 0.0, 6.0).astype(x.dtype)
+    return _normalize_relu6(x, mean, jax.lax.rsqrt(var + epsilon), scale, bias)
 
 
 def _bn_relu6_given_fwd(x, mean, var, scale, bias, epsilon, sums):

@@ -139,27 +139,10 @@ def shifted_depthwise(x, kernel, stride: int):
 
     x: [B, H, W, C]; kernel: [kh, kw, 1, C] (nnx.Conv layout) -> [B, ceil(H/s), ceil(W/s), C].
     """
-    b, h, w, c = x.shape
-    kh, kw = kernel.shape[:2]
-
-    def pads(n, k):  # XLA's SAME: total = max((out - 1) * s + k - n, 0), low half first
-        out = -(-n // stride)
-        total = max((out - 1) * stride + k - n, 0)
-        return (total // 2, total - total // 2), out
-
-    (py, oh), (px, ow) = pads(h, kh), pads(w, kw)
-    xp = jnp.pad(x, ((0, 0), py, px, (0, 0)))
     acc = None
-    for i in range(kh):
-        for j in range(kw):
-            tap = lax.slice(
-                xp,
-                (0, i, j, 0),
-                (b, i + (oh - 1) * stride + 1, j + (ow - 1) * stride + 1, c),
-                (1, stride, stride, 1),
-            )
-            term = tap * kernel[i, j, 0].astype(x.dtype)
-            acc = term if acc is None else acc + term
+    for i, j, tap in pallas_depthwise.same_taps(x, kernel.shape[:2], stride):
+        term = tap * kernel[i, j, 0].astype(x.dtype)
+        acc = term if acc is None else acc + term
     return acc
 
 

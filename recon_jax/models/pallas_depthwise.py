@@ -72,29 +72,31 @@ def same_pads(size: int, kernel: int, stride: int) -> tuple[int, int, int]:
     return total // 2, total - total // 2, out
 
 
-def tap_sums_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int):
-    """dk [kh, kw, 1, C] float32 of a SAME depthwise conv, as kh*kw sums in jnp.
-
-    x: [B, H, W, C]; dy: [B, Ho, Wo, C] (any float dtypes)."""
+def same_taps(x, kernel_hw: tuple[int, int], stride: int):
+    """Yields (i, j, tap) for each kernel tap of a SAME conv: tap [B, Ho, Wo, C] is x (padded
+    as XLA pads) at the input positions under tap (i, j) of every output position."""
     b, h, w, c = x.shape
     kh, kw = kernel_hw
     pt, pb, ho = same_pads(h, kh, stride)
     pleft, pright, wo = same_pads(w, kw, stride)
     xp = jnp.pad(x, ((0, 0), (pt, pb), (pleft, pright), (0, 0)))
-    dy32 = dy.astype(jnp.float32)
-    rows = []
     for i in range(kh):
-        taps = []
         for j in range(kw):
-            tap = lax.slice(
-                xp,
-                (0, i, j, 0),
-                (b, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, c),
-                (1, stride, stride, 1),
-            )
-            taps.append(jnp.sum(tap.astype(jnp.float32) * dy32, axis=(0, 1, 2)))
-        rows.append(jnp.stack(taps))
-    return jnp.stack(rows)[:, :, None, :]
+            end = (b, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, c)
+            yield i, j, lax.slice(xp, (0, i, j, 0), end, (1, stride, stride, 1))
+
+
+def tap_sums_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int):
+    """dk [kh, kw, 1, C] float32 of a SAME depthwise conv, as kh*kw sums in jnp.
+
+    x: [B, H, W, C]; dy: [B, Ho, Wo, C] (any float dtypes)."""
+    kh, kw = kernel_hw
+    dy32 = dy.astype(jnp.float32)
+    sums = [
+        jnp.sum(tap.astype(jnp.float32) * dy32, axis=(0, 1, 2))
+        for _, _, tap in same_taps(x, kernel_hw, stride)
+    ]
+    return jnp.stack(sums).reshape(kh, kw, 1, -1)
 
 
 def _next_pow2(n: int) -> int:
