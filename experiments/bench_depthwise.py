@@ -78,7 +78,8 @@ def make_full(mode: str, shapes):
             y = mobilenet._grouped_conv(x.astype(jnp.float32), k, (s, s))
             return y.astype(x.dtype)
         if mode == "pallas":
-            return mobilenet.pallas_depthwise_with_sums(x, k, s)
+            # y only: the sums' cotangents are zero here (BatchNorm is not in this benchmark)
+            return mobilenet.pallas_depthwise_with_sums(x, k, s)[0]
         return mobilenet.mixed_depthwise(x, k, (s, s), mobilenet.MIXED_WEIGHT_GRADS[mode])
 
     def forward(xs, ks):

@@ -49,6 +49,7 @@ def bench_step(
 
     from recon_jax import train_state as ts
     from recon_jax.config import TrainConfig
+    from recon_jax.models import mobilenet
 
     os.environ["RECON_DEPTHWISE"] = depthwise
     os.environ["RECON_POINTWISE"] = pointwise
@@ -110,6 +111,10 @@ def bench_step(
         "batch_size": batch,
         "dtype": "bf16" if bf16 else "f32",
         "depthwise": depthwise,
+        # what "auto" chose for the training step's depthwise layers at this batch
+        "depthwise_resolved": mobilenet.depthwise_mode(
+            jnp.bfloat16 if bf16 else jnp.float32, batch, training=True
+        ),
         "pointwise": pointwise,
         "batchnorm": batchnorm,
         "step_s": per_step,
@@ -328,7 +333,8 @@ def main(argv=None):
                             f"{r['achieved_tb_per_s']:.3g} TB/s")  # fmt: skip
                 print(
                     f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:6s} "
-                    f"pointwise {pointwise:4s} bn {batchnorm:5s}: "
+                    + (f"(= {r['depthwise_resolved']}) " if depthwise == "auto" else "")
+                    + f"pointwise {pointwise:4s} bn {batchnorm:5s}: "
                     f"{r['samples_per_s']:10.1f} samples/s ({1e3 * r['step_s']:.2f} ms/step, "
                     f"compile {r['compile_s']:.1f} s, {r['analytic_tflops']:.3g} TFLOP/s{roof}); "
                     f"loss {r['loss']:.3g}"

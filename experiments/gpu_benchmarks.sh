@@ -65,6 +65,9 @@
 #             $DWMODES (default mixed / mixedpallas / pallas), 30 steps, command buffers on
 # dwgrad128   the same step at batch 128, then both batch sizes beside PyTorch with CUDA graphs
 #             for the best form (DW=mixedpallas by default), and a 5-step profile at 512
+# dwdefault   the default tilings (session 36): the layers alone at batch 128 and 512 (cuDNN
+#             against the Pallas kernels), then the bf16 step at both batch sizes with depthwise
+#             auto (pallas from batch 512) beside mixed, command buffers on
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -139,12 +142,15 @@ for section in "$@"; do
         run autotune128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/autotune_default_128.json" ;;
     vstorch512) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run vstorch512 python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/vstorch512.json" ;;
-    dwgrad) run dwgrad python -u experiments/bench_depthwise.py --batch-sizes 512 --tiles "${TILES:-64,32,4;128,32,4;64,8,4}" --out "$OUT/dwlayers.json"
+    dwgrad) run dwgrad python -u experiments/bench_depthwise.py --batch-sizes 512 --tiles "${TILES:-128,16,1;64,16,1;128,8,1}" --out "$OUT/dwlayers.json"
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run dwgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise "${DWMODES:-mixed,mixedpallas,pallas}" --steps 30 --out "$OUT/dwgrad512.json" ;;
     dwgrad128) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas,pallas --steps 30 --out "$OUT/dwgrad128.json"
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise "${DW:-mixedpallas}" --torch --torch-modes reduce-overhead --profile-steps 5 --out "$OUT/dwgrad_vstorch.json" ;;
+    dwdefault) run dwdefault python -u experiments/bench_depthwise.py --batch-sizes 128,512 --weight-grads conv32,pallas --forwards cudnn,pallas --full-modes "" --out "$OUT/dwdefault_layers.json"
+        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        run dwdefault python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise auto,mixed --steps 30 --out "$OUT/dwdefault_train.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac

@@ -658,14 +658,14 @@ def test_bench_depthwise_shapes_by_hand_and_its_forms_agree(tmp_path, monkeypatc
     out = tmp_path / "dw.json"
     rows = bench_depthwise.main(
         ["--batch-sizes", "1", "--image-size", "64x48", "--width", "0.25", "--steps", "1",
-         "--full-modes", "mixed,mixedtaps", "--tiles", "64,32,4;16,8,2", "--layers", "0,1,11",
-         "--out", str(out)]
+         "--full-modes", "mixed,mixedtaps,pallas", "--tiles", "64,32,4;16,8,2",
+         "--layers", "0,1,11", "--out", str(out)]
     )  # fmt: skip
     assert [(r["part"], r["mode"]) for r in rows] == [
         ("wgrad", "conv32"), ("wgrad", "taps"),
         ("wgrad", "pallas@64,32,4"), ("wgrad", "pallas@16,8,2"),
         ("forward", "cudnn"), ("forward", "pallas@64,32,4"), ("forward", "pallas@16,8,2"),
-        ("full", "mixed"), ("full", "mixedtaps"),
+        ("full", "mixed"), ("full", "mixedtaps"), ("full", "pallas"),
     ]  # fmt: skip
     assert all(r["max_rel_diff_vs_first"] < 1e-5 for r in rows if r["part"] == "wgrad")
     # bf16 outputs: one rounding step apart at most (the sums agree closer)

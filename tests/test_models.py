@@ -189,6 +189,16 @@ def test_auto_modes_by_backend_and_dtype(monkeypatch):
     monkeypatch.setattr(mobilenet.jax, "default_backend", lambda: "gpu")
     assert mobilenet.depthwise_mode(jnp.float32) == "conv"
     assert mobilenet.depthwise_mode(jnp.bfloat16) == "mixed"
+    # bf16 training at batch >= 512 on one GPU: the Pallas kernels; inference, a smaller batch
+    # or several devices keep mixed.
+    big = mobilenet.PALLAS_MIN_BATCH
+    monkeypatch.setattr(mobilenet.jax, "device_count", lambda: 1)
+    assert mobilenet.depthwise_mode(jnp.bfloat16, big, training=True) == "pallas"
+    assert mobilenet.depthwise_mode(jnp.bfloat16, big, training=False) == "mixed"
+    assert mobilenet.depthwise_mode(jnp.bfloat16, big // 2, training=True) == "mixed"
+    assert mobilenet.depthwise_mode(jnp.float32, big, training=True) == "conv"
+    monkeypatch.setattr(mobilenet.jax, "device_count", lambda: 2)
+    assert mobilenet.depthwise_mode(jnp.bfloat16, big, training=True) == "mixed"
     assert mobilenet.depthwise_mode(jnp.float16) == "conv32"
     assert mobilenet.pointwise_mode() == "dot"
     monkeypatch.setenv("RECON_DEPTHWISE", "conv")

@@ -24,15 +24,17 @@ def test_same_pads_match_xla_by_hand():
 
 
 def test_work_split_by_hand():
-    assert pallas_depthwise.work_split(512, 60) == (32, 1)  # 2 row blocks an image
-    assert pallas_depthwise.work_split(512, 4) == (4, 8)  # 8 images of 4 rows a program
-    assert pallas_depthwise.work_split(3, 4) == (4, 3)  # no more images than the batch
+    assert pallas_depthwise.work_split(512, 60, iterations=32) == (32, 1)  # 2 row blocks
+    assert pallas_depthwise.work_split(512, 60) == (16, 1)  # the default: 16 rows, 4 blocks
+    assert pallas_depthwise.work_split(512, 4, iterations=32) == (4, 8)  # 8 images of 4 rows
+    assert pallas_depthwise.work_split(3, 4, iterations=32) == (4, 3)  # at most the batch
     assert pallas_depthwise.work_split(2, 7, rows_per_program=2) == (2, 1)
 
 
 def test_blocks_cover_channels_by_powers_of_two():
     assert pallas_depthwise.blocks(60, 32) == (64, 32)
-    assert pallas_depthwise.blocks(5, 1024) == (8, 64)
+    assert pallas_depthwise.blocks(5, 1024) == (8, 128)
+    assert pallas_depthwise.blocks(5, 1024, max_channels=64) == (8, 64)
     assert pallas_depthwise.blocks(10, 96) == (16, 32)  # largest power of two dividing 96
     assert pallas_depthwise.blocks(160, 64) == (256, 16)  # wide rows: fewer channels a tile
     assert pallas_depthwise.blocks(10, 6) is None  # 2 channels a tile: no
@@ -101,6 +103,7 @@ def test_tiling_from_the_environment_changes_the_cut_not_the_result(monkeypatch)
     default = depthwise_grad_and_layout(x, dy)
     monkeypatch.setenv("RECON_PALLAS_DW_TILES", "8,2,2")
     assert pallas_depthwise.tiling() == (8, 2, 2)
+    assert pallas_depthwise.tiling("forward", 4) == (8, 2, 2)  # the override is for both
     other = depthwise_grad_and_layout(x, dy)
     assert (default[1].block_c, default[1].rows) == (32, 5)
     assert (other[1].block_c, other[1].rows, other[1].num_warps) == (8, 2, 2)
@@ -109,6 +112,20 @@ def test_tiling_from_the_environment_changes_the_cut_not_the_result(monkeypatch)
         monkeypatch.setenv("RECON_PALLAS_DW_TILES", bad)
         with pytest.raises(ValueError, match="RECON_PALLAS_DW_TILES"):
             pallas_depthwise.tiling()
+
+
+def test_default_tilings_by_kernel_and_batch(monkeypatch):
+    # The measured defaults (module constants): one warp; 16 rows a program from batch 512,
+    # 8 below; 128 channels a tile for the weight gradient, 64 for the forward.
+    monkeypatch.delenv("RECON_PALLAS_DW_TILES", raising=False)
+    assert pallas_depthwise.tiling("grad", 512) == (128, 16, 1)
+    assert pallas_depthwise.tiling("forward", 1024) == (64, 16, 1)
+    assert pallas_depthwise.tiling("grad", 128) == (128, 8, 1)
+    assert pallas_depthwise.tiling("forward", 511) == (64, 8, 1)
+    lay = pallas_depthwise.layout((512, 60, 80, 256), (3, 3), 1)
+    assert (lay.block_c, lay.rows, lay.images, lay.num_warps) == (32, 16, 1, 1)  # 128 cols
+    with pytest.raises(ValueError, match="grad or forward"):
+        pallas_depthwise.tiling("backward", 8)
 
 
 def depthwise_grad_and_layout(x, dy):

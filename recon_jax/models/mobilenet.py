@@ -31,9 +31,11 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   sum(y) and sum(y^2) for the BatchNorm after it (fused_bn.batchnorm_relu6_from_sums), so that
   BatchNorm's statistics pass over y is skipped, and the input gradient of the stride-1 layers
   as the same kernel (cuDNN's at stride 2).
-  All are opt-in: their Triton compile was not yet timed on a GPU (docs/BENCHMARKS.md run 19),
-  and like RECON_BATCHNORM=pallas they are for one device (XLA's partitioner cannot split a
-  Pallas call, so a data-parallel step would gather the activations onto every device).
+  "pallas" is the bf16 default when training at batch >= 512 on a single GPU: 1.10x "mixed"
+  at batch 512 on an H100, 0.94x at 128 (docs/BENCHMARKS.md run 20); "mixedtaps" and
+  "mixedpallas" are opt-in (slower than "pallas" and "mixed" there). Like RECON_BATCHNORM=pallas
+  they are for one device (XLA's partitioner cannot split a Pallas call, so a data-parallel
+  step would gather the activations onto every device).
 RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas|pallas and
 RECON_POINTWISE=conv|dot override these.
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
@@ -103,9 +105,16 @@ def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1
 DEPTHWISE_MODES = ("conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas", "pallas")
 
 
-def depthwise_mode(dtype=jnp.float32) -> str:
-    """One of DEPTHWISE_MODES: RECON_DEPTHWISE, else ("auto") by backend and compute dtype:
-    shift on CPU; elsewhere mixed for bfloat16, conv32 for float16, conv for float32
+# From this batch (per device) up, "auto" trains bf16 on one GPU with the "pallas" depthwise:
+# 1.10x "mixed" at batch 512 on an H100 (17.7k against 16.1k samples/s, docs/BENCHMARKS.md
+# run 20) but 0.94x at batch 128, where the step is bound by kernel launches, not bytes.
+PALLAS_MIN_BATCH = 512
+
+
+def depthwise_mode(dtype=jnp.float32, batch: int | None = None, training: bool = False) -> str:
+    """One of DEPTHWISE_MODES: RECON_DEPTHWISE, else ("auto") by backend, compute dtype and
+    work: shift on CPU; elsewhere, for bfloat16, pallas when training at batch >=
+    PALLAS_MIN_BATCH on a single GPU and mixed otherwise; conv32 for float16, conv for float32
     (module doc)."""
     choice = os.environ.get("RECON_DEPTHWISE", "auto")
     if choice in DEPTHWISE_MODES:
@@ -117,7 +126,9 @@ def depthwise_mode(dtype=jnp.float32) -> str:
     if jax.default_backend() == "cpu":
         return "shift"
     if jnp.dtype(dtype) == jnp.bfloat16:
-        return "mixed"
+        single_gpu = jax.default_backend() == "gpu" and jax.device_count() == 1
+        large = batch is not None and batch >= PALLAS_MIN_BATCH
+        return "pallas" if training and single_gpu and large else "mixed"
     return "conv32" if jnp.dtype(dtype).itemsize < 4 else "conv"
 
 
@@ -262,7 +273,8 @@ class ConvBN(nnx.Module):
         conv = self.conv
         dtype = conv.dtype or x.dtype
         if conv.feature_group_count > 1:
-            mode = depthwise_mode(dtype)
+            training = not self.bn.use_running_average
+            mode = depthwise_mode(dtype, x.shape[0], training)
         elif conv.kernel_size == (1, 1) and conv.strides == (1, 1):
             mode = pointwise_mode()
         else:

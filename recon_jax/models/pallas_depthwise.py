@@ -15,11 +15,11 @@ accumulating in float32 from inputs read in their own dtype:
   tap_sums_weight_grad     the 9 sums written in jnp over strided slices (XLA fuses the
                            converts into its reductions); the reference and the CPU path
   pallas_weight_grad       a Pallas (Triton) kernel: one program per (group of images,
-                           channel block, block of output rows) walks 32 output rows (of
-                           one image, or of several where an image has fewer), loads each
-                           dy row once and the kh x kw shifted x rows (neighbouring taps hit
-                           the cache), and keeps the 9 per-channel sums in registers; XLA
-                           then adds the [programs, 9, C] partial sums
+                           channel block, block of output rows) walks 16 output rows (8
+                           below batch 512; of one image, or of several where an image has
+                           fewer), loads each dy row once and the kh x kw shifted x rows
+                           (neighbouring taps hit the cache), and keeps the 9 per-channel
+                           sums in registers; XLA then adds the [programs, 9, C] partial sums
 
   pallas_depthwise_forward the forward y = depthwise(x, k) in x's dtype (float32 products and
                            sums, as cuDNN's bf16 kernel), with the per-channel sum(y) and
@@ -44,18 +44,32 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-MAX_BLOCK_CHANNELS = 64
 MAX_TILE_ELEMENTS = 4096
-ROW_ITERATIONS = 32  # output rows (of one or more images) one program sums
-NUM_WARPS = 4
+# Tilings (channels a tile at most, output rows a program, Triton warps), from the sweeps of
+# docs/BENCHMARKS.md run 20 (one H100, the 13 paper layers alone at batch 128 and 512): one warp
+# a program beat 2, 4 and 8 everywhere (a [block_w, C] tile is small, and more programs hide
+# the loads' latency better than more warps a program); 16 rows a program at batch 512 and 8
+# below (fewer rows keep enough programs in flight on a smaller batch); the weight gradient
+# best with 128 channels a tile, the forward with 64 at batch 512.
+GRAD_TILES = (128, 16, 1)
+FORWARD_TILES = (64, 16, 1)
+FEW_ROWS_BELOW_BATCH = 512
+FEW_ROWS = 8
+ROW_ITERATIONS = GRAD_TILES[1]
 
 
-def tiling() -> tuple[int, int, int]:
-    """(channels a tile at most, output rows a program, Triton warps): the defaults above, or
-    RECON_PALLAS_DW_TILES="C,R,W" (powers of two; read when a step is traced) for sweeps."""
+def tiling(kernel: str = "grad", batch: int | None = None) -> tuple[int, int, int]:
+    """(channels a tile at most, output rows a program, Triton warps) of kernel "grad" or
+    "forward" at this batch: the measured defaults above, or RECON_PALLAS_DW_TILES="C,R,W"
+    (powers of two; both kernels; read when a step is traced) for sweeps."""
     text = os.environ.get("RECON_PALLAS_DW_TILES", "")
     if not text:
-        return MAX_BLOCK_CHANNELS, ROW_ITERATIONS, NUM_WARPS
+        if kernel not in ("grad", "forward"):
+            raise ValueError(f"kernel must be grad or forward, not {kernel!r}")
+        channels, rows, warps = GRAD_TILES if kernel == "grad" else FORWARD_TILES
+        if batch is not None and batch < FEW_ROWS_BELOW_BATCH:
+            rows = FEW_ROWS
+        return channels, rows, warps
     try:
         values = tuple(int(v) for v in text.split(","))
     except ValueError:
@@ -107,10 +121,10 @@ def blocks(out_width: int, channels: int, max_channels: int | None = None):
     """(block_w, block_c) of the kernel's [columns, channels] tiles, or None where Triton's
     power-of-two blocks cannot cover the layer (C not divisible by one, or an output row too
     wide for a tile of at least 8 channels): use tap_sums_weight_grad there. max_channels:
-    tiling()'s by default."""
+    the widest default tile's by default (whether a layer fits does not depend on it)."""
     block_w = _next_pow2(out_width)
     largest_pow2_divisor = channels & -channels
-    max_channels = max_channels or tiling()[0]
+    max_channels = max_channels or max(GRAD_TILES[0], FORWARD_TILES[0])
     block_c = min(largest_pow2_divisor, max_channels, max(MAX_TILE_ELEMENTS // block_w, 1))
     if block_c < min(8, channels):
         return None
@@ -142,10 +156,11 @@ class Layout(NamedTuple):
 
 
 def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None) -> Layout:
-    """tiles: (channels a tile at most, output rows a program, warps), tiling()'s by default."""
+    """tiles: (channels a tile at most, output rows a program, warps), tiling("grad", B)'s by
+    default."""
     b, h, w, c = x_shape
     kh, kw = kernel_hw
-    max_channels, iterations, num_warps = tiles or tiling()
+    max_channels, iterations, num_warps = tiles or tiling("grad", b)
     pt, _, ho = same_pads(h, kh, stride)
     pleft, _, wo = same_pads(w, kw, stride)
     fitted = blocks(wo, c, max_channels)
@@ -304,7 +319,8 @@ def pallas_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int, rows_per_
     """dk [kh, kw, 1, C] float32 of a SAME depthwise conv, as a Pallas kernel (module doc).
 
     x: [B, H, W, C]; dy: [B, Ho, Wo, C]; `blocks(Wo, C)` not None."""
-    return _weight_grad(x, dy, tuple(kernel_hw), stride, rows_per_program, tiling())
+    tiles = tiling("grad", x.shape[0])
+    return _weight_grad(x, dy, tuple(kernel_hw), stride, rows_per_program, tiles)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
@@ -330,7 +346,7 @@ def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles):
 def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None):
     """(y [B, Ho, Wo, C] in x's dtype, sum(y) [C], sum(y^2) [C] float32) of a SAME depthwise
     conv with kernel [kh, kw, 1, C], as a Pallas kernel (module doc); `blocks(Wo, C)` not None."""
-    return _forward(x, kernel, stride, rows_per_program, tiling())
+    return _forward(x, kernel, stride, rows_per_program, tiling("forward", x.shape[0]))
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
