@@ -33,8 +33,14 @@ KERNEL_CLASSES = (
 # classed by that before the library substrings, or "convert" would read as a convolution
 # (it did until session 34: run 18's first summary counted two convert + pad fusions as such).
 XLA_FUSION_PREFIXES = ("loop_", "input_", "fusion", "wrapped_")
-# Pallas kernels are named after their Python function (models/pallas_bn.py).
-PALLAS_KERNELS = ("_stats_kernel", "_grad_kernel")
+# Pallas kernels are named after their Python function (models/pallas_bn.py,
+# models/pallas_depthwise.py).
+PALLAS_KERNELS = (
+    "_stats_kernel",
+    "_grad_kernel",
+    "_depthwise_grad_kernel",
+    "_depthwise_forward_kernel",
+)
 
 
 def kernel_class(name: str) -> str:

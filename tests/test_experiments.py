@@ -512,6 +512,7 @@ def test_trace_summary_by_hand():
     assert trace_summary.kernel_class("loop_convert_pad_fusion_7") == "fusion"
     assert trace_summary.kernel_class("input_reduce_select_fusion_3") == "reduction"
     assert trace_summary.kernel_class("_grad_kernel__2") == "pallas"
+    assert trace_summary.kernel_class("_depthwise_forward_kernel__6") == "pallas"
     assert trace_summary.kernel_class("conv2d_c1_k1_nhwc_specialized") == "convolution"
     assert "35%" in trace_summary.format_summary(s)
 

@@ -115,13 +115,13 @@ def test_tiling_from_the_environment_changes_the_cut_not_the_result(monkeypatch)
 
 
 def test_default_tilings_by_kernel_and_batch(monkeypatch):
-    # The measured defaults (module constants): one warp; 16 rows a program from batch 512,
-    # 8 below; 128 channels a tile for the weight gradient, 64 for the forward.
+    # The measured defaults (module constants): one warp; from batch 512 16 rows a program,
+    # 128 channels a tile for the weight gradient and 64 for the forward; below, 8 rows, 128.
     monkeypatch.delenv("RECON_PALLAS_DW_TILES", raising=False)
     assert pallas_depthwise.tiling("grad", 512) == (128, 16, 1)
     assert pallas_depthwise.tiling("forward", 1024) == (64, 16, 1)
     assert pallas_depthwise.tiling("grad", 128) == (128, 8, 1)
-    assert pallas_depthwise.tiling("forward", 511) == (64, 8, 1)
+    assert pallas_depthwise.tiling("forward", 511) == (128, 8, 1)
     lay = pallas_depthwise.layout((512, 60, 80, 256), (3, 3), 1)
     assert (lay.block_c, lay.rows, lay.images, lay.num_warps) == (32, 16, 1, 1)  # 128 cols
     with pytest.raises(ValueError, match="grad or forward"):

@@ -48,13 +48,13 @@ MAX_TILE_ELEMENTS = 4096
 # Tilings (channels a tile at most, output rows a program, Triton warps), from the sweeps of
 # docs/BENCHMARKS.md run 20 (one H100, the 13 paper layers alone at batch 128 and 512): one warp
 # a program beat 2, 4 and 8 everywhere (a [block_w, C] tile is small, and more programs hide
-# the loads' latency better than more warps a program); 16 rows a program at batch 512 and 8
-# below (fewer rows keep enough programs in flight on a smaller batch); the weight gradient
-# best with 128 channels a tile, the forward with 64 at batch 512.
+# the loads' latency better than more warps a program); from batch 512, 16 rows a program with
+# 128 channels a tile for the weight gradient and 64 for the forward; below, 8 rows and 128
+# channels for both (fewer rows keep enough programs in flight on a smaller batch).
 GRAD_TILES = (128, 16, 1)
 FORWARD_TILES = (64, 16, 1)
-FEW_ROWS_BELOW_BATCH = 512
-FEW_ROWS = 8
+SMALL_BATCH = 512
+SMALL_BATCH_TILES = (128, 8, 1)
 ROW_ITERATIONS = GRAD_TILES[1]
 
 
@@ -62,14 +62,13 @@ def tiling(kernel: str = "grad", batch: int | None = None) -> tuple[int, int, in
     """(channels a tile at most, output rows a program, Triton warps) of kernel "grad" or
     "forward" at this batch: the measured defaults above, or RECON_PALLAS_DW_TILES="C,R,W"
     (powers of two; both kernels; read when a step is traced) for sweeps."""
+    if kernel not in ("grad", "forward"):
+        raise ValueError(f"kernel must be grad or forward, not {kernel!r}")
     text = os.environ.get("RECON_PALLAS_DW_TILES", "")
     if not text:
-        if kernel not in ("grad", "forward"):
-            raise ValueError(f"kernel must be grad or forward, not {kernel!r}")
-        channels, rows, warps = GRAD_TILES if kernel == "grad" else FORWARD_TILES
-        if batch is not None and batch < FEW_ROWS_BELOW_BATCH:
-            rows = FEW_ROWS
-        return channels, rows, warps
+        if batch is not None and batch < SMALL_BATCH:
+            return SMALL_BATCH_TILES
+        return GRAD_TILES if kernel == "grad" else FORWARD_TILES
     try:
         values = tuple(int(v) for v in text.split(","))
     except ValueError:
@@ -124,7 +123,7 @@ def blocks(out_width: int, channels: int, max_channels: int | None = None):
     the widest default tile's by default (whether a layer fits does not depend on it)."""
     block_w = _next_pow2(out_width)
     largest_pow2_divisor = channels & -channels
-    max_channels = max_channels or max(GRAD_TILES[0], FORWARD_TILES[0])
+    max_channels = max_channels or max(GRAD_TILES[0], FORWARD_TILES[0], SMALL_BATCH_TILES[0])
     block_c = min(largest_pow2_divisor, max_channels, max(MAX_TILE_ELEMENTS // block_w, 1))
     if block_c < min(8, channels):
         return None
@@ -253,7 +252,7 @@ def _walk(lay: Layout, x_ref, step, carry):
     return lax.fori_loop(0, lay.images * lay.rows, row_step, carry), c0
 
 
-def _grad_kernel(x_ref, dy_ref, out_ref, *, lay: Layout):
+def _depthwise_grad_kernel(x_ref, dy_ref, out_ref, *, lay: Layout):
     """out_ref [programs, kh * kw, C] float32: each program's 9 per-channel sums of x * dy."""
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
 
@@ -271,7 +270,7 @@ def _grad_kernel(x_ref, dy_ref, out_ref, *, lay: Layout):
         out_ref[program, t, pl.ds(c0, lay.block_c)] = sums[t]
 
 
-def _forward_kernel(x_ref, k_ref, y_ref, stats_ref, *, lay: Layout):
+def _depthwise_forward_kernel(x_ref, k_ref, y_ref, stats_ref, *, lay: Layout):
     """y_ref: the output; stats_ref [programs, 2, C] float32: each program's sum(y), sum(y^2)."""
     c0 = pl.program_id(1) * lay.block_c
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
@@ -334,7 +333,7 @@ def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles):
         dy = jnp.pad(dy, _output_padding(lay))
     programs = lay.groups * lay.row_blocks
     partial = pl.pallas_call(
-        functools.partial(_grad_kernel, lay=lay),
+        functools.partial(_depthwise_grad_kernel, lay=lay),
         out_shape=jax.ShapeDtypeStruct((programs, lay.kh * lay.kw, lay.c), jnp.float32),
         grid=_grid(lay),
         interpret=_interpret(),
@@ -360,7 +359,7 @@ def _forward(x, kernel, stride, rows_per_program, tiles):
         ]
         y_shape = tuple(padded)
     y, stats = pl.pallas_call(
-        functools.partial(_forward_kernel, lay=lay),
+        functools.partial(_depthwise_forward_kernel, lay=lay),
         out_shape=(
             jax.ShapeDtypeStruct(y_shape, x.dtype),
             jax.ShapeDtypeStruct((programs, 2, lay.c), jnp.float32),
