@@ -66,8 +66,9 @@
 # dwgrad128   the same step at batch 128, then both batch sizes beside PyTorch with CUDA graphs
 #             for the best form (DW=mixedpallas by default), and a 5-step profile at 512
 # dwdefault   the default tilings (session 36): the layers alone at batch 128 and 512 (cuDNN
-#             against the Pallas kernels), then the bf16 step at both batch sizes with depthwise
-#             auto (pallas from batch 512) beside mixed, command buffers on
+#             against the Pallas kernels), then the bf16 step with depthwise auto (pallas from
+#             batch 512) beside mixed for 1,500 steps at batch 512 (finite? how fast?), and auto
+#             (= mixed) beside pallas for 30 steps at 128, command buffers on
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -150,7 +151,9 @@ for section in "$@"; do
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise "${DW:-mixedpallas}" --torch --torch-modes reduce-overhead --profile-steps 5 --out "$OUT/dwgrad_vstorch.json" ;;
     dwdefault) run dwdefault python -u experiments/bench_depthwise.py --batch-sizes 128,512 --weight-grads conv32,pallas --forwards cudnn,pallas --full-modes "" --out "$OUT/dwdefault_layers.json"
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
-        run dwdefault python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise auto,mixed --steps 30 --out "$OUT/dwdefault_train.json" ;;
+        run dwdefault python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise auto,mixed --steps 1500 --out "$OUT/dwdefault_train512.json"
+        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
