@@ -68,7 +68,8 @@
 # dwdefault   the default tilings (session 36): the layers alone at batch 128 and 512 (cuDNN
 #             against the Pallas kernels), then the bf16 step with depthwise auto (pallas from
 #             batch 512) beside mixed for 1,500 steps at batch 512 (finite? how fast?), and auto
-#             (= mixed) beside pallas for 30 steps at 128, command buffers on
+#             (= mixed) beside pallas for 30 steps at 128 with command buffers on, and again
+#             without them (do the Triton calls keep XLA from forming its CUDA graphs?)
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -153,7 +154,8 @@ for section in "$@"; do
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
         run dwdefault python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise auto,mixed --steps 1500 --out "$OUT/dwdefault_train512.json"
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
-        run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128.json" ;;
+        run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128.json"
+        run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128_nocb.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
