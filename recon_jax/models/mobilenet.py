@@ -31,8 +31,8 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   sum(y) and sum(y^2) for the BatchNorm after it (fused_bn.batchnorm_relu6_from_sums), so that
   BatchNorm's statistics pass over y is skipped, and the input gradient of the stride-1 layers
   as the same kernel (cuDNN's at stride 2).
-  "pallas" is the bf16 default when training at batch >= 512 on a single GPU: 1.10x "mixed"
-  at batch 512 on an H100, 0.94x at 128 (docs/BENCHMARKS.md run 20); "mixedtaps" and
+  "pallas" is the bf16 default when training at batch >= 512 on a single GPU: 1.10-1.15x
+  "mixed" at batch 512 on an H100, 0.66-0.94x at 128 (docs/BENCHMARKS.md run 20); "mixedtaps" and
   "mixedpallas" are opt-in (slower than "pallas" and "mixed" there). Like RECON_BATCHNORM=pallas
   they are for one device (XLA's partitioner cannot split a Pallas call, so a data-parallel
   step would gather the activations onto every device).
@@ -106,8 +106,9 @@ DEPTHWISE_MODES = ("conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas
 
 
 # From this batch (per device) up, "auto" trains bf16 on one GPU with the "pallas" depthwise:
-# 1.10x "mixed" at batch 512 on an H100 (17.7k against 16.1k samples/s, docs/BENCHMARKS.md
-# run 20) but 0.94x at batch 128, where the step is bound by kernel launches, not bytes.
+# 1.10x "mixed" at batch 512 on an H100 (17.7k against 16.1k samples/s; 1.15x over 1,500 steps
+# on another, docs/BENCHMARKS.md run 20) but 0.66-0.94x at batch 128, where the GPU waits
+# between kernels rather than on bytes.
 PALLAS_MIN_BATCH = 512
 
 
