@@ -59,8 +59,8 @@
 # bn          BatchNorm + ReLU6 by autodiff (flax) against the hand-written gradient
 #             (recon_jax/models/fused_bn.py), bf16 and f32, batch 128 and 512, with profiles
 # dwgrad      the depthwise weight gradient from bf16 without float32 copies (session 35): the
-#             13 depthwise layers alone (bench_depthwise.py, batch 512, Pallas tilings $TILES: cuDNN f32 wgrad,
-#             9 tap sums in XLA, the Pallas kernel; the forward with BN's sums by cuDNN + Pallas
+#             13 depthwise layers alone (bench_depthwise.py, batch 512, Pallas tilings $TILES:
+#             cuDNN f32 wgrad, 9 tap sums in XLA, the Pallas kernel; the forward with BN's sums by cuDNN + Pallas
 #             sums or by one Pallas kernel), then the bf16 train step at batch 512 with depthwise
 #             $DWMODES (default mixed / mixedpallas / pallas), 30 steps, command buffers on
 # dwgrad128   the same step at batch 128, then both batch sizes beside PyTorch with CUDA graphs
@@ -74,6 +74,8 @@ set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
 LIMIT=${LIMIT:-560}
+# XLA command buffers (CUDA graphs) as `recon train` sets them (recon_jax/commands/train.py)
+CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$OUT/device.txt"
 date -u | tee -a "$OUT/device.txt"
 # Warp and XLA share the GPU: let XLA allocate on demand instead of taking 75% up front.
@@ -114,46 +116,46 @@ for section in "$@"; do
     train) run train python -u experiments/bench_train.py --batch-sizes 128,256,512 --dtypes bf16,f32 --torch --out "$OUT/bench_train.json" ;;
     traindiag) run traindiag python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv,shift --ceilings --torch --torch-modes default,reduce-overhead --out "$OUT/traindiag.json" ;;
     conv32) run conv32 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --out "$OUT/conv32.json" ;;
-    mixed) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+    mixed) XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run mixed python -u experiments/bench_train.py --batch-sizes 512,128 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --torch --torch-modes reduce-overhead --out "$OUT/mixed.json" ;;
     bnlayers) run bnlayers python -u experiments/bench_bn.py --batch-sizes 128,512 --out "$OUT/bnlayers.json" ;;
     trainnext) run bnlayers python -u experiments/bench_bn.py --batch-sizes 128,512 --out "$OUT/bnlayers.json"
-        export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
+        export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
         run trainnext python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --torch --torch-modes reduce-overhead --out "$OUT/train512.json"
         run trainnext python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed --batchnorm fuseddot --steps 30 --out "$OUT/train512dot.json"
         run trainnext python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,conv32 --steps 30 --out "$OUT/train128.json" ;;
-    mixedlong) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
+    mixedlong) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
         run mixedlong python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise mixed,conv32 --steps 1500 --out "$OUT/mixedlong512.json"
         run mixedlong python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,conv32 --steps 1500 --out "$OUT/mixedlong128.json" ;;
     kernels) run kernels python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/kernels.json" ;;
-    cmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+    cmdbuf) XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run cmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise conv,dot --profile-steps 5 --out "$OUT/cmdbuf.json" ;;
     nocmdbuf) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
         run nocmdbuf python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise conv32 --pointwise dot --out "$OUT/nocmdbuf.json" ;;
-    vstorch) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+    vstorch) XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run vstorch python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --batchnorm flax,fused --torch --torch-modes reduce-overhead --out "$OUT/vstorch.json" ;;
     bnpallas) run bnpallas python -u experiments/bench_bn.py --batch-sizes 128,512 --modes flax,fused,pallas --out "$OUT/bnpallas_layers.json"
-        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run bnpallas python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --batchnorm flax,pallas --out "$OUT/bnpallas_train.json" ;;
     bn) run bn python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16,f32 --batchnorm flax,fused --profile-steps 3 --out "$OUT/bn.json" ;;
     assoc) run assoc python -u experiments/bench_association.py --worlds 1024 --image-size 64x48 --out "$OUT/assoc64.json" &&
         run assoc python -u experiments/bench_association.py --worlds 256 --image-size 160x120 --out "$OUT/assoc160.json" ;;
     explorefusion) run explorefusion python -u experiments/bench_explore.py --worlds 1024 --image-size 64x48 --fills early,half --encoder-fusion early,late --out "$OUT/explorefusion.json" ;;
-    autotune128) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
+    autotune128) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
         XLA_FLAGS="$XLA_FLAGS --xla_gpu_autotune_level=0" run autotune128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --out "$OUT/autotune0_128.json"
         run autotune128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/autotune_default_128.json" ;;
-    vstorch512) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+    vstorch512) XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run vstorch512 python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --torch --torch-modes reduce-overhead --out "$OUT/vstorch512.json" ;;
     dwgrad) run dwgrad python -u experiments/bench_depthwise.py --batch-sizes 512 --tiles "${TILES:-128,16,1;64,16,1;128,8,1}" --out "$OUT/dwlayers.json"
-        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run dwgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise "${DWMODES:-mixed,mixedpallas,pallas}" --steps 30 --out "$OUT/dwgrad512.json" ;;
-    dwgrad128) export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1"
+    dwgrad128) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise mixed,mixedtaps,mixedpallas,pallas --steps 30 --out "$OUT/dwgrad128.json"
         run dwgrad128 python -u experiments/bench_train.py --batch-sizes 128,512 --dtypes bf16 --depthwise "${DW:-mixedpallas}" --torch --torch-modes reduce-overhead --profile-steps 5 --out "$OUT/dwgrad_vstorch.json" ;;
     dwdefault) run dwdefault python -u experiments/bench_depthwise.py --batch-sizes 128,512 --weight-grads conv32,pallas --forwards cudnn,pallas --full-modes "" --out "$OUT/dwdefault_layers.json"
-        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run dwdefault python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --depthwise auto,mixed --steps 1500 --out "$OUT/dwdefault_train512.json"
-        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
+        XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128.json"
         run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128_nocb.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;

@@ -47,13 +47,18 @@ import jax.numpy as jnp
 from recon_jax.models import pallas_bn
 
 
+def single_gpu() -> bool:
+    """Whether the step runs on one GPU: where the Pallas kernels are defaults (XLA's
+    partitioner cannot split a Pallas call across devices)."""
+    return jax.default_backend() == "gpu" and jax.device_count() == 1
+
+
 def batchnorm_mode(dtype=jnp.float32) -> str:
     """ "flax" | "fused" | "fuseddot" | "pallas": RECON_BATCHNORM, else ("auto") pallas for a
     bfloat16 compute dtype on a single GPU, flax otherwise (module doc)."""
     choice = os.environ.get("RECON_BATCHNORM", "auto")
     if choice == "auto":
-        single_gpu = jax.default_backend() == "gpu" and jax.device_count() == 1
-        return "pallas" if single_gpu and jnp.dtype(dtype) == jnp.bfloat16 else "flax"
+        return "pallas" if single_gpu() and jnp.dtype(dtype) == jnp.bfloat16 else "flax"
     if choice not in ("flax", "fused", "fuseddot", "pallas"):
         raise ValueError(
             f"RECON_BATCHNORM must be auto, flax, fused, fuseddot or pallas, not {choice!r}"

@@ -58,6 +58,7 @@ from recon_jax.models.fused_bn import (
     batchnorm_mode,
     batchnorm_relu6,
     batchnorm_relu6_from_sums,
+    single_gpu,
 )
 
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
@@ -127,9 +128,8 @@ def depthwise_mode(dtype=jnp.float32, batch: int | None = None, training: bool =
     if jax.default_backend() == "cpu":
         return "shift"
     if jnp.dtype(dtype) == jnp.bfloat16:
-        single_gpu = jax.default_backend() == "gpu" and jax.device_count() == 1
         large = batch is not None and batch >= PALLAS_MIN_BATCH
-        return "pallas" if training and single_gpu and large else "mixed"
+        return "pallas" if training and single_gpu() and large else "mixed"
     return "conv32" if jnp.dtype(dtype).itemsize < 4 else "conv"
 
 
