@@ -18,6 +18,7 @@ state donated as in training. Prints jax.devices()[0].device_kind; --out writes 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -34,9 +35,12 @@ def bench_step(
     pointwise="auto",
     profile_steps=0,
     batchnorm="auto",
+    stem="auto",
+    dgrad="auto",
 ):
-    """depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv | shift | conv32 | mixed |
-    mixedtaps | mixedpallas | pallas),
+    """stem / dgrad: RECON_STEM (auto | conv | pad8 | patches) and RECON_DEPTHWISE_DGRAD
+    (auto | conv | dilated). depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv |
+    shift | conv32 | mixed | mixedtaps | mixedpallas | pallas),
     RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused | fuseddot |
     pallas)
     for this configuration; the model reads them when the step is traced,
@@ -50,10 +54,13 @@ def bench_step(
     from recon_jax import train_state as ts
     from recon_jax.config import TrainConfig
     from recon_jax.models import mobilenet
+    from recon_jax.models import stem as stem_module
 
     os.environ["RECON_DEPTHWISE"] = depthwise
     os.environ["RECON_POINTWISE"] = pointwise
     os.environ["RECON_BATCHNORM"] = batchnorm
+    os.environ["RECON_STEM"] = stem
+    os.environ["RECON_DEPTHWISE_DGRAD"] = dgrad
     train_cfg = TrainConfig(batch_size=batch, bf16=bf16)
     mesh = ts.data_mesh()
     jitted = ts.make_train_step(train_cfg, mesh)
@@ -117,6 +124,9 @@ def bench_step(
         ),
         "pointwise": pointwise,
         "batchnorm": batchnorm,
+        "stem": stem,
+        "stem_resolved": stem_module.stem_mode(),
+        "depthwise_dgrad": dgrad,
         "step_s": per_step,
         "samples_per_s": batch / per_step,
         "warmup_s": first,
@@ -239,8 +249,9 @@ def main(argv=None):
     p.add_argument(
         "--depthwise", default="auto",
         help="comma-separated RECON_DEPTHWISE choices to time: auto (shift on CPU; elsewhere "
-        "conv, conv32 in bf16) | conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in "
-        "float32) | mixed (bf16 grouped conv, float32 weight gradient by cuDNN) | mixedtaps "
+        "conv in f32; in bf16 pallas when training at batch >= 512 on one GPU, else mixed) | "
+        "conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in float32) | mixed "
+        "(bf16 grouped conv, float32 weight gradient by cuDNN) | mixedtaps "
         "(its weight gradient as 9 tap sums in XLA) | mixedpallas (as a Pallas kernel) | pallas "
         "(the forward as a Pallas kernel too, with BatchNorm's sums) | shift (shifted slices)",
     )  # fmt: skip
@@ -260,6 +271,17 @@ def main(argv=None):
     p.add_argument(
         "--profile-steps", type=int, default=0,
         help="trace this many extra steps per configuration and print where device time goes",
+    )  # fmt: skip
+    p.add_argument(
+        "--stem", default="auto",
+        help="comma-separated RECON_STEM choices: auto | conv | pad8 (input channels padded to 8) "
+        "| patches (im2col matmul); recon_jax/models/stem.py",
+    )  # fmt: skip
+    p.add_argument(
+        "--dw-dgrad", default="auto",
+        help="comma-separated RECON_DEPTHWISE_DGRAD choices: auto | conv (cuDNN's transposed "
+        "grouped conv) | dilated (zero-dilated dy in one XLA loop) for the strided depthwise "
+        "layers' input gradient",
     )  # fmt: skip
     p.add_argument("--ceilings", action="store_true", help="also measure copy and matmul roofs")
     args = p.parse_args(argv)
@@ -311,16 +333,14 @@ def main(argv=None):
     for dtype in args.dtypes.split(","):
         for batch in (int(b) for b in args.batch_sizes.split(",")):
             group = []
-            variants = [
-                (d, pw, bn)
-                for d in args.depthwise.split(",")
-                for pw in args.pointwise.split(",")
-                for bn in args.batchnorm.split(",")
-            ]
-            for depthwise, pointwise, batchnorm in variants:
+            variants = itertools.product(
+                *(getattr(args, a).split(",") for a in ("depthwise", "pointwise", "batchnorm",
+                                                        "stem", "dw_dgrad"))
+            )  # fmt: skip
+            for depthwise, pointwise, batchnorm, stem, dgrad in variants:
                 r = bench_step(
                     model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise,
-                    pointwise, args.profile_steps, batchnorm,
+                    pointwise, args.profile_steps, batchnorm, stem, dgrad,
                 )  # fmt: skip
                 r["analytic_tflops"] = r["samples_per_s"] * flop_per_sample / 1e12
                 results["train_step"].append(r)
@@ -334,7 +354,7 @@ def main(argv=None):
                 print(
                     f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:6s} "
                     + (f"(= {r['depthwise_resolved']}) " if depthwise == "auto" else "")
-                    + f"pointwise {pointwise:4s} bn {batchnorm:5s}: "
+                    + f"pointwise {pointwise:4s} bn {batchnorm:5s} stem {stem} dgrad {dgrad}: "
                     f"{r['samples_per_s']:10.1f} samples/s ({1e3 * r['step_s']:.2f} ms/step, "
                     f"compile {r['compile_s']:.1f} s, {r['analytic_tflops']:.3g} TFLOP/s{roof}); "
                     f"loss {r['loss']:.3g}"
@@ -373,6 +393,7 @@ def main(argv=None):
                         r["torch_mode"] = best
                         r["jax_over_torch"] = r["samples_per_s"] / ok[best]
                         name = f"{r['depthwise']}/{r['pointwise']}/{r['batchnorm']}"
+                        name += f"/{r['stem']}/{r['depthwise_dgrad']}"
                         print(f"      JAX {name} / PyTorch ({best}) = "
                               f"{r['jax_over_torch']:.2f}x")  # fmt: skip
                 save()

@@ -70,6 +70,12 @@
 #             batch 512) beside mixed for 1,500 steps at batch 512 (finite? how fast?), and auto
 #             (= mixed) beside pallas for 30 steps at 128 with command buffers on, and again
 #             without them (do the Triton calls keep XLA from forming its CUDA graphs?)
+# bigbatch    the bf16 step with the defaults (depthwise auto = pallas from batch 512) at batch
+#             512, 768 and 1,024, 100 steps each with a 5-step profile, command buffers on, then
+#             PyTorch's reference with CUDA graphs at 1,024 beside the same step (session 37)
+# stemdgrad   the stem's forms (conv / pad8 / patches, recon_jax/models/stem.py) against the
+#             strided depthwise layers' input gradient (cuDNN's conv / dilated), the bf16 step
+#             at batch 512 and 128 with the other defaults, command buffers on (session 37)
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -158,6 +164,12 @@ for section in "$@"; do
         XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" \
         run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128.json"
         run dwdefault python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --depthwise auto,pallas --steps 30 --out "$OUT/dwdefault_train128_nocb.json" ;;
+    bigbatch) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
+        run bigbatch python -u experiments/bench_train.py --batch-sizes 512,768,1024 --dtypes bf16 --steps 100 --profile-steps 5 --out "$OUT/bigbatch.json"
+        run bigbatch python -u experiments/bench_train.py --batch-sizes 1024 --dtypes bf16 --steps 60 --torch --torch-modes reduce-overhead --out "$OUT/bigbatch_torch.json" ;;
+    stemdgrad) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
+        run stemdgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --steps 60 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad512.json"
+        run stemdgrad python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 100 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad128.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac

@@ -105,9 +105,11 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
 
 
 @pytest.mark.parametrize("weight_grad", ["conv32", "taps", "pallas"])
-@pytest.mark.parametrize("stride", [1, 2])
-def test_mixed_pallas_depthwiseients_equal_the_grouped_conv(stride, weight_grad, monkeypatch):
+@pytest.mark.parametrize(("stride", "dgrad"), [(1, "conv"), (2, "conv"), (2, "dilated")])
+def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride, dgrad, weight_grad, monkeypatch):
     from recon_jax.models import pallas_depthwise
+
+    monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", dgrad)
 
     kernels = []
     pallas = pallas_depthwise.pallas_weight_grad
@@ -142,13 +144,14 @@ def test_mixed_pallas_depthwiseients_equal_the_grouped_conv(stride, weight_grad,
     assert len(kernels) == (2 if weight_grad == "pallas" else 0)  # traced once per dtype
 
 
-@pytest.mark.parametrize("stride", [1, 2])
-def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, monkeypatch):
+@pytest.mark.parametrize(("stride", "dgrad"), [(1, "conv"), (2, "conv"), (2, "dilated")])
+def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, dgrad, monkeypatch):
     # "pallas": the forward kernel's channel sums feed BatchNorm (its statistics pass skipped);
     # outputs, every gradient and the running statistics must match the grouped conv's layer.
     from recon_jax.models import pallas_depthwise
 
     monkeypatch.setenv("RECON_BATCHNORM", "fused")
+    monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", dgrad)
     x = jax.random.normal(jax.random.key(5), (3, 9, 11, 16))
     cotangent = jax.random.normal(jax.random.key(6), (3, -(-9 // stride), -(-11 // stride), 16))
     results, calls = {}, []
@@ -501,3 +504,69 @@ def test_image_input_norm_by_hand_and_blind_to_each_channels_exposure():
     np.testing.assert_allclose(out.std(axis=(1, 2)), 0.5, atol=2e-3)
     with pytest.raises(UserError, match="input_norm"):
         ModelConfig(input_norm="imagenet")
+
+
+@pytest.mark.parametrize("hw", [(12, 16), (9, 11)])
+@pytest.mark.parametrize("cin", [3, 6])
+def test_stem_forms_equal_the_convolution_values_and_weight_gradients(cin, hw):
+    from recon_jax.models import stem
+
+    x = jax.random.normal(jax.random.key(7), (2, *hw, cin))
+    kernel = jax.random.normal(jax.random.key(8), (3, 3, cin, 8))
+    cotangent = jax.random.normal(jax.random.key(9), (2, -(-hw[0] // 2), -(-hw[1] // 2), 8))
+
+    def value_and_grad(mode):
+        def loss(k):
+            y = stem.stem_conv(x, k, (2, 2), mode)
+            return jnp.sum(y * cotangent), y
+
+        (_, y), dk = jax.value_and_grad(loss, has_aux=True)(kernel)
+        return y, dk
+
+    want_y, want_dk = value_and_grad("conv")
+    scale = float(jnp.max(jnp.abs(want_dk)))
+    for mode in ("pad8", "patches"):
+        y, dk = value_and_grad(mode)
+        assert y.shape == want_y.shape and dk.shape == kernel.shape
+        assert float(jnp.max(jnp.abs(y - want_y))) < 1e-4
+        assert float(jnp.max(jnp.abs(dk - want_dk))) < 1e-5 * scale
+
+
+def test_stem_mode_auto_rules_and_the_layer_it_gives(monkeypatch):
+    from recon_jax.models import stem
+
+    monkeypatch.delenv("RECON_STEM", raising=False)
+    assert stem.stem_mode() == "conv"  # the CPU
+    monkeypatch.setattr(stem.jax, "default_backend", lambda: "gpu")
+    assert stem.stem_mode() == stem.DEFAULT_STEM == "pad8"
+    monkeypatch.setenv("RECON_STEM", "im2col")
+    with pytest.raises(ValueError, match="RECON_STEM must be"):
+        stem.stem_mode()
+    monkeypatch.undo()
+    # The stem layer (conv + BN + ReLU6) in every form: the same outputs from the same kernel.
+    layer = mobilenet.ConvBN(6, 8, 3, 2, rngs=nnx.Rngs(2))
+    x = jax.random.normal(jax.random.key(3), (2, 9, 12, 6))
+    outputs = {}
+    for mode in stem.STEM_MODES:
+        monkeypatch.setenv("RECON_STEM", mode)
+        outputs[mode] = layer(x)
+    for mode in ("pad8", "patches"):
+        assert float(jnp.max(jnp.abs(outputs[mode] - outputs["conv"]))) < 1e-4
+
+
+@pytest.mark.parametrize("hw", [(8, 10), (15, 20), (7, 9)])
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_dilated_input_gradient_equals_the_transposed_grouped_conv(stride, hw, monkeypatch):
+    from recon_jax.models import pallas_depthwise
+
+    x = jax.random.normal(jax.random.key(10), (2, *hw, 4))
+    kernel = jax.random.normal(jax.random.key(11), (3, 3, 1, 4))
+    y, vjp = jax.vjp(lambda a: _grouped_conv(a, kernel, stride), x)
+    dy = jax.random.normal(jax.random.key(12), y.shape)
+    (want,) = vjp(dy)
+    got = pallas_depthwise.dilated_input_grad(dy, kernel, hw, stride)
+    assert got.shape == x.shape and got.dtype == dy.dtype
+    assert float(jnp.max(jnp.abs(got - want))) < 1e-5
+    monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", "bad")
+    with pytest.raises(ValueError, match="RECON_DEPTHWISE_DGRAD must be"):
+        mobilenet.dgrad_mode()

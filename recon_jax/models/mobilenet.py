@@ -37,7 +37,9 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   they are for one device (XLA's partitioner cannot split a Pallas call, so a data-parallel
   step would gather the activations onto every device).
 RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas|pallas and
-RECON_POINTWISE=conv|dot override these.
+RECON_POINTWISE=conv|dot override these; RECON_DEPTHWISE_DGRAD=conv|dilated picks how the mixed
+and pallas forms take the strided layers' input gradient (dgrad_mode), and RECON_STEM the form
+of the first, full convolution (stem.py: its input channels padded to 8 on the GPU).
 BatchNorm + ReLU6 in training mode: flax's, differentiated by JAX, or with RECON_BATCHNORM=fused
 a hand-written gradient with the same results (fused_bn.py; =pallas: its per-channel sums as
 Pallas kernels, pallas_bn.py, the default for bfloat16 on a single GPU since run 15).
@@ -53,7 +55,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jax import lax
 
-from recon_jax.models import pallas_depthwise
+from recon_jax.models import pallas_depthwise, stem
 from recon_jax.models.fused_bn import (
     batchnorm_mode,
     batchnorm_relu6,
@@ -111,6 +113,10 @@ DEPTHWISE_MODES = ("conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas
 # on another, docs/BENCHMARKS.md run 20) but 0.66-0.94x at batch 128, where the GPU waits
 # between kernels rather than on bytes.
 PALLAS_MIN_BATCH = 512
+# The strided layers' input gradient in the mixed and pallas forms (dgrad_mode). "dilated" was
+# 0.87x "conv" in the bf16 step at batch 512 on an H100 (15.6k against 18.0k samples/s) and
+# 0.81x at 128 (docs/BENCHMARKS.md run 21): kept opt-in, as measured.
+DEFAULT_DGRAD = "conv"
 
 
 def depthwise_mode(dtype=jnp.float32, batch: int | None = None, training: bool = False) -> str:
@@ -169,6 +175,30 @@ def _grouped_conv(x, kernel, strides):
     )
 
 
+DGRAD_MODES = ("conv", "dilated")
+
+
+def dgrad_mode() -> str:
+    """How the mixed and pallas depthwise forms compute the input gradient of strided layers:
+    "conv" (the transposed grouped conv: cuDNN on the GPU) or "dilated"
+    (pallas_depthwise.dilated_input_grad: one XLA loop over zero-dilated copies of dy).
+    RECON_DEPTHWISE_DGRAD, else ("auto") DEFAULT_DGRAD (module doc)."""
+    choice = os.environ.get("RECON_DEPTHWISE_DGRAD", "auto")
+    if choice == "auto":
+        return DEFAULT_DGRAD
+    if choice not in DGRAD_MODES:
+        raise ValueError(f"RECON_DEPTHWISE_DGRAD must be auto, conv or dilated, not {choice!r}")
+    return choice
+
+
+def _strided_input_grad(x, kernel, dy, strides):
+    """dx (x's dtype) of the SAME grouped conv of x by kernel, for the cotangent dy."""
+    if dgrad_mode() == "dilated" and strides[0] == strides[1] and strides[0] > 1:
+        return pallas_depthwise.dilated_input_grad(dy, kernel, x.shape[1:3], strides[0])
+    _, input_vjp = jax.vjp(lambda a: _grouped_conv(a, kernel.astype(x.dtype), strides), x)
+    return input_vjp(dy.astype(x.dtype))[0]
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def _mixed_depthwise(x, kernel, strides, weight_grad):
     return _grouped_conv(x, kernel.astype(x.dtype), strides)
@@ -181,8 +211,7 @@ def _mixed_fwd(x, kernel, strides, weight_grad):
 def _mixed_bwd(strides, weight_grad, residuals, dy):
     x, kernel = residuals
     # Input gradient in the compute dtype: the transposed grouped conv, as conv would run it.
-    _, input_vjp = jax.vjp(lambda a: _grouped_conv(a, kernel.astype(x.dtype), strides), x)
-    (dx,) = input_vjp(dy.astype(x.dtype))
+    dx = _strided_input_grad(x, kernel, dy.astype(x.dtype), strides)
     # Weight gradient accumulated in float32: a sum over batch x pixels per tap and channel.
     kernel_hw, stride = kernel.shape[:2], strides[0]
     ho, wo = dy.shape[1:3]
@@ -232,10 +261,7 @@ def _pallas_with_sums_bwd(stride, residuals, cotangents):
         # depthwise conv of dy with the kernel turned by 180 degrees (its sums unused).
         dx, _, _ = pallas_depthwise.pallas_depthwise_forward(dy, kernel[::-1, ::-1], 1)
     else:
-        _, input_vjp = jax.vjp(
-            lambda a: _grouped_conv(a, kernel.astype(x.dtype), (stride, stride)), x
-        )
-        (dx,) = input_vjp(dy)
+        dx = _strided_input_grad(x, kernel, dy, (stride, stride))
     dk = pallas_depthwise.pallas_weight_grad(x, dy, (kh, kw), stride)
     return dx, dk.astype(kernel.dtype)
 
@@ -279,6 +305,12 @@ class ConvBN(nnx.Module):
         elif conv.kernel_size == (1, 1) and conv.strides == (1, 1):
             mode = pointwise_mode()
         else:
+            mode = "stem"
+        if mode == "stem":
+            form = stem.stem_mode()
+            if form != "conv":
+                kernel = conv.kernel[...].astype(dtype)
+                return stem.stem_conv(x.astype(dtype), kernel, conv.strides, form), None
             mode = "conv"
         if mode == "pallas":
             wo = -(-x.shape[2] // conv.strides[1])
