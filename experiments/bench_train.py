@@ -228,6 +228,32 @@ def bench_pipeline(data_dir, model_cfg, batch, num_workers, batches):
     }
 
 
+def _bench_in_subprocess(args, dtype: str, batch: int, choice: tuple[str, ...]) -> dict:
+    """bench_step's row for one configuration, timed by this script in a fresh process."""
+    import subprocess
+    import sys
+    import tempfile
+
+    depthwise, pointwise, batchnorm, stem, dgrad = choice
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "row.json")
+        argv = [
+            sys.executable, "-u", os.path.abspath(__file__), "--batch-sizes", str(batch),
+            "--dtypes", dtype, "--steps", str(args.steps), "--warmup", str(args.warmup),
+            "--image-size", args.image_size, "--width", str(args.width),
+            "--depthwise", depthwise, "--pointwise", pointwise, "--batchnorm", batchnorm,
+            "--stem", stem, "--dw-dgrad", dgrad, "--profile-steps", str(args.profile_steps),
+            "--out", out,
+        ]  # fmt: skip
+        done = subprocess.run(argv, stdout=subprocess.DEVNULL)
+        if done.returncode != 0 or not os.path.exists(out):
+            raise SystemExit(
+                f"bench_train: the isolated run of {choice} failed ({done.returncode})"
+            )
+        with open(out) as f:
+            return json.load(f)["train_step"][0]
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch-sizes", default="128,256,512")
@@ -282,6 +308,11 @@ def main(argv=None):
         help="comma-separated RECON_DEPTHWISE_DGRAD choices: auto | conv (cuDNN's transposed "
         "grouped conv) | dilated (zero-dilated dy in one XLA loop) for the strided depthwise "
         "layers' input gradient",
+    )  # fmt: skip
+    p.add_argument(
+        "--isolate", action="store_true",
+        help="time each configuration in a process of its own (at batch 128 on one H100 the "
+        "first configuration of a process ran 1.3x the later ones, whatever it was: run 21)",
     )  # fmt: skip
     p.add_argument("--ceilings", action="store_true", help="also measure copy and matmul roofs")
     args = p.parse_args(argv)
@@ -338,10 +369,14 @@ def main(argv=None):
                                                         "stem", "dw_dgrad"))
             )  # fmt: skip
             for depthwise, pointwise, batchnorm, stem, dgrad in variants:
-                r = bench_step(
-                    model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise,
-                    pointwise, args.profile_steps, batchnorm, stem, dgrad,
-                )  # fmt: skip
+                choice = (depthwise, pointwise, batchnorm, stem, dgrad)
+                if args.isolate:
+                    r = _bench_in_subprocess(args, dtype, batch, choice)
+                else:
+                    r = bench_step(
+                        model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise,
+                        pointwise, args.profile_steps, batchnorm, stem, dgrad,
+                    )  # fmt: skip
                 r["analytic_tflops"] = r["samples_per_s"] * flop_per_sample / 1e12
                 results["train_step"].append(r)
                 group.append(r)

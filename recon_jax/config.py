@@ -44,6 +44,10 @@ class ModelConfig:
     does not reach the network. Why offered: the "unit" models read a goal photo under other
     light as another place (RESULTS.md 3e) where the correlation of standardised pictures still
     tells near from far (experiments/pixel_pairs.py).
+    blocks: how many of MobileNet v1's 13 depthwise-separable blocks each MobileNet keeps (13,
+    the paper's, by default); fewer make a shallower model whose features are the last kept
+    block's width (e.g. 4 -> 256 x width). For small pictures and fast tests: the 1 to 13 first
+    blocks run the same layer types (both strides) at a third of the compile time for 4.
     """
 
     image_width: int = 160
@@ -56,6 +60,7 @@ class ModelConfig:
     distance_scale: float = 10.0
     encoder_fusion: str = "early"
     input_norm: str = "unit"
+    blocks: int = 13
 
     def __post_init__(self):
         if self.encoder_fusion not in ("early", "late"):
@@ -64,6 +69,8 @@ class ModelConfig:
             )
         if self.input_norm not in INPUT_NORMS:
             raise UserError(f"model.input_norm must be 'unit' or 'image', not {self.input_norm!r}")
+        if not (isinstance(self.blocks, int) and 1 <= self.blocks <= 13):
+            raise UserError(f"model.blocks must be an integer from 1 to 13, not {self.blocks!r}")
 
     @property
     def image_shape(self) -> tuple[int, int, int]:

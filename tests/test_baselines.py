@@ -21,7 +21,10 @@ from recon_jax import navigate as N
 from recon_jax.baselines import METHODS, RESULT_KEYS, ans, fit_joint_prior, ppo
 from recon_jax.config import ModelConfig
 
-MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+# blocks=4 (2026-12-25): a third of the 13-block model's compile time, the same layer types.
+# Figures this file's comments quote as measured before that date came from the 13-block
+# model; its assertions were rerun with 4 blocks and pass.
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 CFG = E.ExploreConfig(
     capacity=8, horizon_s=1.0, time_limit_s=4.0, nav_time_limit_s=3.0, buffer_segments=8,
     path_max_len=8, finetune=False,

@@ -18,7 +18,7 @@ from recon_jax.config import ModelConfig, TrainConfig
 from recon_jax.errors import UserError
 from recon_jax.models.goal_model import LatentGoalModel
 
-MODEL = ModelConfig(image_width=32, image_height=32, width=0.25)
+MODEL = ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4)
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -26,7 +26,7 @@ from recon_jax.data import synthetic
 from recon_jax.export import export_model
 from recon_jax.models.goal_model import LatentGoalModel
 
-MODEL = ModelConfig(image_width=64, image_height=48, width=0.25)
+MODEL = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 ROBOT = "recon_jax.robot.predict"  # the JAX-free shim has its own entry point
 
 
@@ -34,7 +34,18 @@ def train(*extra, data="{data}", workdir="{tmp}/w"):
     return ["train", "--data", data, "--workdir", workdir, "--no-progress", *extra]
 
 
-SMALL = ["--image-size", "64x48", "--width", "0.25", "--batch-size", "4", "--steps", "1"]
+SMALL = [
+    "--image-size",
+    "64x48",
+    "--width",
+    "0.25",
+    "--blocks",
+    "4",
+    "--batch-size",
+    "4",
+    "--steps",
+    "1",
+]
 IMGS = ["--obs", "{img}", "--goal", "{img}"]
 
 # (id, argv with {placeholders}, text the error line must contain). argv[0] == ROBOT runs the shim.

@@ -24,7 +24,7 @@ from recon_jax.checkpoint import save_model_only
 from recon_jax.config import ModelConfig
 from recon_jax.models.goal_model import LatentGoalModel
 
-MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 WORLD_ARGS = ["--seed", "1", "--goal-distance", "4", "--size-m", "30", "--horizon-s", "2"]
 # 0.2 min = 12 s = 6 cycles of 2 s; navigation 0.1 min = 3 cycles.
 EXPLORE_ARGS = ["--worlds", "2", *WORLD_ARGS, "--max-minutes", "0.2", "--nav-max-minutes",

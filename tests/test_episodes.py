@@ -22,7 +22,7 @@ from recon_jax.errors import UserError
 from recon_jax.sim import conditions, scenes
 from recon_jax.sim.env import BatchedEnv, EnvConfig
 
-MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 
 
 def _open_ground():

@@ -48,7 +48,7 @@ def ckpt(tmp_path_factory):
     from recon_jax.config import ModelConfig
     from recon_jax.models.goal_model import LatentGoalModel
 
-    cfg = ModelConfig(image_width=64, image_height=48, width=0.25)
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
     d = tmp_path_factory.mktemp("ckpt") / "tiny"
     return str(save_model_only(LatentGoalModel(cfg, rngs=nnx.Rngs(0)), cfg, d))
 

@@ -25,7 +25,10 @@ from recon_jax import navigate as N
 from recon_jax.config import ModelConfig
 from recon_jax.models.goal_model import LatentGoalModel
 
-MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+# blocks=4 (2026-12-25): a third of the 13-block model's compile time, the same layer types.
+# Figures this file's comments quote as measured before that date came from the 13-block
+# model; its assertions were rerun with 4 blocks and pass.
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 # Small and fast: 1 s horizon (4 steps at 4 Hz), tiny graph, no fine-tuning by default.
 CFG = E.ExploreConfig(
     capacity=8, horizon_s=1.0, time_limit_s=6.0, nav_time_limit_s=6.0, buffer_segments=8,
@@ -316,7 +319,7 @@ def optimised_compiles():
 @pytest.mark.slow  # ~35 s CPU: compiling the 20-step chunk (500 steps then run in ~6 s)
 def test_finetuning_on_collected_segments_lowers_eq2_on_them(optimised_compiles):
     buffer = _bar_buffer()
-    model = LatentGoalModel(ModelConfig(image_width=32, image_height=32, width=0.25),
+    model = LatentGoalModel(ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4),
                             rngs=nnx.Rngs(0))  # fmt: skip
     agent = am.split_model(model)
     # Every stored (o_t, o_length, a_t, length - t), scored in one batch by the train-mode

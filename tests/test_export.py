@@ -242,7 +242,7 @@ def test_cli_exports_a_checkpoint(model, tmp_path, capsys):
 
 
 def test_late_fusion_encoder_exports_with_parity(tmp_path):
-    cfg = ModelConfig(image_width=64, image_height=48, width=0.25, encoder_fusion="late")
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.25, encoder_fusion="late", blocks=4)
     # The encoder calibrated (outputs O(1) that differ across pairs); the decoder as the
     # module's fixture (its features O(1e-2), inside the 1e-4 parity tolerance).
     m = randomize_batchnorm(LatentGoalModel(cfg, rngs=nnx.Rngs(4)), seed=2)
@@ -269,7 +269,7 @@ def test_late_fusion_encoder_exports_with_parity(tmp_path):
 
 
 def test_image_input_norm_exports_with_parity_and_ignores_the_light(tmp_path):
-    cfg = ModelConfig(image_width=64, image_height=48, width=0.25, input_norm="image")
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.25, input_norm="image", blocks=4)
     m = randomize_batchnorm(LatentGoalModel(cfg, rngs=nnx.Rngs(4)), seed=2)
     m = calibrate_batchnorm(m, smooth_frames(16, cfg, 3), nets=("encoder_net",))
     export.export_model(m, cfg, tmp_path, parity_frames=smooth_frames(2, cfg))

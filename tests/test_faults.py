@@ -58,8 +58,8 @@ def setup(tmp_path_factory):
 def _argv(data, workdir, config, steps=STEPS):
     return [sys.executable, "-m", "recon_jax.cli", "train", "--data", str(data),
             "--workdir", str(workdir), "--config", str(config), "--steps", str(steps),
-            "--batch-size", "4", "--image-size", "32x32", "--width", "0.25", "--seed", "0",
-            "--no-progress"]  # fmt: skip
+            "--batch-size", "4", "--image-size", "32x32", "--width", "0.25", "--blocks", "4",
+            "--seed", "0", "--no-progress"]  # fmt: skip
 
 
 def _train(setup, workdir, data=None, steps=STEPS) -> subprocess.CompletedProcess:

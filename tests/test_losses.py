@@ -65,7 +65,7 @@ def _jitted_loss(cfg):
 
 
 def test_beta_adds_exactly_mean_kl():
-    loss_fn = _jitted_loss(ModelConfig(image_width=32, image_height=32, width=0.25))
+    loss_fn = _jitted_loss(ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4))
     batch, key = _batch(), jax.random.key(3)
     loss0, m0 = loss_fn(batch, key, 0.0)
     loss1, m1 = loss_fn(batch, key, 1.0)
@@ -78,7 +78,7 @@ def test_beta_adds_exactly_mean_kl():
 
 
 def test_no_bottleneck_has_zero_kl_and_deterministic_z():
-    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, bottleneck=False)
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, bottleneck=False, blocks=4)
     loss_fn = _jitted_loss(cfg)
     batch = _batch()
     loss_a, m_a = loss_fn(batch, jax.random.key(0), 1.0)
@@ -96,7 +96,7 @@ def test_no_bottleneck_has_zero_kl_and_deterministic_z():
 
 def test_variance_warmup_is_squared_error_on_the_means():
     # fit_std=False holds the decoder log-std at 0: nll = 0.5 |y - mean|^2 + 1.5 log(2 pi).
-    cfg = ModelConfig(image_width=32, image_height=32, width=0.25)
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4)
     graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
 
     @jax.jit
@@ -119,7 +119,7 @@ def test_variance_warmup_is_squared_error_on_the_means():
 
 
 def test_free_nats_floor_the_kl_penalty_per_example():
-    cfg = ModelConfig(image_width=32, image_height=32, width=0.25)
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4)
     graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
 
     @jax.jit
@@ -140,7 +140,7 @@ def test_free_nats_floor_the_kl_penalty_per_example():
 
 
 def test_negatives_carry_no_action_target():
-    loss_fn = _jitted_loss(ModelConfig(image_width=32, image_height=32, width=0.25))
+    loss_fn = _jitted_loss(ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4))
     batch, key = _batch(), jax.random.key(0)
     batch["negative"] = np.array([True, False, True, False])
     loss, m = loss_fn(batch, key, 1.0)
@@ -161,7 +161,7 @@ def test_negatives_carry_no_action_target():
 
 
 def test_action_weight_scales_only_the_action_terms():
-    cfg = ModelConfig(image_width=32, image_height=32, width=0.25)
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4)
     graphdef, state = nnx.split(LatentGoalModel(cfg, rngs=nnx.Rngs(0)))
 
     @jax.jit
@@ -192,7 +192,7 @@ def test_action_weight_scales_only_the_action_terms():
 def test_distance_metrics_by_hand():
     # Errors 1, 2, 30, 4 steps (scale 10); examples 2 and 3 have no action target (negatives):
     # over all (1 + 2 + 30 + 4) / 4 = 9.25, over the positives (1 + 2) / 2 = 1.5.
-    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, distance_scale=10.0)
+    cfg = ModelConfig(image_width=32, image_height=32, width=0.25, distance_scale=10.0, blocks=4)
     y = jnp.array([[0.0, 0.0, 0.5], [0.0, 0.0, 1.0], [0.0, 0.0, 4.0], [0.0, 0.0, 0.2]])
     pred = y.at[:, 2].add(jnp.array([0.1, -0.2, -3.0, 0.4]))
     weight = losses.target_weights({"negative": jnp.array([False, False, True, True])}, y)

@@ -13,11 +13,11 @@ from recon_jax.models.goal_model import (
 )
 
 
-def _mobilenet_v1_params(in_ch, width=1.0):
+def _mobilenet_v1_params(in_ch, width=1.0, blocks=13):
     """Hand count: conv weights (no bias) + 2 BN params (scale, bias) per conv."""
     c = mobilenet.scaled(32, width)
     n = 3 * 3 * in_ch * c + 2 * c
-    for cout_full, _ in mobilenet.MOBILENET_V1_BLOCKS:
+    for cout_full, _ in mobilenet.MOBILENET_V1_BLOCKS[:blocks]:
         cout = mobilenet.scaled(cout_full, width)
         n += 3 * 3 * c + 2 * c  # depthwise
         n += c * cout + 2 * cout  # pointwise
@@ -36,6 +36,37 @@ def test_paper_config_shapes_and_param_count():
         + (1088 * 6 + 6)  # decoder head on [E_t (1024) ++ z (64)] -> mean, log-std of 3-d
     )
     assert count_params(model) == expected == 6_552_550
+
+
+def test_fewer_blocks_make_the_shallower_model_by_hand_count():
+    from recon_jax.errors import UserError
+
+    # 4 blocks end at (256, stride 2): width 0.5 -> 128 features; strides 2 * 1 * 2 * 1 * 2.
+    cfg = ModelConfig(image_width=64, image_height=48, width=0.5, blocks=4)
+    model = LatentGoalModel(cfg, rngs=nnx.Rngs(0))
+    assert model.encoder_net.features == model.decoder_net.features == 128
+    assert len(model.encoder_net.layers) == 1 + 2 * 4
+    expected = (
+        _mobilenet_v1_params(6, 0.5, 4)
+        + (128 * 128 + 128)
+        + _mobilenet_v1_params(3, 0.5, 4)
+        + ((128 + 64) * 6 + 6)
+    )
+    assert count_params(model) == expected
+    obs = jnp.zeros((2, 48, 64, 3), jnp.uint8)
+    mean, _ = model.encode(obs, obs)
+    assert mean.shape == (2, 64)
+    # the analytic count by hand: stem, then (dw 3x3 + pw 1x1) per block at ceil(n / stride)
+    h, w, c = 24, 32, 16
+    total = h * w * c * 9 * 6
+    for cout, stride in ((32, 1), (64, 2), (64, 1), (128, 2)):
+        h, w = -(-h // stride), -(-w // stride)
+        total += h * w * c * 9 + h * w * c * cout
+        c = cout
+    assert mobilenet.multiply_adds(6, 48, 64, 0.5, blocks=4) == total
+    for bad in (0, 14, 2.0):
+        with pytest.raises(UserError, match="model.blocks must be an integer from 1 to 13"):
+            ModelConfig(blocks=bad)
 
 
 @pytest.fixture(scope="module")

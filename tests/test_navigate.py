@@ -21,7 +21,7 @@ from recon_jax import graph as G
 from recon_jax import navigate as N
 from recon_jax.config import ModelConfig
 
-MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 CFG = E.ExploreConfig(capacity=4, horizon_s=1.0, path_max_len=4, finetune=False)
 
 

@@ -24,7 +24,7 @@ from recon_jax.robot import ExportedModel, Navigator, TopoMap, prepare_image, pr
 from recon_jax.robot import predict as robot_predict
 
 REPO = Path(__file__).resolve().parents[1]
-CFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+CFG = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 BLOCKED = ("jax", "jaxlib", "flax", "mujoco", "mujoco_warp", "warp", "optax", "orbax", "h5py",
            "grain", "scipy", "safetensors", "onnx")  # fmt: skip
 

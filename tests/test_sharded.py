@@ -27,7 +27,10 @@ from recon_jax.config import ModelConfig
 from recon_jax.errors import UserError
 from recon_jax.models.goal_model import LatentGoalModel
 
-MCFG = ModelConfig(image_width=64, image_height=48, width=0.25)
+# blocks=4 (2026-12-25): a third of the 13-block model's compile time, the same layer types.
+# Figures this file's comments quote as measured before that date came from the 13-block
+# model; its assertions were rerun with 4 blocks and pass.
+MCFG = ModelConfig(image_width=64, image_height=48, width=0.25, blocks=4)
 # 0.2 min = 6 cycles of 2 s; pictures for world 0 only (PNG drawing is slow on CPU).
 ARGS = ["--worlds", "3", "--seed", "1", "--goal-distance", "4", "--size-m", "30", "--horizon-s",
         "2", "--max-minutes", "0.2", "--nav-max-minutes", "0.1", "--capacity", "8",

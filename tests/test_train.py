@@ -21,7 +21,10 @@ from recon_jax.config import ModelConfig, TrainConfig
 from recon_jax.data import synthetic
 from recon_jax.errors import UserError
 
-MODEL = ModelConfig(image_width=32, image_height=32, width=0.25)
+# blocks=4 (2026-12-25): a third of the 13-block model's compile time, the same layer types.
+# Figures this file's comments quote as measured before that date came from the 13-block
+# model; its assertions were rerun with 4 blocks and pass.
+MODEL = ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4)
 B = 8
 
 
@@ -198,8 +201,14 @@ def test_negatives_reach_the_train_step_and_carry_no_action_target():
     assert max_difference(g_unflagged, grads_of(other_actions, unflagged)) > 1e-3 * scale
 
 
+# Adam's rate for the fixed-batch fits: the 4-block test model fits a batch slower than the
+# 13-block one did at the paper's 1e-4 (after 100 steps loss x0.48, KL x0.67; at 1e-3 x0.14,
+# x0.06; measured 2026-12-25, 2-core CPU).
+FIT = TrainConfig(batch_size=B, learning_rate=1e-3)
+
+
 def test_overfits_a_fixed_batch():
-    tcfg = TrainConfig(batch_size=B)  # paper lr 1e-4, beta 1; shares the compiled step above
+    tcfg = FIT  # beta 1; the photometric test below shares this compiled step
     mesh = ts.data_mesh()
     step, _ = ts.cached_steps(tcfg, mesh)
     state = ts.replicate_state(ts.init_train_state(MODEL, tcfg), mesh)
@@ -213,7 +222,7 @@ def test_overfits_a_fixed_batch():
     def mean(key, sl):
         return float(np.mean([h[key] for h in history[sl]]))
 
-    # measured (32x32, width 0.25, batch 8): loss 85 -> 6.8, nll 18 -> 3.5, kl 67 -> 3.3
+    # measured (32x32, width 0.25, 4 blocks, batch 8): loss 38 -> 5.4, nll x0.21, kl x0.06
     assert mean("loss", slice(-5, None)) < 0.25 * mean("loss", slice(0, 5))
     assert mean("nll", slice(-5, None)) < 0.5 * mean("nll", slice(0, 5))
     assert mean("kl", slice(-5, None)) < 0.25 * mean("kl", slice(0, 5))
@@ -332,7 +341,7 @@ def test_nonfinite_loss_stops_without_saving(tmp_path):
 
 def test_cli_train_and_conflicting_resume(data_dir, tmp_path, capsys):
     args = ["train", "--data", str(data_dir), "--workdir", str(tmp_path / "w")]
-    small = ["--image-size", "32x32", "--width", "0.25", "--batch-size", "8"]
+    small = ["--image-size", "32x32", "--width", "0.25", "--blocks", "4", "--batch-size", "8"]
     assert cli.main(args + small + ["--steps", "2", "--no-progress"]) == 0
     assert ckpt.latest_step(tmp_path / "w") == 2
     # resume: the model comes from the checkpoint; only --steps changes
@@ -356,7 +365,7 @@ def test_cli_train_and_conflicting_resume(data_dir, tmp_path, capsys):
 
 def test_cli_init_from_starts_at_the_given_weights(data_dir, tmp_path, capsys):
     base = ["train", "--data", str(data_dir), "--batch-size", "8", "--no-progress"]
-    small = ["--image-size", "32x32", "--width", "0.25", "--seed", "3"]
+    small = ["--image-size", "32x32", "--width", "0.25", "--blocks", "4", "--seed", "3"]
     assert cli.main(base + small + ["--workdir", str(tmp_path / "src"), "--steps", "1"]) == 0
     src, _ = ckpt.load_model(tmp_path / "src")
     # fine-tune in a new workdir: the model config comes from --init-from (no size flags)
@@ -466,16 +475,16 @@ def test_photometric_jitter_is_in_the_step_and_a_batch_is_still_fitted():
     # other pixels than the plain step from the same state, and still fits a fixed batch.
     mesh = ts.data_mesh()
     batch = ts.global_batch(random_batch(7), mesh)
-    plain, _ = ts.cached_steps(TrainConfig(batch_size=B), mesh)
-    jittered, _ = ts.cached_steps(TrainConfig(batch_size=B, photometric_share=0.5), mesh)
+    plain, _ = ts.cached_steps(FIT, mesh)
+    jittered, _ = ts.cached_steps(dataclasses.replace(FIT, photometric_share=0.5), mesh)
     assert jittered is not plain
     first = {}
     for name, step in (("plain", plain), ("jittered", jittered)):
-        state = ts.replicate_state(ts.init_train_state(MODEL, TrainConfig(batch_size=B)), mesh)
+        state = ts.replicate_state(ts.init_train_state(MODEL, FIT), mesh)
         _, m = step(state, batch, jnp.float32(1.0))
         first[name] = float(m["loss"])
     assert first["plain"] != first["jittered"]
-    state = ts.replicate_state(ts.init_train_state(MODEL, TrainConfig(batch_size=B)), mesh)
+    state = ts.replicate_state(ts.init_train_state(MODEL, FIT), mesh)
     hist = []
     for _ in range(100):
         state, m = jittered(state, batch, jnp.float32(1.0))

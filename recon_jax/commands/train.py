@@ -25,6 +25,11 @@ def add_parser(subparsers):
     p.add_argument("--image-size", help="model input WxH (default 160x120)")
     p.add_argument("--width", type=float, help="MobileNet width multiplier (default 1.0)")
     p.add_argument(
+        "--blocks",
+        type=int,
+        help="MobileNet v1 blocks kept, 1-13 (default 13, the paper's; fewer: a shallower model)",
+    )
+    p.add_argument(
         "--input-norm",
         choices=INPUT_NORMS,
         help="picture scaling before the first layer: unit = x/255*2-1 (default); image = each "
@@ -165,6 +170,8 @@ def resolve_configs(args):
         flag_model[f"--image-size {args.image_size}"] = {"image_width": w, "image_height": h}
     if args.width is not None:
         flag_model[f"--width {args.width}"] = {"width": args.width}
+    if args.blocks is not None:
+        flag_model[f"--blocks {args.blocks}"] = {"blocks": args.blocks}
     if args.no_bottleneck:
         flag_model["--no-bottleneck"] = {"bottleneck": False}
     if args.input_norm is not None:

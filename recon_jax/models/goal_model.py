@@ -83,14 +83,16 @@ class LatentGoalModel(nnx.Module):
         self.cfg = cfg
         self.dtype = dtype
         late = cfg.encoder_fusion == "late"
-        self.encoder_net = MobileNetV1(3 if late else 6, cfg.width, rngs=rngs, dtype=dtype)
+        self.encoder_net = MobileNetV1(
+            3 if late else 6, cfg.width, rngs=rngs, dtype=dtype, blocks=cfg.blocks
+        )
         out = 2 * cfg.latent_dim if cfg.bottleneck else cfg.latent_dim
         feats = self.encoder_net.features
         if late:
             self.encoder_head = PairHead(feats, out, rngs=rngs, dtype=dtype)
         else:
             self.encoder_head = nnx.Linear(feats, out, dtype=jnp.float32, rngs=rngs)
-        self.decoder_net = MobileNetV1(3, cfg.width, rngs=rngs, dtype=dtype)
+        self.decoder_net = MobileNetV1(3, cfg.width, rngs=rngs, dtype=dtype, blocks=cfg.blocks)
         # The output layers compute in float32 whatever the compute dtype: their outputs are the
         # loss's inputs, and bf16 (8 bits of mantissa) would round them first: a distance of 40
         # steps (4.0 scaled) to 0.03 (0.3 steps), a log-std by ~3%. They are tiny (1024 x 128,

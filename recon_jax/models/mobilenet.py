@@ -87,7 +87,9 @@ def scaled(channels: int, width: float) -> int:
     return max(8, int(channels * width + 4) // 8 * 8)
 
 
-def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1.0) -> int:
+def multiply_adds(
+    in_channels: int, height: int, width_px: int, width: float = 1.0, blocks: int = 13
+) -> int:
     """Multiply-adds of one forward pass of the conv layers (SAME padding, ceil(n / stride)).
 
     The analytic count: XLA's cost analysis misses cuDNN convolutions on GPU (custom calls) and
@@ -97,7 +99,7 @@ def multiply_adds(in_channels: int, height: int, width_px: int, width: float = 1
     c = scaled(STEM_CHANNELS, width)
     h, w = -(-height // 2), -(-width_px // 2)
     total = h * w * c * 9 * in_channels
-    for cout_full, stride in MOBILENET_V1_BLOCKS:
+    for cout_full, stride in MOBILENET_V1_BLOCKS[:blocks]:
         cout = scaled(cout_full, width)
         h, w = -(-h // stride), -(-w // stride)
         total += h * w * c * 9 + h * w * c * cout  # depthwise 3x3, pointwise 1x1
@@ -356,10 +358,18 @@ class ConvBN(nnx.Module):
 class MobileNetV1(nnx.Module):
     """MobileNet v1 feature extractor: [B, H, W, C_in] float -> [B, features] (global mean pool)."""
 
-    def __init__(self, in_channels: int, width: float = 1.0, *, rngs: nnx.Rngs, dtype=jnp.float32):
+    def __init__(
+        self,
+        in_channels: int,
+        width: float = 1.0,
+        *,
+        rngs: nnx.Rngs,
+        dtype=jnp.float32,
+        blocks: int = 13,
+    ):
         c = scaled(STEM_CHANNELS, width)
         layers = [ConvBN(in_channels, c, 3, 2, rngs=rngs, dtype=dtype)]
-        for cout_full, stride in MOBILENET_V1_BLOCKS:
+        for cout_full, stride in MOBILENET_V1_BLOCKS[:blocks]:  # the first `blocks` of 13
             cout = scaled(cout_full, width)
             layers.append(ConvBN(c, c, 3, stride, groups=c, rngs=rngs, dtype=dtype))  # depthwise
             layers.append(ConvBN(c, cout, 1, 1, rngs=rngs, dtype=dtype))  # pointwise
