@@ -144,7 +144,8 @@ def test_two_processes_match_single_process(tmp_path):
         # exact one, so at step 1 the difference is f32 rounding (BatchNorm over 8 examples).
         np.testing.assert_allclose(losses[0], ref1_metrics[0]["loss"], rtol=1e-5)
         assert tt.rel_l1(ref1_metrics[0]["grads"], grads) < 2e-4
-        # Later steps (13-block model, before blocks=4): measured update-relative parameter differences 4.7e-5, 1.0e-3, 2.0e-3
+        # Later steps (13-block model, before blocks=4): measured update-relative parameter
+        # differences 4.7e-5, 1.0e-3, 2.0e-3
         # after steps 1-3 (1-device f32 vs f64 training: 6.1e-5, 8.2e-4, 8.5e-4); losses differ
         # 1.1e-5, 2.8e-5 at steps 2, 3. OPEN: at the step-1 parameters of the 1-device run, its
         # f32 gradient is 6.0e-5 from float64 but the 2-way sharded one 1.5e-3 (the error sits
