@@ -69,6 +69,7 @@ CASES = [
      "{garbage}/x.hdf5: unreadable"),
     ("train-malformed-size", train("--image-size", "64by48"), "--image-size '64by48'"),
     ("train-zero-width", train("--width", "0"), "--width 0"),
+    ("train-zero-blocks", train("--blocks", "0"), "model.blocks must be an integer from 1 to 13"),
     ("train-twin", train(*SMALL, "--twin-share", "-1"), "--twin-share -1.0"),
     ("train-zero-steps", train(*SMALL[:-1], "0"), "--steps 0"),
     ("train-zero-action-weight", train(*SMALL, "--action-weight", "0"), "--action-weight 0.0"),
