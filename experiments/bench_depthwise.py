@@ -71,16 +71,16 @@ def make_full(mode: str, shapes):
     import jax
     import jax.numpy as jnp
 
-    from recon_jax.models import mobilenet
+    from recon_jax.models import depthwise
 
     def layer(x, k, s):
         if mode == "conv32":
-            y = mobilenet._grouped_conv(x.astype(jnp.float32), k, (s, s))
+            y = depthwise.grouped_conv(x.astype(jnp.float32), k, (s, s))
             return y.astype(x.dtype)
         if mode == "pallas":
             # y only: the sums' cotangents are zero here (BatchNorm is not in this benchmark)
-            return mobilenet.pallas_depthwise_with_sums(x, k, s)[0]
-        return mobilenet.mixed_depthwise(x, k, (s, s), mobilenet.MIXED_WEIGHT_GRADS[mode])
+            return depthwise.pallas_depthwise_with_sums(x, k, s)[0]
+        return depthwise.mixed_depthwise(x, k, (s, s), depthwise.MIXED_WEIGHT_GRADS[mode])
 
     def forward(xs, ks):
         return [layer(x, k, s) for x, k, (*_, s) in zip(xs, ks, shapes, strict=True)]
@@ -96,13 +96,13 @@ def make_wgrad(kind: str, shapes):
     import jax
     import jax.numpy as jnp
 
-    from recon_jax.models import mobilenet, pallas_depthwise
+    from recon_jax.models import depthwise, pallas_depthwise
 
     def one(x, dy, s):
         if kind == "conv32":
             zero = jnp.zeros((3, 3, 1, x.shape[-1]), jnp.float32)
             _, vjp = jax.vjp(
-                lambda k: mobilenet._grouped_conv(x.astype(jnp.float32), k, (s, s)), zero
+                lambda k: depthwise.grouped_conv(x.astype(jnp.float32), k, (s, s)), zero
             )
             return vjp(dy.astype(jnp.float32))[0]
         if kind == "pallas" and pallas_depthwise.blocks(dy.shape[2], x.shape[-1]) is not None:
@@ -118,13 +118,13 @@ def make_wgrad(kind: str, shapes):
 def make_forward(kind: str, shapes):
     import jax
 
-    from recon_jax.models import mobilenet, pallas_bn, pallas_depthwise
+    from recon_jax.models import depthwise, pallas_bn, pallas_depthwise
 
     def one(x, k, s):
         out_width = -(-x.shape[2] // s)
         if kind == "pallas" and pallas_depthwise.blocks(out_width, x.shape[-1]) is not None:
             return pallas_depthwise.pallas_depthwise_forward(x, k, s)
-        y = mobilenet._grouped_conv(x, k.astype(x.dtype), (s, s))
+        y = depthwise.grouped_conv(x, k.astype(x.dtype), (s, s))
         return (y, *pallas_bn.channel_stats(y))
 
     def forward(xs, ks):

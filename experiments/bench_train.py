@@ -53,7 +53,7 @@ def bench_step(
 
     from recon_jax import train_state as ts
     from recon_jax.config import TrainConfig
-    from recon_jax.models import mobilenet
+    from recon_jax.models import depthwise as depthwise_forms
     from recon_jax.models import stem as stem_module
 
     os.environ["RECON_DEPTHWISE"] = depthwise
@@ -119,7 +119,7 @@ def bench_step(
         "dtype": "bf16" if bf16 else "f32",
         "depthwise": depthwise,
         # what "auto" chose for the training step's depthwise layers at this batch
-        "depthwise_resolved": mobilenet.depthwise_mode(
+        "depthwise_resolved": depthwise_forms.depthwise_mode(
             jnp.bfloat16 if bf16 else jnp.float32, batch, training=True
         ),
         "pointwise": pointwise,

@@ -5,7 +5,7 @@ import pytest
 from flax import nnx
 
 from recon_jax.config import ModelConfig
-from recon_jax.models import mobilenet
+from recon_jax.models import depthwise, mobilenet
 from recon_jax.models.goal_model import (
     LatentGoalModel,
     count_params,
@@ -105,7 +105,7 @@ def test_shifted_depthwise_equals_the_grouped_conv(hw, stride):
     x = jax.random.normal(kx, (2, *hw, 5))
     kernel = jax.random.normal(kk, (3, 3, 1, 5))
     want = _grouped_conv(x, kernel, stride)
-    got = mobilenet.shifted_depthwise(x, kernel, stride)
+    got = depthwise.shifted_depthwise(x, kernel, stride)
     assert got.shape == want.shape
     assert float(jnp.max(jnp.abs(got - want))) < 1e-5
 
@@ -119,7 +119,7 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
     monkeypatch.setenv("RECON_DEPTHWISE", "conv")
     want = layer(x)
     monkeypatch.setenv("RECON_DEPTHWISE", mode)
-    assert mobilenet.depthwise_mode() == mode
+    assert depthwise.depthwise_mode() == mode
     assert float(jnp.max(jnp.abs(layer(x) - want))) < 1e-5
     # bf16 compute: conv32 runs the grouped conv in float32, the output stays bfloat16.
     low = mobilenet.ConvBN(8, 8, 3, 2, groups=8, rngs=nnx.Rngs(1), dtype=jnp.bfloat16)
@@ -159,10 +159,10 @@ def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride, dgrad, weight_
         x, kernel
     )
 
-    def depthwise(a, b):
-        return mobilenet.mixed_depthwise(a, b, (stride, stride), weight_grad)
+    def form(a, b):
+        return depthwise.mixed_depthwise(a, b, (stride, stride), weight_grad)
 
-    mixed = jax.jit(jax.grad(lambda x, k: loss(depthwise, x, k), (0, 1)))
+    mixed = jax.jit(jax.grad(lambda x, k: loss(form, x, k), (0, 1)))
     got = mixed(x, kernel)
     for g, w in zip(got, want, strict=True):
         assert g.dtype == jnp.float32
@@ -218,28 +218,28 @@ def test_auto_modes_by_backend_and_dtype(monkeypatch):
     # and 1x1 convs as matmuls.
     monkeypatch.delenv("RECON_DEPTHWISE", raising=False)
     monkeypatch.delenv("RECON_POINTWISE", raising=False)
-    assert mobilenet.depthwise_mode(jnp.bfloat16) == "shift"
+    assert depthwise.depthwise_mode(jnp.bfloat16) == "shift"
     assert mobilenet.pointwise_mode() == "conv"
     monkeypatch.setattr(mobilenet.jax, "default_backend", lambda: "gpu")
-    assert mobilenet.depthwise_mode(jnp.float32) == "conv"
-    assert mobilenet.depthwise_mode(jnp.bfloat16) == "mixed"
+    assert depthwise.depthwise_mode(jnp.float32) == "conv"
+    assert depthwise.depthwise_mode(jnp.bfloat16) == "mixed"
     # bf16 training at batch >= 512 on one GPU: the Pallas kernels; inference, a smaller batch
     # or several devices keep mixed.
-    big = mobilenet.PALLAS_MIN_BATCH
+    big = depthwise.PALLAS_MIN_BATCH
     monkeypatch.setattr(mobilenet.jax, "device_count", lambda: 1)
-    assert mobilenet.depthwise_mode(jnp.bfloat16, big, training=True) == "pallas"
-    assert mobilenet.depthwise_mode(jnp.bfloat16, big, training=False) == "mixed"
-    assert mobilenet.depthwise_mode(jnp.bfloat16, big // 2, training=True) == "mixed"
-    assert mobilenet.depthwise_mode(jnp.float32, big, training=True) == "conv"
+    assert depthwise.depthwise_mode(jnp.bfloat16, big, training=True) == "pallas"
+    assert depthwise.depthwise_mode(jnp.bfloat16, big, training=False) == "mixed"
+    assert depthwise.depthwise_mode(jnp.bfloat16, big // 2, training=True) == "mixed"
+    assert depthwise.depthwise_mode(jnp.float32, big, training=True) == "conv"
     monkeypatch.setattr(mobilenet.jax, "device_count", lambda: 2)
-    assert mobilenet.depthwise_mode(jnp.bfloat16, big, training=True) == "mixed"
-    assert mobilenet.depthwise_mode(jnp.float16) == "conv32"
+    assert depthwise.depthwise_mode(jnp.bfloat16, big, training=True) == "mixed"
+    assert depthwise.depthwise_mode(jnp.float16) == "conv32"
     assert mobilenet.pointwise_mode() == "dot"
     monkeypatch.setenv("RECON_DEPTHWISE", "conv")
-    assert mobilenet.depthwise_mode(jnp.bfloat16) == "conv"  # the override wins
+    assert depthwise.depthwise_mode(jnp.bfloat16) == "conv"  # the override wins
     monkeypatch.setenv("RECON_DEPTHWISE", "cudnn")
     with pytest.raises(ValueError, match="RECON_DEPTHWISE must be"):
-        mobilenet.depthwise_mode(jnp.bfloat16)
+        depthwise.depthwise_mode(jnp.bfloat16)
 
 
 def test_pointwise_as_dot_computes_the_same_layer(monkeypatch):
@@ -600,4 +600,4 @@ def test_dilated_input_gradient_equals_the_transposed_grouped_conv(stride, hw, m
     assert float(jnp.max(jnp.abs(got - want))) < 1e-5
     monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", "bad")
     with pytest.raises(ValueError, match="RECON_DEPTHWISE_DGRAD must be"):
-        mobilenet.dgrad_mode()
+        depthwise.dgrad_mode()

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from recon_jax.models import pallas_depthwise
-from recon_jax.models.mobilenet import _grouped_conv
+from recon_jax.models.depthwise import grouped_conv as _grouped_conv
 
 
 def _reference(x, dy, kernel_hw, stride):

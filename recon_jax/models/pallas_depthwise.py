@@ -1,7 +1,7 @@
 """The depthwise convolution as Pallas kernels: its weight gradient without float32 copies, and
 its forward with BatchNorm's channel sums (issue #7).
 
-Why: in the bf16 train step ("mixed" depthwise, mobilenet.py) the weight gradient of the 26
+Why: in the bf16 train step ("mixed" depthwise, depthwise.py) the weight gradient of the 26
 depthwise layers runs as cuDNN's float32 wgrad, after XLA has converted the bf16 input and
 output gradient to float32 and padded them: on an H200 at batch 512 those kernels took ~3.9 ms
 of 25.3 ms of kernel time (docs/BENCHMARKS.md run 18), for a gradient of 9 x C numbers per
