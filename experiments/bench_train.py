@@ -241,6 +241,7 @@ def _bench_in_subprocess(args, dtype: str, batch: int, choice: tuple[str, ...]) 
             sys.executable, "-u", os.path.abspath(__file__), "--batch-sizes", str(batch),
             "--dtypes", dtype, "--steps", str(args.steps), "--warmup", str(args.warmup),
             "--image-size", args.image_size, "--width", str(args.width),
+            "--blocks", str(args.blocks),
             "--depthwise", depthwise, "--pointwise", pointwise, "--batchnorm", batchnorm,
             "--stem", stem, "--dw-dgrad", dgrad, "--profile-steps", str(args.profile_steps),
             "--out", out,
@@ -262,6 +263,10 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--image-size", default="160x120")
     p.add_argument("--width", type=float, default=1.0)
+    p.add_argument(
+        "--blocks", type=int, default=13,
+        help="MobileNet blocks kept (ModelConfig.blocks; 13 = the paper's, which --torch needs)",
+    )  # fmt: skip
     p.add_argument("--data", help="also time the input pipeline over this RECON-layout dir")
     p.add_argument("--workers", default="0", help="grain worker counts for --data, e.g. 0,4,8")
     p.add_argument("--pipeline-batches", type=int, default=20)
@@ -323,7 +328,9 @@ def main(argv=None):
     from recon_jax.models.goal_model import count_params
 
     w, h = parse_image_size(args.image_size)
-    model_cfg = ModelConfig(image_width=w, image_height=h, width=args.width)
+    if args.torch and args.blocks != 13:
+        raise SystemExit("bench_train: --torch times the paper's 13-block model; drop --blocks")
+    model_cfg = ModelConfig(image_width=w, image_height=h, width=args.width, blocks=args.blocks)
     kind = jax.devices()[0].device_kind
     print(f"device: {kind} x{jax.device_count()}  jax {jax.__version__}  {args.image_size}")
     from flax import nnx
@@ -335,7 +342,7 @@ def main(argv=None):
 
     # Analytic FLOPs of one training sample: forward of both MobileNets (encoder on the
     # 6-channel pair, decoder on o_t) x 3 (backward = input and weight gradients).
-    flop_per_sample = 3 * 2 * sum(multiply_adds(c, h, w, args.width) for c in (6, 3))
+    flop_per_sample = 3 * 2 * sum(multiply_adds(c, h, w, args.width, args.blocks) for c in (6, 3))
     results = {
         "device_kind": kind,
         "device_count": jax.device_count(),
@@ -344,6 +351,7 @@ def main(argv=None):
         "cpu_count": os.cpu_count(),
         "image_size": args.image_size,
         "width": args.width,
+        "blocks": args.blocks,
         "params": n_params,
         "train_gflop_per_sample": flop_per_sample / 1e9,
         "train_step": [],

@@ -775,3 +775,36 @@ def test_look_turns_by_hand(tmp_path):
         "runs": 2, "turns": 1, "turns_per_run": 0.5, "turns_within_3m": 1,
         "turns_within_radius": 1, "passed_runs": 1, "passed_runs_with_a_turn_inside": 1,
     }  # fmt: skip
+
+
+def test_bench_train_times_each_form_in_process_and_isolated(tmp_path, monkeypatch):
+    import bench_train
+
+    from recon_jax.models.mobilenet import multiply_adds
+
+    # bench_step sets the RECON_* choices for each configuration: restored after this test.
+    for name in ("DEPTHWISE", "POINTWISE", "BATCHNORM", "STEM", "DEPTHWISE_DGRAD"):
+        monkeypatch.setenv(f"RECON_{name}", "auto")
+    small = ["--image-size", "64x48", "--width", "0.25", "--blocks", "1", "--batch-sizes", "4",
+             "--dtypes", "f32", "--steps", "1", "--warmup", "1"]  # fmt: skip
+    out = tmp_path / "in_process.json"
+    bench_train.main([*small, "--stem", "conv,patches", "--out", str(out)])
+    run = json.loads(out.read_text())
+    assert run["blocks"] == 1
+    flops = 6 * sum(multiply_adds(c, 48, 64, 0.25, 1) for c in (6, 3))
+    assert run["train_gflop_per_sample"] == pytest.approx(flops / 1e9)
+    rows = run["train_step"]
+    assert [(r["stem"], r["stem_resolved"], r["depthwise_resolved"]) for r in rows] == [
+        ("conv", "conv", "shift"),
+        ("patches", "patches", "shift"),
+    ]
+    assert all(r["samples_per_s"] > 0 and r["first_nonfinite_step"] is None for r in rows)
+    # Two forms of one function from one init and batch: the same loss after two steps.
+    assert rows[1]["loss"] == pytest.approx(rows[0]["loss"], rel=1e-4)
+    # --isolate: the same configuration timed in a process of its own gives the same row.
+    out = tmp_path / "isolated.json"
+    bench_train.main([*small, "--stem", "patches", "--isolate", "--out", str(out)])
+    (row,) = json.loads(out.read_text())["train_step"]
+    assert row["stem"] == "patches" and row["loss"] == pytest.approx(rows[1]["loss"], rel=1e-5)
+    with pytest.raises(SystemExit, match="--torch times the paper's 13-block model"):
+        bench_train.main([*small, "--torch"])
