@@ -24,43 +24,47 @@ import os
 import platform
 import time
 
+# The model's forms a configuration picks: (row key, flag, environment variable the model
+# reads when the step is traced, the flag's help after "comma-separated VARIABLE choices").
+FORMS = (
+    ("depthwise", "--depthwise", "RECON_DEPTHWISE",
+     "auto (shift on CPU; elsewhere conv in f32; in bf16 pallas when training at batch >= 512 on "
+     "one GPU, else mixed) | conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in "
+     "float32) | mixed (bf16 grouped conv, float32 weight gradient by cuDNN) | mixedtaps (its "
+     "weight gradient as 9 tap sums in XLA) | mixedpallas (as a Pallas kernel) | pallas (the "
+     "forward as a Pallas kernel too, with BatchNorm's sums) | shift (shifted slices)"),
+    ("pointwise", "--pointwise", "RECON_POINTWISE",
+     "auto (conv on CPU, dot elsewhere) | conv | dot (1x1 convs as matmuls)"),
+    ("batchnorm", "--batchnorm", "RECON_BATCHNORM",
+     "auto (pallas for bf16 on one GPU, else flax) | flax (nnx.BatchNorm + relu6, autodiff) | "
+     "fused (recon_jax/models/fused_bn.py: hand-written gradient) | fuseddot (the same, channel "
+     "sums as matmuls) | pallas (the same, channel sums as Pallas kernels: "
+     "recon_jax/models/pallas_bn.py)"),
+    ("stem", "--stem", "RECON_STEM",
+     "auto | conv | pad8 (input channels padded to 8) | patches (im2col matmul); "
+     "recon_jax/models/stem.py"),
+    ("depthwise_dgrad", "--dw-dgrad", "RECON_DEPTHWISE_DGRAD",
+     "auto | conv (cuDNN's transposed grouped conv) | dilated (zero-dilated dy in one XLA loop) "
+     "for the strided depthwise layers' input gradient"),
+)  # fmt: skip
 
-def bench_step(
-    model_cfg,
-    batch,
-    bf16,
-    steps,
-    warmup,
-    depthwise="auto",
-    pointwise="auto",
-    profile_steps=0,
-    batchnorm="auto",
-    stem="auto",
-    dgrad="auto",
-):
-    """stem / dgrad: RECON_STEM (auto | conv | pad8 | patches) and RECON_DEPTHWISE_DGRAD
-    (auto | conv | dilated). depthwise / pointwise / batchnorm: RECON_DEPTHWISE (auto | conv |
-    shift | conv32 | mixed | mixedtaps | mixedpallas | pallas),
-    RECON_POINTWISE (auto | conv | dot) and RECON_BATCHNORM (auto | flax | fused | fuseddot |
-    pallas)
-    for this configuration; the model reads them when the step is traced,
-    so each configuration compiles its own choice. profile_steps > 0: after the timing, trace
-    that many more steps with jax.profiler and summarize the device's kernels
-    (trace_summary.py)."""
+
+def bench_step(model_cfg, batch, bf16, steps, warmup, forms=None, profile_steps=0):
+    """forms: row key of FORMS -> its choice ("auto" where missing), set in the environment for
+    this configuration; the model reads them when the step is traced, so each configuration
+    compiles its own choice. profile_steps > 0: after the timing, trace that many more steps
+    with jax.profiler and summarize the device's kernels (trace_summary.py)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from recon_jax import train_state as ts
     from recon_jax.config import TrainConfig
-    from recon_jax.models import depthwise as depthwise_forms
-    from recon_jax.models import stem as stem_module
+    from recon_jax.models import depthwise, stem
 
-    os.environ["RECON_DEPTHWISE"] = depthwise
-    os.environ["RECON_POINTWISE"] = pointwise
-    os.environ["RECON_BATCHNORM"] = batchnorm
-    os.environ["RECON_STEM"] = stem
-    os.environ["RECON_DEPTHWISE_DGRAD"] = dgrad
+    forms = {key: (forms or {}).get(key, "auto") for key, *_ in FORMS}
+    for key, _, variable, _ in FORMS:
+        os.environ[variable] = forms[key]
     train_cfg = TrainConfig(batch_size=batch, bf16=bf16)
     mesh = ts.data_mesh()
     jitted = ts.make_train_step(train_cfg, mesh)
@@ -117,16 +121,12 @@ def bench_step(
     return {
         "batch_size": batch,
         "dtype": "bf16" if bf16 else "f32",
-        "depthwise": depthwise,
+        **forms,
         # what "auto" chose for the training step's depthwise layers at this batch
-        "depthwise_resolved": depthwise_forms.depthwise_mode(
+        "depthwise_resolved": depthwise.depthwise_mode(
             jnp.bfloat16 if bf16 else jnp.float32, batch, training=True
         ),
-        "pointwise": pointwise,
-        "batchnorm": batchnorm,
-        "stem": stem,
-        "stem_resolved": stem_module.stem_mode(),
-        "depthwise_dgrad": dgrad,
+        "stem_resolved": stem.stem_mode(),
         "step_s": per_step,
         "samples_per_s": batch / per_step,
         "warmup_s": first,
@@ -228,29 +228,26 @@ def bench_pipeline(data_dir, model_cfg, batch, num_workers, batches):
     }
 
 
-def _bench_in_subprocess(args, dtype: str, batch: int, choice: tuple[str, ...]) -> dict:
+def _bench_in_subprocess(args, dtype: str, batch: int, forms: dict) -> dict:
     """bench_step's row for one configuration, timed by this script in a fresh process."""
     import subprocess
     import sys
     import tempfile
 
-    depthwise, pointwise, batchnorm, stem, dgrad = choice
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "row.json")
         argv = [
             sys.executable, "-u", os.path.abspath(__file__), "--batch-sizes", str(batch),
             "--dtypes", dtype, "--steps", str(args.steps), "--warmup", str(args.warmup),
             "--image-size", args.image_size, "--width", str(args.width),
-            "--blocks", str(args.blocks),
-            "--depthwise", depthwise, "--pointwise", pointwise, "--batchnorm", batchnorm,
-            "--stem", stem, "--dw-dgrad", dgrad, "--profile-steps", str(args.profile_steps),
+            "--blocks", str(args.blocks), "--profile-steps", str(args.profile_steps),
             "--out", out,
         ]  # fmt: skip
+        for key, flag, *_ in FORMS:
+            argv += [flag, forms[key]]
         done = subprocess.run(argv, stdout=subprocess.DEVNULL)
         if done.returncode != 0 or not os.path.exists(out):
-            raise SystemExit(
-                f"bench_train: the isolated run of {choice} failed ({done.returncode})"
-            )
+            raise SystemExit(f"bench_train: the isolated run of {forms} failed ({done.returncode})")
         with open(out) as f:
             return json.load(f)["train_step"][0]
 
@@ -277,42 +274,13 @@ def main(argv=None):
         help="torch.compile modes for the reference, e.g. default,reduce-overhead (CUDA graphs); "
         "the fastest is the reference the ratio is taken against",
     )  # fmt: skip
-    p.add_argument(
-        "--depthwise", default="auto",
-        help="comma-separated RECON_DEPTHWISE choices to time: auto (shift on CPU; elsewhere "
-        "conv in f32; in bf16 pallas when training at batch >= 512 on one GPU, else mixed) | "
-        "conv (grouped conv, cuDNN on GPU) | conv32 (the grouped conv in float32) | mixed "
-        "(bf16 grouped conv, float32 weight gradient by cuDNN) | mixedtaps "
-        "(its weight gradient as 9 tap sums in XLA) | mixedpallas (as a Pallas kernel) | pallas "
-        "(the forward as a Pallas kernel too, with BatchNorm's sums) | shift (shifted slices)",
-    )  # fmt: skip
-    p.add_argument(
-        "--pointwise", default="auto",
-        help="comma-separated RECON_POINTWISE choices: auto (conv on CPU, dot elsewhere) | conv "
-        "| dot (1x1 convs as matmuls)",
-    )  # fmt: skip
-    p.add_argument(
-        "--batchnorm", default="auto",
-        help="comma-separated RECON_BATCHNORM choices: auto (pallas for bf16 on one GPU, else "
-        "flax) | flax (nnx.BatchNorm + relu6, autodiff) | fused (recon_jax/models/fused_bn.py: "
-        "hand-written gradient) | "
-        "fuseddot (the same, channel sums as matmuls) | pallas (the same, channel sums as "
-        "Pallas kernels: recon_jax/models/pallas_bn.py)",
-    )  # fmt: skip
+    for key, flag, variable, choices in FORMS:
+        p.add_argument(
+            flag, dest=key, default="auto", help=f"comma-separated {variable} choices: {choices}"
+        )
     p.add_argument(
         "--profile-steps", type=int, default=0,
         help="trace this many extra steps per configuration and print where device time goes",
-    )  # fmt: skip
-    p.add_argument(
-        "--stem", default="auto",
-        help="comma-separated RECON_STEM choices: auto | conv | pad8 (input channels padded to 8) "
-        "| patches (im2col matmul); recon_jax/models/stem.py",
-    )  # fmt: skip
-    p.add_argument(
-        "--dw-dgrad", default="auto",
-        help="comma-separated RECON_DEPTHWISE_DGRAD choices: auto | conv (cuDNN's transposed "
-        "grouped conv) | dilated (zero-dilated dy in one XLA loop) for the strided depthwise "
-        "layers' input gradient",
     )  # fmt: skip
     p.add_argument(
         "--isolate", action="store_true",
@@ -372,18 +340,15 @@ def main(argv=None):
     for dtype in args.dtypes.split(","):
         for batch in (int(b) for b in args.batch_sizes.split(",")):
             group = []
-            variants = itertools.product(
-                *(getattr(args, a).split(",") for a in ("depthwise", "pointwise", "batchnorm",
-                                                        "stem", "dw_dgrad"))
-            )  # fmt: skip
-            for depthwise, pointwise, batchnorm, stem, dgrad in variants:
-                choice = (depthwise, pointwise, batchnorm, stem, dgrad)
+            keys = [key for key, *_ in FORMS]
+            for values in itertools.product(*(getattr(args, key).split(",") for key in keys)):
+                forms = dict(zip(keys, values, strict=True))
                 if args.isolate:
-                    r = _bench_in_subprocess(args, dtype, batch, choice)
+                    r = _bench_in_subprocess(args, dtype, batch, forms)
                 else:
                     r = bench_step(
-                        model_cfg, batch, dtype == "bf16", args.steps, args.warmup, depthwise,
-                        pointwise, args.profile_steps, batchnorm, stem, dgrad,
+                        model_cfg, batch, dtype == "bf16", args.steps, args.warmup, forms,
+                        args.profile_steps,
                     )  # fmt: skip
                 r["analytic_tflops"] = r["samples_per_s"] * flop_per_sample / 1e12
                 results["train_step"].append(r)
@@ -395,9 +360,10 @@ def main(argv=None):
                     roof = (f", XLA counts {r['achieved_tflops']:.3g} TFLOP/s "
                             f"{r['achieved_tb_per_s']:.3g} TB/s")  # fmt: skip
                 print(
-                    f"train {r['dtype']:4s} batch {batch:5d} depthwise {depthwise:6s} "
-                    + (f"(= {r['depthwise_resolved']}) " if depthwise == "auto" else "")
-                    + f"pointwise {pointwise:4s} bn {batchnorm:5s} stem {stem} dgrad {dgrad}: "
+                    f"train {r['dtype']:4s} batch {batch:5d} depthwise {forms['depthwise']:6s} "
+                    + (f"(= {r['depthwise_resolved']}) " if forms["depthwise"] == "auto" else "")
+                    + f"pointwise {forms['pointwise']:4s} bn {forms['batchnorm']:5s} "
+                    f"stem {forms['stem']} dgrad {forms['depthwise_dgrad']}: "
                     f"{r['samples_per_s']:10.1f} samples/s ({1e3 * r['step_s']:.2f} ms/step, "
                     f"compile {r['compile_s']:.1f} s, {r['analytic_tflops']:.3g} TFLOP/s{roof}); "
                     f"loss {r['loss']:.3g}"
@@ -435,8 +401,7 @@ def main(argv=None):
                         r["torch_samples_per_s"] = ok[best]
                         r["torch_mode"] = best
                         r["jax_over_torch"] = r["samples_per_s"] / ok[best]
-                        name = f"{r['depthwise']}/{r['pointwise']}/{r['batchnorm']}"
-                        name += f"/{r['stem']}/{r['depthwise_dgrad']}"
+                        name = "/".join(r[key] for key, *_ in FORMS)
                         print(f"      JAX {name} / PyTorch ({best}) = "
                               f"{r['jax_over_torch']:.2f}x")  # fmt: skip
                 save()

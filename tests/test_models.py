@@ -588,14 +588,12 @@ def test_stem_mode_auto_rules_and_the_layer_it_gives(monkeypatch):
 @pytest.mark.parametrize("hw", [(8, 10), (15, 20), (7, 9)])
 @pytest.mark.parametrize("stride", [1, 2, 3])
 def test_dilated_input_gradient_equals_the_transposed_grouped_conv(stride, hw, monkeypatch):
-    from recon_jax.models import pallas_depthwise
-
     x = jax.random.normal(jax.random.key(10), (2, *hw, 4))
     kernel = jax.random.normal(jax.random.key(11), (3, 3, 1, 4))
     y, vjp = jax.vjp(lambda a: _grouped_conv(a, kernel, stride), x)
     dy = jax.random.normal(jax.random.key(12), y.shape)
     (want,) = vjp(dy)
-    got = pallas_depthwise.dilated_input_grad(dy, kernel, hw, stride)
+    got = depthwise.dilated_input_grad(dy, kernel, hw, stride)
     assert got.shape == x.shape and got.dtype == dy.dtype
     assert float(jnp.max(jnp.abs(got - want))) < 1e-5
     monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", "bad")

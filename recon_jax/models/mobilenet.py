@@ -123,14 +123,11 @@ class ConvBN(nnx.Module):
             mode = depthwise_mode(dtype, x.shape[0], training)
         elif conv.kernel_size == (1, 1) and conv.strides == (1, 1):
             mode = pointwise_mode()
-        else:
-            mode = "stem"
-        if mode == "stem":
-            form = stem.stem_mode()
-            if form != "conv":
+        else:  # the stem, the one full convolution: stem.py's forms, or nnx.Conv's own
+            mode = stem.stem_mode()
+            if mode != "conv":
                 kernel = conv.kernel[...].astype(dtype)
-                return stem.stem_conv(x.astype(dtype), kernel, conv.strides, form), None
-            mode = "conv"
+                return stem.stem_conv(x.astype(dtype), kernel, conv.strides, mode), None
         if mode == "pallas":
             wo = -(-x.shape[2] // conv.strides[1])
             square = conv.strides[0] == conv.strides[1]

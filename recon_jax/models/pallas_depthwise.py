@@ -112,39 +112,6 @@ def tap_sums_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int):
     return jnp.stack(sums).reshape(kh, kw, 1, -1)
 
 
-def dilated_input_grad(dy, kernel, input_hw: tuple[int, int], stride: int):
-    """dx [B, H, W, C] (dy's dtype) of a SAME depthwise conv, as kh*kw zero-dilated copies of dy.
-
-    dy: [B, Ho, Wo, C]; kernel: [kh, kw, 1, C]. Tap (i, j) sent x[o*s + i - top] to y[o], so it
-    sends dy[o] * k[i, j] back there: lax.pad with interior padding s - 1 places dy[o] at
-    o*s, and a low pad of i - top (negative: a crop) shifts it. XLA fuses the kh*kw pads and
-    their float32 sum into one loop that reads dy and writes dx once. Why (issue #7): at stride
-    2 cuDNN's transposed grouped conv (`conv2d_c1_k1_nhwc_specialized`) took 1.14 ms of a
-    28.3 ms bf16 step at batch 512 on an H100 for 8 layers (docs/BENCHMARKS.md run 21)."""
-    h, w = input_hw
-    kh, kw = kernel.shape[:2]
-    top, _, ho = same_pads(h, kh, stride)
-    left, _, wo = same_pads(w, kw, stride)
-    dy32 = dy.astype(jnp.float32)
-    k32 = kernel.astype(jnp.float32)
-    zero = jnp.zeros((), jnp.float32)
-    acc = None
-    for i in range(kh):
-        for j in range(kw):
-            low_h, low_w = i - top, j - left
-            high_h = h - low_h - ((ho - 1) * stride + 1)
-            high_w = w - low_w - ((wo - 1) * stride + 1)
-            config = (
-                (0, 0, 0),
-                (low_h, high_h, stride - 1),
-                (low_w, high_w, stride - 1),
-                (0, 0, 0),
-            )
-            term = lax.pad(dy32 * k32[i, j, 0], zero, config)
-            acc = term if acc is None else acc + term
-    return acc.astype(dy.dtype)
-
-
 def _next_pow2(n: int) -> int:
     return 1 << max(n - 1, 0).bit_length()
 
