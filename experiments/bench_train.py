@@ -317,6 +317,8 @@ def main(argv=None):
         "jax": jax.__version__,
         "host": platform.node(),
         "cpu_count": os.cpu_count(),
+        # XLA's own options change what the same program compiles to (gpu_benchmarks.sh xlafusion)
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "image_size": args.image_size,
         "width": args.width,
         "blocks": args.blocks,

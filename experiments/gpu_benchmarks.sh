@@ -76,6 +76,12 @@
 # stemdgrad   the stem's forms (conv / pad8 / patches, recon_jax/models/stem.py) against the
 #             strided depthwise layers' input gradient (cuDNN's conv / dilated), the bf16 step
 #             at batch 512 and 128 with the other defaults, command buffers on (session 37)
+# xlafusion  the default bf16 step at batch $BATCH (default 1,024), 60 steps with a 3-step
+#             profile, once per set of XLA fusion options, each in a process of its own (XLA
+#             reads XLA_FLAGS once): command buffers only, then with Triton GEMMs for every dot
+#             (triton_gemm_any: BatchNorm's apply may fuse into the pointwise GEMM's read),
+#             cuDNN GEMM fusions (level 2), the block-level fusion rewriter, cuDNN level 3; then batch
+#             2,048 alone with command buffers only (run 21's 2,048 ran after 512 and 1,024)
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -170,6 +176,19 @@ for section in "$@"; do
     stemdgrad) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
         run stemdgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --steps 60 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad512.json"
         run stemdgrad python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 100 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad128.json" ;;
+    xlafusion)
+        for variant in base:"" tritongemm:"--xla_gpu_triton_gemm_any=true" \
+            cudnnfusion2:"--xla_gpu_cudnn_gemm_fusion_level=2" \
+            blocklevel:"--xla_gpu_experimental_enable_fusion_block_level_rewriter=true" \
+            cudnnfusion3:"--xla_gpu_cudnn_gemm_fusion_level=3"; do
+          name=${variant%%:*} extra=${variant#*:}
+          # its own compilation cache: XLA's options are not all part of the cache key
+          XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF $extra" JAX_COMPILATION_CACHE_DIR=/tmp/xlafusion_$name \
+            run xlafusion python -u experiments/bench_train.py --batch-sizes "${BATCH:-1024}" --dtypes bf16 \
+            --steps 60 --profile-steps 3 --out "$OUT/xla_$name.json"
+        done
+        XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" run xlafusion python -u experiments/bench_train.py \
+          --batch-sizes 2048 --dtypes bf16 --steps 40 --out "$OUT/xla_base2048.json" ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
