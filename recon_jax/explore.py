@@ -32,6 +32,7 @@ from flax import struct
 
 from recon_jax import agent_model as am
 from recon_jax import graph as G
+from recon_jax import shortlist as SL
 from recon_jax.explore_config import ExploreConfig, ExploreParams
 from recon_jax.sim import robot as R
 
@@ -71,7 +72,9 @@ class ExploreState:
     in every world (ExploreConfig.reuse_association; init_state and mark_stale clear it);
     backup: sim.robot.BackupState of the back-up manoeuvre and hit: bool [N] (a collision or
     stuck at the last step driven), carried so that a manoeuvre begun near a cycle's end runs
-    on into the next cycle (None: each cycle starts without one).
+    on into the next cycle (None: each cycle starts without one); node_unit: float32 [N, M, F]
+    unit decoder features of the nodes, from which association picks its shortlist
+    (ExploreConfig.association_shortlist; with_node_features), or None: every node.
     """
 
     env: Any
@@ -90,6 +93,12 @@ class ExploreState:
     d_fresh: jax.Array | None = None
     backup: R.BackupState | None = None
     hit: jax.Array | None = None
+    node_unit: jax.Array | None = None
+
+
+def shortlisting(cfg: ExploreConfig) -> bool:
+    """Whether association scores a shortlist of nodes (fewer than the graph's slots)."""
+    return 0 < cfg.association_shortlist < cfg.capacity
 
 
 def mark_stale(s: ExploreState) -> ExploreState:
@@ -100,9 +109,18 @@ def mark_stale(s: ExploreState) -> ExploreState:
 
 def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState) -> ExploreState:
     """s with node_feats computed for every valid node by agent's current weights, when its
-    model is late-fusion (am.is_late_fusion); s unchanged otherwise. Call after init_state and
-    after each fine-tuning round (features are only valid for the weights that made them)."""
+    model is late-fusion (am.is_late_fusion), or node_unit when association shortlists
+    (shortlisting); s unchanged otherwise. Call after init_state and after each fine-tuning
+    round (features are only valid for the weights that made them)."""
     m = agent.acting()
+    if shortlisting(cfg):
+        if am.is_late_fusion(m):
+            raise ValueError("ExploreConfig.association_shortlist is for early fusion only")
+        g = s.graph
+        nu = SL.node_unit_features(
+            m, g.node_obs, g.valid, cfg.association_chunk, cfg.association_max_pixels
+        )
+        return s.replace(node_unit=nu)
     if not am.is_late_fusion(m):
         return s
     m = am.with_compute_dtype(m, cfg.association_dtype)
@@ -118,7 +136,8 @@ def node_scorer(cfg: ExploreConfig, m, s: ExploreState):
     s.node_feats (late fusion) only the dense heads run, on o's frame features f_enc (computed
     when None); otherwise graph_pairs runs the MobileNets on every used pair."""
     if s.node_feats is None:
-        return lambda o, feats, dirs, f_enc=None: graph_pairs(cfg, m, o, feats, s.graph, dirs)
+        nu = s.node_unit if shortlisting(cfg) else None
+        return lambda o, feats, dirs, f_enc=None: graph_pairs(cfg, m, o, feats, s.graph, dirs, nu)
     m = am.with_compute_dtype(m, cfg.association_dtype)
 
     def score(o, feats, dirs, f_enc=None):
@@ -150,15 +169,24 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
     )  # fmt: skip
 
 
-def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions):
+def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions, node_unit=None):
     """am.node_pairs_chunked between obs [N, ...] and every used slot of graph [N, ...], in the
     configured chunks (association_chunk, capped by association_max_pixels), computed in
-    association_dtype."""
+    association_dtype. With node_unit (the nodes' unit decoder features, [N, M, F]) only the
+    shortlist of association_shortlist slots nearest obs's features feats is scored
+    (recon_jax/shortlist.py); the other slots read d bar = +inf."""
     m = am.with_compute_dtype(m, cfg.association_dtype)  # m itself if already in that dtype
-    return am.node_pairs_chunked(
-        m, obs, feats, graph.node_obs, graph.valid, cfg.association_chunk, directions,
+    run = lambda node_obs, valid: am.node_pairs_chunked(
+        m, obs, feats, node_obs, valid, cfg.association_chunk, directions,
         cfg.association_max_pixels,
     )  # fmt: skip
+    if node_unit is None:
+        return run(graph.node_obs, graph.valid)
+    idx, ok = SL.pick(
+        node_unit, graph.valid, graph.num_nodes, feats, cfg.association_shortlist,
+        cfg.association_recent,
+    )  # fmt: skip
+    return SL.pairs_on(run, graph.node_obs, idx, ok)
 
 
 def goal_test(mean, log_std, d_goal, key, p: ExploreParams):
@@ -318,9 +346,12 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         )(s.graph, v, delta2)
     take = lambda x: jnp.take_along_axis(x, nb[:, None, None], axis=1)[:, 0]
     d_nb = jnp.take_along_axis(d_nodes, nb[:, None], axis=1)[:, 0]
-    if reuse:  # the frontier's latent: one pair, o_t -> the chosen neighbour's image
+    short = shortlisting(cfg) and s.node_feats is None
+    if reuse or short:  # the frontier's latent: one pair, o_t -> the chosen neighbour's image
         nb_obs = jnp.take_along_axis(s.graph.node_obs, nb[:, None, None, None, None], axis=1)[:, 0]
-        nb_mean, nb_log_std, _ = am.encode_distance(m_assoc, s.obs, nb_obs, feats)
+        nb_mean, nb_log_std, d_pair = am.encode_distance(m_assoc, s.obs, nb_obs, feats)
+        if short:  # the neighbour need not be in o_t's shortlist: its own distance
+            d_nb = d_pair
     else:
         nb_mean, nb_log_std = take(n_mean), take(n_log_std)
     # Encode the relative goal; the while-loop test "not reached goal". Step 0 of
@@ -368,9 +399,11 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     # Reactive: the graph stays the start node; its drives are still stored for fine-tuning.
     drove = moved if cfg.use_graph else jnp.zeros_like(moved)
     g = jax.tree.map(lambda a, b: jnp.where(_bcast(drove, a), a, b), g, s.graph)
-    node_feats = s.node_feats
+    node_feats, node_unit = s.node_feats, s.node_unit
     if cached:  # the new node's features, where it was added
         node_feats = am.set_node_features(node_feats, new, enc_h, feats_h, drove)
+    if node_unit is not None:
+        node_unit = SL.set_slot(node_unit, new, feats_h, drove)
     buffer = _store(s.buffer, frames, actions, seg_len, moved & (seg_len > 0))
     # The next cycle's o_t -> nodes: this pass, and for the slot just filled with o_H, (o_H, o_H).
     d_next, fresh = s.d_to_nodes, s.d_fresh
@@ -397,6 +430,7 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
         d_fresh=fresh,
         backup=bs,
         hit=hit,
+        node_unit=node_unit,
     )
     out = {"poses": poses, "moving": moving, "mode": mode, "d_goal": d_goal, "feasible": feasible}
     return new_state, out

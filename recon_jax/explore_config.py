@@ -77,6 +77,15 @@ class ExploreConfig:
     # sizes (tests/test_explore.py). Early fusion only; a late-fusion model's cached node
     # features already make association cheap.
     reuse_association: bool = True
+    # Not in the paper: association and ExpandGraph score a frame against this many nodes only:
+    # the association_recent nodes added last, then those whose decoder features are nearest
+    # the frame's (cosine; recon_jax/shortlist.py), instead of every node. The cycle's cost
+    # then stops growing with the graph (2 x K encoder pairs instead of 2 x nodes); a graph of
+    # at most K nodes is scored in full. Past K the association can differ and edges to nodes
+    # outside the shortlist are not made: measured by experiments/association_shortlist.py
+    # (docs/BENCHMARKS.md). 0 = every node (the paper). Early fusion only.
+    association_shortlist: int = 0
+    association_recent: int = 0
     # After a look-around (look_trigger_steps), none for this many simulated seconds.
     look_cooldown_s: float = 10.0
     # Not in the paper: while the subgoal is an image (the goal in exploration's goal mode, a
@@ -164,6 +173,11 @@ class ExploreConfig:
                     f"ExploreConfig.{name} must be one of {', '.join(allowed)}, "
                     f"not {getattr(self, name)!r}"
                 )
+        if not 0 <= self.association_recent <= max(self.association_shortlist, 0):
+            raise ValueError(
+                f"ExploreConfig.association_recent ({self.association_recent}) must be in 0.."
+                f"association_shortlist ({self.association_shortlist})"
+            )
         # A cap that is not a whole number of chunks would be overrun by the last chunk.
         chunk, cap = self.finetune_chunk, self.finetune_max_steps
         if chunk < 1 or cap < chunk or cap % chunk:

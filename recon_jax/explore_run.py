@@ -18,7 +18,14 @@ import optax
 
 from recon_jax import agent_model as am
 from recon_jax.errors import UserError
-from recon_jax.explore import ExploreState, cycle, init_state, mark_stale, with_node_features
+from recon_jax.explore import (
+    ExploreState,
+    cycle,
+    init_state,
+    mark_stale,
+    shortlisting,
+    with_node_features,
+)
 from recon_jax.explore_config import ExploreConfig, ExploreParams
 
 
@@ -123,8 +130,10 @@ def run_exploration(
     env_state, obs, goal = start_episode(env, k_reset, start_poses, goal_poses)
     check_resolution(obs, agent)
     s = init_state(cfg, env_state, obs, goal, start_poses, k_run)
-    late = am.is_late_fusion(agent.acting())
-    refresh = jax.jit(lambda a, s: with_node_features(cfg, a, s)) if late else (lambda a, s: s)
+    # node features (late fusion; association's shortlist) follow the weights: refreshed after
+    # every fine-tuning round
+    cached = am.is_late_fusion(agent.acting()) or shortlisting(cfg)
+    refresh = jax.jit(lambda a, s: with_node_features(cfg, a, s)) if cached else (lambda a, s: s)
     # The cycle donates its state: XLA writes the new graph, buffer and sim state over the
     # old instead of holding both (13.6 MB a world at 160x120, BENCHMARKS.md run 9). A copy
     # first, so no array the caller holds (start_poses, the env's fields) is donated with it.
