@@ -14,6 +14,12 @@ for each shortlist rule and K reports
   excess    d bar of the shortlist's choice minus the full choice's, in steps (mean; 0 if agree)
   edges     share of ExpandGraph's edges (either direction, d bar < edge_threshold) whose
             other node is in the shortlist: the edges a shortlisted ExpandGraph keeps
+  near edges  the same for the edges whose nodes were truly within --near-m metres (the
+            graphs' ground-truth node poses): the edges a planner would want
+  metres    true distance between node j and the node it is associated with (mean), for the
+            shortlist's choice; the full association's and the nearest node's are printed as
+            the rows "full" and "nearest": when the model's distances hardly follow space, the
+            full association's choice is itself often far, and agreement with it says little
 
 over the cycles whose graph held more than K nodes (below that every rule is exact). Rules:
   features  cosine similarity of the decoder's MobileNet features of the two frames (the
@@ -92,30 +98,31 @@ def shortlist(rule, j, k, feats, rng):
     raise ValueError(rule)
 
 
-def replay(d, feats, ks, edge_threshold, seed=0):
-    """Per rule and K: lists of (agree, excess, edges kept, edges) over the cycles j > K."""
+def replay(d, feats, poses, ks, edge_threshold, near_m, seed=0):
+    """Per rule and K: rows (agree, excess, edges kept, edges, near edges kept, near edges,
+    metres to the chosen node) over the cycles j > K; rules "full" and "nearest" give the
+    full association's and the truly nearest node's metres (the other columns: nan)."""
     n = d.shape[0]
     rng = np.random.default_rng(seed)
-    out = {(r, k): [] for r in RULES for k in ks}
+    out = {(r, k): [] for r in (*RULES, "full", "nearest") for k in ks}
     for j in range(1, n):
         to_nodes = d[j, :j]  # o_H -> node i: AssociateToVertex
         full = int(np.argmin(to_nodes))
+        metres = np.hypot(*(poses[:j, :2] - poses[j, :2]).T)
         edges = (to_nodes < edge_threshold) | (d[:j, j] < edge_threshold)  # either direction
+        near = edges & (metres < near_m)
+        nan = float("nan")
         for k in ks:
             if j <= k:
                 continue
             for r in RULES:
                 s = shortlist(r, j, k, feats, rng)
                 choice = int(s[np.argmin(to_nodes[s])])
-                kept = int(edges[s].sum())
-                out[r, k].append(
-                    (
-                        choice == full,
-                        float(to_nodes[choice] - to_nodes[full]),
-                        kept,
-                        int(edges.sum()),
-                    )
-                )
+                out[r, k].append((choice == full, float(to_nodes[choice] - to_nodes[full]),
+                                  int(edges[s].sum()), int(edges.sum()), int(near[s].sum()),
+                                  int(near.sum()), float(metres[choice])))  # fmt: skip
+            out["full", k].append((nan,) * 6 + (float(metres[full]),))
+            out["nearest", k].append((nan,) * 6 + (float(metres.min()),))
     return out
 
 
@@ -125,6 +132,7 @@ def main(argv=None):
     ap.add_argument("--graphs", nargs="+", required=True, help="graph.npz files of recon explore")
     ap.add_argument("--k", default="8,16,32", help="comma-separated shortlist sizes")
     ap.add_argument("--edge-threshold", type=float, default=None, help="default: ExploreParams'")
+    ap.add_argument("--near-m", type=float, default=3.0, help="true distance of a near edge")
     ap.add_argument("--out", help="JSON of the per-rule figures")
     ap.add_argument("--plot", help="PNG: agreement and edges kept against K, per rule")
     args = ap.parse_args(argv)
@@ -135,7 +143,7 @@ def main(argv=None):
     ks = [int(v) for v in args.k.split(",")]
     thr = args.edge_threshold if args.edge_threshold is not None else ExploreConfig().edge_threshold
     agent, _ = load_agent(args.checkpoint)
-    total = {(r, k): [] for r in RULES for k in ks}
+    total = {(r, k): [] for r in (*RULES, "full", "nearest") for k in ks}
     sizes = []
     for path in args.graphs:
         g = G.load_graph(path)
@@ -144,23 +152,28 @@ def main(argv=None):
         if valid.ndim != 1 or not valid[:n].all():
             raise SystemExit(f"{path}: expected one graph whose nodes fill a prefix of its slots")
         d, feats = pair_distances(agent, np.asarray(g.node_obs)[:n])
-        for key, rows in replay(d, feats, ks, thr).items():
+        poses = np.asarray(g.node_pose)[:n]
+        for key, rows in replay(d, feats, poses, ks, thr, args.near_m).items():
             total[key] += rows
         sizes.append(n)
         print(f"{path}: {n} nodes", flush=True)
     print(f"{len(sizes)} graphs, {sum(sizes)} nodes; edge threshold {thr} steps")
-    print(f"{'rule':>9} {'K':>4} {'cycles':>7} {'agree':>7} {'excess':>7} {'edges kept':>11}")
+    print(f"{'rule':>9} {'K':>4} {'cycles':>7} {'agree':>7} {'excess':>7} {'edges kept':>11}"
+          f" {'near kept':>10} {'metres':>7}")  # fmt: skip
     summary = []
     for (r, k), rows in total.items():
         if not rows:
             continue
         a = np.asarray(rows, np.float64)
-        kept = a[:, 2].sum() / max(a[:, 3].sum(), 1)
+        share = lambda i, a=a: a[:, i].sum() / a[:, i + 1].sum() if a[:, i + 1].sum() else np.nan
         row = {"rule": r, "k": k, "cycles": len(rows), "agree": a[:, 0].mean(),
-               "excess_steps": a[:, 1].mean(), "edges_kept": kept}  # fmt: skip
+               "excess_steps": a[:, 1].mean(), "edges_kept": share(2),
+               "near_edges_kept": share(4), "near_edges": a[:, 5].sum(),
+               "metres_to_choice": a[:, 6].mean()}  # fmt: skip
         summary.append(row)
         print(f"{r:>9} {k:>4} {len(rows):>7} {row['agree']:>7.3f} {row['excess_steps']:>7.2f}"
-              f" {row['edges_kept']:>11.3f}")  # fmt: skip
+              f" {row['edges_kept']:>11.3f} {row['near_edges_kept']:>10.3f}"
+              f" {row['metres_to_choice']:>7.2f}")  # fmt: skip
     if args.out:
         record = {"graphs": args.graphs, "nodes": sizes, "edge_threshold": thr, "rows": summary}
         Path(args.out).write_text(json.dumps(record, indent=2))
@@ -170,18 +183,26 @@ def main(argv=None):
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-        for r in RULES:
+        fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+        keys = ("agree", "near_edges_kept", "metres_to_choice")
+        titles = ("association agrees with the full one",
+                  f"edges between nodes < {args.near_m:g} m kept",
+                  "metres to the associated node")  # fmt: skip
+        for r in (*RULES, "full", "nearest"):
             rows = [s for s in summary if s["rule"] == r]
-            for ax, key in zip(axes, ("agree", "edges_kept"), strict=True):
-                ax.plot([s["k"] for s in rows], [s[key] for s in rows], "o-", label=r)
-        for ax, title in zip(axes, ("association agrees with the full one", "edges kept"),
-                             strict=True):  # fmt: skip
+            for ax, key in zip(axes, keys, strict=True):
+                if key != "metres_to_choice" and r in ("full", "nearest"):
+                    continue
+                style = "k--" if r == "full" else ("k:" if r == "nearest" else "o-")
+                ax.plot([s["k"] for s in rows], [s[key] for s in rows], style, label=r)
+        for ax, title in zip(axes, titles, strict=True):
             ax.set_xlabel("shortlist size K")
-            ax.set_title(title)
-            ax.set_ylim(0, 1.02)
+            ax.set_title(title, fontsize=10)
             ax.grid(alpha=0.3)
-        axes[0].legend()
+        axes[0].set_ylim(0, 1.02)
+        axes[1].set_ylim(0, 1.02)
+        axes[2].set_ylim(bottom=0)
+        axes[2].legend(fontsize=8)
         fig.suptitle(f"{len(sizes)} graphs, {sum(sizes)} nodes ({args.checkpoint})")
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)

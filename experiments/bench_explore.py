@@ -30,7 +30,8 @@ N x S x (H + 1) x frame (buffer).
     python experiments/bench_explore.py --worlds 4 --image-size 64x48 --width 0.25 \
         --capacity 32 --association-chunk 0,8 --repeats 2          # chunked vs one call, CPU
 
-With --cycle-only only the full cycle (first-cycle fill and half fill), the compile time and
+With --cycle-only only the full cycle (first-cycle fill, half fill and, with "full" in
+--fills, every slot), the compile time and
 the memory are measured: one compile per configuration instead of seven, for short GPU calls.
 """
 
@@ -137,6 +138,8 @@ def measure(n, size, args, fusion="early"):
         finetune_batch=args.finetune_batch, finetune_chunk=1, association_chunk=args.chunks[0],
         association_dtype=args.association_dtype,
         reuse_association=not args.no_reuse_association,
+        association_shortlist=args.association_shortlist,
+        association_recent=args.association_recent,
         **({} if args.association_max_pixels is None
            else {"association_max_pixels": args.association_max_pixels}),
     )  # fmt: skip
@@ -157,6 +160,8 @@ def measure(n, size, args, fusion="early"):
            "association_max_pixels": cfg.association_max_pixels,
            "association_dtype": cfg.association_dtype,
            "reuse_association": cfg.reuse_association,
+           "association_shortlist": cfg.association_shortlist,
+           "association_recent": cfg.association_recent,
            "encoder_fusion": mcfg.encoder_fusion, "horizon": cfg.horizon,
            "compile_cycle_s": t_first_cycle,
            "association_chunk_used": am.effective_chunk(
@@ -167,18 +172,25 @@ def measure(n, size, args, fusion="early"):
     half_fill = jnp.arange(m_slots) < m_slots // 2
     h = cfg.horizon
 
-    def time_cycles():  # the compiled cycle at the first cycle's fill and at half the slots
+    def time_cycles():  # the compiled cycle at the first cycle's fill, half and all the slots
         # Chained, since each call donates its state: the graph gains a node per call (2 to
         # 2 + r of 64 slots here, 32 to 32 + r below). Last, as s is used up.
         st, res["cycle"] = _timed_chain(cycle, agent, p, s, repeats=r)
         # Association, the part that grows with the map, at a mid-run size instead of the 2
-        # nodes of the first cycle.
+        # nodes of the first cycle, and at a full graph (its inserts overflow, which costs
+        # nothing measurable: the encoder passes are the same).
         valid = jnp.broadcast_to(half_fill, (n, m_slots))
-        res["cycle_half"] = _timed_chain(
+        st, res["cycle_half"] = _timed_chain(
             cycle, agent, p, st.replace(graph=st.graph.replace(valid=valid)), repeats=r
-        )[1]
+        )
         res["steps_per_s"] = n * h / res["cycle"]
         res["steps_per_s_half"] = n * h / res["cycle_half"]
+        if "full" in args.fills:
+            full = jnp.ones((n, m_slots), bool)
+            res["cycle_full"] = _timed_chain(
+                cycle, agent, p, st.replace(graph=st.graph.replace(valid=full)), repeats=r
+            )[1]
+            res["steps_per_s_full"] = n * h / res["cycle_full"]
 
     if args.cycle_only:  # no per-part compiles: the throughput and memory of a short GPU call
         time_cycles()
@@ -263,6 +275,14 @@ def main() -> int:
         help="encode o_t against every node each cycle instead of carrying the last cycle's o_H "
         "pass (ExploreConfig.reuse_association)",
     )  # fmt: skip
+    ap.add_argument(
+        "--association-shortlist", type=int, default=0,
+        help="score o_t / o_H against this many nodes only (ExploreConfig; 0 = every node)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--association-recent", type=int, default=0,
+        help="of which the nodes added last (ExploreConfig.association_recent)",
+    )  # fmt: skip
     ap.add_argument("--assoc-only", action="store_true", help="time the association only")
     ap.add_argument(
         "--cycle-only", action="store_true",
@@ -295,7 +315,7 @@ def main() -> int:
         "goal per control step, assoc / cycle / sum per cycle, finetune per Adam step)"
     )
     print(f"{'worlds':>6} {'size':>8}" + "".join(f"{c:>9}" for c in cols)
-          + f"{'steps/s':>10}{'half':>8}{'steps/s ft':>11}")  # fmt: skip
+          + f"{'steps/s':>10}{'half':>8}{'full':>8}{'steps/s ft':>11}")  # fmt: skip
     rows = []
     fusions = args.encoder_fusion.split(",")
     if args.checkpoint:
@@ -321,11 +341,13 @@ def main() -> int:
         times = "".join(f"{1e3 * r.get(c, float('nan')):>9.1f}" for c in cols)
         print(
             f"{n:>6} {r['size']:>8}{times}{r['steps_per_s']:>10.0f}"
-            f"{r['steps_per_s_half']:>8.0f}{r.get('steps_per_s_ft', float('nan')):>11.0f}   "
+            f"{r['steps_per_s_half']:>8.0f}{r.get('steps_per_s_full', float('nan')):>8.0f}"
+            f"{r.get('steps_per_s_ft', float('nan')):>11.0f}   "
             f"(cycle compile {r['compile_cycle_s']:.0f} s, "
             f"chunk C = {r['association_chunk_used']}, {r['association_dtype']}, "
             f"{r['encoder_fusion']} fusion, "
             f"reuse {'on' if r['reuse_association'] else 'off'}, "
+            f"shortlist {r['association_shortlist'] or 'off'}, "
             f"{r.get('bytes_per_world', float('nan')) / 2**20:.1f} MiB/world"
             + (
                 f", device peak {r['device_peak_bytes'] / 2**30:.1f} GiB"

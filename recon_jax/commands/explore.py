@@ -99,6 +99,16 @@ def add_parser(subparsers) -> None:
         help="compute dtype of the graph association (default float32; bfloat16: 1.32x the "
         "160x120 loop at half fill on an H100, within a tested tolerance, BENCHMARKS.md run 14)",
     )  # fmt: skip
+    p.add_argument(
+        "--association-shortlist", type=int, default=None, metavar="K",
+        help="score each frame against K graph nodes only: the --association-recent added "
+        "last, then the nearest by decoder features (default: every node, the paper; "
+        "ExploreConfig.association_shortlist, docs/BENCHMARKS.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--association-recent", type=int, default=None, metavar="R",
+        help="of the shortlist's K, the nodes added last (default 0)",
+    )  # fmt: skip
     p.add_argument("--frames", type=int, default=8, help="frames per route in camera_strip.png")
     p.add_argument(
         "--max-pictures", type=int, default=None, help="draw PNGs for the first N worlds only"
@@ -271,6 +281,14 @@ def run(args: argparse.Namespace) -> int:
     if args.finetune_negatives is not None and args.finetune_negatives > 1:
         raise UserError(f"--finetune-negatives: a share in [0, 1], got {args.finetune_negatives}")
     finetune = {"beta": args.finetune_beta, "finetune_negative_fraction": args.finetune_negatives}
+    short, recent = args.association_shortlist, args.association_recent
+    if short is not None and short < 0:
+        raise UserError(f"--association-shortlist: a number of nodes >= 0, got {short}")
+    if recent is not None and not 0 <= recent <= (short or 0):
+        raise UserError(
+            f"--association-recent: must be in 0..--association-shortlist ({short or 0}), "
+            f"got {recent}"
+        )
     overrides = {
         k: v
         for k, v in {
@@ -279,6 +297,8 @@ def run(args: argparse.Namespace) -> int:
             "stop_confirm_steps": confirm,
             "look_trigger_steps": look,
             "association_dtype": args.association_dtype,
+            "association_shortlist": short,
+            "association_recent": recent,
             **finetune,
         }.items()  # fmt: skip
         if v is not None
