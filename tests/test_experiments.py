@@ -18,6 +18,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "experiments"))
 
+import association_shortlist  # noqa: E402
 import common  # noqa: E402
 import coverage  # noqa: E402
 import episode_ends  # noqa: E402
@@ -467,6 +468,58 @@ def test_graph_edge_report_by_hand():
     assert r["far_pairs_as_edges"] == pytest.approx(2 / 3)  # 12 and 18 < 20
     assert r["near_pairs_as_edges"] == pytest.approx(0.5)
     assert r["by_true_distance"]["1.5-3 m"] == {"pairs": 1, "median_steps": 30.0}
+
+
+def _replay_by_hand():
+    """Four nodes on a line (x = 0, 1, 5, 2 m), hand-set distances (row o_t, column goal)."""
+    d = np.full((4, 4), 30.0)
+    d[1, 0] = 3.0
+    d[2, 0], d[2, 1] = 1.0, 30.0
+    d[3, 0], d[3, 1], d[3, 2] = 25.0, 2.0, 10.0
+    d[2, 3] = 15.0  # node 2 -> node 3: an in-edge of node 3
+    feats = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 0.1], [0.1, 1.0]])
+    poses = np.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0], [2.0, 0, 0]])
+    return association_shortlist.replay(d, feats, poses, [1], 20.0, 3.0)
+
+
+def test_association_shortlist_replay_by_hand():
+    out = _replay_by_hand()
+    # K = 1: cycles j = 2, 3. Every-node association: node 2 -> 0 (d 1), node 3 -> 1 (d 2).
+    # Edges (either direction under 20): node 2 {0}; node 3 {1, 2} (d[3, 2] = 10, d[2, 3] = 15).
+    # Near (< 3 m): node 2 none (0 is 5 m away); node 3 {1} (1 m; node 2 is 3 m away).
+    # recent: node 2 gets {1} (d 30: excess 29, 4 m), node 3 gets {2} (d 10: excess 8, 3 m).
+    assert out["recent", 1] == [(False, 29.0, 0, 1, 0, 0, 4.0), (False, 8.0, 1, 2, 0, 1, 3.0)]
+    # features: the most similar node is 0 for node 2 and 1 for node 3: the full choices.
+    assert out["features", 1] == [(True, 0.0, 1, 1, 0, 0, 5.0), (True, 0.0, 1, 2, 1, 1, 1.0)]
+    assert [r[-1] for r in out["full", 1]] == [5.0, 1.0]
+    assert [r[-1] for r in out["nearest", 1]] == [4.0, 1.0]
+    mixed = out["mixed", 1]  # K // 2 = 0 by features, then the most recent: as "recent"
+    assert mixed == out["recent", 1]
+
+
+def test_association_shortlist_runs_on_a_saved_graph(ckpt, tmp_path):
+    import jax
+    import jax.numpy as jnp
+
+    from recon_jax import graph as G
+
+    g = G.init_graph(8, (48, 64, 3))
+    far = jnp.full((8,), jnp.inf)
+    images = jax.random.randint(jax.random.key(0), (5, 48, 64, 3), 0, 256).astype(jnp.uint8)
+    for i in range(5):
+        g, _ = G.add_node(g, images[i], jnp.array([float(i), 0.0, 0.0]), far, far, 20.0)
+    G.save_graph(tmp_path / "graph.npz", g)
+    out, png = tmp_path / "s.json", tmp_path / "s.png"
+    association_shortlist.main(["--checkpoint", ckpt, "--graphs", str(tmp_path / "graph.npz"),
+                                "--k", "1,2", "--out", str(out), "--plot", str(png)])  # fmt: skip
+    rows = {(r["rule"], r["k"]): r for r in json.loads(out.read_text())["rows"]}
+    assert {r for r, _ in rows} == {*association_shortlist.RULES, "full", "nearest"}
+    assert rows["recent", 1]["cycles"] == 3 and rows["recent", 2]["cycles"] == 2  # j > K
+    # nodes 1 m apart on a line: the nearest older node of j is j - 1, 1 m away, and the
+    # recent rule with K = 1 picks exactly it
+    assert rows["nearest", 1]["metres_to_choice"] == pytest.approx(1.0)
+    assert rows["recent", 1]["metres_to_choice"] == pytest.approx(1.0)
+    assert png.stat().st_size > 0
 
 
 def test_trace_summary_by_hand():
