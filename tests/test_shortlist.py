@@ -169,3 +169,15 @@ def test_a_small_shortlist_explores_with_a_sound_graph():
         for j in range(1, 7):  # node j's edges to older nodes: from its own cycle's shortlist
             older = np.isfinite(dist[j, :j]) | np.isfinite(dist[:j, j])
             assert older.sum() <= 2 + 1
+
+
+def test_a_late_fusion_model_refuses_the_shortlist():
+    """Late fusion caches every node's features already (association runs only dense heads):
+    the shortlist is for early fusion and says so instead of being ignored."""
+    late = dataclasses.replace(MCFG, encoder_fusion="late")
+    agent = am.split_model(LatentGoalModel(late, rngs=nnx.Rngs(0)))
+    env = ToyEnv(1)
+    cfg = dataclasses.replace(CFG, association_shortlist=2)
+    with pytest.raises(ValueError, match="early fusion only"):
+        ER.run_exploration(env, agent, cfg, jax.random.key(0), np.zeros((1, 3), np.float32),
+                           np.array([[3.0, 0.0, 0.0]], np.float32))  # fmt: skip
