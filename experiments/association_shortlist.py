@@ -21,11 +21,13 @@ for each shortlist rule and K reports
             the rows "full" and "nearest": when the model's distances hardly follow space, the
             full association's choice is itself often far, and agreement with it says little
 
-over the cycles whose graph held more than K nodes (below that every rule is exact). Rules:
+over the cycles whose graph held more than K nodes (below that every rule is exact). Rules
+(recon_jax/shortlist.py builds the same descriptors; ExploreConfig.association_descriptor):
+  pixels    cosine similarity of the frames' 8 x 6 thumbnails less their mean ("pixels")
   features  cosine similarity of the decoder's MobileNet features of the two frames (the
             cycle computes o_H's anyway; a node's are computed once, when it is added)
   recent    the K nodes added last (the robot is usually near where it just was)
-  mixed     half features, half recent (features first; the recent ones fill up to K)
+  mixed     half the K recent, half by pixels (association_recent = K / 2)
   random    K nodes at random: the floor that a useful rule must beat
 
     python experiments/association_shortlist.py --checkpoint data/pretrained \\
@@ -43,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-RULES = ("features", "recent", "mixed", "random")
+RULES = ("pixels", "features", "recent", "mixed", "random")
 
 
 def pair_distances(agent, images, batch=512):
@@ -77,28 +79,25 @@ def pair_distances(agent, images, batch=512):
     return d.reshape(n, n), feats
 
 
-def shortlist(rule, j, k, feats, rng):
-    """Indices (< j) of the k nodes rule picks for query node j."""
+def shortlist(rule, j, k, descs, rng):
+    """Indices (< j) of the k nodes rule picks for query node j; descs: "pixels" and
+    "features" descriptors [n, D] of every node."""
     if rule == "recent":
         return np.arange(max(0, j - k), j)
     if rule == "random":
         return rng.choice(j, size=k, replace=False)
-    unit = feats / np.maximum(np.linalg.norm(feats, axis=1, keepdims=True), 1e-12)
+    desc = descs["features" if rule == "features" else "pixels"]
+    unit = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
     by_sim = np.argsort(-(unit[:j] @ unit[j]), kind="stable")
-    if rule == "features":
+    if rule in ("features", "pixels"):
         return by_sim[:k]
-    if rule == "mixed":
-        picked = list(by_sim[: k // 2])
-        for i in range(j - 1, -1, -1):
-            if len(picked) == k:
-                break
-            if i not in picked:
-                picked.append(i)
-        return np.asarray(picked)
+    if rule == "mixed":  # as shortlist.pick: the recent ones first, then by similarity
+        recent = list(range(max(0, j - k // 2), j))
+        return np.asarray(recent + [i for i in by_sim if i not in recent][: k - len(recent)])
     raise ValueError(rule)
 
 
-def replay(d, feats, poses, ks, edge_threshold, near_m, seed=0):
+def replay(d, descs, poses, ks, edge_threshold, near_m, seed=0):
     """Per rule and K: rows (agree, excess, edges kept, edges, near edges kept, near edges,
     metres to the chosen node) over the cycles j > K; rules "full" and "nearest" give the
     full association's and the truly nearest node's metres (the other columns: nan)."""
@@ -116,7 +115,7 @@ def replay(d, feats, poses, ks, edge_threshold, near_m, seed=0):
             if j <= k:
                 continue
             for r in RULES:
-                s = shortlist(r, j, k, feats, rng)
+                s = shortlist(r, j, k, descs, rng)
                 choice = int(s[np.argmin(to_nodes[s])])
                 out[r, k].append((choice == full, float(to_nodes[choice] - to_nodes[full]),
                                   int(edges[s].sum()), int(edges.sum()), int(near[s].sum()),
@@ -137,6 +136,7 @@ def main(argv=None):
     ap.add_argument("--plot", help="PNG: agreement and edges kept against K, per rule")
     args = ap.parse_args(argv)
     from recon_jax import graph as G
+    from recon_jax import shortlist as SL
     from recon_jax.commands.explore import load_agent
     from recon_jax.explore_config import ExploreConfig
 
@@ -151,9 +151,11 @@ def main(argv=None):
         n = int(valid.sum())
         if valid.ndim != 1 or not valid[:n].all():
             raise SystemExit(f"{path}: expected one graph whose nodes fill a prefix of its slots")
-        d, feats = pair_distances(agent, np.asarray(g.node_obs)[:n])
+        images = np.asarray(g.node_obs)[:n]
+        d, feats = pair_distances(agent, images)
+        descs = {"features": feats, "pixels": np.asarray(SL.thumbnail(images))}
         poses = np.asarray(g.node_pose)[:n]
-        for key, rows in replay(d, feats, poses, ks, thr, args.near_m).items():
+        for key, rows in replay(d, descs, poses, ks, thr, args.near_m).items():
             total[key] += rows
         sizes.append(n)
         print(f"{path}: {n} nodes", flush=True)

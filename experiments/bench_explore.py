@@ -140,6 +140,7 @@ def measure(n, size, args, fusion="early"):
         reuse_association=not args.no_reuse_association,
         association_shortlist=args.association_shortlist,
         association_recent=args.association_recent,
+        association_descriptor=args.association_descriptor,
         **({} if args.association_max_pixels is None
            else {"association_max_pixels": args.association_max_pixels}),
     )  # fmt: skip
@@ -162,6 +163,7 @@ def measure(n, size, args, fusion="early"):
            "reuse_association": cfg.reuse_association,
            "association_shortlist": cfg.association_shortlist,
            "association_recent": cfg.association_recent,
+           "association_descriptor": cfg.association_descriptor,
            "encoder_fusion": mcfg.encoder_fusion, "horizon": cfg.horizon,
            "compile_cycle_s": t_first_cycle,
            "association_chunk_used": am.effective_chunk(
@@ -282,6 +284,10 @@ def main() -> int:
     ap.add_argument(
         "--association-recent", type=int, default=0,
         help="of which the nodes added last (ExploreConfig.association_recent)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--association-descriptor", default="pixels", choices=("pixels", "decoder"),
+        help="what the shortlist compares (ExploreConfig.association_descriptor)",
     )  # fmt: skip
     ap.add_argument("--assoc-only", action="store_true", help="time the association only")
     ap.add_argument(

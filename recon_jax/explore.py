@@ -118,8 +118,9 @@ def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState
             raise ValueError("ExploreConfig.association_shortlist is for early fusion only")
         g = s.graph
         nu = SL.node_unit_features(
-            m, g.node_obs, g.valid, cfg.association_chunk, cfg.association_max_pixels
-        )
+            m, g.node_obs, g.valid, cfg.association_chunk, cfg.association_max_pixels,
+            cfg.association_descriptor,
+        )  # fmt: skip
         return s.replace(node_unit=nu)
     if not am.is_late_fusion(m):
         return s
@@ -182,8 +183,9 @@ def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directio
     )  # fmt: skip
     if node_unit is None:
         return run(graph.node_obs, graph.valid)
+    desc = SL.descriptor(cfg.association_descriptor, obs, feats)
     idx, ok = SL.pick(
-        node_unit, graph.valid, graph.num_nodes, feats, cfg.association_shortlist,
+        node_unit, graph.valid, graph.num_nodes, desc, cfg.association_shortlist,
         cfg.association_recent,
     )  # fmt: skip
     return SL.pairs_on(run, graph.node_obs, idx, ok)
@@ -403,7 +405,8 @@ def cycle(env, cfg: ExploreConfig, agent: am.AgentModel, p: ExploreParams, s: Ex
     if cached:  # the new node's features, where it was added
         node_feats = am.set_node_features(node_feats, new, enc_h, feats_h, drove)
     if node_unit is not None:
-        node_unit = SL.set_slot(node_unit, new, feats_h, drove)
+        desc_h = SL.descriptor(cfg.association_descriptor, obs_h, feats_h)
+        node_unit = SL.set_slot(node_unit, new, desc_h, drove)
     buffer = _store(s.buffer, frames, actions, seg_len, moved & (seg_len > 0))
     # The next cycle's o_t -> nodes: this pass, and for the slot just filled with o_H, (o_H, o_H).
     d_next, fresh = s.d_to_nodes, s.d_fresh

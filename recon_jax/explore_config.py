@@ -78,14 +78,18 @@ class ExploreConfig:
     # features already make association cheap.
     reuse_association: bool = True
     # Not in the paper: association and ExpandGraph score a frame against this many nodes only:
-    # the association_recent nodes added last, then those whose decoder features are nearest
-    # the frame's (cosine; recon_jax/shortlist.py), instead of every node. The cycle's cost
-    # then stops growing with the graph (2 x K encoder pairs instead of 2 x nodes); a graph of
-    # at most K nodes is scored in full. Past K the association can differ and edges to nodes
-    # outside the shortlist are not made: measured by experiments/association_shortlist.py
-    # (docs/BENCHMARKS.md). 0 = every node (the paper). Early fusion only.
+    # the association_recent nodes added last, then those whose descriptors (association_
+    # descriptor: "pixels", 8 x 6 thumbnails, or "decoder", the decoder's MobileNet features)
+    # are nearest the frame's (cosine; recon_jax/shortlist.py), instead of every node. The
+    # cycle's cost then stops growing with the graph (2 x K encoder pairs instead of 2 x
+    # nodes); a graph of at most K nodes is scored in full. Past K the association can differ
+    # and edges to nodes outside the shortlist are not made: measured by
+    # experiments/association_shortlist.py (docs/BENCHMARKS.md "Association shortlist"; with
+    # pixels and K = 32 the same node as every-node association in 86% of the cycles on the
+    # shipped model). 0 = every node (the paper). Early fusion only.
     association_shortlist: int = 0
     association_recent: int = 0
+    association_descriptor: str = "pixels"
     # After a look-around (look_trigger_steps), none for this many simulated seconds.
     look_cooldown_s: float = 10.0
     # Not in the paper: while the subgoal is an image (the goal in exploration's goal mode, a
@@ -166,6 +170,7 @@ class ExploreConfig:
             "subgoal_strategy": ("recon", "random_actions"),
             "frontier": ("least_explored", "random_neighbor"),
             "nav_edges": ("all", "driven"),
+            "association_descriptor": ("pixels", "decoder"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

@@ -479,7 +479,9 @@ def _replay_by_hand():
     d[2, 3] = 15.0  # node 2 -> node 3: an in-edge of node 3
     feats = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 0.1], [0.1, 1.0]])
     poses = np.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0], [2.0, 0, 0]])
-    return association_shortlist.replay(d, feats, poses, [1], 20.0, 3.0)
+    pixels = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 1.0], [1.0, 0.0]])  # 2 ~ 1 and 3 ~ 0
+    descs = {"features": feats, "pixels": pixels}
+    return association_shortlist.replay(d, descs, poses, [1], 20.0, 3.0)
 
 
 def test_association_shortlist_replay_by_hand():
@@ -491,10 +493,11 @@ def test_association_shortlist_replay_by_hand():
     assert out["recent", 1] == [(False, 29.0, 0, 1, 0, 0, 4.0), (False, 8.0, 1, 2, 0, 1, 3.0)]
     # features: the most similar node is 0 for node 2 and 1 for node 3: the full choices.
     assert out["features", 1] == [(True, 0.0, 1, 1, 0, 0, 5.0), (True, 0.0, 1, 2, 1, 1, 1.0)]
+    # pixels: node 2 is nearest node 1 (d 30, 4 m), node 3 nearest node 0 (d 25: excess 23, 2 m)
+    assert out["pixels", 1] == [(False, 29.0, 0, 1, 0, 0, 4.0), (False, 23.0, 0, 2, 0, 1, 2.0)]
     assert [r[-1] for r in out["full", 1]] == [5.0, 1.0]
     assert [r[-1] for r in out["nearest", 1]] == [4.0, 1.0]
-    mixed = out["mixed", 1]  # K // 2 = 0 by features, then the most recent: as "recent"
-    assert mixed == out["recent", 1]
+    assert out["mixed", 1] == out["pixels", 1]  # K // 2 = 0 recent, then by pixels
 
 
 def test_association_shortlist_runs_on_a_saved_graph(ckpt, tmp_path):

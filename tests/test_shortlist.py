@@ -34,7 +34,8 @@ def test_pick_takes_the_recent_nodes_then_the_most_similar():
     valid = np.arange(m)[None, :] < num[:, None]
     query = rng.normal(size=(n, f)).astype(np.float32)
     unit_nodes = SL.unit(jnp.asarray(feats_nodes))
-    idx, ok = SL.pick(unit_nodes, jnp.asarray(valid), jnp.asarray(num), jnp.asarray(query), 4, 1)
+    desc = SL.unit(jnp.asarray(query))
+    idx, ok = SL.pick(unit_nodes, jnp.asarray(valid), jnp.asarray(num), desc, 4, 1)
     idx, ok = np.asarray(idx), np.asarray(ok)
     for w in range(n):
         # by hand: the last node added, then the highest cosine among the other valid nodes
@@ -91,19 +92,46 @@ def model_graph():
     return agent, g, obs
 
 
-def test_shortlisted_pairs_are_the_full_pairs_on_the_picked_nodes(model_graph):
+def test_thumbnail_by_hand():
+    # 48 x 64: 8 x 8 blocks. Block (row 1, column 2) of the red channel is 80, the rest 0: the
+    # thumbnail holds 80 there and 0 elsewhere, less the mean 80 / 144.
+    frame = np.zeros((48, 64, 3), np.uint8)
+    frame[8:16, 16:24, 0] = 80
+    t = np.asarray(SL.thumbnail(jnp.asarray(frame))).reshape(6, 8, 3)
+    want = np.zeros((6, 8, 3))
+    want[1, 2, 0] = 80.0
+    np.testing.assert_allclose(t, want - 80.0 / 144, atol=1e-4)
+    # brighter everywhere: the same thumbnail; a size 6 x 8 does not divide: resized, same shape
+    np.testing.assert_allclose(SL.thumbnail(jnp.asarray(frame + 20)), t.reshape(-1), atol=1e-4)
+    odd = SL.thumbnail(jnp.zeros((2, 50, 70, 3), jnp.uint8))
+    assert odd.shape == (2, 144) and np.allclose(odd, 0.0)
+    with pytest.raises(ValueError, match="descriptor"):
+        SL.descriptor("edges", jnp.zeros((1, 48, 64, 3), jnp.uint8), None)
+
+
+@pytest.mark.parametrize("kind", SL.DESCRIPTORS)
+def test_shortlisted_pairs_are_the_full_pairs_on_the_picked_nodes(model_graph, kind):
     agent, g, obs = model_graph
-    cfg = dataclasses.replace(CFG, association_shortlist=4, association_recent=1)
+    cfg = dataclasses.replace(
+        CFG, association_shortlist=4, association_recent=1, association_descriptor=kind
+    )
 
     @jax.jit
     def both(a):
         m = a.acting()
         feats = m.obs_features(obs)
-        nu = SL.node_unit_features(m, g.node_obs, g.valid)
+        nu = SL.node_unit_features(m, g.node_obs, g.valid, kind=kind)
         full = E.graph_pairs(cfg, m, obs, feats, g, ("to", "from"))
         short = E.graph_pairs(cfg, m, obs, feats, g, ("to", "from"), nu)
-        picked = SL.pick(nu, g.valid, g.num_nodes, feats, 4, 1)
-        return full, short, picked, nu, SL.unit(jax.vmap(m.obs_features)(g.node_obs))
+        picked = SL.pick(nu, g.valid, g.num_nodes, SL.descriptor(kind, obs, feats), 4, 1)
+        node_feats = jax.vmap(m.obs_features)(g.node_obs)
+        return (
+            full,
+            short,
+            picked,
+            nu,
+            jax.vmap(lambda o, f: SL.descriptor(kind, o, f))(g.node_obs, node_feats),
+        )
 
     full, short, (idx, ok), nu, want_unit = jax.device_get(both(agent))
     valid = np.asarray(g.valid)
@@ -145,7 +173,7 @@ def test_exploration_within_the_shortlist_is_the_full_exploration():
     for a, b in zip(full.trajectories, short.trajectories, strict=True):
         np.testing.assert_allclose(b, a, atol=1e-5)
     v = np.asarray(gs.valid)
-    want = SL.unit(jax.vmap(OracleModel(MCFG).obs_features)(gs.node_obs))
+    want = SL.unit(SL.thumbnail(gs.node_obs))  # the default descriptor, "pixels"
     np.testing.assert_allclose(np.asarray(short.state.node_unit)[v], np.asarray(want)[v], atol=1e-6)
 
 

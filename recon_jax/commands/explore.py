@@ -102,8 +102,12 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--association-shortlist", type=int, default=None, metavar="K",
         help="score each frame against K graph nodes only: the --association-recent added "
-        "last, then the nearest by decoder features (default: every node, the paper; "
+        "last, then the nearest by --association-descriptor (default: every node, the paper; "
         "ExploreConfig.association_shortlist, docs/BENCHMARKS.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--association-descriptor", choices=("pixels", "decoder"), default=None,
+        help="what the shortlist compares: 8 x 6 thumbnails (default) or the decoder's features",
     )  # fmt: skip
     p.add_argument(
         "--association-recent", type=int, default=None, metavar="R",
@@ -299,6 +303,7 @@ def run(args: argparse.Namespace) -> int:
             "association_dtype": args.association_dtype,
             "association_shortlist": short,
             "association_recent": recent,
+            "association_descriptor": args.association_descriptor,
             **finetune,
         }.items()  # fmt: skip
         if v is not None
