@@ -83,9 +83,12 @@
 #             cuDNN GEMM fusions (level 2), the block-level fusion rewriter, cuDNN level 3; then batch
 #             2,048 alone with command buffers only (run 21's 2,048 ran after 512 and 1,024)
 # shortlist64 the exploration cycle at 4,096 worlds and 64x48 (M = 64) at the first fill, half
-#             and every slot, association against every node (the paper) and against a
-#             shortlist of the 8 nodes added last (--association-shortlist 8 --association-recent 8)
-# shortlist160  the same at 1,024 worlds and 160x120, association in bfloat16 (run 14's form)
+#             and every slot, association against a shortlist of the 8 nodes added last
+#             (--association-shortlist 8 --association-recent 8), of the 32 pixel-nearest
+#             (--association-shortlist 32, descriptor pixels: the paper's choice in 86% of the
+#             cycles on the shipped model) and against every node (the paper)
+# shortlist160  the same at 1,024 worlds and 160x120, association in bfloat16 (run 14's form);
+#             each configuration's compile ran past 150 s there (run 22): give it LIMIT=300
 set -u
 OUT=${OUT:-bench_out}
 mkdir -p "$OUT"
@@ -180,14 +183,17 @@ for section in "$@"; do
     stemdgrad) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
         run stemdgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --steps 60 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad512.json"
         run stemdgrad python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 100 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad128.json" ;;
-    shortlist64) for k in 8 0; do
+    shortlist64) for kr in 8:8 32:0 0:0; do
+          k=${kr%%:*} r=${kr#*:}
           run shortlist64 python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only \
-            --repeats 2 --fills early,half,full --association-shortlist $k --association-recent $k --out "$OUT/shortlist64_k$k.json"
+            --repeats 2 --fills early,half,full --association-shortlist $k --association-recent $r \
+            --out "$OUT/shortlist64_k${k}r$r.json"
         done ;;
-    shortlist160) for k in 8 0; do
+    shortlist160) for kr in 8:8 32:0 0:0; do
+          k=${kr%%:*} r=${kr#*:}
           run shortlist160 python -u experiments/bench_explore.py --worlds 1024 --image-size 160x120 --cycle-only \
             --repeats 2 --fills early,half,full --association-dtype bfloat16 --association-shortlist $k \
-            --association-recent $k --out "$OUT/shortlist160_k$k.json"
+            --association-recent $r --out "$OUT/shortlist160_k${k}r$r.json"
         done ;;
     xlafusion)
         for variant in base:"" tritongemm:"--xla_gpu_triton_gemm_any=true" \
