@@ -14,6 +14,11 @@ A jitted `nav_cycle` advances all N worlds by one horizon H:
   limit ends failures.
 - With ExploreConfig.final_spin, reaching the end of the plan first turns the robot in place
   once (the stop test still runs at every step): the goal photo fixes a heading too.
+- With ExploreConfig.association_shortlist, AssociateToVertex(o_t) scores the K nodes nearest
+  o_t by association_descriptor (recon_jax/shortlist.py; their descriptors computed once, the
+  graph does not change) instead of every node; association_recent does not apply (the nodes
+  added last are where exploration ended, not where the robot is). The goal's vertex is
+  always chosen over every node.
 `run_episodes` chains exploration and navigation and scores both against the true maps.
 """
 
@@ -32,6 +37,7 @@ from recon_jax import explore as E
 from recon_jax import explore_run as ER
 from recon_jax import graph as G
 from recon_jax import metrics
+from recon_jax import shortlist as SL
 from recon_jax.sim import robot as R
 
 
@@ -46,7 +52,8 @@ class NavState:
     path_cut: bool [N] the plan had more than P nodes and path holds its first P (the robot
     replans when it reaches the last of them; never a silent cut);
     done: bool [N]; steps: int32 [N]; backup, hit: the back-up manoeuvre, carried across
-    cycles; other fields as in explore.ExploreState."""
+    cycles; node_unit: float32 [N, M, D] the nodes' shortlist descriptors, or None (every node
+    is scored); other fields as in explore.ExploreState."""
 
     env: Any
     obs: jax.Array
@@ -67,6 +74,7 @@ class NavState:
     key: jax.Array
     backup: R.BackupState
     hit: jax.Array
+    node_unit: jax.Array | None = None
 
 
 def _target(s_path, path_len, pos, cut):
@@ -97,6 +105,12 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
     ((_, _, d),) = E.graph_pairs(cfg, m, goal, None, graph, ("from",))
     v_goal, _ = jax.vmap(G.associate)(d, graph)
     n = obs.shape[0]
+    node_unit = None
+    if E.shortlisting(cfg):
+        node_unit = SL.node_unit_features(
+            m, graph.node_obs, graph.valid, cfg.association_chunk, cfg.association_max_pixels,
+            cfg.association_descriptor,
+        )  # fmt: skip
     zeros = jnp.zeros((n,), jnp.int32)
     return NavState(
         env=env_state,
@@ -118,6 +132,7 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
         done=jnp.zeros((n,), bool),
         steps=zeros,
         key=key,
+        node_unit=node_unit,
     )
 
 
@@ -127,7 +142,8 @@ def nav_cycle(env, cfg: E.ExploreConfig, agent, p: E.ExploreParams, s: NavState)
     g = s.graph
     key, k_run = jax.random.split(s.key)
     feats = m.obs_features(s.obs)
-    ((_, _, d_nodes),) = E.graph_pairs(cfg, m, s.obs, feats, g, ("to",))
+    nav_cfg = dataclasses.replace(cfg, association_recent=0)  # no "recent" nodes here
+    ((_, _, d_nodes),) = E.graph_pairs(nav_cfg, m, s.obs, feats, g, ("to",), s.node_unit)
     v, _ = jax.vmap(G.associate)(d_nodes, g)
     idx = jnp.arange(cfg.path_max_len)[None]
     on_path = (s.path == v[:, None]) & (idx >= s.pos[:, None]) & (idx < s.path_len[:, None])

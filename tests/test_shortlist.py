@@ -209,3 +209,31 @@ def test_a_late_fusion_model_refuses_the_shortlist():
     with pytest.raises(ValueError, match="early fusion only"):
         ER.run_exploration(env, agent, cfg, jax.random.key(0), np.zeros((1, 3), np.float32),
                            np.array([[3.0, 0.0, 0.0]], np.float32))  # fmt: skip
+
+
+def test_navigation_within_the_shortlist_is_the_full_navigation():
+    """Alg. 2 on the explored graph (7 nodes): a shortlist of 7 scores every node, so the
+    navigation is the full one; its descriptors are the nodes' thumbnails."""
+    from recon_jax import navigate as N
+
+    env = ToyEnv(2)
+    agent = am.split_model(OracleModel(MCFG))
+    starts = np.array([[0.0, 0.0, 0.0], [-2.0, 1.0, 1.0]], np.float32)
+    goals = np.array([[4.0, 4.0, 0.0], [2.0, -3.0, 0.0]], np.float32)
+    occ = env.occupancy()
+    runs = []
+    for k in (0, 7):
+        cfg = dataclasses.replace(CFG, eps=1.0, association_shortlist=k, association_recent=k)
+        runs.append(N.run_episodes(env, agent, cfg, jax.random.key(5), starts, goals, [occ] * 2))
+    (r_full, _, nav_full), (r_short, _, nav_short) = runs
+    assert nav_full.state.node_unit is None and nav_short.state.node_unit is not None
+    for a, b in zip(nav_full.trajectories, nav_short.trajectories, strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-5)
+    np.testing.assert_array_equal(nav_short.replans, nav_full.replans)
+    assert [r["success"] for r in r_short] == [r["success"] for r in r_full]
+    g = nav_short.state.graph
+    v = np.asarray(g.valid)
+    want = SL.unit(SL.thumbnail(g.node_obs))
+    np.testing.assert_allclose(
+        np.asarray(nav_short.state.node_unit)[v], np.asarray(want)[v], atol=1e-6
+    )
