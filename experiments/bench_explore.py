@@ -180,7 +180,9 @@ def measure(n, size, args, fusion="early"):
         st, res["cycle"] = _timed_chain(cycle, agent, p, s, repeats=r)
         # Association, the part that grows with the map, at a mid-run size instead of the 2
         # nodes of the first cycle, and at a full graph (its inserts overflow, which costs
-        # nothing measurable: the encoder passes are the same).
+        # nothing measurable: the encoder passes are the same). A shortlist's descriptors of
+        # the slots marked valid here are not recomputed, so which K slots it scores is
+        # arbitrary; its cost (K pairs a direction) is not.
         valid = jnp.broadcast_to(half_fill, (n, m_slots))
         st, res["cycle_half"] = _timed_chain(
             cycle, agent, p, st.replace(graph=st.graph.replace(valid=valid)), repeats=r

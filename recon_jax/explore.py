@@ -72,9 +72,10 @@ class ExploreState:
     in every world (ExploreConfig.reuse_association; init_state and mark_stale clear it);
     backup: sim.robot.BackupState of the back-up manoeuvre and hit: bool [N] (a collision or
     stuck at the last step driven), carried so that a manoeuvre begun near a cycle's end runs
-    on into the next cycle (None: each cycle starts without one); node_unit: float32 [N, M, F]
-    unit decoder features of the nodes, from which association picks its shortlist
-    (ExploreConfig.association_shortlist; with_node_features), or None: every node.
+    on into the next cycle (None: each cycle starts without one); node_unit: float32 [N, M, D]
+    the nodes' unit descriptors (ExploreConfig.association_descriptor: pixel thumbnails or
+    decoder features), from which association picks its shortlist
+    (ExploreConfig.association_shortlist; node_cache), or None: every node.
     """
 
     env: Any
@@ -107,28 +108,43 @@ def mark_stale(s: ExploreState) -> ExploreState:
     return s.replace(d_fresh=jnp.zeros_like(s.d_fresh))
 
 
-def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState) -> ExploreState:
-    """s with node_feats computed for every valid node by agent's current weights, when its
-    model is late-fusion (am.is_late_fusion), or node_unit when association shortlists
-    (shortlisting); s unchanged otherwise. Call after init_state and after each fine-tuning
-    round (features are only valid for the weights that made them)."""
+def node_cache(cfg: ExploreConfig, agent: am.AgentModel, node_obs, valid):
+    """(node_feats, node_unit) of graph nodes node_obs [N, M, ...] (valid [N, M]) for
+    ExploreState: am.NodeFeatures by agent's current weights for a late-fusion model
+    (am.is_late_fusion), the shortlist's unit descriptors when association shortlists
+    (shortlisting), None for the other. Only these arrays: a jitted caller copies no state."""
     m = agent.acting()
     if shortlisting(cfg):
         if am.is_late_fusion(m):
             raise ValueError("ExploreConfig.association_shortlist is for early fusion only")
-        g = s.graph
         nu = SL.node_unit_features(
-            m, g.node_obs, g.valid, cfg.association_chunk, cfg.association_max_pixels,
+            m, node_obs, valid, cfg.association_chunk, cfg.association_max_pixels,
             cfg.association_descriptor,
         )  # fmt: skip
-        return s.replace(node_unit=nu)
+        return None, nu
     if not am.is_late_fusion(m):
-        return s
+        return None, None
     m = am.with_compute_dtype(m, cfg.association_dtype)
-    nf = am.node_features(
-        m, s.graph.node_obs, s.graph.valid, cfg.association_chunk, cfg.association_max_pixels
-    )
-    return s.replace(node_feats=nf)
+    nf = am.node_features(m, node_obs, valid, cfg.association_chunk, cfg.association_max_pixels)
+    return nf, None
+
+
+def cache_follows_weights(cfg: ExploreConfig, agent: am.AgentModel) -> bool:
+    """Whether node_cache changes when the weights do (after a fine-tuning round): late-fusion
+    node features and decoder descriptors do; pixel thumbnails and no cache do not."""
+    if am.is_late_fusion(agent.acting()):
+        return True
+    return shortlisting(cfg) and cfg.association_descriptor == "decoder"
+
+
+def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState) -> ExploreState:
+    """s with node_feats / node_unit of node_cache for its graph (unchanged where both are
+    None). Call after init_state and after each fine-tuning round (features are only valid
+    for the weights that made them)."""
+    nf, nu = node_cache(cfg, agent, s.graph.node_obs, s.graph.valid)
+    if nf is None and nu is None:
+        return s
+    return s.replace(node_feats=nf) if nf is not None else s.replace(node_unit=nu)
 
 
 def node_scorer(cfg: ExploreConfig, m, s: ExploreState):
@@ -152,7 +168,9 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
     """Graph with the start observation as node 0, empty buffer."""
     n, h, w, _ = obs.shape
     g = jax.vmap(lambda _: G.init_graph(cfg.capacity, (h, w, 3)))(jnp.arange(n))
-    far = jnp.full((n, cfg.capacity), jnp.inf)
+    # float32, not weak-typed: d_to_nodes is carried, and the cycle returns it as float32;
+    # a weak type here made the second cycle miss the jit cache and compile again
+    far = jnp.full((n, cfg.capacity), jnp.inf, jnp.float32)
     g, _ = jax.vmap(G.add_node, in_axes=(0, 0, 0, 0, 0, None))(g, obs, pose, far, far, 0.0)
     hz, s = cfg.horizon, cfg.buffer_segments
     buf = SegmentBuffer(
@@ -173,8 +191,9 @@ def init_state(cfg: ExploreConfig, env_state, obs, goal, pose, key) -> ExploreSt
 def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directions, node_unit=None):
     """am.node_pairs_chunked between obs [N, ...] and every used slot of graph [N, ...], in the
     configured chunks (association_chunk, capped by association_max_pixels), computed in
-    association_dtype. With node_unit (the nodes' unit decoder features, [N, M, F]) only the
-    shortlist of association_shortlist slots nearest obs's features feats is scored
+    association_dtype. With node_unit (the nodes' unit descriptors, [N, M, D]) only the shortlist
+    of association_shortlist slots nearest obs's descriptor (from obs, or its decoder
+    features feats) is scored
     (recon_jax/shortlist.py); the other slots read d bar = +inf."""
     m = am.with_compute_dtype(m, cfg.association_dtype)  # m itself if already in that dtype
     run = lambda node_obs, valid: am.node_pairs_chunked(
@@ -185,9 +204,8 @@ def graph_pairs(cfg: ExploreConfig, m, obs, feats, graph: G.GraphState, directio
         return run(graph.node_obs, graph.valid)
     desc = SL.descriptor(cfg.association_descriptor, obs, feats)
     idx, ok = SL.pick(
-        node_unit, graph.valid, graph.num_nodes, desc, cfg.association_shortlist,
-        cfg.association_recent,
-    )  # fmt: skip
+        node_unit, graph.valid, desc, cfg.association_shortlist, cfg.association_recent
+    )
     return SL.pairs_on(run, graph.node_obs, idx, ok)
 
 

@@ -74,7 +74,10 @@ class ExploreConfig:
     # (association, both directions at o_H, and o_t's again). The frontier's latent then comes
     # from one pair, o_t -> the chosen neighbour. Recomputed in full when the cache is stale
     # (after fine-tuning; explore.mark_stale). Same results up to float rounding of other batch
-    # sizes (tests/test_explore.py). Early fusion only; a late-fusion model's cached node
+    # sizes (tests/test_explore.py). With association_shortlist the carried distances cover
+    # o_H's shortlist of the last graph plus the new node, a superset of o_t's own shortlist, so
+    # o_t may associate with a node it would not have shortlisted (never a farther-predicted
+    # one than a recomputation finds). Early fusion only; a late-fusion model's cached node
     # features already make association cheap.
     reuse_association: bool = True
     # Not in the paper: association and ExpandGraph score a frame against this many nodes only:

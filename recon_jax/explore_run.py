@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -20,11 +21,12 @@ from recon_jax import agent_model as am
 from recon_jax.errors import UserError
 from recon_jax.explore import (
     ExploreState,
+    cache_follows_weights,
     cycle,
     init_state,
     mark_stale,
+    node_cache,
     shortlisting,
-    with_node_features,
 )
 from recon_jax.explore_config import ExploreConfig, ExploreParams
 
@@ -130,14 +132,22 @@ def run_exploration(
     env_state, obs, goal = start_episode(env, k_reset, start_poses, goal_poses)
     check_resolution(obs, agent)
     s = init_state(cfg, env_state, obs, goal, start_poses, k_run)
-    # node features (late fusion; association's shortlist) follow the weights: refreshed after
-    # every fine-tuning round
-    cached = am.is_late_fusion(agent.acting()) or shortlisting(cfg)
-    refresh = jax.jit(lambda a, s: with_node_features(cfg, a, s)) if cached else (lambda a, s: s)
+    # The node cache (late-fusion node features; the shortlist's descriptors): computed alone,
+    # not as a jitted state -> state, which would copy the whole graph and buffer at each call;
+    # recomputed after a fine-tuning round only where it depends on the weights.
+    cache_fn = env_jit(env, ("node_cache", cfg), lambda: jax.jit(partial(node_cache, cfg)))
+
+    def refresh(a, s):
+        nf, nu = cache_fn(a, s.graph.node_obs, s.graph.valid)
+        return s.replace(node_feats=nf, node_unit=nu)
+
+    if am.is_late_fusion(agent.acting()) or shortlisting(cfg):
+        s = refresh(agent, s)
+    refresh_after_finetune = cache_follows_weights(cfg, agent)
     # The cycle donates its state: XLA writes the new graph, buffer and sim state over the
     # old instead of holding both (13.6 MB a world at 160x120, BENCHMARKS.md run 9). A copy
     # first, so no array the caller holds (start_poses, the env's fields) is donated with it.
-    s = jax.tree.map(jnp.copy, refresh(agent, s))
+    s = jax.tree.map(jnp.copy, s)
     step_fn = env_jit(env, ("cycle", cfg), lambda: donating_cycle(env, cfg))
     if cfg.finetune:
         optimizer = optax.adam(cfg.learning_rate)
@@ -176,7 +186,7 @@ def run_exploration(
                 agent, opt_state, loss = ft(agent, opt_state, s.buffer, k, jnp.float32(cfg.beta))
                 losses.append(float(loss))
             # The nodes' features, and o_t's carried distances, under the fine-tuned weights.
-            s = mark_stale(refresh(agent, s))
+            s = mark_stale(refresh(agent, s) if refresh_after_finetune else s)
     return ExploreRun(
         state=s,
         agent=agent,

@@ -107,6 +107,8 @@ def init_nav(cfg: E.ExploreConfig, agent, graph, env_state, obs, goal, pose, key
     n = obs.shape[0]
     node_unit = None
     if E.shortlisting(cfg):
+        if am.is_late_fusion(m):
+            raise ValueError("ExploreConfig.association_shortlist is for early fusion only")
         node_unit = SL.node_unit_features(
             m, graph.node_obs, graph.valid, cfg.association_chunk, cfg.association_max_pixels,
             cfg.association_descriptor,

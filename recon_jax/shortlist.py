@@ -93,15 +93,18 @@ def set_slot(node_unit, slot, desc, write):
     return node_unit.at[rows, idx].set(new)
 
 
-def pick(node_unit, valid, num_nodes, desc, k: int, recent: int = 0):
+def pick(node_unit, valid, desc, k: int, recent: int = 0):
     """The shortlist of frames with unit descriptors desc [N, D]: (slots [N, K], ok [N, K]).
 
-    The `recent` slots filled last (graph slots fill in insertion order, graph.add_node, so
-    those are num_nodes - recent .. num_nodes - 1), then the nodes of highest cosine similarity
-    to desc among the others, K in all. ok is False where the graph has fewer than K nodes."""
+    The `recent` valid slots filled last (slots fill in insertion order, graph.add_node, and
+    are never freed), then the nodes of highest cosine similarity to desc among the others, K
+    in all. ok is False where the graph has fewer than K nodes. Recency is the rank among the
+    valid slots, not the slot index, so a graph with empty slots between nodes (one loaded
+    from a file) marks no node recent when recent = 0."""
     n, mm = valid.shape
     slots = jnp.arange(mm)[None, :]
-    is_recent = (slots >= num_nodes[:, None] - recent) & valid
+    rank = jnp.cumsum(valid, axis=1)  # 1 for the first valid slot, ..., the count at the last
+    is_recent = valid & (rank > rank[:, -1:] - recent)
     sim = jnp.einsum("nf,nmf->nm", desc, node_unit)
     # recent nodes first (any score above the cosine's range), then by similarity, absent last
     score = jnp.where(valid, jnp.where(is_recent, 2.0 + slots / mm, sim), -jnp.inf)

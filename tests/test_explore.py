@@ -233,6 +233,9 @@ def test_the_cycle_donates_its_state_but_not_the_callers_arrays(oracle_setup):
     run = ER.run_exploration(env, agent, cfg, jax.random.key(1), starts, np.asarray(starts) + 2)
     assert not starts.is_deleted() and float(jnp.sum(starts)) == 0.0
     cycle = ER.env_jit(env, ("cycle", cfg), None)  # the one run_exploration compiled
+    # compiled once for the whole run: the first state has the types of every later one (a
+    # weak-typed d_to_nodes from init_state once made the second cycle compile again)
+    assert run.cycles >= 2 and cycle._cache_size() == 1
     given = jax.tree.map(jnp.copy, run.state)
     new, _ = cycle(agent, cfg.params(), given)
     assert given.graph.node_obs.is_deleted() and given.buffer.frames.is_deleted()

@@ -17,6 +17,7 @@ from toy_world import OracleModel, ToyEnv, decode_pose
 
 from recon_jax import agent_model as am
 from recon_jax import explore as E
+from recon_jax import explore_run as ER
 from recon_jax import graph as G
 from recon_jax import navigate as N
 from recon_jax.config import ModelConfig
@@ -98,6 +99,8 @@ def test_a_replanned_subgoal_gets_its_own_horizon():
     N.run_navigation(env, agent, graph, cfg, jax.random.key(0), start, goal, log=log)
     assert seen[0] == (0, [0, 1, 2], 0)  # still on the way to node 1 after H steps
     assert seen[1] == (3, [3, 1, 2], 0)  # replanned; node 1 is still the subgoal
+    # both cycles ran one compile: init_nav's state has the types of the cycle's output
+    assert ER.env_jit(env, ("nav_cycle", cfg), None)._cache_size() == 1
 
 
 def test_chunked_association_navigates_the_same():

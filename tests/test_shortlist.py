@@ -35,7 +35,7 @@ def test_pick_takes_the_recent_nodes_then_the_most_similar():
     query = rng.normal(size=(n, f)).astype(np.float32)
     unit_nodes = SL.unit(jnp.asarray(feats_nodes))
     desc = SL.unit(jnp.asarray(query))
-    idx, ok = SL.pick(unit_nodes, jnp.asarray(valid), jnp.asarray(num), desc, 4, 1)
+    idx, ok = SL.pick(unit_nodes, jnp.asarray(valid), desc, 4, 1)
     idx, ok = np.asarray(idx), np.asarray(ok)
     for w in range(n):
         # by hand: the last node added, then the highest cosine among the other valid nodes
@@ -48,6 +48,25 @@ def test_pick_takes_the_recent_nodes_then_the_most_similar():
         assert ok[w].tolist() == [True] * len(want) + [False] * (4 - len(want))
     # a graph of 2 nodes: both picked, the other two entries are marked absent
     assert sorted(idx[2, :2].tolist()) == [0, 1]
+
+
+def test_pick_ranks_recency_among_valid_slots_of_a_graph_with_gaps():
+    # slots 0, 2, 3 hold nodes (a graph loaded from a file may have gaps); the query is node 0
+    valid = jnp.array([[True, False, True, True, False, False]])
+    rng = np.random.default_rng(1)
+    nodes = SL.unit(jnp.asarray(rng.normal(size=(1, 6, 4)).astype(np.float32)))
+    desc = nodes[:, 0]
+    # recent = 0: by similarity alone, node 0 (cosine 1) first, no slot forced ahead
+    idx, ok = SL.pick(nodes, valid, desc, 2, 0)
+    assert int(idx[0, 0]) == 0 and bool(ok[0, 0])
+    # recent = 1: the last valid slot (3) first, then node 0
+    idx, _ = SL.pick(nodes, valid, desc, 2, 1)
+    assert idx[0].tolist() == [3, 0]
+    # recent = 2: slots 3 and 2, newest first; 3 of 3 asked with one gap: no empty slot picked
+    idx, ok = SL.pick(nodes, valid, desc, 2, 2)
+    assert idx[0].tolist() == [3, 2]
+    idx, ok = SL.pick(nodes, valid, desc, 4, 0)
+    assert sorted(idx[0, :3].tolist()) == [0, 2, 3] and ok[0].tolist() == [True] * 3 + [False]
 
 
 def test_pairs_on_scatters_the_shortlist_back_to_its_slots():
@@ -123,7 +142,7 @@ def test_shortlisted_pairs_are_the_full_pairs_on_the_picked_nodes(model_graph, k
         nu = SL.node_unit_features(m, g.node_obs, g.valid, kind=kind)
         full = E.graph_pairs(cfg, m, obs, feats, g, ("to", "from"))
         short = E.graph_pairs(cfg, m, obs, feats, g, ("to", "from"), nu)
-        picked = SL.pick(nu, g.valid, g.num_nodes, SL.descriptor(kind, obs, feats), 4, 1)
+        picked = SL.pick(nu, g.valid, SL.descriptor(kind, obs, feats), 4, 1)
         node_feats = jax.vmap(m.obs_features)(g.node_obs)
         return (
             full,

@@ -103,7 +103,7 @@ def init_ppo(key, in_dim: int, feat_dim: int, pcfg: PPOConfig, residual: bool):
         # InfoBot's residual starts at zero (the pretrained IB policy); PPO+RND's head is small.
         "pi": _mlp_init(k1, [in_dim, h, h, 2], last_scale=0.0 if residual else 0.01),
         "v": _mlp_init(k2, [in_dim, h, h, 1]),
-        "log_std": jnp.full((2,), pcfg.init_log_std),
+        "log_std": jnp.full((2,), pcfg.init_log_std, jnp.float32),
         "rnd": _mlp_init(k3, [feat_dim, h, pcfg.rnd_dim]),
     }
     target = _mlp_init(k4, [feat_dim, h, pcfg.rnd_dim])

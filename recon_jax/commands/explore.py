@@ -178,6 +178,19 @@ def load_agent(checkpoint):
     return am.split_model(model), mcfg
 
 
+def refuse_late_fusion_shortlist(agent, shortlist, checkpoint, where) -> None:
+    """UserError where association would shortlist (`where` asked for it) with a late-fusion
+    model, whose cached node features the shortlist does not use (explore.node_cache)."""
+    from recon_jax import agent_model as am
+    from recon_jax.errors import UserError
+
+    if shortlist and am.is_late_fusion(agent.acting()):
+        raise UserError(
+            f"{where}: the association shortlist is for early-fusion models, and {checkpoint} "
+            "is late fusion (its cached node features already make association cheap)"
+        )
+
+
 def console():
     from rich.console import Console
 
@@ -259,6 +272,9 @@ def run(args: argparse.Namespace) -> int:
     only = None if shard is None else sharded.shard_worlds(*shard, args.worlds)
     spec = world_spec(args, args.worlds)
     agent, mcfg = load_agent(args.checkpoint)
+    refuse_late_fusion_shortlist(
+        agent, args.association_shortlist, args.checkpoint, "--association-shortlist"
+    )
 
     import jax
 

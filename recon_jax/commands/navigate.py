@@ -99,11 +99,13 @@ def load_world_graph(path: Path, image_shape):
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from recon_jax import explore as E
     from recon_jax.commands.explore import (
         check_common,
         console,
         load_agent,
         print_table,
+        refuse_late_fusion_shortlist,
         world_spec,
     )
     from recon_jax.errors import UserError
@@ -143,6 +145,10 @@ def run(args: argparse.Namespace) -> int:
         capacity=graph.capacity,
         finetune=False,
     )
+    refuse_late_fusion_shortlist(
+        agent, E.shortlisting(cfg), args.checkpoint,
+        f"{graph_path}: its exploration used association_shortlist {cfg.association_shortlist}",
+    )  # fmt: skip
     graphs = jax.tree.map(lambda x: x[None], graph)
     log = episodes.progress_log(cfg, 1, con.print)
     results, _ = episodes.run_navigation_only(
