@@ -599,3 +599,49 @@ def test_dilated_input_gradient_equals_the_transposed_grouped_conv(stride, hw, m
     monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", "bad")
     with pytest.raises(ValueError, match="RECON_DEPTHWISE_DGRAD must be"):
         depthwise.dgrad_mode()
+
+
+def test_bfloat16_evaluation_normalises_in_float32():
+    # Eval-mode BatchNorm of a bfloat16 layer: (y - mean) * rstd * scale + bias from the float32
+    # statistics, rounded once to bfloat16 (flax's BatchNorm would cast the statistics and do
+    # every step in bfloat16); in float32 exactly flax's.
+    outs = {}
+    for dtype in (jnp.float32, jnp.bfloat16):
+        layer = mobilenet.ConvBN(8, 16, 1, 1, rngs=nnx.Rngs(0), dtype=dtype)
+        keys = jax.random.split(jax.random.key(1), 4)
+        layer.bn.mean[...] = 3.0 + jax.random.normal(keys[0], (16,))  # far from zero: bf16's
+        layer.bn.var[...] = jnp.exp(jax.random.normal(keys[1], (16,)))  # x - mean cancels
+        layer.bn.scale[...] = 1 + 0.3 * jax.random.normal(keys[2], (16,))
+        layer.bn.bias[...] = 0.5 + 0.3 * jax.random.normal(keys[3], (16,))
+        layer.eval()
+        x = 2.0 + jax.random.normal(jax.random.key(5), (4, 6, 6, 8))
+        y, _ = layer._convolve(x)
+        bn = layer.bn
+        by_hand = (y.astype(jnp.float32) - bn.mean[...]) / jnp.sqrt(bn.var[...] + 1e-5)
+        by_hand = jnp.clip(by_hand * bn.scale[...] + bn.bias[...], 0.0, 6.0)
+        outs[dtype] = (layer(x), jax.nn.relu6(bn(y)), by_hand)
+    ours, flax_bn, _ = outs[jnp.float32]
+    np.testing.assert_array_equal(np.asarray(ours), np.asarray(flax_bn))
+    ours, flax_bn, by_hand = outs[jnp.bfloat16]
+    assert ours.dtype == jnp.bfloat16
+    # one rounding: within half a bfloat16 ulp of the float32 value (2^-9 relative) + slack
+    err = jnp.abs(ours.astype(jnp.float32) - by_hand)
+    assert float(jnp.max(err / (jnp.abs(by_hand) + 1e-3))) < 2.0**-8
+    # flax's all-bfloat16 normalisation is measurably farther off on the same inputs
+    flax_err = jnp.abs(flax_bn.astype(jnp.float32) - by_hand)
+    assert float(jnp.max(flax_err)) > 2 * float(jnp.max(err))
+
+
+def test_pallas_bfloat16_forward_convolves_with_the_rounded_kernel(monkeypatch):
+    # "pallas" must compute the function "mixed" and cuDNN compute in bfloat16: the kernel
+    # rounded to bfloat16, products and sums in float32, y rounded once (the weight gradient
+    # stays float32). With the float32 kernel ~40% of the outputs differed by an ulp.
+    x = jax.random.normal(jax.random.key(7), (2, 8, 8, 16)).astype(jnp.bfloat16)
+    kernel = jax.random.normal(jax.random.key(8), (3, 3, 1, 16)) * 0.3
+    y, _, _ = depthwise.pallas_depthwise_with_sums(x, kernel, 1)
+    rounded = kernel.astype(jnp.bfloat16).astype(jnp.float32)
+    want = depthwise.grouped_conv(x.astype(jnp.float32), rounded, (1, 1)).astype(jnp.bfloat16)
+    differ = np.asarray(y != want)
+    assert y.dtype == jnp.bfloat16 and differ.mean() < 0.02  # float32 sums in another order
+    dk = jax.grad(lambda k: jnp.sum(depthwise.pallas_depthwise_with_sums(x, k, 1)[0]))(kernel)
+    assert dk.dtype == jnp.float32

@@ -207,7 +207,9 @@ def pallas_depthwise_with_sums(x, kernel, stride: int):
     weight gradient by the Pallas kernel. The sums
     carry no gradient (BatchNorm's backward accounts for them). Needs
     pallas_depthwise.blocks(Wo, C)."""
-    return pallas_depthwise.pallas_depthwise_forward(x, kernel, stride)
+    # The kernel rounded to x's dtype, as every other bf16 form convolves (mixed, cuDNN): the
+    # same function in training as in evaluation; its gradient stays float32.
+    return pallas_depthwise.pallas_depthwise_forward(x, kernel.astype(x.dtype), stride)
 
 
 def _pallas_with_sums_fwd(x, kernel, stride):
@@ -221,7 +223,9 @@ def _pallas_with_sums_bwd(stride, residuals, cotangents):
     if stride == 1 and kh % 2 and kw % 2:
         # Stride 1, odd taps: SAME pads both sides alike, so the input gradient is the same
         # depthwise conv of dy with the kernel turned by 180 degrees (its sums unused).
-        dx, _, _ = pallas_depthwise.pallas_depthwise_forward(dy, kernel[::-1, ::-1], 1)
+        dx, _, _ = pallas_depthwise.pallas_depthwise_forward(
+            dy, kernel[::-1, ::-1].astype(x.dtype), 1
+        )
     else:
         dx = _strided_input_grad(x, kernel, dy, (stride, stride))
     dk = pallas_depthwise.pallas_weight_grad(x, dy, (kh, kw), stride)

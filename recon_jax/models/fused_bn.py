@@ -94,7 +94,9 @@ def _stats(x, sums="jnp"):
     return mean, jnp.maximum(0.0, mean_sq - jnp.square(mean))
 
 
-def _normalize_relu6(x, mean, rstd, scale, bias):
+def normalize_relu6(x, mean, rstd, scale, bias):
+    """relu6((x - mean) * rstd * scale + bias) in float32, in x's dtype (the statistics and
+    parameters as given, float32 in the model)."""
     z = (x.astype(jnp.float32) - mean) * (rstd * scale.astype(jnp.float32)) + bias.astype(
         jnp.float32
     )
@@ -104,7 +106,7 @@ def _normalize_relu6(x, mean, rstd, scale, bias):
 def _forward(x, scale, bias, epsilon, sums="jnp"):
     mean, var = _stats(x, sums)
     rstd = jax.lax.rsqrt(var + epsilon)
-    return _normalize_relu6(x, mean, rstd, scale, bias), mean, var, rstd
+    return normalize_relu6(x, mean, rstd, scale, bias), mean, var, rstd
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
@@ -144,7 +146,7 @@ _bn_relu6.defvjp(_bn_relu6_fwd, _bn_relu6_bwd)
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
 def _bn_relu6_given(x, mean, var, scale, bias, epsilon, sums):
-    return _normalize_relu6(x, mean, jax.lax.rsqrt(var + epsilon), scale, bias)
+    return normalize_relu6(x, mean, jax.lax.rsqrt(var + epsilon), scale, bias)
 
 
 def _bn_relu6_given_fwd(x, mean, var, scale, bias, epsilon, sums):

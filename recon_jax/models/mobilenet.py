@@ -37,6 +37,7 @@ from recon_jax.models.fused_bn import (
     batchnorm_mode,
     batchnorm_relu6,
     batchnorm_relu6_from_sums,
+    normalize_relu6,
 )
 
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
@@ -156,7 +157,15 @@ class ConvBN(nnx.Module):
     def __call__(self, x):
         y, sums = self._convolve(x)
         bn = self.bn
-        if bn.use_running_average or batchnorm_mode(y.dtype) == "flax":
+        if bn.use_running_average:
+            # In float32 from the float32 statistics, whatever y's dtype: flax's BatchNorm
+            # casts mean, var, scale and bias to its dtype, so a bfloat16 model normalised
+            # wholly in bfloat16, unlike training (on the shipped model 4.4x the distance error
+            # of bfloat16 association against float32: 0.41 against 0.09 steps on average).
+            # Bit-identical to flax's in float32.
+            rstd = jax.lax.rsqrt(bn.var[...] + bn.epsilon)
+            return normalize_relu6(y, bn.mean[...], rstd, bn.scale[...], bn.bias[...])
+        if batchnorm_mode(y.dtype) == "flax":
             return jax.nn.relu6(bn(y))
         if sums is None:
             out, mean, var = batchnorm_relu6(y, bn.scale[...], bn.bias[...], bn.epsilon)
