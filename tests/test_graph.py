@@ -256,3 +256,87 @@ def test_load_bad_files(tmp_path):
     np.savez(bad, **{**data, "valid": np.zeros_like(data["valid"])})
     with pytest.raises(UserError, match=r"bad\.npz: inconsistent graph: num_nodes 6 != valid"):
         G.load_graph(bad)
+
+
+def _sound_graph():
+    """4 slots, nodes 0..2 valid, slot 3 empty; edges 0 -> 1 (driven), 1 -> 2, 2 -> 0."""
+    g = G.init_graph(4, IMG)
+    far = jnp.full(4, 100.0)
+    for _ in range(3):
+        g, _ = add_node(g, jnp.zeros(IMG, jnp.uint8), jnp.zeros(3), far, far, 5.0)
+    g = set_edge(g, 0, 1, 2.0, True)
+    g = set_edge(g, 1, 2, 3.0)
+    g = set_edge(g, 2, 0, 0.0)  # a zero weight is an edge, not a violation
+    return jax.tree.map(np.asarray, g)
+
+
+def _broken(g, field, index, value):
+    a = np.array(getattr(g, field))
+    a[index] = value
+    return g.replace(**{field: a})
+
+
+@pytest.mark.parametrize(
+    ("field", "index", "value", "problems"),
+    [
+        pytest.param("num_nodes", (), 2, ["num_nodes 2 != valid.sum() 3"], id="num_nodes"),
+        pytest.param("valid", 3, True, ["num_nodes 3 != valid.sum() 4",
+                     "a valid node has count < 1", "non-zero diagonal on a valid node"],
+                     id="slot-marked-valid"),
+        pytest.param("counts", 3, 1, ["non-zero counts on invalid slots"], id="count-empty-slot"),
+        pytest.param("counts", 1, 0, ["a valid node has count < 1"], id="count-zero"),
+        pytest.param("dist", (0, 3), 1.0, ["edges to or from invalid slots"], id="edge-to-empty"),
+        pytest.param("dist", (3, 2), 1.0, ["edges to or from invalid slots"], id="edge-from-empty"),
+        pytest.param("dist", (3, 3), 0.0, ["edges to or from invalid slots"], id="empty-self-loop"),
+        pytest.param("dist", (1, 1), 2.0, ["non-zero diagonal on a valid node"], id="diagonal"),
+        pytest.param("dist", (2, 2), np.inf, ["non-zero diagonal on a valid node"], id="diag-inf"),
+        pytest.param("dist", (1, 2), -1.0, ["negative edge weight"], id="negative"),
+        pytest.param("dist", (0, 1), np.inf, ["a driven edge without a weight"], id="driven-lost"),
+        pytest.param("driven", (1, 0), True, ["a driven edge without a weight"], id="driven-none"),
+        pytest.param("driven", (0, 3), True, ["a driven edge without a weight"],
+                     id="driven-to-empty"),
+        pytest.param("dist", (1, 1), -1.0,
+                     ["non-zero diagonal on a valid node", "negative edge weight"],
+                     id="negative-diagonal"),
+    ],
+)  # fmt: skip
+def test_check_graph_reports_each_broken_invariant(field, index, value, problems):
+    # One invariant of a sound graph broken at a time: check_graph names exactly it (in its
+    # fixed order when one change breaks several).
+    g = _sound_graph()
+    assert G.check_graph(g) == []
+    assert G.check_graph(_broken(g, field, index, value)) == problems
+
+
+def test_a_distance_at_the_edge_threshold_is_no_edge():
+    # edge_weights' rule: an edge iff the (clamped) distance is < edge_threshold, strictly.
+    valid = jnp.array([True, True, True, False])
+    w = np.asarray(G.edge_weights(jnp.array([5.0, 4.999, -2.0, 1.0]), valid, 5.0))
+    assert np.isinf(w[0]) and np.isclose(w[1], 4.999) and w[2] == 0.0 and np.isinf(w[3])
+    # Through ExpandGraph: predicted exactly 5 both ways at threshold 5 -> no edge either way.
+    g = G.init_graph(4, IMG)
+    five = jnp.full(4, 5.0)
+    g, _ = add_node(g, jnp.zeros(IMG, jnp.uint8), jnp.zeros(3), five, five, 5.0)
+    g, i = add_node(g, jnp.zeros(IMG, jnp.uint8), jnp.zeros(3), five, five, 5.0)
+    d = np.asarray(g.dist)
+    assert int(i) == 1 and np.isinf(d[0, 1]) and np.isinf(d[1, 0])
+    # The paper's rule (edge_threshold = inf) keeps every finite prediction.
+    assert float(G.edge_weights(jnp.array([1e6]), jnp.array([True]), jnp.inf)[0]) == 1e6
+
+
+def test_least_explored_neighbor_boundary_and_ties():
+    g = G.init_graph(5, IMG)
+    big = jnp.full(5, 100.0)
+    for _ in range(5):
+        g, _ = add_node(g, jnp.zeros(IMG, jnp.uint8), jnp.zeros(3), big, big, 20.0)
+    # V_n = {v' != v : E(v, v') < delta2}, strictly: node 1 at exactly delta2 = 15 is out.
+    # Node 1 (count 1) at 15, node 2 (count 2) at 10: the neighbour is node 2; were node 1 in,
+    # its lower count would win.
+    g1 = set_edge(set_edge(increment_count(g, 2), 0, 1, 15.0), 0, 2, 10.0)
+    assert int(least_explored_neighbor(g1, 0, 15.0)) == 2
+    assert int(least_explored_neighbor(set_edge(g, 0, 1, 15.0), 0, 15.0)) == 0  # none: v
+    # Ties: the same count (1) and the same distance (7) at slots 4 and 1 -> the lowest slot.
+    g2 = set_edge(set_edge(g, 0, 4, 7.0), 0, 1, 7.0)
+    assert int(least_explored_neighbor(g2, 0, 15.0)) == 1
+    # Equal counts at different distances: the nearer (slot 4 at 6 beats slot 1 at 7).
+    assert int(least_explored_neighbor(set_edge(g2, 0, 4, 6.0), 0, 15.0)) == 4

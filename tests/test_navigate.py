@@ -219,3 +219,41 @@ def test_a_plan_longer_than_the_path_buffer_is_replanned_not_cut():
     assert any(p[-1] == 5 and not cut for _, p, cut in seen)
     assert bool(nav.stopped[0])  # reached the goal image at the end of the chain
     assert abs(nav.trajectories[0][-1, 0] - 3.0) < 1.0
+
+
+def test_a_vertex_further_along_the_path_is_skipped_ahead_to():
+    # Alg. 2: AssociateToVertex(o_t) lies on the rest of the path -> skip ahead to it, no
+    # replan. Nodes on the x axis at 0, 1.5, 3 and 6 m (a chain, the goal's node the last);
+    # the stored path is [0, 1, 2, 3] at pos 0, but the robot stands on node 2 (x = 3, facing
+    # +x). OracleModel's d(o_t -> node) is range / (v_max dt): 0 for node 2, so v = 2, which
+    # is path[2]: pos jumps to 2 and the subgoal is node 3 at 6 m (12 steps > delta1 = 4, no
+    # switch). CFG: H = horizon_s * control_hz = 4 steps of dt = 0.25 s at v_max = 1 m/s
+    # straight ahead (heading error 0, range > 0.5 m: full speed), so it ends at x = 4.0.
+    # Staying at pos 0 would make node 1 (x = 1.5, behind it) the subgoal: the oracle turns
+    # in place (cos(err) <= 0 -> v = 0) and the robot does not get past x = 3.
+    env = ToyEnv(1)
+    agent = am.split_model(OracleModel(MCFG))
+    nodes = [[0.0, 0.0, 0.0], [1.5, 0.0, 0.0], [3.0, 0.0, 0.0], [6.0, 0.0, 0.0]]
+    graph = _graph(env, nodes, {(0, 1): 6.0, (1, 2): 6.0, (2, 3): 12.0})
+    start = np.array([[3.0, 0.0, 0.0]], np.float32)
+    goal_pose = np.array([[6.5, 0.0, 0.0]], np.float32)  # d(node 3 -> goal) = 2: v_goal = 3
+    state = env.reset(jax.random.key(0), start)
+    init = jax.jit(lambda a, gr, es, o, gl, ps, k: N.init_nav(CFG, a, gr, es, o, gl, ps, k))
+    obs, goal = env.observe(state), env.render(goal_pose)
+    s = init(agent, graph, state, obs, goal, state.pose, jax.random.key(1))  # jit: one compile
+    assert int(s.v_goal[0]) == 3
+    s = s.replace(
+        path=jnp.array([[0, 1, 2, 3]], jnp.int32),
+        path_len=jnp.array([4], jnp.int32),
+        pos=jnp.zeros((1,), jnp.int32),
+    )
+    p = CFG.params()
+    assert CFG.horizon == 4 and CFG.dt == 0.25 and float(p.max_linear) == 1.0
+    s, out = jax.jit(lambda a, p, s: N.nav_cycle(env, CFG, a, p, s))(agent, p, s)
+    assert not bool(out["replanned"][0]) and int(out["vertex"][0]) == 2
+    assert int(s.pos[0]) == 2
+    np.testing.assert_array_equal(np.asarray(s.path[0]), [0, 1, 2, 3])  # the path is kept
+    assert not bool(s.done[0])
+    poses = np.asarray(out["poses"][0])
+    np.testing.assert_allclose(poses[:, 0], [3.25, 3.5, 3.75, 4.0], atol=1e-4)
+    np.testing.assert_allclose(poses[-1, 1:], [0.0, 0.0], atol=1e-4)  # straight on, no turn
