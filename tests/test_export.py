@@ -63,9 +63,11 @@ def smooth_frames(n, cfg, seed=1):
 
 @pytest.fixture(scope="module")
 def model():
+    # Calibrated (both MobileNets): uncalibrated, the 13-block encoder gave the same mean for
+    # every pair to 5e-7 and the decoder the same features for every frame to 2e-6, so the
+    # parity tests could not see the pictures (an obs/goal swap in the ONNX Concat passed).
     m = randomize_batchnorm(LatentGoalModel(CFG, rngs=nnx.Rngs(0)))
-    m.eval()
-    return m
+    return calibrate_batchnorm(m, smooth_frames(16, CFG, 3))
 
 
 @pytest.fixture(scope="module")
@@ -110,10 +112,17 @@ def test_parity_dynamic_batch(model, exported):
     pairs = [(enc, want_enc), (dec, want_dec), ([feats], [want_feats]), (head, want_dec)]
     for got, want in ((g, w) for gs, ws in pairs for g, w in zip(gs, ws, strict=True)):
         assert got.shape == np.shape(want)
-        np.testing.assert_allclose(got, np.asarray(want), atol=1e-4, rtol=0)
-    # Outputs are O(1) (so a 1e-4 tolerance means something) and vary across the batch.
+        np.testing.assert_allclose(
+            got, np.asarray(want), atol=export.PARITY_ATOL, rtol=export.PARITY_RTOL
+        )
+    # Outputs are O(1) (so the tolerance means something) and depend on the pictures: the
+    # encoder's mean and the decoder's features vary across the batch by far more than it (the
+    # decoder's mean would vary through z alone), and swapping o_t and o_g moves the latent.
     assert np.abs(enc[0]).max() > 0.1 and np.abs(dec[0]).max() > 0.1
+    assert np.ptp(enc[0], axis=0).max() > 0.1 and np.ptp(feats, axis=0).max() > 0.1
     assert np.ptp(dec[0][:, 2]) > 1e-3
+    swapped = ort_session(out / "encoder.onnx").run(None, {"obs": goal, "goal": obs})
+    assert np.abs(swapped[0] - enc[0]).max() > 1e-2
     # Batch 1 and batch 5 agree row-wise (no cross-batch leakage through the dynamic dim).
     one = ort_session(out / "encoder.onnx").run(None, {"obs": obs[2:3], "goal": goal[2:3]})
     np.testing.assert_allclose(one[0][0], enc[0][2], atol=1e-5)

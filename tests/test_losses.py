@@ -187,6 +187,10 @@ def test_action_weight_scales_only_the_action_terms():
     np.testing.assert_allclose(m3["nll"], distance + 3.0 * action, rtol=1e-5)
     np.testing.assert_allclose(loss3 - loss1, 2.0 * action, rtol=1e-4)
     np.testing.assert_allclose(m3["kl"], m1["kl"], rtol=1e-6)
+    # the reported action_mae: |y - mean| over the action dimensions of the positives only
+    mae = np.abs(y[:, :2] - mean[:, :2])[has_action].mean()
+    np.testing.assert_allclose(m1["action_mae"], mae, rtol=1e-5)
+    np.testing.assert_allclose(m3["action_mae"], mae, rtol=1e-5)  # not scaled by the weight
 
 
 def test_distance_metrics_by_hand():
@@ -201,3 +205,19 @@ def test_distance_metrics_by_hand():
     assert float(m["positive_distance_mae_steps"]) == pytest.approx(1.5, rel=1e-5)
     none = losses.target_weights({"negative": jnp.ones(4, bool)}, y)
     assert float(losses.distance_metrics(cfg, pred, y, none)["positive_distance_mae_steps"]) == 0
+
+
+def test_action_mae_by_hand():
+    # Actions (1, 0), (0, 0) predicted as (0.5, 0), (0, 1): errors 0.5, 0, 0, 1, so over all
+    # four action dimensions (0.5 + 0 + 0 + 1) / 4 = 0.375; with the second example a negative
+    # (no action target) only the first one's two count: (0.5 + 0) / 2 = 0.25. The distance
+    # dimension (errors 2 and 3 here) never enters.
+    y = jnp.array([[1.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    pred = jnp.array([[0.5, 0.0, 3.0], [0.0, 1.0, 4.0]])
+    all_pos = losses.target_weights({}, y)
+    assert float(losses.action_mae(pred, y, all_pos)) == pytest.approx(0.375, rel=1e-6)
+    one_neg = losses.target_weights({"negative": jnp.array([False, True])}, y)
+    assert float(losses.action_mae(pred, y, one_neg)) == pytest.approx(0.25, rel=1e-6)
+    # all negatives: no action target at all, reported as 0 (not 0 / 0)
+    none = losses.target_weights({"negative": jnp.ones(2, bool)}, y)
+    assert float(losses.action_mae(pred, y, none)) == 0.0

@@ -23,6 +23,72 @@ def test_shipped_model_loads_and_predicts():
     assert np.all(np.isfinite(np.asarray(dec))) and np.all(np.isfinite(np.asarray(log_std)))
 
 
+def _golden_pairs():
+    """(obs, goal) [4, 48, 64, 3] uint8: views A, B, C and A' (A with its dark block 3 px to the
+    right), built with linear arithmetic and rounding alone (no RNG, no libm), paired as (A, B),
+    (B, A), (A, C), (A, A')."""
+    y, x = np.mgrid[0:48, 0:64].astype(np.float64)
+
+    def view(horizon, sky, ground, block, shade):
+        img = np.empty((48, 64, 3))
+        up = y < horizon
+        img[up] = np.asarray(sky) + 60 * (y[up, None] / 48)  # lighter towards the horizon
+        img[~up] = np.asarray(ground) * (0.6 + 0.4 * (y[~up, None] / 48))  # darker far away
+        c0, c1, r0 = block
+        img[(x >= c0) & (x < c1) & (y >= r0)] = shade
+        return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+    a = view(20, (90, 140, 210), (70, 130, 60), (8, 20, 6), (40, 30, 25))
+    b = view(28, (150, 160, 190), (160, 130, 90), (40, 60, 12), (200, 190, 170))
+    c = view(14, (60, 90, 150), (110, 110, 110), (24, 30, 10), (20, 60, 20))
+    a2 = view(20, (90, 140, 210), (70, 130, 60), (11, 23, 6), (40, 30, 25))
+    return np.stack([a, b, a, a]), np.stack([b, a, c, a2])
+
+
+LATENT_PROBE = np.linspace(-1, 1, 64)  # a fixed direction: one number per latent mean
+
+
+def _golden_outputs(model, cfg, obs, goal):
+    """Distance d (steps), action mean [B, 2] and latent mean [B, 64]; z = the latent mean."""
+    mean, _ = model.encode(obs, goal)
+    dec, _ = model.decode(mean, obs)
+    mean, dec = np.asarray(mean), np.asarray(dec)
+    return dec[:, 2] * cfg.distance_scale, dec[:, :2], mean
+
+
+def test_shipped_model_golden_outputs():
+    # Golden numbers of data/pretrained, recorded once on the CPU (the default "shift"
+    # depthwise, under the tests' conftest) with
+    #   d, action, latent = _golden_outputs(*load_model(SHIPPED), *_golden_pairs())
+    #   print(repr(d), repr(action), repr(np.linalg.norm(latent, axis=1)),
+    #         repr(latent @ LATENT_PROBE))
+    # They must change only with the checkpoint (re-record them with the same snippet when
+    # data/pretrained is replaced); anything else that moves them (the fusion order, the input
+    # scaling, BatchNorm, a layer) changed the model's function. Two runs, and XLA's optimised
+    # pipeline, gave identical bits; RECON_DEPTHWISE=conv agreed to 3.3e-6 relative (single
+    # latent components near 0 moved by up to 1.5e-4 relative: hence the norm and LATENT_PROBE).
+    model, cfg = load_model(SHIPPED)
+    obs, goal = _golden_pairs()
+    d, action, latent = _golden_outputs(model, cfg, obs, goal)
+    np.testing.assert_allclose(d, [39.92755, 33.097332, 40.00389, 2.99598], rtol=1e-4)
+    np.testing.assert_allclose(
+        action,
+        [[0.7434225, -0.07291964], [0.86147857, 0.0786327],
+         [0.747842, -0.07018641], [0.73052096, -0.065733194]],
+        rtol=1e-4,
+    )  # fmt: skip
+    np.testing.assert_allclose(
+        np.linalg.norm(latent, axis=1), [7.356792, 4.3741336, 7.372224, 4.2420278], rtol=1e-4
+    )
+    np.testing.assert_allclose(
+        latent @ LATENT_PROBE, [6.781081853, 3.574545881, 6.829226493, -4.593380051], rtol=1e-4
+    )
+    # o_t and o_g play different parts: the swapped pair (B, A) is another distance than (A, B)
+    # (pairs 0 and 1), and a 3-pixel shift of the view is near while other views are far.
+    assert abs(d[0] - d[1]) > 1.0
+    assert d[3] < 10.0 < min(d[:3])
+
+
 def test_shipped_model_explores_a_heldout_world(tmp_path):
     out = tmp_path / "explore"
     rc = cli.main(

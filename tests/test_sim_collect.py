@@ -73,24 +73,29 @@ def runs(tmp_path_factory):
     watcher.start()
     worlds = scenes.generate_worlds(2, seed=3)
     spent: dict = {}
+    t = time.perf_counter()
     collect.collect(
         full, worlds, steps=36, chunk_steps=12, seed=3, image_size=(64, 48), progress=False,
         timings=spent,
     )  # fmt: skip
+    wall = time.perf_counter() - t
     watcher.join()
     c = _cli(resumed, cache)
     out = c.stdout.read().decode()
     assert c.wait() == 0, out[-2000:]
-    return full, resumed, at_kill, spent, out
+    return full, resumed, at_kill, spent, out, wall
 
 
 def test_timings_account_for_every_chunk(runs):
     # The three chunks of 12 steps ran with the next chunk simulated while the last one's files
     # were written (the byte-for-byte test below covers that this changes no file).
-    spent, cli_out = runs[3], runs[4]
+    spent, cli_out, wall = runs[3], runs[4], runs[5]
     assert spent["chunks"] == 3
-    assert all(spent[k] >= 0 for k in ("build_s", "compile_s", "simulate_s", "write_s"))
-    assert spent["compile_s"] > 0 and spent["write_s"] > 0
+    stages = ("build_s", "compile_s", "simulate_s", "write_s")
+    assert set(spent) == {*stages, "chunks"}
+    # No claim about speed (that is the benchmarks' business), only the invariant that the
+    # stages are disjoint spans inside the call: together no more than its wall time.
+    assert sum(spent[k] for k in stages) <= wall
     # the resumed CLI run reports its own (the chunks it had left) on one line
     assert "collect: " in cli_out and "for the device" in cli_out
 
