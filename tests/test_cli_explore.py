@@ -9,6 +9,7 @@ navigation phase drives too. Everything else is the untrained network.
 import contextlib
 import io
 import json
+import os
 import shutil
 
 import jax
@@ -200,6 +201,21 @@ def test_bad_input_is_one_line_exit_2(explored, checkpoint, tmp_path, capsys):
     assert "--association-dtype" in _error(
         ["explore", *ck, "--association-dtype", "float16", *out], capsys
     )
+    # An --out where nothing can be written is refused before any work (not at the run's end).
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert "not a directory" in _error(
+        ["explore", *ck, "--worlds", "1", "--out", str(a_file)], capsys
+    )
+    graph = ["--graph", str(explored / "world_0" / "graph.npz")]
+    navigate_to_file = ["navigate", *ck, "--world", "0", *graph, "--out", str(a_file)]
+    assert "not a directory" in _error(navigate_to_file, capsys)
+    if os.geteuid() != 0:  # root writes through a read-only mode
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert "cannot write there" in _error(
+            ["explore", *ck, "--worlds", "1", "--out", str(locked / "o")], capsys
+        )
     # A graph whose node images are 32x32 does not fit a 64x48 model.
     small = tmp_path / "small.npz"
     g, _ = G.add_node(G.init_graph(4, (32, 32, 3)), jnp.zeros((32, 32, 3), jnp.uint8),

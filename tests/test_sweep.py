@@ -133,3 +133,27 @@ def test_table_counts_episode_ends_and_plot_draws_intervals(tmp_path):
     assert S._ci95([3.0] * 4) == (3.0, 3.0)
     S.plot({"points": pts}, grid, tmp_path / "sweep.png")
     assert (tmp_path / "sweep.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "flags, flag",
+    [
+        (["--worlds", "0"], "--worlds"),
+        (["--horizon-s", "0"], "--horizon-s"),
+        (["--time-limit-s", "-10"], "--time-limit-s"),
+        (["--nav-time-limit-s", "2", "--horizon-s", "5"], "--nav-time-limit-s"),
+        (["--delta1", "4,-3"], "--delta1"),
+        (["--delta2", "nan"], "--delta2"),
+        (["--eps", "1.5"], "--eps"),
+        (["--beta", "-1"], "--beta"),
+        (["--size-m", "10"], "--size-m"),
+    ],
+)
+def test_settings_no_exploration_can_run_are_refused_before_loading(flags, flag, tmp_path):
+    # checked before the checkpoint is read: a missing one would be the error otherwise
+    from recon_jax import cli
+
+    argv = ["sweep", "--checkpoint", str(tmp_path / "none"), "--out", str(tmp_path / "o"), *flags]
+    with pytest.raises(UserError, match=f"^{flag}: "):
+        S.run(cli.build_parser().parse_args(argv))
+    assert not (tmp_path / "o").exists()  # nothing made for a run that cannot start

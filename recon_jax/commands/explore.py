@@ -152,6 +152,24 @@ def world_spec(args, num_worlds, saved=None):
     return spec
 
 
+def prepare_out(out) -> None:
+    """Makes the output directory and checks it can be written, before any work: a run whose
+    results could not be written would be lost at its end."""
+    import tempfile
+
+    from recon_jax.errors import UserError
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
+            pass
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+
+
 def check_common(args) -> float:
     """Validates flags shared by explore and navigate; returns the horizon in s."""
     from recon_jax.errors import UserError
@@ -261,6 +279,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--capacity: need at least 2 graph slots, got {args.capacity}")
     if args.max_pictures is not None and args.max_pictures < 0:
         raise UserError(f"--max-pictures: must be >= 0, got {args.max_pictures}")
+    prepare_out(args.out)
     if args.devices is not None:
         if args.shard is not None:
             raise UserError("--devices: starts its own --shard children; pass one of the two")

@@ -104,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         check_common,
         console,
         load_agent,
+        prepare_out,
         print_table,
         refuse_late_fusion_shortlist,
         world_spec,
@@ -113,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
     horizon = check_common(args)
     if args.world < 0:
         raise UserError(f"--world: must be >= 0, got {args.world}")
+    prepare_out(args.out)
     graph_path = Path(args.graph)
     saved = _saved_episode(graph_path)
     if saved is not None and int(saved.get("world", args.world)) != args.world:

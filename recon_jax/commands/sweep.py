@@ -106,6 +106,36 @@ def floats(text: str, flag: str) -> list[float]:
     return vals
 
 
+def check_values(args, grid) -> None:
+    """UserError for settings no exploration can run with, before anything is loaded (the
+    rules of `recon explore`'s flags)."""
+    from recon_jax.errors import UserError
+
+    def bad(flag, values, ok, rule):
+        if not all(math.isfinite(v) and ok(v) for v in values):
+            raise UserError(
+                f"--{flag}: must be {rule}, got {getattr(args, flag.replace('-', '_'))}"
+            )
+
+    if args.worlds < 1:
+        raise UserError(f"--worlds: need at least 1 world, got {args.worlds}")
+    bad("horizon-s", grid["horizon_s"], lambda v: 0 < v <= 60, "in (0, 60] s")
+    horizon = max(grid["horizon_s"])
+    bad(
+        "time-limit-s",
+        [args.time_limit_s],
+        lambda v: v >= horizon,
+        f"at least --horizon-s ({horizon:g} s)",
+    )
+    bad("nav-time-limit-s", [args.nav_time_limit_s], lambda v: v >= horizon,
+        f"at least --horizon-s ({horizon:g} s)")  # fmt: skip
+    for flag in ("delta1", "delta2"):
+        bad(flag, grid[flag], lambda v: v > 0, "finite numbers > 0 steps")
+    bad("eps", grid["eps"], lambda v: 0 <= v <= 1, "probabilities in [0, 1]")
+    bad("beta", grid["beta"], lambda v: v >= 0, "finite numbers >= 0")
+    bad("size-m", [args.size_m], lambda v: v >= 30, ">= 30 m")
+
+
 def point_key(method: str, setting: dict) -> str:
     parts = [f"{k}={_setting(setting, k):g}" for k in TRACED + OUTER
              if not (k in KEY_DEFAULTS and _setting(setting, k) == KEY_DEFAULTS[k])]  # fmt: skip
@@ -317,6 +347,7 @@ def run(args) -> int:
         raise UserError(f"--stop-confirm-steps: must be >= 1 step, got {args.stop_confirm_steps}")
     if any(not (v >= 0 and math.isfinite(v)) for v in grid["look_trigger_steps"]):
         raise UserError(f"--look-trigger-steps: must be >= 0 steps, got {args.look_trigger_steps}")
+    check_values(args, grid)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "sweep.json"
