@@ -19,6 +19,8 @@ Conventions
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from pathlib import Path
 
 import jax
@@ -294,12 +296,19 @@ def load_graph(path: str | Path) -> GraphState:
     """Reads a file written by `save_graph`; a bad file raises a one-line UserError."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise UserError(f"{path}: not a recon_jax graph .npz (a single .npy array)")
+        with z:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise UserError(f"{path}: graph file not found") from None
-    except (OSError, ValueError, EOFError, TypeError) as e:  # TypeError: a bare .npy array
-        raise UserError(f"{path}: not a recon_jax graph .npz ({type(e).__name__})") from None
+    # BadZipFile (not an OSError): a truncated archive or, from z[k], a member whose CRC fails;
+    # zlib.error: a corrupt compressed member
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise UserError(
+            f"{path}: not a readable recon_jax graph .npz ({type(e).__name__}: {e})"
+        ) from None
     try:
         header = json.loads(str(data.pop("header")))
     except (KeyError, json.JSONDecodeError):

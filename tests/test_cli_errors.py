@@ -10,8 +10,10 @@ exactly the error line.
 
 import os
 import shutil
+import struct
 import subprocess
 import sys
+import zipfile
 
 import jax
 import numpy as np
@@ -103,6 +105,9 @@ CASES = [
      "--worlds"),
     ("collect-unknown-split", ["collect", "--out", "{tmp}/c", "--steps", "8", "--split", "test"],
      "--split: unknown split 'test'"),
+    ("collect-unreadable-manifest", ["collect", "--out", "{collected}", "--steps", "8",
+                                     "--worlds", "1", "--image-size", "32x24", "--no-progress"],
+     "{collected}/collection.json: unreadable"),
     ("render-unknown-family", ["render", "--family", "moon", "--out", "{tmp}/r"],
      "--family: unknown family 'moon'"),
     # export and the on-robot shim
@@ -111,6 +116,12 @@ CASES = [
     ("export-frames-other-size",
      ["export", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--frames", "{frames32}"],
      "parity frames: expected uint8 [N, (48, 64, 3)]"),
+    ("export-frames-empty",
+     ["export", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--frames", "{empty_npy}"],
+     "{empty_npy}: not a readable .npy array (EOFError"),
+    ("export-frames-npz",
+     ["export", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--frames", "{frames_npz}"],
+     "{frames_npz}: an .npz archive; expected one .npy array"),
     ("robot-incomplete-export", [ROBOT, "--export", "{noenc}"] + IMGS,
      "{noenc}/encoder.onnx: missing"),
     ("robot-obs-not-an-image", [ROBOT, "--export", "{export}", "--obs", "{notimg}",
@@ -139,6 +150,12 @@ CASES = [
     ("navigate-npy-is-no-graph", ["navigate", "--checkpoint", "{ckpt}", "--graph", "{frames32}",
                                   "--world", "0", "--out", "{tmp}/n"],
      "{frames32}: not a recon_jax graph"),
+    ("navigate-truncated-graph", ["navigate", "--checkpoint", "{ckpt}", "--graph",
+                                  "{graph_trunc}", "--world", "0", "--out", "{tmp}/n"],
+     "{graph_trunc}: not a readable recon_jax graph .npz (BadZipFile: File is not a zip file)"),
+    ("navigate-corrupt-graph", ["navigate", "--checkpoint", "{ckpt}", "--graph", "{graph_flip}",
+                                "--world", "0", "--out", "{tmp}/n"],
+     "{graph_flip}: not a readable recon_jax graph .npz (BadZipFile: Bad CRC-32 for file"),
     ("navigate-graph-other-size", ["navigate", "--checkpoint", "{ckpt}", "--graph", "{graph32}",
                                    "--world", "0", "--out", "{tmp}/n"],
      "graph images are 32x32 but the checkpoint's model expects 64x48"),
@@ -205,7 +222,34 @@ def files(tmp_path_factory):
     np.save(f["frames32"], np.zeros((2, 32, 32, 3), np.uint8))
     f["graph32"] = root / "graph32.npz"
     G.save_graph(f["graph32"], G.init_graph(4, (32, 32, 3)))  # a graph of 32x32 images
+    f["empty_npy"] = root / "empty.npy"
+    f["empty_npy"].write_bytes(b"")
+    f["frames_npz"] = root / "frames.npz"
+    np.savez(f["frames_npz"], frames=np.zeros((2, 48, 64, 3), np.uint8))
+    good = f["graph32"].read_bytes()
+    f["graph_trunc"] = root / "graph_trunc.npz"
+    f["graph_trunc"].write_bytes(good[: len(good) // 2])
+    f["graph_flip"] = root / "graph_flip.npz"
+    f["graph_flip"].write_bytes(good)
+    _flip_member_byte(f["graph_flip"], "node_obs.npy")
+    # A collection folder with a data file and a manifest cut short (a full disk, a bad copy).
+    f["collected"] = root / "collected"
+    f["collected"].mkdir()
+    (f["collected"] / "jackal_2030-01-01-00-00-00_0_r00.hdf5").write_bytes(b"data")
+    (f["collected"] / "collection.json").write_text('{"seed": 0, "split": "tra')
     return {k: str(v) for k, v in f.items()}
+
+
+def _flip_member_byte(path, member):
+    """Flips the last data byte of one .npz member: the archive opens, reading the member fails
+    its CRC check."""
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(member)
+    raw = bytearray(path.read_bytes())
+    start = info.header_offset
+    name_len, extra_len = struct.unpack("<HH", raw[start + 26 : start + 30])
+    raw[start + 30 + name_len + extra_len + info.compress_size - 1] ^= 0xFF
+    path.write_bytes(bytes(raw))
 
 
 def _run(argv: list[str]) -> subprocess.CompletedProcess:
@@ -233,3 +277,23 @@ def test_bad_input_is_one_line(argv, expected, files, tmp_path):
     verb = "recon_jax.robot.predict" if argv[0] == ROBOT else f"recon {argv[0]}"
     assert lines[0].startswith(f"{verb}: error: "), lines[0]
     assert expected.format(**values) in lines[0], lines[0]
+
+
+def test_collect_refuses_an_unreadable_manifest_and_touches_nothing(tmp_path):
+    """Data files and an unreadable collection.json: no check of the settings is possible, so
+    collect stops before writing anything (it appended chunks of another image size and
+    rewrote the manifest)."""
+    from recon_jax.errors import UserError
+    from recon_jax.sim.collect import collect
+    from recon_jax.sim.scenes import generate_worlds
+
+    worlds = generate_worlds(1, split="train", seed=0)
+    data = tmp_path / "jackal_2030-01-01-00-00-00_0_r00.hdf5"
+    data.write_bytes(b"frames")
+    manifest = tmp_path / "collection.json"
+    for text in (b'{"seed": 0, "image_size": [16', b"\xff\xfe\x00garbage", b"[1, 2]"):
+        manifest.write_bytes(text)
+        before = sorted((p.name, p.read_bytes()) for p in tmp_path.iterdir())
+        with pytest.raises(UserError, match=r"collection\.json: unreadable .*new --out"):
+            collect(tmp_path, worlds, steps=8, image_size=(32, 24), progress=False)
+        assert sorted((p.name, p.read_bytes()) for p in tmp_path.iterdir()) == before

@@ -1,5 +1,6 @@
 """`recon data stats|cache|synth` through the real CLI entry point."""
 
+import io
 import json
 
 import numpy as np
@@ -75,3 +76,31 @@ def test_cache_verb_writes_model_resolution_frames(tmp_path, capsys):
     arr = cache.open_cache(d, path, 6, (24, 32))
     assert arr.shape == (6, 24, 32, 3) and arr.dtype == np.uint8 and arr.any()
     assert main(["data", "cache", str(d), "--image-size", "32by24"]) == 2
+
+
+def test_empty_or_unreadable_cache_is_ignored_and_rewritten(tmp_path, capsys, caplog):
+    d = tmp_path / "ds"
+    args = ["--sessions", "1", "--files-per-session", "1", "--steps", "6", "--image-size", "64x48"]
+    assert main(["data", "synth", str(d), *args]) == 0
+    (path,) = sorted(d.glob("*.hdf5"))
+    assert main(["data", "cache", str(d), "--image-size", "32x24"]) == 0
+    target = cache.cache_path(d, path, (24, 32))
+    good = target.read_bytes()
+    archive = io.BytesIO()
+    np.savez(archive, frames=np.zeros((6, 24, 32, 3), np.uint8))
+    bads = (
+        b"",  # empty: EOFError
+        good[:128],  # the header only: truncated
+        b"\x93NUMPY\x01\x00" + b"\xff" * 120,  # a garbled header
+        b"PK\x03\x04" + b"\0" * 60,  # a broken zip: BadZipFile
+        archive.getvalue(),  # an .npz archive, not one array
+    )
+    for bad in bads:
+        target.write_bytes(bad)
+        caplog.clear()
+        assert cache.open_cache(d, path, 6, (24, 32)) is None
+        assert "ignoring unreadable cache" in caplog.text
+        capsys.readouterr()
+        assert main(["data", "cache", str(d), "--image-size", "32x24"]) == 0
+        assert "cached 1 file(s) at 32x24" in capsys.readouterr().out
+        assert target.read_bytes() == good

@@ -1,5 +1,8 @@
 """Topological graph: invariants, reference shortest paths (scipy / networkx), vmap, persistence."""
 
+import struct
+import zipfile
+
 import jax
 import jax.numpy as jnp
 import networkx as nx
@@ -256,6 +259,35 @@ def test_load_bad_files(tmp_path):
     np.savez(bad, **{**data, "valid": np.zeros_like(data["valid"])})
     with pytest.raises(UserError, match=r"bad\.npz: inconsistent graph: num_nodes 6 != valid"):
         G.load_graph(bad)
+
+
+def _flip_member_byte(path, member):
+    """Flips the last data byte of one .npz member: the archive still opens, the member's CRC
+    fails when it is read."""
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(member)
+    raw = bytearray(path.read_bytes())
+    start = info.header_offset
+    name_len, extra_len = struct.unpack("<HH", raw[start + 26 : start + 30])
+    raw[start + 30 + name_len + extra_len + info.compress_size - 1] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def test_load_truncated_or_corrupt_archive_is_a_user_error(tmp_path):
+    g = _random_graph(1, 3)
+    good = tmp_path / "good.npz"
+    G.save_graph(good, g)
+    trunc = tmp_path / "trunc.npz"
+    trunc.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    want = r"trunc\.npz: not a readable recon_jax graph \.npz \(BadZipFile: File is not a zip"
+    with pytest.raises(UserError, match=want):
+        G.load_graph(trunc)
+    flip = tmp_path / "flip.npz"
+    flip.write_bytes(good.read_bytes())
+    _flip_member_byte(flip, "node_obs.npy")
+    want = r"flip\.npz: not a readable recon_jax graph \.npz \(BadZipFile: Bad CRC-32 for file"
+    with pytest.raises(UserError, match=want):
+        G.load_graph(flip)
 
 
 def _sound_graph():

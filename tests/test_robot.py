@@ -1,12 +1,15 @@
 """The on-robot shim: isolation from JAX, prior maths, images, watchdog, limits, map, Alg. 1/2."""
 
 import importlib.util
+import io
 import json
 import math
 import os
+import struct
 import subprocess
 import sys
 import textwrap
+import zipfile
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -219,6 +222,27 @@ def test_topomap_save_load_round_trip_and_overflow(tmp_path):
     info["capacity"] = 4
     (tmp_path / "map" / "topomap.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match="expected"):
+        TopoMap.load(tmp_path / "map")
+
+
+def test_topomap_truncated_or_corrupt_archive_is_a_value_error(tmp_path):
+    m = TopoMap(3, (6, 8, 3))
+    m.add_node(frame(10))
+    m.save(tmp_path / "map")
+    npz = tmp_path / "map" / "topomap.npz"
+    good = npz.read_bytes()
+    npz.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match=r"topomap\.npz: unreadable topological map \(BadZipFile"):
+        TopoMap.load(tmp_path / "map")
+    with zipfile.ZipFile(io.BytesIO(good)) as z:  # flip the last byte of images.npy's data
+        info = z.getinfo("images.npy")
+    raw = bytearray(good)
+    name_len, extra_len = struct.unpack(
+        "<HH", raw[info.header_offset + 26 : info.header_offset + 30]
+    )
+    raw[info.header_offset + 30 + name_len + extra_len + info.compress_size - 1] ^= 0xFF
+    npz.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"topomap\.npz: .*\(BadZipFile: Bad CRC-32 for file"):
         TopoMap.load(tmp_path / "map")
 
 

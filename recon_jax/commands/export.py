@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 
 from recon_jax.errors import UserError
 
@@ -43,8 +44,13 @@ def run(args) -> int:
     if args.frames:
         try:
             frames = np.load(args.frames, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise UserError(f"{args.frames}: not a readable .npy array ({e})") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:  # EOFError: empty
+            raise UserError(
+                f"{args.frames}: not a readable .npy array ({type(e).__name__}: {e})"
+            ) from None
+        if not isinstance(frames, np.ndarray):  # np.load opens an .npz archive as a mapping
+            frames.close()
+            raise UserError(f"{args.frames}: an .npz archive; expected one .npy array")
     meta = export_checkpoint(
         args.checkpoint, args.out, opset=args.opset, exploration=exploration, parity_frames=frames
     )

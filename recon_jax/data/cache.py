@@ -16,6 +16,7 @@ import hashlib
 import json
 import logging
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -62,8 +63,14 @@ def open_cache(
         return None
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError) as e:
-        log.warning("%s: ignoring unreadable cache (%s)", path, e)
+    except (OSError, ValueError, EOFError, OverflowError, zipfile.BadZipFile) as e:
+        # empty (EOFError), truncated or garbled header, pickled objects, a broken zip: the
+        # cache is only a copy, so it is decoded again
+        log.warning("%s: ignoring unreadable cache (%s: %s)", path, type(e).__name__, e)
+        return None
+    if not isinstance(arr, np.ndarray):  # an .npz archive under the cache's name
+        arr.close()
+        log.warning("%s: ignoring unreadable cache (an .npz archive, not one array)", path)
         return None
     want = (num_steps, *image_hw, 3)
     if arr.dtype != np.uint8 or arr.shape != want:

@@ -12,6 +12,8 @@ Saved as <dir>/topomap.npz (plain arrays, loaded with allow_pickle=False) + <dir
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -142,7 +144,12 @@ class TopoMap:
                 arrays = {k: data[k] for k in ARRAYS}
         except FileNotFoundError as e:
             raise FileNotFoundError(f"{e.filename}: topological map file not found") from None
-        except (OSError, ValueError, KeyError) as e:
+        except (zipfile.BadZipFile, zlib.error, EOFError) as e:  # BadZipFile is no OSError
+            # a truncated archive (np.load) or a member whose CRC fails (data[k])
+            raise ValueError(
+                f"{npath}: unreadable topological map ({type(e).__name__}: {e})"
+            ) from None
+        except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{directory}: unreadable topological map ({e})") from None
         if info.get("format") != FORMAT or info.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{jpath}: not a {FORMAT} v{FORMAT_VERSION} file")

@@ -256,13 +256,26 @@ def write_file(path: Path, rec: dict, i: int, meta: dict, quality: int = 90) -> 
 
 def _check_same_collection(path: Path, manifest: dict) -> dict:
     """Resuming into a folder collected with other settings would mix two datasets. Returns
-    the sessions the old manifest lists ({} when there is none)."""
+    the sessions the old manifest lists ({} when there is none). An unreadable manifest beside
+    data files is refused: nothing could tell whether they were collected with these settings
+    (it was rewritten, and chunks of another image size appended to the old ones)."""
     if not path.exists():
         return {}
     try:
-        old = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return {}  # unreadable manifest: rewritten below; the files are checked by name
+        old = json.loads(path.read_text())  # UnicodeDecodeError and JSONDecodeError: ValueError
+        if not isinstance(old, dict):
+            raise ValueError(f"a JSON {type(old).__name__}, not an object")
+    except (OSError, ValueError) as e:
+        data = sorted(path.parent.glob("jackal_*.hdf5"))
+        if not data:
+            return {}  # nothing collected yet: the manifest is rewritten below
+        from recon_jax.errors import UserError
+
+        raise UserError(
+            f"{path}: unreadable ({type(e).__name__}: {e}); cannot check that the "
+            f"{len(data)} data file(s) beside it were collected with these settings: restore "
+            "it, use a new --out, or move it away to resume without the check"
+        ) from None
     keys = [k for k in manifest if k != "sessions" and k in old]
     if "walk" in manifest and "walk" not in old:
         keys.append("walk")  # made before the walk was recorded: default walk
