@@ -188,6 +188,30 @@ def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> d
     return worst
 
 
+def check_exploration(hparams: dict) -> None:
+    """UserError for a hyperparameter the robot's Navigator could not use: each has its
+    default's type (a bool, a whole number of map slots, or a finite number > 0; eps a
+    probability), so a bad value is refused here and not on the robot."""
+    import math
+
+    for key, value in hparams.items():
+        default = DEFAULT_EXPLORATION[key]
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+            rule = "true or false"
+        elif key == "map_capacity":
+            ok = isinstance(value, int) and not isinstance(value, bool) and value >= 2
+            rule = "a whole number >= 2"
+        else:
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            ok = number and math.isfinite(value) and value > 0 and (key != "eps" or value <= 1)
+            rule = "a probability in (0, 1]" if key == "eps" else "a finite number > 0"
+        if not ok:
+            raise UserError(
+                f"export: exploration hyperparameter {key} must be {rule}, got {value!r}"
+            )
+
+
 def export_model(
     model,
     cfg: ModelConfig,
@@ -220,6 +244,7 @@ def export_model(
     if unknown:
         raise UserError(f"export: unknown exploration hyperparameters {unknown}")
     hparams.update(exploration or {})
+    check_exploration(hparams)
 
     model.eval()
     graphs = onnx_builder.build_graphs(model, opset, True, (LOG_STD_MIN, LOG_STD_MAX))

@@ -227,6 +227,12 @@ def test_bad_inputs(model, tmp_path, capsys):
         export.export_model(model, CFG, tmp_path / "x", exploration={"delta3": 1})
     with pytest.raises(UserError, match="opset"):
         export.export_model(model, CFG, tmp_path / "x", opset=9)
+    # values the robot's Navigator could not use are refused here, not on the robot
+    bad = [("delta1", "abc"), ("delta2", -1.0), ("eps", 1.5), ("horizon_s", float("inf")),
+           ("map_capacity", 2.5), ("final_spin", 1), ("max_linear", True)]  # fmt: skip
+    for key, value in bad:
+        with pytest.raises(UserError, match=f"hyperparameter {key} must be"):
+            export.export_model(model, CFG, tmp_path / "x", exploration={key: value})
     assert not (tmp_path / "x").exists()
     rc = cli_main(["export", "--checkpoint", str(tmp_path / "missing"), "--out", str(tmp_path)])
     err = capsys.readouterr().err

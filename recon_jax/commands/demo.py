@@ -26,6 +26,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="model checkpoint")
     p.add_argument("--worlds", type=int, default=3, help="held-out worlds (default 3)")
     p.add_argument("--goal-distance", type=float, default=12.0, help="start-goal distance, m")
+    p.add_argument("--size-m", type=float, default=None, help="world size, m (explore's default)")
     p.add_argument("--max-minutes", type=float, default=3.0, help="exploration time limit")
     p.add_argument("--nav-max-minutes", type=float, default=1.5, help="navigation time limit")
     p.add_argument(
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             "--nav-max-minutes", str(args.nav_max_minutes),
             "--out", str(explore_out),
         ]
+        + ([] if args.size_m is None else ["--size-m", str(args.size_m)])
         + ([] if args.finetune else ["--no-finetune"])
     )  # fmt: skip
     print(f"[1/3] exploring {args.worlds} held-out worlds with {ckpt}")
