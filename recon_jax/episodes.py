@@ -203,10 +203,10 @@ def t_stars(ep: Episodes, cfg: E.ExploreConfig) -> list[float]:
     ]
 
 
-def run_recon(ep: Episodes, agent, cfg: E.ExploreConfig, key, *, log=None):
+def run_recon(ep: Episodes, agent, cfg: E.ExploreConfig, key, *, log=None, should_stop=None):
     """RECON in every world: explore to the goal (Alg. 1), then navigate to it again from the
     start with the graph (Alg. 2). Returns (results, ExploreRun, NavRun); each result holds
-    the scores and the host arrays of ARRAY_KEYS."""
+    the scores and the host arrays of ARRAY_KEYS. should_stop: N.run_episodes's."""
     return N.run_episodes(
         ep.env,
         agent,
@@ -219,6 +219,7 @@ def run_recon(ep: Episodes, agent, cfg: E.ExploreConfig, key, *, log=None):
         families=list(ep.worlds.family),
         t_stars=t_stars(ep, cfg),
         log=log,
+        should_stop=should_stop,
     )
 
 

@@ -109,6 +109,7 @@ class ExploreRun:
     cycles: int
     finetune_losses: list  # Eq. 2 after each jitted chunk of finetune_chunk steps
     finetune_rounds: int = 0  # fine-tuning rounds (each of one or more chunks)
+    interrupted: bool = False  # stopped by should_stop before the agents' stops or time limit
 
 
 def run_exploration(
@@ -120,11 +121,14 @@ def run_exploration(
     goal_poses,
     params: ExploreParams | None = None,
     log=None,
+    should_stop=None,
 ) -> ExploreRun:
     """Alg. 1 in all worlds until every agent believes it is at its goal or the time limit.
 
     env: BatchedEnv-like (reset, step, observe, goal_images); agent: am.split_model(model);
     start_poses, goal_poses: [N, 3]. Fine-tuning (if cfg.finetune) updates one shared model.
+    should_stop: called after each cycle; True ends the run there (ExploreRun.interrupted),
+    with every world's graph and route so far (a user's Ctrl-C, commands/explore.py).
     """
     p = cfg.params() if params is None else params
     k_reset, k_run, k_ft = jax.random.split(key, 3)
@@ -161,7 +165,7 @@ def run_exploration(
             negative_min_gap=cfg.finetune_negative_min_gap,
         )
     pieces = [[np.asarray(start_poses[i])[None]] for i in range(obs.shape[0])]
-    losses, c, finetuned = [], 0, 0
+    losses, c, finetuned, interrupted = [], 0, 0, False
     was_done = np.zeros(len(pieces), bool)
     for c in range(1, cfg.max_cycles + 1):
         s, out = step_fn(agent, p, s)
@@ -172,6 +176,9 @@ def run_exploration(
         if log is not None:
             log(c, s, out)
         if bool(jnp.all(s.done)):
+            break
+        if should_stop is not None and should_stop():
+            interrupted = True
             break
         if cfg.finetune and c % cfg.finetune_every == 0:
             n_samples = int(jnp.sum(s.buffer.length))
@@ -196,4 +203,5 @@ def run_exploration(
         cycles=c,
         finetune_losses=losses,
         finetune_rounds=finetuned,
+        interrupted=interrupted,
     )

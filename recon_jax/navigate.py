@@ -406,8 +406,12 @@ def run_episodes(
     coverage_radius=1.0,
     t_stars=None,
     log=None,
+    should_stop=None,
 ):
     """Explore (Alg. 1) then navigate back to the goal from the start (Alg. 2) in N worlds.
+
+    should_stop: ER.run_exploration's; an interrupted exploration runs no navigation, and its
+    results say so ("interrupted": True, the navigation scores None, nav_trajectory the start).
 
     maps: per world (occupancy bool [G_y, G_x], origin (x, y), resolution) of the TRUE map
     (planner.py convention), for T* and coverage; t_stars: optional precomputed T* per world.
@@ -420,12 +424,18 @@ def run_episodes(
     goal_poses = np.asarray(goal_poses, np.float32)
     phase_log = (lambda ph: None) if log is None else (lambda ph: lambda *a: log(ph, *a))
     ex = ER.run_exploration(
-        env, agent, cfg, k_exp, start_poses, goal_poses, log=phase_log("explore")
-    )
-    nav = run_navigation(
-        env, ex.agent, ex.state.graph, cfg, k_nav, start_poses, goal_poses,
-        log=phase_log("navigate"),
+        env, agent, cfg, k_exp, start_poses, goal_poses, log=phase_log("explore"),
+        should_stop=should_stop,
     )  # fmt: skip
+    if ex.interrupted:  # what was explored is kept; navigation is not run
+        n = len(start_poses)
+        nav = NavRun(None, [p[None] for p in start_poses], np.zeros(n, np.int32),
+                     np.zeros(n, bool), np.zeros(n, np.int32))  # fmt: skip
+    else:
+        nav = run_navigation(
+            env, ex.agent, ex.state.graph, cfg, k_nav, start_poses, goal_poses,
+            log=phase_log("navigate"),
+        )  # fmt: skip
     results = [
         episode_result(
             cfg,
@@ -442,4 +452,7 @@ def run_episodes(
         )  # fmt: skip
         for i in range(len(start_poses))
     ]
+    if ex.interrupted:
+        unrun = dict.fromkeys(("success", "navigation_time_s", "nav_goal_time_s", "sct"))
+        results = [{**r, **unrun, "interrupted": True} for r in results]
     return results, ex, nav

@@ -129,7 +129,8 @@ def save_episode_map(path, worlds, i, *, goal_image, explore_traj=None, nav_traj
         handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.03), fontsize=8, ncol=2
     )
     if result is not None:
-        parts = [f"success {result['success']}"]
+        interrupted = result.get("interrupted")
+        parts = ["interrupted while exploring"] if interrupted else [f"success {result['success']}"]
         for key, name in (("exploration_time_s", "explore"), ("navigation_time_s", "navigate")):
             if result.get(key) is not None:
                 parts.append(f"{name} {result[key]:.1f} s")

@@ -11,6 +11,7 @@ import io
 import json
 import os
 import shutil
+import signal
 
 import jax
 import jax.numpy as jnp
@@ -252,3 +253,42 @@ def test_association_dtype_reaches_the_explore_config(checkpoint, tmp_path, monk
     assert seen[0].association_dtype == "bfloat16"
     assert seen[0].look_trigger_steps == 16.0
     assert float(seen[0].params().look_trigger_steps) == 16.0
+
+
+def test_ctrl_c_stops_after_the_cycle_and_keeps_what_was_explored(
+    checkpoint, tmp_path, monkeypatch
+):
+    from recon_jax.commands import explore as explore_cmd
+
+    # The handler itself: the first SIGINT asks for a stop, the second aborts.
+    said = []
+    with explore_cmd.stop_on_interrupt(said.append) as should_stop:
+        assert not should_stop()
+        os.kill(os.getpid(), signal.SIGINT)
+        assert should_stop() and len(said) == 1
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+    # An exploration whose user pressed Ctrl-C during its first cycle: it stops after that
+    # cycle, writes every world's graph and route, runs no navigation and exits 130.
+    @contextlib.contextmanager
+    def pressed_at_once(say):
+        yield lambda: True
+
+    monkeypatch.setattr(explore_cmd, "stop_on_interrupt", pressed_at_once)
+    out = tmp_path / "o"
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        rc = cli.main(
+            ["explore", "--checkpoint", str(checkpoint), *EXPLORE_ARGS, "--out", str(out)]
+        )
+    assert rc == 130
+    config = json.loads((out / "config.json").read_text())
+    assert config["interrupted"] is True and config["cycles"] == 1
+    rows = json.loads((out / "results.json").read_text())
+    assert len(rows) == 2
+    for row in rows:
+        assert row["interrupted"] is True and row["success"] is None and row["sct"] is None
+        assert row["exploration_time_s"] <= 2.0 + 1e-6  # one 2 s cycle at most
+        graph = G.load_graph(out / f"world_{row['world']}" / "graph.npz")
+        assert int(graph.num_nodes) == row["graph_nodes"] >= 1

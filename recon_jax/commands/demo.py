@@ -66,7 +66,9 @@ def run(args: argparse.Namespace) -> int:
         + ([] if args.finetune else ["--no-finetune"])
     )  # fmt: skip
     print(f"[1/3] exploring {args.worlds} held-out worlds with {ckpt}")
-    explore_args.func(explore_args)
+    status = explore_args.func(explore_args)
+    if status:  # interrupted: what was explored is written, the rest of the demo is skipped
+        return status
 
     print(f"[2/3] exporting the model for the robot to {export_out}")
     from recon_jax.export import export_checkpoint

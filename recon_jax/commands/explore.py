@@ -9,7 +9,9 @@ their outputs into the same layout (recon_jax/sharded.py).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import signal
 from pathlib import Path
 
 
@@ -150,6 +152,33 @@ def world_spec(args, num_worlds, saved=None):
     )
     spec.validate()
     return spec
+
+
+@contextlib.contextmanager
+def stop_on_interrupt(say):
+    """Yields should_stop() for ER.run_exploration: the first Ctrl-C (SIGINT) asks the run to
+    stop after the cycle in progress, so what was explored is written; a second one aborts at
+    once. Outside the main thread (no signals there) should_stop is always False."""
+    asked = []
+
+    def handler(signum, frame):
+        if asked:
+            raise KeyboardInterrupt
+        asked.append(True)
+        say(
+            "interrupt: stopping after this cycle to write what was explored "
+            "(Ctrl-C again to abort)"
+        )
+
+    try:
+        previous = signal.signal(signal.SIGINT, handler)
+    except ValueError:  # not the main thread
+        yield lambda: False
+        return
+    try:
+        yield lambda: bool(asked)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def prepare_out(out) -> None:
@@ -372,7 +401,8 @@ def run(args: argparse.Namespace) -> int:
             key = jax.random.fold_in(key, shard[0])
         if max_pictures is not None:  # pictures of the run's first N worlds, as unsharded
             max_pictures = sum(i < max_pictures for i in only)
-    results, ex, _ = episodes.run_recon(ep, agent, cfg, key, log=log)
+    with stop_on_interrupt(con.print) as should_stop:
+        results, ex, _ = episodes.run_recon(ep, agent, cfg, key, log=log, should_stop=should_stop)
     extra = {
         "checkpoint": str(args.checkpoint),
         "spec": dataclasses.asdict(spec),
@@ -382,6 +412,7 @@ def run(args: argparse.Namespace) -> int:
         "cycles": ex.cycles,
         "finetune_rounds": ex.finetune_rounds,
         "finetune_chunks": len(ex.finetune_losses),  # jitted calls of finetune_chunk steps
+        "interrupted": ex.interrupted,
     }
     if ex.finetune_losses:  # the weights navigation used: keep them for `recon navigate`
         from recon_jax.checkpoint import save_agent
@@ -398,4 +429,10 @@ def run(args: argparse.Namespace) -> int:
     )
     print_table(rows, title)
     con.print(f"wrote {args.out}/results.json")
+    if ex.interrupted:
+        con.print(
+            f"interrupted after cycle {ex.cycles}: the graphs and routes so far are in {args.out} "
+            "(no navigation ran; `recon navigate --graph` reuses a graph)"
+        )
+        return 130
     return 0
