@@ -170,3 +170,28 @@ def test_only_the_solver_iteration_warnings_are_silenced(env):
     assert mask == int(OverflowType.ALL) & ~quiet
     for kept in (OverflowType.NEFC, OverflowType.NARROWPHASE, OverflowType.BROADPHASE):
         assert mask & int(kept)
+
+
+def test_building_an_env_prints_nothing_on_stdout():
+    # Warp logs at info by default (~45 lines on stdout before a command's own output); a
+    # fresh process, so no kernel module is already loaded. RECON_WARP_LOG=info keeps them.
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import jax; from recon_jax.sim import scenes; "
+        "from recon_jax.sim.env import BatchedEnv, EnvConfig; "
+        "w = scenes.generate_worlds(1, split='heldout', seed=0, size_m=30.0, goal_distance_m=4.0); "
+        "env = BatchedEnv(EnvConfig(num_worlds=1, image_width=32, image_height=24), w); "
+        "env.reset(jax.random.key(0), jax.numpy.asarray(w.start))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "RECON_WARP_LOG"}
+    quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           env={**env, "JAX_PLATFORMS": "cpu"}, timeout=300)  # fmt: skip
+    assert quiet.returncode == 0, quiet.stderr[-2000:]
+    assert quiet.stdout == "", quiet.stdout[:2000]
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**env, "JAX_PLATFORMS": "cpu", "RECON_WARP_LOG": "info"},
+                          timeout=300)  # fmt: skip
+    assert "Warp" in loud.stdout  # the switch is what silences it

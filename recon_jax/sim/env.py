@@ -124,6 +124,18 @@ class EnvState:
     cmd_trail: jax.Array
 
 
+def quiet_warp() -> None:
+    """Warp's log threshold at warnings: at its default (info) it prints ~45 lines on stdout
+    ("Warp ... initialized", a line a kernel module loaded) before a command's own output.
+    RECON_WARP_LOG=info keeps them."""
+    import os
+
+    import warp as wp
+
+    if os.environ.get("RECON_WARP_LOG", "").lower() != "info":
+        wp.config.log_level = wp.LOG_WARNING
+
+
 def _quiet_solver_limits(m):
     """MuJoCo Warp prints a line (and a second on how to silence it) every step in which a
     world's solver or line search hits its iteration limit. Our limits (mjcf.py: 4 and 6) are
@@ -188,6 +200,7 @@ class BatchedEnv:
         gid = lambda name: mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
         self.floor_geom, self.sky_geom = gid("floor"), gid("sky")
         self.slot_geoms = np.array([gid(f"g{s}") for s in range(worlds.pool.n_slots)])
+        quiet_warp()
         self.m = _quiet_solver_limits(mjx.put_model(mjm, impl=cfg.impl))
         axes = jax.tree.map(lambda _: None, self.m)
         self._in_axes = axes.tree_replace({f: 0 for f in _MODEL_FIELDS})
