@@ -23,7 +23,7 @@ from recon_jax import graph as G
 from recon_jax import losses
 from recon_jax import navigate as N
 from recon_jax.config import ModelConfig
-from recon_jax.models.goal_model import LatentGoalModel
+from recon_jax.models.goal_model import LatentGoalModel, sample_latent
 
 # blocks=4 (2026-12-25): a third of the 13-block model's compile time, the same layer types.
 # Figures this file's comments quote as measured before that date came from the 13-block
@@ -219,6 +219,10 @@ def test_infeasible_goal_explores_from_frontier_and_overflow_is_flagged(oracle_s
     assert run.cycles == cfg.max_cycles and (run.steps == cfg.max_cycles * cfg.horizon).all()
     g = run.state.graph
     assert np.asarray(g.overflow).all() and (np.asarray(g.num_nodes) == 3).all()
+    # Visit counts: every cycle drove, so each adds 1 to the vertex its o_H is associated with
+    # (an existing node: increment_count before add_node), and the 2 nodes that fit start at
+    # count 1 (add_node): 1 (start) + 6 + 2 = 9 in each world; the 4 dropped inserts add none.
+    assert (np.asarray(g.counts).sum(1) == 1 + cfg.max_cycles + 2).all()
     for i in range(2):
         assert G.check_graph(jax.tree.map(lambda x, i=i: x[i], g)) == []
 
@@ -241,6 +245,79 @@ def test_the_cycle_donates_its_state_but_not_the_callers_arrays(oracle_setup):
     assert given.graph.node_obs.is_deleted() and given.buffer.frames.is_deleted()
     np.testing.assert_array_equal(new.graph.num_nodes, run.state.graph.num_nodes)  # full
     assert int(new.steps[0]) == int(run.state.steps[0]) + cfg.horizon
+
+
+def _hand_graph(node_obs, node_poses, counts, edges, capacity):
+    """One world's graph (numpy arrays: no eager jax ops, whose op-by-op dispatch costs seconds)
+    with nodes node_obs [K, h, w, 3] at node_poses [K, 3] in slots 0..K-1, visit counts [K]
+    and edges {(src, dst): steps} (not driven)."""
+    k, m = len(node_obs), capacity
+
+    def slots(x, dtype):
+        out = np.zeros((m, *np.shape(x)[1:]), dtype)
+        out[:k] = x
+        return out
+
+    dist = np.full((m, m), np.inf, np.float32)
+    dist[np.arange(k), np.arange(k)] = 0.0
+    for (a, b), w in edges.items():
+        dist[a, b] = w
+    return G.GraphState(
+        node_obs=slots(node_obs, np.uint8), node_pose=slots(node_poses, np.float32),
+        counts=slots(counts, np.int32), valid=np.arange(m) < k, dist=dist,
+        driven=np.zeros((m, m), bool), num_nodes=np.int32(k), overflow=np.bool_(False),
+    )  # fmt: skip
+
+
+def test_one_cycle_drives_to_the_least_explored_neighbour_and_counts_the_visit(oracle_setup):
+    # One Alg. 1 cycle worked by hand, eps = 1 (never feasible). Both worlds: node 0 at the
+    # origin (count 3), node 1 at x = 3 m (count 1), edges of 12 steps both ways; the robot
+    # faces +x at x = -0.25 m (world 0) / +0.25 m (world 1). The oracle's d bar is the range
+    # over 1 m/s x 0.25 s: o_t -> nodes 0, 1 is (1, 13) / (1, 11) steps, so v = node 0, whose
+    # only neighbour within delta2 = 15 is node 1 (the least explored: the frontier), d bar
+    # 13 / 11 >= delta1 = 4: mode 2, drive to the frontier with z_front = node 1's latent
+    # (3, 0) / 10 (std e^-9). Full speed (1 m/s: range >= 0.5 m) for H = 4 steps of 0.25 m
+    # ends at x = 0.75 / 1.25 m, nearer node 0 (3 / 5 steps) than node 1 (9 / 7): node 0's
+    # count 3 -> 4, and o_H becomes node 2 (count 1) with predicted edges to and from nodes 0
+    # and 1 (all < edge_threshold 20) and the temporal edge v = 0 -> 2 of min(predicted, steps
+    # driven): min(3, 4) = 3 / min(5, 4) = 4 (both sides of the min).
+    env, agent = oracle_setup
+    cfg = dataclasses.replace(CFG, capacity=3, eps=1.0)  # the compiled cycle of the tests above
+    starts = np.array([[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0]], np.float32)
+    nodes = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]], np.float32)
+    # the node images from start_episode's jitted render (the frames at its start poses, the
+    # photos at its goal poses), compiled once per env
+    _, img0, img1 = ER.start_episode(env, jax.random.key(0), nodes[[0, 0]], nodes[[1, 1]])
+    graphs = []
+    for i in range(2):
+        node_obs = np.stack([np.asarray(img0)[i], np.asarray(img1)[i]])
+        g = _hand_graph(node_obs, nodes, [3, 1], {(0, 1): 12.0, (1, 0): 12.0}, cfg.capacity)
+        assert G.check_graph(g) == []
+        graphs.append(g)
+    graph = jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *graphs)
+    env_state, obs, goal = ER.start_episode(env, jax.random.key(0), starts, -starts - 2.0)
+    s = E.init_state(cfg, env_state, obs, goal, jnp.asarray(starts), jax.random.key(1))
+    s = jax.tree.map(jnp.copy, s.replace(graph=graph))
+    cycle = ER.env_jit(env, ("cycle", cfg), lambda: ER.donating_cycle(env, cfg))
+    new, out = cycle(agent, cfg.params(), s)
+    assert np.asarray(out["mode"]).tolist() == [2, 2]
+    assert np.asarray(new.steps).tolist() == [4, 4] and not np.asarray(new.done).any()
+    np.testing.assert_allclose(np.asarray(new.pose), [[0.75, 0, 0], [1.25, 0, 0]], atol=2e-3)
+    g = new.graph
+    assert np.asarray(g.counts).tolist() == [[4, 1, 1]] * 2
+    assert np.asarray(g.num_nodes).tolist() == [3, 3] and not np.asarray(g.overflow).any()
+    np.testing.assert_allclose(
+        np.asarray(g.node_pose)[:, 2], [[0.75, 0, 0], [1.25, 0, 0]], atol=2e-3
+    )
+    want = np.array(
+        [[[0, 12, 3], [12, 0, 9], [3, 9, 0]], [[0, 12, 4], [12, 0, 7], [5, 7, 0]]], np.float32
+    )  # dist[w, src, dst]
+    np.testing.assert_allclose(np.asarray(g.dist), want, atol=0.02)
+    driven = np.zeros((2, 3, 3), bool)
+    driven[:, 0, 2] = True
+    np.testing.assert_array_equal(np.asarray(g.driven), driven)
+    g = jax.device_get(g)
+    assert all(G.check_graph(jax.tree.map(lambda x, i=i: x[i], g)) == [] for i in range(2))
 
 
 @pytest.mark.slow  # ~40-50 s CPU: compiles the MobileNet cycle, navigation and fine-tuning
@@ -319,7 +396,7 @@ def optimised_compiles():
     jax.config.update("jax_disable_most_optimizations", old)
 
 
-@pytest.mark.slow  # ~35 s CPU: compiling the 20-step chunk (500 steps then run in ~6 s)
+@pytest.mark.slow  # ~30-35 s on 2 CPU cores, most of it compiling the 20-step chunk
 def test_finetuning_on_collected_segments_lowers_eq2_on_them(optimised_compiles):
     buffer = _bar_buffer()
     model = LatentGoalModel(ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4),
@@ -338,22 +415,39 @@ def test_finetuning_on_collected_segments_lowers_eq2_on_them(optimised_compiles)
     @jax.jit
     def on_stored(agent):
         m = nnx.merge(agent.gd_train, agent.params, agent.rest, copy=True)
-        return losses.recon_loss(m, stored, jax.random.key(0), 0.01)[1]
+        metrics = losses.recon_loss(m, stored, jax.random.key(0), 0.01)[1]
+        # the distances those metrics score (recon_loss's latent draw: the same key)
+        mean, log_std = m.encode(stored["obs"], stored["goal"])
+        dec, _ = m.decode(sample_latent(jax.random.key(0), mean, log_std), stored["obs"])
+        return metrics, dec[:, 2] * m.cfg.distance_scale
 
     optimizer = optax.adam(1e-3)
     opt_state = optimizer.init(agent.params)
-    ft = am.make_finetune(optimizer, batch_size=8, chunk=20)
-    before, key = jax.device_get(on_stored(agent)), jax.random.key(0)
+    ft = am.make_finetune(optimizer, batch_size=16, chunk=20)
+    before, key = jax.device_get(on_stored(agent)[0]), jax.random.key(0)
     for _ in range(25):
         key, k = jax.random.split(key)
         agent, opt_state, _ = ft(agent, opt_state, buffer, k, jnp.float32(0.01))
-    after = jax.device_get(on_stored(agent))
-    # measured (2-core CPU, 500 steps): Eq. 2 26.1 -> 1.9, action MAE 0.94 -> 0.28, distance
-    # MAE 9.1 -> 3.0 steps (2.0-3.1 over the last five chunks: the learned variance lets the
-    # distance error go slowest).
+    after, pred = jax.device_get(on_stored(agent))
+    # measured (2-core CPU, 4 blocks, 500 steps of 16): Eq. 2 8.6 -> -4.2, action MAE
+    # 0.95 -> 0.037, distance MAE 6.5 -> 0.27 steps, correlation with the labels r = 0.95.
     assert after["loss"] < 0.15 * before["loss"] and after["nll"] < 0.15 * before["nll"]
     assert after["action_mae"] < 0.4 * before["action_mae"]
     assert after["distance_mae_steps"] < 0.5 * before["distance_mae_steps"]
+    # Those bars are relative to a random init, which a constant prediction already beats, as
+    # does fine-tuning on scrambled labels (each example's action and distance rolled by one in
+    # the batch: 0.27, 0.98 steps, r = -0.05). So, absolute bars: beat the best constant
+    # predictor (the labels' median: action off by 0.25, distance by 11 / 13 = 0.85 steps),
+    # the action by half, and rank the distances (r). Batch 16, not 8: with 8 the distance is
+    # learnt in 500 steps for some batch draws and not others (fine-tuning keys 0-3: MAE
+    # 0.36-2.99 steps, r 0.18-0.92; action 0.06-0.11); with 16, keys 0-3 give 0.27-0.59 steps,
+    # r 0.85-0.95, action 0.03-0.07 (scrambled: 0.98-1.22 steps, r -0.30 to -0.02, action
+    # 0.27-0.30).
+    label, action = np.asarray(stored["distance"]), np.asarray(stored["action"])
+    np.testing.assert_allclose(np.abs(pred - label).mean(), after["distance_mae_steps"], rtol=1e-4)
+    assert after["action_mae"] < 0.5 * np.abs(action - np.median(action, 0)).mean()
+    assert after["distance_mae_steps"] < np.abs(label - np.median(label)).mean()
+    assert np.corrcoef(pred, label)[0, 1] > 0.6
 
 
 def test_backup_override_reverses_then_turns_after_a_hit():
@@ -669,9 +763,10 @@ def test_goal_servo_re_encodes_the_goal_latent_every_step():
 
 def test_bfloat16_association_stays_within_its_tolerance():
     """association_dtype="bfloat16" on the shipped model: the same associated nodes, distances
-    within 10% + 0.25 steps of float32 and posterior means within 0.25 (the stated tolerance;
-    measured here: up to 0.8 steps at 10 steps, 0.1 at 3.5, against the stop threshold
-    delta1 = 4), float32 outputs."""
+    within 5% + 0.1 steps of float32 and posterior means within 0.1 (the stated tolerance;
+    measured here since eval-mode BatchNorm normalises in float32: up to 0.26 steps, 2.9% of
+    the distance, and 0.06; before, with BatchNorm wholly in bfloat16, 0.81 steps, 7.7%, and
+    0.15, against the stop threshold delta1 = 4), float32 outputs."""
     from pathlib import Path
 
     from recon_jax.checkpoint import load_model
@@ -694,10 +789,10 @@ def test_bfloat16_association_stays_within_its_tolerance():
         assert d16.dtype == jnp.float32 and mu16.dtype == jnp.float32
         d32, d16 = np.asarray(d32)[valid], np.asarray(d16)[valid]
         assert np.all(np.isfinite(d16))
-        assert np.all(np.abs(d16 - d32) <= 0.1 * np.abs(d32) + 0.25), (d32, d16)
+        assert np.all(np.abs(d16 - d32) <= 0.05 * np.abs(d32) + 0.1), (d32, d16)
         err = np.abs(np.asarray(mu16) - np.asarray(mu32))[valid]
-        # Posterior means: norms ~2.5 here; measured error up to 0.15 per component.
-        assert err.max() < 0.25
+        # Posterior means: norms ~2.5 here; measured error up to 0.06 per component.
+        assert err.max() < 0.1
     # The associated vertex (nearest valid node) is the same in every world.
     to32, to16 = np.asarray(ref[0][2]), np.asarray(low[0][2])
     masked = lambda d: np.where(valid, d, np.inf).argmin(axis=1)
