@@ -18,11 +18,15 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import json
 import logging
+import re
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
@@ -99,10 +103,22 @@ def _with_sharding(tree, sharding):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
 
 
+# What each item of a training checkpoint holds, for the message when one is missing.
+_ITEMS = {
+    "model": "weights and BatchNorm statistics",
+    "opt": "optimizer state, step and PRNG key",
+    "data": "data iterator position",
+}
+
+
 def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=None):
     """Restores checkpoint `step` into the structure of `abstract_state` (a TrainState of
     ShapeDtypeStructs, e.g. from train_state.abstract_train_state) placed with `sharding`.
-    The grain iterator, if given, is restored in place."""
+    The grain iterator, if given, is restored in place.
+
+    UserError, one line naming the step directory, when an item is missing, a file is damaged
+    (truncated or corrupt: the array and the reason, and the previous complete step if there is
+    one) or the arrays do not fit the configured model. Nothing is deleted."""
     model_t = {"params": abstract_state.params, "batch_stats": abstract_state.batch_stats}
     opt_t = {
         "opt_state": abstract_state.opt_state,
@@ -117,14 +133,21 @@ def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=Non
         import grain
 
         items["data"] = grain.checkpoint.CheckpointRestore(data_iter)
-    where = f"{mngr.directory}/{step}"
-    try:
-        restored = mngr.restore(step, args=ocp.args.Composite(**items))
-    except (ValueError, KeyError, TypeError, FileNotFoundError) as e:
-        msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+    step_dir = Path(str(mngr.directory)) / str(step)
+    missing = [name for name in items if not (step_dir / name).is_dir()]
+    if missing:
+        what = ", ".join(f"{name}/ ({_ITEMS[name]})" for name in missing)
+        keep = "" if "model" in missing else f" (or keep its weights: --init-from {step_dir})"
         raise UserError(
-            f"{where}: checkpoint does not match the configured model ({msg})"
-        ) from None
+            f"{step_dir}: incomplete checkpoint: no {what}; {_fallback(mngr, step)}{keep}"
+        )
+    try:
+        restored = _restore_quietly(lambda: mngr.restore(step, args=ocp.args.Composite(**items)))
+    except Exception as e:  # damaged files, a model of other shapes, ...
+        kind, msg = _restore_error(step_dir, e, "the configured model")
+        if kind in ("damaged", "incomplete"):
+            msg = f"{msg}; {_fallback(mngr, step)}"
+        raise UserError(msg) from None
     opt = restored["opt"]
     return dataclasses.replace(
         abstract_state,
@@ -133,6 +156,21 @@ def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=Non
         opt_state=opt["opt_state"],
         step=opt["step"],
         rng=jax.random.wrap_key_data(opt["rng"]),
+    )
+
+
+def _fallback(mngr, step: int) -> str:
+    """What to do about an unusable step: the step before it, if any, resumes once this one is
+    out of the way (the user moves it: nothing is deleted here)."""
+    earlier = [s for s in mngr.all_steps() if s < step]
+    if earlier:
+        return (
+            f"the previous checkpoint is step {max(earlier)}: delete or move away this step "
+            "directory to resume from it"
+        )
+    return (
+        "there is no earlier checkpoint: delete or move away this step directory to train from "
+        "step 0"
     )
 
 
@@ -187,35 +225,182 @@ def _drop_abandoned_read_reports(record: logging.LogRecord) -> bool:
     return not _is_abandoned_read_report(record)
 
 
-def _restore_model_item(step_dir: Path, target):
-    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-    # When one array fails to read (damaged files), orbax closes its event loop while other reads
-    # are in flight; as they finish, tensorstore's threads print "RuntimeError: Event loop is
-    # closed" tracebacks on sys.stderr, and asyncio logs the other failed reads (through handlers
-    # that may hold the real stderr, so redirecting it is not enough, and at any time up to exit).
-    # The stderr prints are swallowed until the reads go quiet (1 s, at most 5 s), and a filter on
-    # the asyncio logger, installed before the restore starts and kept, drops the reports that
-    # name orbax or tensorstore: the failure is one UserError. Other asyncio records pass.
+def _is_abandoned_read(unraisable) -> bool:
+    """Whether a sys.unraisablehook report is one of orbax's abandoned array reads: a read
+    coroutine of a failed restore, closed when it is garbage collected (at exit, often)."""
+    code = getattr(unraisable.object, "cr_code", None)
+    where = getattr(code, "co_filename", "")
+    exc = unraisable.exc_value
+    text = "".join(traceback.format_exception(exc)) if exc is not None else ""
+    return "orbax" in where or "tensorstore" in where or "while reading array index" in text
+
+
+def _drop_abandoned_read_unraisables() -> None:
+    """Wraps sys.unraisablehook (once) so that _is_abandoned_read reports are dropped and
+    all others go to the hook that was there."""
+    hook = sys.unraisablehook
+    if getattr(hook, "_recon_drops_abandoned_reads", False):
+        return
+
+    def drop_abandoned_reads(unraisable):
+        if not _is_abandoned_read(unraisable):
+            hook(unraisable)
+
+    drop_abandoned_reads._recon_drops_abandoned_reads = True
+    sys.unraisablehook = drop_abandoned_reads
+
+
+def _restore_quietly(restore: Callable[[], Any]):
+    """restore() (an orbax restore), without the noise orbax leaves when an array fails to read.
+
+    When one array fails to read (damaged files), orbax closes its event loop while other reads
+    are in flight; as they finish, tensorstore's threads print "RuntimeError: Event loop is
+    closed" tracebacks on sys.stderr, and asyncio logs the other failed reads (through handlers
+    that may hold the real stderr, so redirecting it is not enough, and at any time up to exit).
+    The stderr prints are swallowed until the reads go quiet (1 s, at most 5 s), and a filter on
+    the asyncio logger, installed before the restore starts and kept, drops the reports that
+    name orbax or tensorstore: the caller turns the exception into one UserError
+    (_restore_error). The abandoned read coroutines, garbage collected later (at exit, often),
+    report "Exception ignored in: <coroutine ...>" with the TensorStore spec: after a failure
+    sys.unraisablehook drops those too. Other asyncio records and unraisable reports pass, and
+    so does stderr of a good restore."""
     asyncio_logger = logging.getLogger("asyncio")
     if _drop_abandoned_read_reports not in asyncio_logger.filters:
         asyncio_logger.addFilter(_drop_abandoned_read_reports)
     captured = io.StringIO()
+    error = None
     with contextlib.redirect_stderr(captured):
         try:
-            restored = ckptr.restore(
-                step_dir, args=ocp.args.Composite(model=ocp.args.StandardRestore(target))
-            )
-            error = None
-        except Exception as e:  # shape/structure mismatch or damaged files
-            error = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+            restored = restore()
+        except Exception as e:
+            error = e
+            _drop_abandoned_read_unraisables()
             deadline, seen, quiet_since = time.monotonic() + 5.0, -1, time.monotonic()
             while time.monotonic() < deadline and time.monotonic() - quiet_since < 1.0:
                 time.sleep(0.05)
                 if captured.tell() != seen:
                     seen, quiet_since = captured.tell(), time.monotonic()
     if error is not None:
-        raise UserError(f"{step_dir}: checkpoint does not match its config ({error})")
+        raise error
     sys.stderr.write(captured.getvalue())  # a good restore: pass on whatever was printed
+    return restored
+
+
+# TensorStore's errors start with an absl status code; these mean the stored bytes are bad
+# (OUT_OF_RANGE: a truncated file; DATA_LOSS, FAILED_PRECONDITION: undecodable data; NOT_FOUND:
+# a file gone), as opposed to a restore target of other shapes, which orbax itself reports.
+_DAMAGE_CODES = (
+    "OUT_OF_RANGE",
+    "DATA_LOSS",
+    "FAILED_PRECONDITION",
+    "NOT_FOUND",
+    "INVALID_ARGUMENT",
+)
+_TS_STATUS = re.compile(r"^([A-Z_]+): (.*)", re.DOTALL)
+_TS_FILE_ERROR = re.compile(r"Error (?:reading|opening|decoding) ")
+_TS_KEY = re.compile(r'Error reading "([^"]*)"')
+_TS_WHERE = re.compile(r'in OCDBT database at local file "[^"]*": |at local file "[^"]*": ')
+
+
+def _exception_chain(e: BaseException) -> list[BaseException]:
+    """e and what it was raised from or while handling (__cause__, else __context__)."""
+    chain: list[BaseException] = []
+    while e is not None and not any(e is seen for seen in chain):
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    return chain
+
+
+def _short(text: str, limit: int = 200) -> str:
+    """A one-line excerpt of an error text: no TensorStore spec dumps, no padding advice."""
+    text = text.strip().splitlines()[0] if text.strip() else ""
+    for tail in (" See full TensorStore details", " Truncating/padding", " [tensorstore_spec"):
+        text = text.split(tail)[0]
+    text = text.rstrip(" :.")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _array_name(key: str) -> str:
+    """The array a TensorStore key belongs to: 'params.encoder_head.kernel.value/0.0' ->
+    'params.encoder_head.kernel'."""
+    name = key.split("/")[0]
+    return name.removesuffix(".value")
+
+
+def _damage(step_dir: Path, e: BaseException) -> str | None:
+    """'array: reason' when e, or an exception it came from, says a stored file is truncated or
+    corrupt; None when nothing in the chain does (e.g. a genuine shape mismatch)."""
+    chain = _exception_chain(e)
+    for x in chain:
+        status = _TS_STATUS.match(str(x))
+        if not (status and status.group(1) in _DAMAGE_CODES and _TS_FILE_ERROR.search(str(x))):
+            continue
+        text = status.group(2).replace(f"{step_dir}/", "")  # paths relative to the step
+        key = _TS_KEY.search(text)
+        where = _TS_WHERE.search(text)
+        reason = text[where.end() :] if where else text
+        reason = _short(re.sub(r"(; at (uncompressed )?byte \d+)+", "", reason), 160)
+        return f"{_array_name(key.group(1))}: {reason}" if key else reason
+    for x in chain:
+        if isinstance(x, json.JSONDecodeError):
+            return f"{_unparsable_json(step_dir) or 'a JSON file'}: {_short(str(x), 120)}"
+    for x in chain:
+        if str(x).startswith("Encountered error while reading array"):
+            return f"an array could not be read ({_short(str(x), 120)})"
+    return None
+
+
+# The JSON files of a step directory (orbax metadata, grain iterator states, the config).
+_JSON_NAMES = ("_CHECKPOINT_METADATA", "_METADATA", "_sharding", "metadata")
+
+
+def _unparsable_json(step_dir: Path) -> str | None:
+    """The first JSON file under step_dir (relative path) that does not parse, if any: a
+    JSONDecodeError of a restore does not say which file it read."""
+    for path in sorted(step_dir.rglob("*")):
+        is_json = path.name in _JSON_NAMES or path.suffix == ".json"
+        if not (is_json or path.parent.name == "array_metadatas") or not path.is_file():
+            continue
+        try:
+            json.loads(path.read_bytes())
+        except (ValueError, OSError):
+            return str(path.relative_to(step_dir))
+    return None
+
+
+# grain's restore of a missing iterator state: ValueError("File ... does not exist.")
+_NO_FILE = re.compile(r"File (\S+) does not exist")
+
+
+def _restore_error(step_dir: Path, e: BaseException, expected: str) -> tuple[str, str]:
+    """(kind, one-line message) for a failed orbax restore of step_dir. kind: "damaged" (a
+    truncated or corrupt file, named with the array), "incomplete" (a file gone), "mismatch"
+    (arrays that do not fit `expected`), "unreadable" (anything else)."""
+    damage = _damage(step_dir, e)
+    if damage is not None:
+        return "damaged", f"{step_dir}: damaged checkpoint ({damage})"
+    no_file = _NO_FILE.search(str(e))
+    if isinstance(e, FileNotFoundError) or no_file or "was not found in the checkpoint" in str(e):
+        what = no_file.group(1) if no_file else getattr(e, "filename", None) or _short(str(e))
+        what = str(what).replace(f"{step_dir}/", "")
+        return "incomplete", f"{step_dir}: incomplete checkpoint ({what} missing)"
+    if isinstance(e, OSError):
+        return "unreadable", f"{step_dir}: cannot read the checkpoint ({e.strerror or e})"
+    msg = _short(str(e)) or type(e).__name__
+    if isinstance(e, ValueError | KeyError | TypeError):
+        return "mismatch", f"{step_dir}: checkpoint does not match {expected} ({msg})"
+    return "unreadable", f"{step_dir}: unreadable checkpoint ({type(e).__name__}: {msg})"
+
+
+def _restore_model_item(step_dir: Path, target):
+    if not (step_dir / "model").is_dir():
+        raise UserError(f"{step_dir}: incomplete checkpoint: no model/ ({_ITEMS['model']})")
+    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    args = ocp.args.Composite(model=ocp.args.StandardRestore(target))
+    try:
+        restored = _restore_quietly(lambda: ckptr.restore(step_dir, args=args))
+    except Exception as e:  # shape/structure mismatch or damaged files
+        raise UserError(_restore_error(step_dir, e, "its config")[1]) from None
     return restored["model"]
 
 

@@ -16,12 +16,15 @@ Multi-host launch (one process per host, each owning its local accelerators):
 set (on Slurm / TPU / Open MPI `RECON_COORDINATOR=auto` lets JAX detect the three values). Each
 process reads its own shard (per-process batch = batch_size // N) and
 `jax.make_array_from_process_local_data` assembles the global batch; the mesh spans all devices of
-all processes. Preemption: single-process runs save on SIGTERM; multi-process runs use orbax's
-synchronised preemption check (every host must stop at the same step).
+all processes. Preemption: single-process runs stop at the next step boundary and save on SIGTERM
+or SIGINT (Ctrl-C; a second Ctrl-C aborts at once, keeping the last checkpoint), and `recon train`
+then exits 128 + the signal number (143, 130): stopped, not done; multi-process runs use orbax's
+synchronised preemption check on SIGTERM (every host must stop at the same step).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -50,12 +53,14 @@ CSV_FIELDS = ("step",) + TRAIN_KEYS + ("samples_per_s",) + tuple(f"val_{k}" for 
 
 @dataclasses.dataclass
 class TrainResult:
-    """state: final TrainState; step: updates done; preempted: stopped early by a signal."""
+    """state: final TrainState; step: updates done; preempted: stopped early by a signal (a
+    checkpoint of `step` saved); signal: that signal's number (signal.SIGTERM, SIGINT), or None."""
 
     state: ts.TrainState
     step: int
     preempted: bool
     workdir: Path
+    signal: int | None = None
 
 
 def default_iterator_fn(data_dir, model_cfg: ModelConfig, train_cfg: TrainConfig):
@@ -80,26 +85,60 @@ def default_iterator_fn(data_dir, model_cfg: ModelConfig, train_cfg: TrainConfig
 
 
 class _StopFlag:
-    """SIGTERM -> set a flag the loop polls between steps (saving inside a handler is unsafe)."""
+    """SIGTERM or SIGINT (Ctrl-C) -> a flag the loop polls between steps, to save and stop there
+    (saving inside a handler is unsafe). `signum`: the first signal caught, None if none.
+
+    Another SIGINT (Ctrl-C again) raises KeyboardInterrupt at once: the run ends with the
+    checkpoints it has. Inside `saving()` it waits for the checkpoint being written (an abort
+    there leaves a half-written step and tensorstore's tracebacks); a third one aborts even then.
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
     def __init__(self):
-        self.set = False
-        self._old = None
+        self.signum: int | None = None
+        self._old: dict = {}
+        self._saving = False
+        self._more_sigints = 0
+
+    @property
+    def set(self) -> bool:
+        return self.signum is not None
 
     def __enter__(self):
         # One process only: with several, jax.distributed's preemption notifier owns SIGTERM
         # (the loop asks mngr.reached_preemption), and replacing its handler would swallow the
-        # signal: no checkpoint before the kill.
+        # signal: no checkpoint before the kill. (A Ctrl-C there stays a KeyboardInterrupt: one
+        # host alone cannot stop at a step the others agree on.)
         if threading.current_thread() is threading.main_thread() and jax.process_count() == 1:
-            self._old = signal.signal(signal.SIGTERM, self._handle)
+            for signum in self.SIGNALS:
+                # An ignored signal stays ignored (a background job of a script starts with
+                # SIGINT ignored, so that Ctrl-C in the terminal is not meant for it).
+                if signal.getsignal(signum) is not signal.SIG_IGN:
+                    self._old[signum] = signal.signal(signum, self._handle)
         return self
 
     def _handle(self, signum, frame):
-        self.set = True
+        if self.signum is None:
+            self.signum = signum
+            return
+        if signum == signal.SIGINT:  # asked again: do not wait for the step to end
+            self._more_sigints += 1
+            if not self._saving or self._more_sigints >= 2:
+                raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def saving(self):
+        self._saving = True
+        try:
+            yield
+        finally:
+            self._saving = False
 
     def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGTERM, self._old)
+        for signum, old in self._old.items():
+            signal.signal(signum, old)
+        self._old = {}
 
 
 class _MetricsLog:
@@ -320,6 +359,15 @@ def train(
     train_it = iterator_fn("train", train_cfg.seed)
     # before config.json is rewritten: a refused resume leaves the workdir as it was
     _check_data_order(workdir, start, getattr(train_it, "data_order", None), lead)
+    mngr = ckpt.manager(workdir)
+    repl = ts.replicated(mesh)
+    if start:
+        abstract = ts.abstract_train_state(model_cfg, train_cfg)
+        try:  # before config.json is rewritten: a damaged checkpoint leaves the workdir as it was
+            state = ckpt.restore_train_state(mngr, start, abstract, repl, train_it)
+        except BaseException:
+            mngr.close()
+            raise
     if lead:
         (workdir / "config.json").write_text(
             json.dumps(ckpt.configs_dict(model_cfg, train_cfg), indent=2, sort_keys=True)
@@ -327,11 +375,7 @@ def train(
     val_it = iterator_fn("val", train_cfg.seed) if train_cfg.val_every > 0 else None
     val_state0 = val_it.get_state() if val_it is not None else None
 
-    mngr = ckpt.manager(workdir)
-    repl = ts.replicated(mesh)
     if start:
-        abstract = ts.abstract_train_state(model_cfg, train_cfg)
-        state = ckpt.restore_train_state(mngr, start, abstract, repl, train_it)
         log(f"resumed from {mngr.directory}/{start}")
         if changed:
             log(f"training settings changed since that checkpoint: {', '.join(changed)}")
@@ -378,7 +422,7 @@ def train(
             )
         pending, window_t0 = [], time.perf_counter()
 
-    step, preempted = start, False
+    step, stopped_by = start, None
     try:
         with _StopFlag() as stop:
             while step < train_cfg.steps:
@@ -390,7 +434,10 @@ def train(
                     on_step(step, metrics)
                 if pbar is not None:
                     pbar.update(1)
-                stopping = stop.set if n_proc == 1 else mngr.reached_preemption(step)
+                if n_proc == 1:  # (a signal in the last step: the run ends as done, saved)
+                    stopping = stop.set and step < train_cfg.steps
+                else:  # jax.distributed's notifier: SIGTERM on some host
+                    stopping = mngr.reached_preemption(step)
                 do_val = val_it is not None and step % train_cfg.val_every == 0
                 do_ckpt = step % train_cfg.checkpoint_every == 0 or step == train_cfg.steps
                 if do_val or do_ckpt or stopping or step % train_cfg.log_every == 0:
@@ -401,10 +448,16 @@ def train(
                         )
                     flush(step, extra)  # raises on a non-finite loss before anything is saved
                 if do_ckpt or stopping:
-                    ckpt.save(mngr, step, state, model_cfg, train_cfg, train_it, force=True)
+                    with stop.saving():
+                        ckpt.save(mngr, step, state, model_cfg, train_cfg, train_it, force=True)
+                    # a signal during this save: stop now, this step's checkpoint is the one
+                    stopping = stopping or (n_proc == 1 and stop.set and step < train_cfg.steps)
                 if stopping:
-                    preempted = True
-                    log(f"stopped by signal at step {step}; checkpoint saved, rerun to resume")
+                    with stop.saving():
+                        mngr.wait_until_finished()
+                    stopped_by = stop.signum if n_proc == 1 else signal.SIGTERM
+                    name = signal.Signals(stopped_by).name
+                    log(f"stopped by {name} at step {step}; checkpoint saved, rerun to resume")
                     break
             flush(step)
     finally:
@@ -412,4 +465,10 @@ def train(
         mngr.close()
         if pbar is not None:
             pbar.close()
-    return TrainResult(state=state, step=step, preempted=preempted, workdir=workdir)
+    return TrainResult(
+        state=state,
+        step=step,
+        preempted=stopped_by is not None,
+        workdir=workdir,
+        signal=stopped_by,
+    )

@@ -2,6 +2,10 @@
 
 import json
 import logging
+import re
+import shutil
+import subprocess
+import sys
 
 import grain
 import jax
@@ -127,8 +131,6 @@ def test_bad_checkpoint_dirs(tmp_path, model_dir):
     with pytest.raises(UserError, match="no checkpoint found"):
         ckpt.load_model(tmp_path / "empty")
     # a checkpoint whose stored config no longer matches its arrays
-    import shutil
-
     bad = tmp_path / "bad"
     shutil.copytree(model_dir[0], bad)
     meta = bad / "config" / "metadata"
@@ -137,7 +139,17 @@ def test_bad_checkpoint_dirs(tmp_path, model_dir):
     meta.write_text(json.dumps(cfg))
     with pytest.raises(UserError, match="does not match its config") as e:
         ckpt.load_model(bad)
-    assert "\n" not in str(e.value)
+    assert "\n" not in str(e.value) and "Truncating/padding" not in str(e.value)
+    # The reads orbax abandoned are garbage collected at exit, where each printed "Exception
+    # ignored in: <coroutine ...>" and a TensorStore spec: `recon predict` prints one line.
+    obs, goal = _png(tmp_path / "obs.png", 0), _png(tmp_path / "goal.png", 1)
+    argv = ["predict", "--checkpoint", str(bad), "--obs", str(obs), "--goal", str(goal)]
+    run = subprocess.run([sys.executable, "-m", "recon_jax.cli", *argv], capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert run.returncode == 2
+    err = run.stderr.splitlines()  # which array fails first varies
+    assert len(err) == 1, run.stderr[-3000:]
+    assert err[0].startswith(f"recon predict: error: {bad}: checkpoint does not match its config")
     meta.write_text("{not json")
     with pytest.raises(UserError, match="unreadable checkpoint config"):
         ckpt.load_model(bad)
@@ -192,3 +204,101 @@ def test_abandoned_read_reports_are_dropped_and_others_pass():
     assert not ckpt._drop_abandoned_read_reports(_record("Task failed", read_failure))
     assert ckpt._drop_abandoned_read_reports(_record("Exception in callback Foo.bar()"))
     assert ckpt._drop_abandoned_read_reports(_record("Task failed", RuntimeError("socket closed")))
+
+
+# --- damaged files: one line naming the step directory and the array, no TensorStore dumps
+
+
+def _truncate_biggest_data_file(step_dir, item="model"):
+    """What a full disk or a killed copy leaves: the largest OCDBT data file of `item`, cut."""
+    files = [p for p in (step_dir / item / "ocdbt.process_0" / "d").iterdir() if p.is_file()]
+    big = max(files, key=lambda p: p.stat().st_size)
+    big.write_bytes(big.read_bytes()[:100])
+
+
+def _zero_middle_of_biggest_data_file(step_dir, item="model"):
+    """Bit rot: 64 bytes in the middle of the largest data file zeroed, its size kept."""
+    files = [p for p in (step_dir / item / "ocdbt.process_0" / "d").iterdir() if p.is_file()]
+    big = max(files, key=lambda p: p.stat().st_size)
+    data = bytearray(big.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
+    big.write_bytes(bytes(data))
+
+
+def _assert_clean_one_line(msg):
+    assert "\n" not in msg, msg
+    for junk in ("pybind", "TensorStore details", "slice(", "'driver'", "Traceback"):
+        assert junk not in msg, msg
+
+
+def _assert_names_an_array(msg, params, batch_stats):
+    """msg names an array of the model as orbax stores it (params.decoder_head.kernel)."""
+    found = re.search(r"\b((?:params|batch_stats)\.[\w.]*\w)", msg)
+    assert found, msg
+    node = {"params": params.to_pure_dict(), "batch_stats": batch_stats.to_pure_dict()}
+    for part in found.group(1).split("."):
+        node = node[int(part)] if part.isdigit() and int(part) in node else node[part]
+    assert hasattr(node, "shape"), (msg, found.group(1))
+
+
+@pytest.mark.parametrize("damage", [_truncate_biggest_data_file, _zero_middle_of_biggest_data_file])
+def test_damaged_model_weights_are_reported_as_damage(model_dir, tmp_path, capsys, damage):
+    path, model = model_dir
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    damage(bad)
+    with pytest.raises(UserError) as e:
+        ckpt.load_model(bad)
+    msg = str(e.value)
+    assert msg.startswith(f"{bad}: damaged checkpoint"), msg
+    assert "does not match" not in msg  # not a config mismatch
+    _assert_clean_one_line(msg)
+    _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    _assert_names_an_array(msg, params, batch_stats)
+    # `recon predict` prints it as one line, nothing else on stderr
+    obs, goal = _png(tmp_path / "obs.png", 0), _png(tmp_path / "goal.png", 1)
+    capsys.readouterr()
+    argv = ["predict", "--checkpoint", str(bad), "--obs", str(obs), "--goal", str(goal)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"recon predict: error: {bad}: damaged checkpoint (")
+    _assert_clean_one_line(err)
+
+
+def test_damaged_or_incomplete_train_checkpoint_says_what_and_where(tmp_path, capfd):
+    tcfg = TrainConfig(batch_size=2)
+    state = ts.init_train_state(MODEL, tcfg)
+    data = grain.MapDataset.range(100).batch(2).repeat()
+    it = iter(data.to_iter_dataset())
+    mngr = ckpt.manager(tmp_path)
+    for step in (1, 2):
+        next(it)
+        ckpt.save(mngr, step, state, MODEL, tcfg, it)
+    mngr.wait_until_finished()
+    ckdir = ckpt.checkpoints_dir(tmp_path)
+    _truncate_biggest_data_file(ckdir / "2")
+    abstract = ts.abstract_train_state(MODEL, tcfg)
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    capfd.readouterr()
+    with pytest.raises(UserError) as e:
+        ckpt.restore_train_state(mngr, 2, abstract, device, iter(data.to_iter_dataset()))
+    msg = str(e.value)
+    assert msg.startswith(f"{ckdir / '2'}: damaged checkpoint ("), msg
+    _assert_clean_one_line(msg)
+    _assert_names_an_array(msg, state.params, state.batch_stats)
+    assert "step 1" in msg  # the earlier complete checkpoint is named ...
+    assert (ckdir / "2").is_dir() and ckpt.latest_step(tmp_path) == 2  # ... nothing deleted
+    assert "Traceback" not in capfd.readouterr().err
+    # step 1 is whole: the fallback the message offers works
+    restored = ckpt.restore_train_state(mngr, 1, abstract, device, iter(data.to_iter_dataset()))
+    assert int(restored.step) == int(state.step)
+    # a step without its optimizer state says so, not "does not match the configured model"
+    shutil.rmtree(ckdir / "1" / "opt")
+    with pytest.raises(UserError) as e:
+        ckpt.restore_train_state(mngr, 1, abstract, device, iter(data.to_iter_dataset()))
+    msg = str(e.value)
+    mngr.close()
+    assert msg.startswith(f"{ckdir / '1'}: incomplete checkpoint"), msg
+    assert "opt/" in msg and "does not match" not in msg and "\n" not in msg
+    assert "no earlier checkpoint" in msg and f"--init-from {ckdir / '1'}" in msg  # its weights

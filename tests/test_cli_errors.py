@@ -94,7 +94,7 @@ CASES = [
     ("predict-missing-checkpoint", ["predict", "--checkpoint", "{tmp}/nope"] + IMGS,
      "{tmp}/nope: checkpoint directory not found"),
     ("predict-damaged-checkpoint", ["predict", "--checkpoint", "{damaged}"] + IMGS,
-     "{damaged}: checkpoint does not match"),
+     "{damaged}: damaged checkpoint ("),
     ("predict-export-is-no-checkpoint", ["predict", "--checkpoint", "{export}"] + IMGS,
      "{export}: no checkpoint found"),
     ("predict-obs-not-an-image",

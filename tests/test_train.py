@@ -1,4 +1,4 @@
-"""Train step (sharded == single device, overfits), loop (resume, SIGTERM, NaN), `recon train`."""
+"""Train step (sharded == single device, overfits), loop (resume, SIGTERM, SIGINT, NaN), CLI."""
 
 import csv
 import dataclasses
@@ -290,7 +290,7 @@ def test_resume_after_sigterm_matches_uninterrupted(data_dir, tmp_path):
     first = train_lib.train(
         data_dir, tmp_path / "b", MODEL, _cfg(6), progress=False, on_step=kill_at_3
     )
-    assert first.preempted and first.step == 3
+    assert first.preempted and first.step == 3 and first.signal == signal.SIGTERM
     assert ckpt.latest_step(tmp_path / "b") == 3
     said = []
     resumed = train_lib.train(
@@ -320,6 +320,98 @@ def test_resume_after_sigterm_matches_uninterrupted(data_dir, tmp_path):
 
     with pytest.raises(UserError, match="different model config: width=0.5"):
         train_lib.train(data_dir, tmp_path / "b", MODEL.__class__(32, 32, 0.5), _cfg(8))
+
+
+def _signal_at(at_step, signum, times=1):
+    """on_step hook: send this process `signum` `times` times after step `at_step`."""
+
+    def hook(step, _metrics):
+        if step == at_step:
+            for _ in range(times):
+                os.kill(os.getpid(), signum)
+
+    return hook
+
+
+def test_sigint_saves_at_the_next_step_and_a_second_one_aborts(data_dir, tmp_path):
+    # Ctrl-C is SIGINT: like SIGTERM it stops at the next step boundary with a checkpoint
+    # (checkpoint_every=4: without it, steps 1-3 would be lost), and the handler is put back.
+    before = signal.getsignal(signal.SIGINT)
+    first = train_lib.train(
+        data_dir, tmp_path, MODEL, _cfg(6), progress=False, on_step=_signal_at(3, signal.SIGINT)
+    )
+    assert first.preempted and first.step == 3 and first.signal == signal.SIGINT
+    assert ckpt.latest_step(tmp_path) == 3
+    assert signal.getsignal(signal.SIGINT) is before
+    # A second Ctrl-C does not wait for the step boundary: KeyboardInterrupt at once, nothing
+    # saved past the last checkpoint (step 4 would have been one), which stays resumable.
+    with pytest.raises(KeyboardInterrupt):
+        train_lib.train(
+            data_dir, tmp_path, MODEL, _cfg(6), progress=False,
+            on_step=_signal_at(4, signal.SIGINT, times=2),
+        )  # fmt: skip
+    assert signal.getsignal(signal.SIGINT) is before
+    assert ckpt.latest_step(tmp_path) == 3
+    said = []
+    resumed = train_lib.train(data_dir, tmp_path, MODEL, _cfg(6), progress=False, log=said.append)
+    assert resumed.step == 6 and not resumed.preempted and resumed.signal is None
+    assert f"resumed from {ckpt.checkpoints_dir(tmp_path)}/3" in said
+
+
+def test_stop_flag_waits_for_a_save_on_a_second_sigint_and_keeps_an_ignored_one():
+    # Ctrl-C twice in quick succession often lands while the stop's checkpoint is written: that
+    # one waits for the save (an abort there leaves a half-written step and tensorstore
+    # tracebacks); a third aborts even then, and outside a save the second aborts at once.
+    before = signal.getsignal(signal.SIGINT)
+    with train_lib._StopFlag() as stop:
+        assert not stop.set
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.signum == signal.SIGINT
+        with stop.saving():
+            os.kill(os.getpid(), signal.SIGINT)
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is before
+    # An ignored SIGINT (a script's background job) stays ignored; SIGTERM still stops.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with train_lib._StopFlag() as stop:
+            os.kill(os.getpid(), signal.SIGINT)
+            assert not stop.set and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGTERM)
+            assert stop.signum == signal.SIGTERM
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+def test_cli_train_interrupted_exits_nonzero_and_resumes(data_dir, tmp_path, monkeypatch, capsys):
+    # A scheduler must not read a stopped run as finished: 128 + the signal's number, said in
+    # the last line, and the saved checkpoint resumes.
+    plain = train_lib.train
+
+    def train_with(hook):
+        return lambda *a, **kw: plain(*a, **kw, on_step=hook)
+
+    workdir = tmp_path / "w"
+    args = ["train", "--data", str(data_dir), "--workdir", str(workdir), "--steps", "4"]
+    args += ["--image-size", "32x32", "--width", "0.25", "--blocks", "4", "--batch-size", "8"]
+    args += ["--no-progress"]
+    for at, signum, code in ((2, signal.SIGINT, 130), (3, signal.SIGTERM, 143)):
+        monkeypatch.setattr(train_lib, "train", train_with(_signal_at(at, signum)))
+        capsys.readouterr()
+        assert cli.main(args) == code
+        last = capsys.readouterr().out.strip().splitlines()[-1]
+        name = signal.Signals(signum).name
+        assert f"stopped by {name} at step {at}" in last and f"exit status {code}" in last, last
+        assert "rerun" in last
+        assert ckpt.latest_step(workdir) == at
+    monkeypatch.setattr(train_lib, "train", plain)
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    assert f"resumed from {ckpt.checkpoints_dir(workdir)}/3" in out and "done at step 4" in out
+    assert ckpt.latest_step(workdir) == 4
 
 
 def test_nonfinite_loss_stops_without_saving(tmp_path):

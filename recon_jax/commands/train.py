@@ -3,6 +3,10 @@
 Configs: defaults < --config FILE ({"model": {...}, "train": {...}}) < flags. When --workdir
 already holds a checkpoint, the model config comes from it and a flag or file that contradicts it
 is an error (train settings such as --steps may change). Multi-host: see recon_jax/train.py.
+
+Exit status: 0 when --steps are done; 130 after Ctrl-C (SIGINT) and 143 after SIGTERM, i.e. 128 +
+the signal's number, when the run stopped early at a step boundary with that step's checkpoint
+saved (the same command resumes it); 2 for bad input (one line on stderr).
 """
 
 from __future__ import annotations
@@ -10,13 +14,19 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import signal
 from pathlib import Path
 
 from recon_jax.config import INPUT_NORMS
 
 
 def add_parser(subparsers):
-    p = subparsers.add_parser("train", help="pretrain the latent goal model (resumes from workdir)")
+    p = subparsers.add_parser(
+        "train",
+        help="pretrain the latent goal model (resumes from workdir)",
+        epilog="exit status: 0 done; 130 (Ctrl-C, SIGINT) or 143 (SIGTERM): stopped early, a "
+        "checkpoint saved, rerun the same command to resume; 2 bad input",
+    )
     p.add_argument("--data", required=True, help="directory of RECON-layout .hdf5 files")
     p.add_argument("--workdir", required=True, help="checkpoints, metrics.csv, config.json")
     p.add_argument("--config", help='JSON file with keys "model" and "train"')
@@ -363,6 +373,21 @@ def run(args) -> int:
         progress=not args.no_progress,
         init_from=args.init_from,
     )
-    status = "stopped" if result.preempted else "done"
-    print(f"{status} at step {result.step}; checkpoints in {Path(args.workdir) / 'checkpoints'}")
-    return 0
+    where = Path(args.workdir) / "checkpoints"
+    if not result.preempted:
+        print(f"done at step {result.step}; checkpoints in {where}")
+        return 0
+    # Interrupted is not finished: a scheduler or script must not take it for done.
+    code = interrupted_exit_status(result.signal)
+    name = signal.Signals(result.signal).name if result.signal else "a signal"
+    print(
+        f"stopped by {name} at step {result.step} of {train_cfg.steps}; checkpoint saved in "
+        f"{where}; rerun the same command to resume (exit status {code})"
+    )
+    return code
+
+
+def interrupted_exit_status(signum: int | None) -> int:
+    """The exit status of a run stopped by signal `signum`: 128 + its number, as a shell reports
+    a process killed by it (130 SIGINT, 143 SIGTERM; SIGTERM's when unknown)."""
+    return 128 + int(signum or signal.SIGTERM)
