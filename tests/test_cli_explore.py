@@ -240,7 +240,7 @@ def test_association_dtype_reaches_the_explore_config(checkpoint, tmp_path, monk
     class Stop(Exception):
         pass
 
-    def stop(ep, agent, cfg, key, log=None):
+    def stop(ep, agent, cfg, key, log=None, should_stop=None):
         seen.append(cfg)
         raise Stop
 
@@ -262,13 +262,24 @@ def test_ctrl_c_stops_after_the_cycle_and_keeps_what_was_explored(
 
     # The handler itself: the first SIGINT asks for a stop, the second aborts.
     said = []
-    with explore_cmd.stop_on_interrupt(said.append) as should_stop:
-        assert not should_stop()
-        os.kill(os.getpid(), signal.SIGINT)
-        assert should_stop() and len(said) == 1
-        with pytest.raises(KeyboardInterrupt):
+    # as in a terminal (a pytest-xdist worker starts with SIGINT ignored)
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with explore_cmd.stop_on_interrupt(said.append) as should_stop:
+            assert not should_stop()
             os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+            assert should_stop() and len(said) == 1
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+        # a run started with SIGINT ignored (a script's background job) keeps it ignored
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with explore_cmd.stop_on_interrupt(said.append) as should_stop:
+            os.kill(os.getpid(), signal.SIGINT)
+            assert not should_stop() and len(said) == 1
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, outer)
 
     # An exploration whose user pressed Ctrl-C during its first cycle: it stops after that
     # cycle, writes every world's graph and route, runs no navigation and exits 130.

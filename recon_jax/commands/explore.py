@@ -158,7 +158,8 @@ def world_spec(args, num_worlds, saved=None):
 def stop_on_interrupt(say):
     """Yields should_stop() for ER.run_exploration: the first Ctrl-C (SIGINT) asks the run to
     stop after the cycle in progress, so what was explored is written; a second one aborts at
-    once. Outside the main thread (no signals there) should_stop is always False."""
+    once. Outside the main thread (no signals there), or where SIGINT is ignored, should_stop
+    is always False."""
     asked = []
 
     def handler(signum, frame):
@@ -170,6 +171,9 @@ def stop_on_interrupt(say):
             "(Ctrl-C again to abort)"
         )
 
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # a script's background job
+        yield lambda: False
+        return
     try:
         previous = signal.signal(signal.SIGINT, handler)
     except ValueError:  # not the main thread
@@ -182,21 +186,23 @@ def stop_on_interrupt(say):
 
 
 def prepare_out(out) -> None:
-    """Makes the output directory and checks it can be written, before any work: a run whose
-    results could not be written would be lost at its end."""
-    import tempfile
+    """Checks, before any work, that the output directory can be made and written: a run
+    whose results could not be written would be lost at its end. Creates nothing (a run
+    refused later for other input leaves no empty directory)."""
+    import os
 
     from recon_jax.errors import UserError
 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
-            pass
-    except OSError as e:
-        raise UserError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+    base = out.absolute()
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir():
+        raise UserError(f"--out {out}: {base} is not a directory")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise UserError(f"--out {out}: cannot write there ({base} is not writable)")
 
 
 def check_common(args) -> float:
