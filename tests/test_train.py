@@ -59,6 +59,15 @@ def params_of(state):
     return jax.device_get(jax.tree.leaves((state.params, state.batch_stats)))
 
 
+@pytest.fixture
+def terminal_sigint():
+    """SIGINT handled as in a terminal (Python's KeyboardInterrupt): a pytest-xdist worker
+    starts with it ignored, which _StopFlag rightly keeps ignored."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("recon_data")
@@ -333,7 +342,7 @@ def _signal_at(at_step, signum, times=1):
     return hook
 
 
-def test_sigint_saves_at_the_next_step_and_a_second_one_aborts(data_dir, tmp_path):
+def test_sigint_saves_at_the_next_step_and_a_second_one_aborts(data_dir, tmp_path, terminal_sigint):
     # Ctrl-C is SIGINT: like SIGTERM it stops at the next step boundary with a checkpoint
     # (checkpoint_every=4: without it, steps 1-3 would be lost), and the handler is put back.
     before = signal.getsignal(signal.SIGINT)
@@ -358,7 +367,7 @@ def test_sigint_saves_at_the_next_step_and_a_second_one_aborts(data_dir, tmp_pat
     assert f"resumed from {ckpt.checkpoints_dir(tmp_path)}/3" in said
 
 
-def test_stop_flag_waits_for_a_save_on_a_second_sigint_and_keeps_an_ignored_one():
+def test_stop_flag_waits_for_a_save_on_a_second_sigint_and_keeps_an_ignored_one(terminal_sigint):
     # Ctrl-C twice in quick succession often lands while the stop's checkpoint is written: that
     # one waits for the save (an abort there leaves a half-written step and tensorstore
     # tracebacks); a third aborts even then, and outside a save the second aborts at once.
@@ -386,7 +395,9 @@ def test_stop_flag_waits_for_a_save_on_a_second_sigint_and_keeps_an_ignored_one(
         signal.signal(signal.SIGINT, before)
 
 
-def test_cli_train_interrupted_exits_nonzero_and_resumes(data_dir, tmp_path, monkeypatch, capsys):
+def test_cli_train_interrupted_exits_nonzero_and_resumes(
+    data_dir, tmp_path, monkeypatch, capsys, terminal_sigint
+):
     # A scheduler must not read a stopped run as finished: 128 + the signal's number, said in
     # the last line, and the saved checkpoint resumes.
     plain = train_lib.train
