@@ -10,14 +10,13 @@ exactly the error line.
 
 import os
 import shutil
-import struct
 import subprocess
 import sys
-import zipfile
 
 import jax
 import numpy as np
 import pytest
+from damaged_files import flip_member_byte
 from flax import nnx
 from PIL import Image
 
@@ -231,25 +230,13 @@ def files(tmp_path_factory):
     f["graph_trunc"].write_bytes(good[: len(good) // 2])
     f["graph_flip"] = root / "graph_flip.npz"
     f["graph_flip"].write_bytes(good)
-    _flip_member_byte(f["graph_flip"], "node_obs.npy")
+    flip_member_byte(f["graph_flip"], "node_obs.npy")
     # A collection folder with a data file and a manifest cut short (a full disk, a bad copy).
     f["collected"] = root / "collected"
     f["collected"].mkdir()
     (f["collected"] / "jackal_2030-01-01-00-00-00_0_r00.hdf5").write_bytes(b"data")
     (f["collected"] / "collection.json").write_text('{"seed": 0, "split": "tra')
     return {k: str(v) for k, v in f.items()}
-
-
-def _flip_member_byte(path, member):
-    """Flips the last data byte of one .npz member: the archive opens, reading the member fails
-    its CRC check."""
-    with zipfile.ZipFile(path) as z:
-        info = z.getinfo(member)
-    raw = bytearray(path.read_bytes())
-    start = info.header_offset
-    name_len, extra_len = struct.unpack("<HH", raw[start + 26 : start + 30])
-    raw[start + 30 + name_len + extra_len + info.compress_size - 1] ^= 0xFF
-    path.write_bytes(bytes(raw))
 
 
 def _run(argv: list[str]) -> subprocess.CompletedProcess:

@@ -1,13 +1,11 @@
 """Topological graph: invariants, reference shortest paths (scipy / networkx), vmap, persistence."""
 
-import struct
-import zipfile
-
 import jax
 import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 import pytest
+from damaged_files import flip_member_byte
 from scipy.sparse.csgraph import dijkstra as scipy_dijkstra
 
 from recon_jax import graph as G
@@ -261,18 +259,6 @@ def test_load_bad_files(tmp_path):
         G.load_graph(bad)
 
 
-def _flip_member_byte(path, member):
-    """Flips the last data byte of one .npz member: the archive still opens, the member's CRC
-    fails when it is read."""
-    with zipfile.ZipFile(path) as z:
-        info = z.getinfo(member)
-    raw = bytearray(path.read_bytes())
-    start = info.header_offset
-    name_len, extra_len = struct.unpack("<HH", raw[start + 26 : start + 30])
-    raw[start + 30 + name_len + extra_len + info.compress_size - 1] ^= 0xFF
-    path.write_bytes(bytes(raw))
-
-
 def test_load_truncated_or_corrupt_archive_is_a_user_error(tmp_path):
     g = _random_graph(1, 3)
     good = tmp_path / "good.npz"
@@ -284,7 +270,7 @@ def test_load_truncated_or_corrupt_archive_is_a_user_error(tmp_path):
         G.load_graph(trunc)
     flip = tmp_path / "flip.npz"
     flip.write_bytes(good.read_bytes())
-    _flip_member_byte(flip, "node_obs.npy")
+    flip_member_byte(flip, "node_obs.npy")
     want = r"flip\.npz: not a readable recon_jax graph \.npz \(BadZipFile: Bad CRC-32 for file"
     with pytest.raises(UserError, match=want):
         G.load_graph(flip)

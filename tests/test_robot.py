@@ -1,21 +1,19 @@
 """The on-robot shim: isolation from JAX, prior maths, images, watchdog, limits, map, Alg. 1/2."""
 
 import importlib.util
-import io
 import json
 import math
 import os
-import struct
 import subprocess
 import sys
 import textwrap
-import zipfile
 from pathlib import Path
 
 import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 import pytest
+from damaged_files import flip_member_byte
 from flax import nnx
 from PIL import Image
 from scipy import stats
@@ -234,14 +232,8 @@ def test_topomap_truncated_or_corrupt_archive_is_a_value_error(tmp_path):
     npz.write_bytes(good[: len(good) // 2])
     with pytest.raises(ValueError, match=r"topomap\.npz: unreadable topological map \(BadZipFile"):
         TopoMap.load(tmp_path / "map")
-    with zipfile.ZipFile(io.BytesIO(good)) as z:  # flip the last byte of images.npy's data
-        info = z.getinfo("images.npy")
-    raw = bytearray(good)
-    name_len, extra_len = struct.unpack(
-        "<HH", raw[info.header_offset + 26 : info.header_offset + 30]
-    )
-    raw[info.header_offset + 30 + name_len + extra_len + info.compress_size - 1] ^= 0xFF
-    npz.write_bytes(bytes(raw))
+    npz.write_bytes(good)
+    flip_member_byte(npz, "images.npy")
     with pytest.raises(ValueError, match=r"topomap\.npz: .*\(BadZipFile: Bad CRC-32 for file"):
         TopoMap.load(tmp_path / "map")
 
