@@ -87,6 +87,9 @@
 #             (--association-shortlist 8 --association-recent 8), of the 32 pixel-nearest
 #             (--association-shortlist 32, descriptor pixels: the paper's choice in 86% of the
 #             cycles on the shipped model) and against every node (the paper)
+#             KR="32:0 0:0" picks the K:R pairs (default "8:8 32:0 0:0")
+# b2048       the default bf16 step at batch 2,048 and then 1,024, each alone in a process of
+#             its own, 60 steps, command buffers on: the best batch on an H100 (issue 7's 25k)
 # shortlist160  the same at 1,024 worlds and 160x120, association in bfloat16 (run 14's form);
 #             each configuration's compile ran past 150 s there (run 22): give it LIMIT=300
 set -u
@@ -183,13 +186,13 @@ for section in "$@"; do
     stemdgrad) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"
         run stemdgrad python -u experiments/bench_train.py --batch-sizes 512 --dtypes bf16 --steps 60 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad512.json"
         run stemdgrad python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 100 --stem conv,pad8,patches --dw-dgrad conv,dilated --out "$OUT/stemdgrad128.json" ;;
-    shortlist64) for kr in 8:8 32:0 0:0; do
+    shortlist64) for kr in ${KR:-8:8 32:0 0:0}; do
           k=${kr%%:*} r=${kr#*:}
           run shortlist64 python -u experiments/bench_explore.py --worlds 4096 --image-size 64x48 --cycle-only \
             --repeats 2 --fills early,half,full --association-shortlist $k --association-recent $r \
             --out "$OUT/shortlist64_k${k}r$r.json"
         done ;;
-    shortlist160) for kr in 8:8 32:0 0:0; do
+    shortlist160) for kr in ${KR:-8:8 32:0 0:0}; do
           k=${kr%%:*} r=${kr#*:}
           run shortlist160 python -u experiments/bench_explore.py --worlds 1024 --image-size 160x120 --cycle-only \
             --repeats 2 --fills early,half,full --association-dtype bfloat16 --association-shortlist $k \
@@ -208,6 +211,10 @@ for section in "$@"; do
         done
         XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF" run xlafusion python -u experiments/bench_train.py \
           --batch-sizes 2048 --dtypes bf16 --steps 40 --out "$OUT/xla_base2048.json" ;;
+    b2048) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"  # each batch alone in its process (run 21's 2,048 OOM'd after 1,024)
+        for b in 2048 1024; do
+          run b2048 python -u experiments/bench_train.py --batch-sizes $b --dtypes bf16 --steps 60 --out "$OUT/b$b.json"
+        done ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac

@@ -1,6 +1,8 @@
 """Grain pipeline: labels against the files, determinism, resume, host sharding, cache, workers."""
 
 import collections
+import os
+import signal
 from pathlib import Path
 
 import h5py
@@ -220,14 +222,40 @@ def test_cache_in_worker_processes_writes_the_same_arrays(data_dir, tmp_path):
         assert a[..., 0].std() > 0  # real frames, not zeros
 
 
+def _children_ignoring_sigint() -> dict[int, bool]:
+    """{pid: SIGINT ignored?} for this process's live children (Linux /proc)."""
+    out = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == os.getpid():  # ppid
+                status = (stat.parent / "status").read_text()
+                ign = next(ln for ln in status.splitlines() if ln.startswith("SigIgn:"))
+                out[int(stat.parent.name)] = bool(
+                    int(ign.split()[1], 16) & (1 << (signal.SIGINT - 1))
+                )
+        except (OSError, IndexError, StopIteration):
+            pass  # a process that ended meanwhile
+    return out
+
+
 def test_worker_process_gives_the_same_batches(data_dir):
     inproc = take(pipeline.build_iterator(data_dir, MC, TC, seed=7), 2)
-    it = pipeline.build_iterator(data_dir, MC, TC, seed=7, num_workers=1)
+    # SIGINT handled as in a terminal (an xdist worker starts with it ignored, which children
+    # would inherit): grain's worker must ignore Ctrl-C itself, the trainer alone stops.
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        workers = take(it, 2)
+        before = set(_children_ignoring_sigint())
+        it = pipeline.build_iterator(data_dir, MC, TC, seed=7, num_workers=1)
+        try:
+            workers = take(it, 2)
+            started = {p: ign for p, ign in _children_ignoring_sigint().items() if p not in before}
+            assert started and all(started.values()), started
+        finally:
+            if hasattr(it, "close"):
+                it.close()
     finally:
-        if hasattr(it, "close"):
-            it.close()
+        signal.signal(signal.SIGINT, outer)
     for x, y in zip(inproc, workers, strict=True):
         for k in x:
             np.testing.assert_array_equal(x[k], y[k])

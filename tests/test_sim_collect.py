@@ -1,5 +1,6 @@
 """Random-walk collection: policy statistics, RECON layout, reader round trip, kill + resume."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -317,3 +318,44 @@ def test_the_walk_restarts_from_rest_after_a_back_up():
     keys = jax.random.split(jax.random.key(0), 2)
     cmd, _ = C.walk_step(out, keys, 1.5, 2.0, cfg)
     np.testing.assert_allclose(cmd[0], cfg.theta * np.array([1.5, 0.2]), rtol=1e-6)
+
+
+def test_resume_without_collection_json_checks_the_kept_files(runs, tmp_path):
+    # With collection.json lost, the files a rerun would keep are checked from their own
+    # metadata: the same settings resume (nothing to simulate here), another frame size or
+    # another family under the same file names is refused in one line, before any work.
+    import shutil
+
+    from recon_jax.errors import UserError
+
+    full = runs[0]
+    kept = sorted(full.glob("jackal_*_0_r00.hdf5"))
+    assert len(kept) == 2
+    for p in kept:
+        shutil.copy(p, tmp_path / p.name)
+        with h5py.File(p) as f:  # new files record the walk and lighting they were made with
+            assert f.attrs["lighting"] == "sunny"
+            assert json.loads(f.attrs["walk"]) == json.loads(
+                json.dumps(dataclasses.asdict(collect.WalkConfig()))
+            )
+    kw = dict(steps=12, chunk_steps=12, seed=3, progress=False)
+    worlds = scenes.generate_worlds(2, seed=3)
+    paths = collect.collect(tmp_path, worlds, image_size=(64, 48), **kw)
+    assert sorted(paths) == sorted(tmp_path / p.name for p in kept)
+    assert (tmp_path / "collection.json").exists()
+    (tmp_path / "collection.json").unlink()
+    with pytest.raises(
+        UserError, match=r"_0_r00.hdf5: collected with other settings \(frames 64x48 != 32x24\)"
+    ):
+        collect.collect(tmp_path, worlds, image_size=(32, 24), **kw)
+    assert not (tmp_path / "collection.json").exists()  # refused before writing anything
+    other = scenes.generate_worlds(2, family="junkyard", seed=3)
+    assert list(other.family) != list(worlds.family)
+    with pytest.raises(UserError, match=r"family '.*' != 'junkyard'"):
+        collect.collect(tmp_path, other, image_size=(64, 48), **kw)
+    with pytest.raises(UserError, match=r"other settings \(lighting 'sunny' != 'twilight'\)"):
+        collect.collect(tmp_path, worlds, image_size=(64, 48), lighting="twilight", **kw)
+    # A damaged file is named, not a traceback.
+    (tmp_path / kept[0].name).write_bytes(b"not hdf5")
+    with pytest.raises(UserError, match=r"_0_r00.hdf5: unreadable .* no collection.json"):
+        collect.collect(tmp_path, worlds, image_size=(64, 48), **kw)

@@ -246,7 +246,8 @@ def build_iterator(
     if num_workers > 0:
         _absl_flags_parsed()
         it_ds = it_ds.mp_prefetch(
-            grain.MultiprocessingOptions(num_workers=num_workers, per_worker_buffer_size=2)
+            grain.MultiprocessingOptions(num_workers=num_workers, per_worker_buffer_size=2),
+            worker_init_fn=_workers_ignore_sigint,
         )
     it = iter(it_ds)
     # What the iterator's saved position (a count of batches) means: a resumed run with other
@@ -254,6 +255,16 @@ def build_iterator(
     it.data_order = {"split": split, "examples": len(source), "global_batch": train_cfg.batch_size,
                      "seed": int(seed)}  # fmt: skip
     return it
+
+
+def _workers_ignore_sigint(worker_index: int, worker_count: int) -> None:
+    """Ctrl-C in a terminal reaches the whole process group: each grain worker raised
+    KeyboardInterrupt and printed its traceback while the trainer was saving its checkpoint.
+    The trainer alone handles SIGINT (train.py: save at the next step, then stop) and grain
+    stops its workers when the iterator goes."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _absl_flags_parsed():

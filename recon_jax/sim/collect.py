@@ -305,6 +305,52 @@ def _check_same_collection(path: Path, manifest: dict) -> dict:
     return dict(old.get("sessions") or {})
 
 
+def _check_kept_files(names: list[list[Path]], worlds: WorldBatch, manifest: dict) -> None:
+    """With no collection.json, the files a resumed run would keep (its own names, already
+    there) are checked against these settings one by one from their own metadata: world,
+    split, seed, rate and frame size (walk and lighting too where the file records them, since
+    session 40). A mismatch is refused: the run would mix two datasets under one folder."""
+    import h5py
+    from PIL import Image
+
+    from recon_jax.errors import UserError
+
+    want_size = tuple(manifest["image_size"])
+    for k, row in enumerate(names):
+        for i, path in enumerate(row):
+            if not path.exists():
+                continue
+            want = {
+                "family": worlds.family[i],
+                "split": worlds.split,
+                "seed": manifest["seed"],
+                "world_index": int(worlds.index[i]),
+                "chunk": k,
+                "control_hz": manifest["control_hz"],
+                "walk": json.dumps(manifest["walk"], sort_keys=True),
+                "lighting": manifest["lighting"],
+            }
+            try:
+                with h5py.File(path, "r") as f:
+                    got = {a: f.attrs[a] for a in want if a in f.attrs}
+                    first = f["images/rgb_left"][0]
+                size = Image.open(io.BytesIO(np.asarray(first, np.uint8).tobytes())).size
+            except (OSError, KeyError, ValueError, IndexError) as e:  # PIL: OSError too
+                raise UserError(
+                    f"{path}: unreadable ({type(e).__name__}: {e}) and no collection.json "
+                    "beside it to resume by; move it away or use a new --out"
+                ) from None
+            got = {a: v.item() if hasattr(v, "item") else v for a, v in got.items()}
+            diff = [f"{a} {got[a]!r} != {want[a]!r}" for a in got if got[a] != want[a]]
+            if size != want_size:
+                diff.append(f"frames {size[0]}x{size[1]} != {want_size[0]}x{want_size[1]}")
+            if diff:
+                raise UserError(
+                    f"{path}: collected with other settings ({', '.join(diff)}) and no "
+                    "collection.json beside it; use a new --out"
+                )
+
+
 def collect(
     out_dir,
     worlds: WorldBatch,
@@ -367,6 +413,8 @@ def collect(
         },
     }
     old_sessions = _check_same_collection(out / "collection.json", manifest)
+    if not (out / "collection.json").exists():
+        _check_kept_files(names, worlds, manifest)
     # a smaller rerun keeps the sessions of the files already there in the manifest
     manifest["sessions"] = {**old_sessions, **manifest["sessions"]}
     (out / ".collection.json.tmp").write_text(json.dumps(manifest, indent=1))
@@ -410,6 +458,9 @@ def collect(
                             "chunk": k,
                             "control_hz": cfg.control_hz,
                             "simulated": True,
+                            # what a folder without its collection.json is checked against
+                            "walk": json.dumps(manifest["walk"], sort_keys=True),
+                            "lighting": lighting,
                         }
                         write_file(names[k][i], rec, i, meta)
 
