@@ -35,7 +35,7 @@ ARGS = [
 N_FILES = 6
 
 
-def _cli(out: Path, cache: Path) -> subprocess.Popen:
+def _cli(out: Path, cache: Path, terminal: bool = False) -> subprocess.Popen:
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
@@ -48,6 +48,8 @@ def _cli(out: Path, cache: Path) -> subprocess.Popen:
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
+        # as from a terminal: Ctrl-C handled (an xdist worker's children inherit it ignored)
+        preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)) if terminal else None,
     )
 
 
@@ -84,7 +86,7 @@ def runs(tmp_path_factory):
     c = _cli(resumed, cache)
     out = c.stdout.read().decode()
     assert c.wait() == 0, out[-2000:]
-    return full, resumed, at_kill, spent, out, wall
+    return full, resumed, at_kill, spent, out, wall, cache
 
 
 def test_timings_account_for_every_chunk(runs):
@@ -359,3 +361,24 @@ def test_resume_without_collection_json_checks_the_kept_files(runs, tmp_path):
     (tmp_path / kept[0].name).write_bytes(b"not hdf5")
     with pytest.raises(UserError, match=r"_0_r00.hdf5: unreadable .* no collection.json"):
         collect.collect(tmp_path, worlds, image_size=(64, 48), **kw)
+
+
+def test_ctrl_c_keeps_the_written_files_and_prints_one_line(runs, tmp_path):
+    # SIGINT with the next chunk on the device: exit 130, one line saying how to resume, and
+    # no traceback (a normal exit tore the renderer down under the running chunk: MJX's
+    # callback raised KeyError and JAX's exit handlers printed three tracebacks). The files
+    # left are whole and those of the uninterrupted run.
+    full, cache = runs[0], runs[-1]
+    proc = _cli(tmp_path, cache, terminal=True)
+    while proc.poll() is None and not list(tmp_path.glob("jackal_*.hdf5")):
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=120)[0].decode()
+    lines = [ln for ln in out.splitlines() if not ln.startswith("Warp CUDA warning")]
+    kept = sorted(tmp_path.glob("jackal_*.hdf5"))
+    assert proc.returncode == 130, out
+    assert lines == [f"recon collect: interrupted; {len(kept)} file(s) in {tmp_path}; rerun the "
+                     "same command to resume"], out  # fmt: skip
+    assert 1 <= len(kept) < N_FILES
+    for p in kept:
+        assert p.read_bytes() == (full / p.name).read_bytes(), p.name

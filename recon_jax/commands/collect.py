@@ -75,13 +75,29 @@ def check_args(args: argparse.Namespace) -> tuple[int, int]:
 
 def run(args: argparse.Namespace) -> int:
     size = check_args(args)
-    from recon_jax.sim.collect import WalkConfig, collect
     from recon_jax.sim.scenes import generate_worlds
 
     worlds = generate_worlds(
         args.worlds, family=args.family, split=args.split, seed=args.seed, size_m=args.size_m
     )
-    paths = collect(
+    try:
+        paths = _collect(args, size, worlds, spent := {})
+    except KeyboardInterrupt:
+        _interrupted(args.out)
+    if spent.get("chunks"):
+        print(
+            f"collect: {spent['chunks']} chunk(s); env built in {spent['build_s']:.1f} s, first "
+            f"rollout compiled in {spent['compile_s']:.1f} s, waited {spent['simulate_s']:.1f} s "
+            f"for the device, wrote files for {spent['write_s']:.1f} s"
+        )
+    print(f"{len(paths)} files in {args.out}")
+    return 0
+
+
+def _collect(args, size, worlds, spent: dict):
+    from recon_jax.sim.collect import WalkConfig, collect
+
+    return collect(
         args.out,
         worlds,
         steps=args.steps,
@@ -91,13 +107,24 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         walk=WalkConfig(angular_frac=args.turn_frac, spin_share=args.spin_share),
         lighting=args.lighting,
-        timings=(spent := {}),
+        timings=spent,
     )
-    if spent.get("chunks"):
-        print(
-            f"collect: {spent['chunks']} chunk(s); env built in {spent['build_s']:.1f} s, first "
-            f"rollout compiled in {spent['compile_s']:.1f} s, waited {spent['simulate_s']:.1f} s "
-            f"for the device, wrote files for {spent['write_s']:.1f} s"
-        )
-    print(f"{len(paths)} files in {args.out}")
-    return 0
+
+
+def _interrupted(out) -> None:
+    """Ctrl-C: the files written so far are whole (each is written under a temporary name and
+    renamed; the writes in progress finished while the exception unwound) and a rerun resumes
+    from them. Exits at once: the next chunk is still running on the device and its renderer
+    would be torn down under it on a normal exit (MJX's FFI callback then raised KeyError and
+    JAX's exit handlers printed three tracebacks)."""
+    import os
+    import sys
+    from pathlib import Path
+
+    n = len(list(Path(out).glob("jackal_*.hdf5")))
+    sys.stdout.flush()
+    sys.stderr.write(
+        f"recon collect: interrupted; {n} file(s) in {out}; rerun the same command to resume\n"
+    )
+    sys.stderr.flush()
+    os._exit(130)
