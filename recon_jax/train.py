@@ -19,7 +19,8 @@ process reads its own shard (per-process batch = batch_size // N) and
 all processes. Preemption: single-process runs stop at the next step boundary and save on SIGTERM
 or SIGINT (Ctrl-C; a second Ctrl-C aborts at once, keeping the last checkpoint), and `recon train`
 then exits 128 + the signal number (143, 130): stopped, not done; multi-process runs use orbax's
-synchronised preemption check on SIGTERM (every host must stop at the same step).
+synchronised preemption check on SIGTERM (every host must stop at the same step), to which a
+Ctrl-C on any process is passed on as SIGTERM.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import signal
 import threading
 import time
@@ -100,18 +102,21 @@ class _StopFlag:
         self._old: dict = {}
         self._saving = False
         self._more_sigints = 0
+        self._forward = False  # several processes: SIGINT is forwarded as SIGTERM
 
     @property
     def set(self) -> bool:
         return self.signum is not None
 
     def __enter__(self):
-        # One process only: with several, jax.distributed's preemption notifier owns SIGTERM
-        # (the loop asks mngr.reached_preemption), and replacing its handler would swallow the
-        # signal: no checkpoint before the kill. (A Ctrl-C there stays a KeyboardInterrupt: one
-        # host alone cannot stop at a step the others agree on.)
-        if threading.current_thread() is threading.main_thread() and jax.process_count() == 1:
-            for signum in self.SIGNALS:
+        # With several processes jax.distributed's preemption notifier owns SIGTERM (the loop
+        # asks mngr.reached_preemption, which has every process stop at one step), and
+        # replacing its handler would swallow the signal: no checkpoint before the kill. There
+        # a Ctrl-C is passed on to the notifier as SIGTERM: one host alone cannot stop at a
+        # step the others agree on, the notifier can (it was a KeyboardInterrupt at once).
+        if threading.current_thread() is threading.main_thread():
+            self._forward = jax.process_count() > 1
+            for signum in (signal.SIGINT,) if self._forward else self.SIGNALS:
                 # An ignored signal stays ignored (a background job of a script starts with
                 # SIGINT ignored, so that Ctrl-C in the terminal is not meant for it).
                 if signal.getsignal(signum) is not signal.SIG_IGN:
@@ -121,6 +126,8 @@ class _StopFlag:
     def _handle(self, signum, frame):
         if self.signum is None:
             self.signum = signum
+            if self._forward:
+                os.kill(os.getpid(), signal.SIGTERM)  # to jax's preemption notifier
             return
         if signum == signal.SIGINT:  # asked again: do not wait for the step to end
             self._more_sigints += 1
@@ -455,7 +462,8 @@ def train(
                 if stopping:
                     with stop.saving():
                         mngr.wait_until_finished()
-                    stopped_by = stop.signum if n_proc == 1 else signal.SIGTERM
+                    # several processes: SIGINT where Ctrl-C came, SIGTERM on the others
+                    stopped_by = stop.signum or signal.SIGTERM
                     name = signal.Signals(stopped_by).name
                     log(f"stopped by {name} at step {step}; checkpoint saved, rerun to resume")
                     break

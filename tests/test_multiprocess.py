@@ -4,6 +4,7 @@ where both compile the same kernels; see the test), and
 within float32 rounding of one device on the global batch (see the test for the numbers)."""
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -161,3 +162,69 @@ def test_two_processes_match_single_process(tmp_path):
         tt.assert_updates_close(init[:n], ref1_final[:n], final[:n], tol=0.15, elementwise=False)
         # running statistics: 5.6e-6 of their change after 3 steps (f32 vs f64: 4.3e-6)
         tt.assert_updates_close(init[n:], ref1_final[n:], final[n:], tol=1e-4, elementwise=False)
+
+
+CTRL_C_WORKER = textwrap.dedent(
+    """
+    import os, signal, sys
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    import jax
+    pid, port, data, work = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+    jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=pid)
+    jax.config.update("jax_disable_most_optimizations", True)
+    from recon_jax import train as train_lib
+    from recon_jax.config import ModelConfig, TrainConfig
+    model = ModelConfig(image_width=32, image_height=32, width=0.25, blocks=4)
+    cfg = TrainConfig(batch_size=8, steps=60, checkpoint_every=100, val_every=100, log_every=2)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal
+    def ctrl_c_at_3(step, _metrics):  # process 0 only: the other learns of it by the notifier
+        if step == 3 and pid == 0:
+            os.kill(os.getpid(), signal.SIGINT)
+    r = train_lib.train(data, work, model, cfg, progress=False, on_step=ctrl_c_at_3)
+    print("RESULT", r.step, r.preempted, r.signal, flush=True)
+    """
+)
+
+
+@pytest.mark.slow  # 2 fresh interpreters compile the step: ~20 s on 2 cores
+def test_ctrl_c_on_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path):
+    # Ctrl-C on one host of a multi-process run is passed on to jax.distributed's preemption
+    # notifier: every process stops at the same step boundary after the signal and saves it
+    # (it was a KeyboardInterrupt on that host alone, and the others hung at the next
+    # collective). The step is where the processes agree, a few steps after the signal.
+    from recon_jax import checkpoint as ckpt
+    from recon_jax.data import synthetic
+
+    data = tmp_path / "data"
+    synthetic.write_synthetic_dataset(data, sessions=3, files_per_session=1, num_steps=24)
+    script = tmp_path / "worker.py"
+    script.write_text(CTRL_C_WORKER)
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("XLA_FLAGS", None)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), str(i), str(port), str(data), str(tmp_path / "work")],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    try:
+        outs = [p.communicate(timeout=150)[0].decode() for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    results = []
+    for p, out in zip(procs, outs, strict=True):
+        assert p.returncode == 0, out[-3000:]
+        line = [ln for ln in out.splitlines() if ln.startswith("RESULT")]
+        assert len(line) == 1, out[-3000:]
+        results.append(line[0].split()[1:])
+    (step0, pre0, sig0), (step1, pre1, sig1) = results
+    assert step0 == step1 and 3 < int(step0) < 60, results  # one step, after the Ctrl-C
+    assert pre0 == pre1 == "True"
+    assert int(sig0) == signal.SIGINT and int(sig1) == signal.SIGTERM  # where Ctrl-C came
+    assert ckpt.latest_step(tmp_path / "work") == int(step0)
