@@ -187,6 +187,15 @@ def _check_resume_config(
         )
     if saved_train is None:
         return []
+    if saved_train.num_workers != train_cfg.num_workers:
+        # grain's saved iterator state has a shape per worker count: another count fails to
+        # restore (KeyError / IndexError deep in grain, read as "does not match its config")
+        raise UserError(
+            f"{workdir}: checkpoint step {step} saved the data position of "
+            f"{saved_train.num_workers} grain worker(s), this run asks for "
+            f'{train_cfg.num_workers}; resume with "num_workers": {saved_train.num_workers} in '
+            f'--config\'s "train", or train into a new --workdir with --init-from {workdir}'
+        )
     return [
         f"{f.name}={getattr(train_cfg, f.name)!r} (checkpoint: {getattr(saved_train, f.name)!r})"
         for f in dataclasses.fields(TrainConfig)

@@ -511,3 +511,25 @@ def test_links_of_one_name_in_two_folders_get_their_own_caches(twin_dir, tmp_pat
             want = recon_h5.read_frames(f, range(14), HW)
         got = cache.open_cache(tmp_path, path, 14, HW)
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("key", ["jackal/position", "images/rgb_left"])
+def test_a_corrupt_dataset_skips_its_file_in_stats_and_cache(tmp_path, key):
+    # A chunk that fails h5py's filter: `recon data stats` and `recon data cache` name the
+    # file and go on with the others (both raised OSError through the whole command).
+    from damaged_files import corrupt_hdf5_dataset
+
+    paths = [
+        synthetic.write_recon_file(tmp_path / f"jackal_2019-10-0{i}-12-00-00_0_r00.hdf5", 16,
+                                   image_hw=(48, 64), collision_at=14, seed=i)
+        for i in (1, 2, 3)
+    ]  # fmt: skip
+    corrupt_hdf5_dataset(paths[2], key)
+    summary = pipeline.scan_dataset(tmp_path)
+    assert summary.files_ok == 2
+    assert [(f, r.split(" (")[0]) for f, r in summary.skipped] == [
+        (str(paths[2]), f"cannot read {key}")
+    ]
+    written, skipped = cache.write_cache(tmp_path, (48, 64))
+    assert written == 2 and len(skipped) == 1 and skipped[0][0] == str(paths[2])
+    assert f"cannot read {key}" in skipped[0][1]

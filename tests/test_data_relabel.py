@@ -1,6 +1,7 @@
 """Relabelling index math, collision cuts and the session split, against brute force."""
 
 import collections
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -251,3 +252,61 @@ def test_session_timeline_puts_pieces_back_to_back_and_twins_together():
         again = [relabel.negative_goal(3, d, 1, seg_len, 0.4, attempt=a) for a in range(1, 4)]
         assert all((g is None) == (first is None) for g in again)
         assert all(g is None or g[0] != 1 for g in again)
+
+
+def test_release_drives_join_the_chunks_of_one_drive():
+    # The release stamps chunk k of a drive with its own start, k minutes after the drive's
+    # (names from the public trajectory lists): 15:34:51 less 15 minutes is 15:19:51, and so on.
+    stems = [
+        "jackal_2019-12-19-15-34-51_15_r01",
+        "jackal_2019-12-19-15-35-51_16_r00",
+        "jackal_2019-12-19-15-37-51_18_r02",
+        "jackal_2019-12-19-15-38-52_19_r00",  # split a second late: still the same drive
+        "jackal_2019-09-12-15-24-34_31_r02",
+        "jackal_2019-09-12-15-32-34_39_r01",
+        "jackal_2019-12-19-10-33-31_1_r00",
+        "jackal_2019-12-19-10-33-31_1_r05",
+        "jackal_2030-01-01-00-00-00_0_r00",  # the simulator: one stamp, chunks 0, 1, 2
+        "jackal_2030-01-01-00-00-00_1_r00",
+        "jackal_2030-01-01-00-00-00_2_r00",
+        "my_robot_log",
+    ]
+    drives = recon_h5.release_drives(stems)
+    assert drives == {
+        **dict.fromkeys(stems[:4], "2019-12-19-15-19-51"),
+        **dict.fromkeys(stems[4:6], "2019-09-12-14-53-34"),
+        **dict.fromkeys(stems[6:8], "2019-12-19-10-32-31"),
+    }
+    # Starts 3 s apart are two drives.
+    two = recon_h5.release_drives(
+        ["jackal_2019-12-19-15-00-00_0_r00", "jackal_2019-12-19-15-01-03_1_r00"]
+    )
+    assert len(set(two.values())) == 2
+
+
+def test_release_chunks_share_a_timeline_in_chunk_order():
+    paths = [
+        "a/jackal_2019-12-19-15-35-51_16_r00.hdf5",
+        "a/jackal_2019-12-19-15-34-51_15_r01.hdf5",
+        "a/jackal_2019-12-19-15-34-51_15_r00.hdf5",
+        "a/jackal_2019-12-19-16-00-00_0_r00.hdf5",  # another drive
+    ]
+    timeline, offset = relabel.session_timeline(paths, [10, 7, 20, 5])
+    assert timeline[0] == timeline[1] == timeline[2] != timeline[3]
+    # By hand: chunk 15 r00 (20 steps) then r01 (7), then chunk 16 from step 27.
+    assert offset.tolist() == [27, 20, 0, 0]
+
+
+def test_the_split_keeps_a_drives_chunks_on_one_side(tmp_path):
+    from recon_jax.data import pipeline, synthetic
+
+    drive = [f"jackal_2019-12-19-15-{34 + k}-51_{15 + k}_r00.hdf5" for k in range(6)]
+    others = [f"jackal_2019-12-{d}-10-00-00_0_r00.hdf5" for d in (20, 21, 22, 23)]
+    for i, name in enumerate(drive + others):
+        synthetic.write_recon_file(tmp_path / name, 12, image_hw=(16, 16), collision_at=9, seed=i)
+    summary, good, val = pipeline._scan(
+        tmp_path, val_fraction=0.4, image_hw=None, check_images="quick"
+    )
+    assert summary.sessions == 5
+    side = {Path(f.path).name: f.session in val for f in good}
+    assert len({side[n] for n in drive}) == 1, side

@@ -329,6 +329,13 @@ def test_resume_after_sigterm_matches_uninterrupted(data_dir, tmp_path):
 
     with pytest.raises(UserError, match="different model config: width=0.5"):
         train_lib.train(data_dir, tmp_path / "b", MODEL.__class__(32, 32, 0.5), _cfg(8))
+    # grain's saved position depends on the worker count: another count is refused in one line
+    # (it failed deep in grain's restore, reported as a checkpoint/config mismatch)
+    config_before = (tmp_path / "b" / "config.json").read_text()
+    with pytest.raises(UserError, match=r"saved the data position of 0 grain worker\(s\), this "
+                       r"run asks for 1; resume with \"num_workers\": 0"):  # fmt: skip
+        train_lib.train(data_dir, tmp_path / "b", MODEL, _cfg(8, num_workers=1))
+    assert (tmp_path / "b" / "config.json").read_text() == config_before
 
 
 def _signal_at(at_step, signum, times=1):

@@ -111,7 +111,13 @@ def write_file_cache(
             )
             for t in range(len(images)):
                 try:
-                    arr[t] = recon_h5.decode_frame(images[t], image_hw)
+                    try:
+                        raw = images[t]
+                    except Exception as e:  # h5py: OSError etc. on a corrupt chunk
+                        raise recon_h5.BadFileError(
+                            f"cannot read {recon_h5.IMAGE_KEY} ({type(e).__name__}: {e})"
+                        ) from None
+                    arr[t] = recon_h5.decode_frame(raw, image_hw)
                 except recon_h5.BadFileError as e:
                     if segments is None or any(a <= t < b for a, b in segments):
                         raise recon_h5.BadFileError(f"frame {t}: {e}") from None

@@ -101,6 +101,9 @@ def _scan(
             f"{len(unnamed)} file(s) not named jackal_<YYYY-MM-DD-HH-MM-SS>_<k>_r<NN>.hdf5: "
             f"each is its own session (e.g. {unnamed[0]})"
         )
+    # The release's chunks of one drive carry their own timestamps: one drive, one side.
+    drives = recon_h5.release_drives([Path(f.path).stem for f in good])
+    good = [dataclasses.replace(f, session=drives.get(Path(f.path).stem, f.session)) for f in good]
     train, val = split_sessions([f.session for f in good], val_fraction)
     n_ex = {
         f.path: int(relabel.examples_per_segment([b - a for a, b in f.segments]).sum())

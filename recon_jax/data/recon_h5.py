@@ -14,7 +14,10 @@ Collision cuts. A trajectory is a maximal run of steps with `collision/any == Fa
 - pieces shorter than 2 steps are dropped (no (t, g) pair with g > t exists).
 
 Sessions: `jackal_<YYYY-MM-DD-HH-MM-SS>_<k>_r<NN>.hdf5` -> the timestamp; any other name -> the file
-stem (with a note), so a user's own files each form a session of their own.
+stem (with a note), so a user's own files each form a session of their own. The release's names
+come from `rosbag record --split --duration 60`: chunk k of a drive is stamped with its own start,
+k minutes after the drive's (2019-12-19-15-34-51_15, 15-35-51_16, 15-36-51_17 in the public
+trajectory lists), so one drive's chunks carry as many timestamps; `release_drives` joins them.
 """
 
 from __future__ import annotations
@@ -75,6 +78,40 @@ def session_of(path: str | Path) -> tuple[str, bool]:
     stem = Path(path).stem
     m = SESSION_RE.match(stem)
     return (m.group(1), True) if m else (stem, False)
+
+
+CHUNK_S = 60  # rosbag --split --duration of the release's recordings
+DRIVE_TOLERANCE_S = 2  # chunk stamps are whole seconds and a split can land a second late
+
+
+def release_drives(stems) -> dict[str, str]:
+    """{stem: drive} for the release-style names among stems: those whose timestamp carries one
+    chunk index k (each chunk stamped with its own start). The drive is the stamp less k
+    minutes, chunks whose drive starts agree within DRIVE_TOLERANCE_S joined, named by the
+    earliest such start. A timestamp shared by several k (the simulator's collections, one
+    stamp per world with chunks 0, 1, ...) is a drive of its own and is left out, as are names
+    of other forms: for them the timestamp (or the stem) stays the session."""
+    import datetime as dt
+
+    parsed = {}
+    for stem in stems:
+        m = SESSION_RE.match(stem)
+        if m:
+            parsed[stem] = (m.group(1), int(m.group(2)))
+    ks: dict[str, set] = {}
+    for stamp, k in parsed.values():
+        ks.setdefault(stamp, set()).add(k)
+    starts = {}
+    for stamp, chunk_ids in ks.items():
+        if len(chunk_ids) == 1:
+            t = dt.datetime.strptime(stamp, "%Y-%m-%d-%H-%M-%S")
+            starts[stamp] = t - dt.timedelta(seconds=CHUNK_S * next(iter(chunk_ids)))
+    drive, first, last = {}, None, None
+    for stamp in sorted(starts, key=lambda st: (starts[st], st)):
+        if last is None or (starts[stamp] - last).total_seconds() > DRIVE_TOLERANCE_S:
+            first = starts[stamp].strftime("%Y-%m-%d-%H-%M-%S")
+        drive[stamp], last = first, starts[stamp]
+    return {stem: drive[stamp] for stem, (stamp, _) in parsed.items() if stamp in drive}
 
 
 def list_files(data_dir: str | Path) -> list[Path]:
@@ -208,7 +245,7 @@ def index_file(path: str | Path, *, check_images: bool | str = True) -> FileInde
         _verify_frames(f, segments, check_level(check_images))
         positions = None
         if POSITION_KEY in f and f[POSITION_KEY].ndim == 2 and f[POSITION_KEY].shape[1] >= 2:
-            positions = np.asarray(f[POSITION_KEY][:, :2], np.float32)
+            positions = _read_1d(f, POSITION_KEY)[:, :2].astype(np.float32)
     session, matched = session_of(path)
     commands = np.stack([linear, angular], axis=-1).astype(np.float32)
     return FileIndex(
@@ -247,7 +284,7 @@ def _verify_frames(f, segments, level: str = "full") -> None:
     if level == "none":
         return
     # One read of the whole column: per-element h5py reads cost more than the check itself.
-    images = f[IMAGE_KEY][()]
+    images = _read_1d(f, IMAGE_KEY)
     for a, b in segments:
         for t in range(a, b):
             try:

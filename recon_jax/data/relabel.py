@@ -167,20 +167,27 @@ def session_timeline(paths, num_steps) -> tuple[np.ndarray, np.ndarray]:
     it, so that frames (i, a) and (j, b) with timeline[i] == timeline[j] are
     |offset[i] + a - offset[j] - b| steps apart at most as far as the names tell.
 
-    The release cuts a session into pieces jackal_<stamp>_<n>_rNN, in order: piece NN starts
-    where the pieces before it end (taken as back to back, the nearest they can be, so a gap
-    computed from it is never too large). Files of one name in several folders (light twins)
-    share a timeline at the same offsets: the same walk. Any other name is a timeline of its own.
+    The release cuts a drive into one-minute chunks jackal_<stamp>_<k>_rNN, each stamped with its
+    own start (recon_h5.release_drives joins them), and a chunk into pieces NN, in order: chunk k
+    piece NN starts where the pieces before it end (taken as back to back, the nearest they can
+    be, so a gap computed from it is never too large). Files of one name in several folders
+    (light twins) share a timeline at the same offsets: the same walk. Any other name is a
+    timeline of its own.
     Negatives drawn from another segment of the same timeline must be far from the example in
     time: consecutive segments of one file, split at a collision, or the end of piece r00 and
     the start of r01 are a few steps apart (the same place), not negative_distance.
     """
+    drives = recon_h5.release_drives([Path(p).stem for p in paths])
     keys = []
     for path in paths:
-        m = recon_h5.SESSION_RE.match(Path(path).stem)
-        keys.append(
-            ((m.group(1), m.group(2)), int(m.group(3))) if m else (("", Path(path).stem), 0)
-        )
+        stem = Path(path).stem
+        m = recon_h5.SESSION_RE.match(stem)
+        if stem in drives:  # a release drive: its chunks k in order, each cut into pieces rNN
+            keys.append(((drives[stem], ""), (int(m.group(2)), int(m.group(3)))))
+        elif m:  # chunks of one stamp (the simulator's) restart elsewhere: timelines of their own
+            keys.append(((m.group(1), m.group(2)), (0, int(m.group(3)))))
+        else:
+            keys.append((("", stem), (0, 0)))
     steps_of: dict = {}  # (session key, piece) -> steps (twins hold as many steps)
     for (key, piece), n in zip(keys, num_steps, strict=True):
         steps_of.setdefault((key, piece), int(n))
