@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import platform
 import shutil
 import tempfile
@@ -57,7 +58,10 @@ GRAPH_NAMES = ("encoder", "decoder", "decoder_features", "decoder_head")
 # max_linear / max_angular: Jackal-class limits (BADGR commands 0.75-1.25 m/s).
 DEFAULT_EXPLORATION = {
     "delta1": 4.0,  # steps: "at goal / at node" identification threshold
-    "delta2": 15.0,  # steps: neighbourhood radius and maximum edge length used for planning
+    "delta2": 15.0,  # steps: LeastExploredNeighbor's neighbourhood radius
+    # steps: the longest edge navigation plans over, as the simulated agent's graph keeps
+    # (ExploreConfig.edge_threshold; exports made before it was recorded plan over delta2)
+    "edge_threshold": 20.0,
     "eps": 1e-2,  # feasibility: chi-square tail probability of ||z||^2 under r(z) must exceed this
     "horizon_s": 5.0,  # H: seconds a subgoal latent is held
     "rate_hz": 4.0,  # control rate (one model step per frame)
@@ -151,9 +155,10 @@ def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> d
     sets = [random_frames[:1], random_frames[1:]]  # batch 1 and batch 3 (dynamic batch dim)
     if frames is not None:
         frames = np.asarray(frames)
-        if frames.ndim != 4 or frames.shape[1:] != shape or frames.dtype != np.uint8:
+        if (frames.ndim != 4 or frames.shape[1:] != shape or frames.dtype != np.uint8
+                or len(frames) < 1):  # fmt: skip
             raise UserError(
-                f"parity frames: expected uint8 [N, {shape}], got {frames.dtype} "
+                f"parity frames: expected uint8 [N >= 1, {shape}], got {frames.dtype} "
                 f"{list(frames.shape)}"
             )
         sets.append(frames)
@@ -310,19 +315,43 @@ def export_model(
         if out_dir.exists():
             if not out_dir.is_dir():
                 raise UserError(f"{out_dir}: exists and is not a directory")
-            for name in [
-                *(f"{n}.onnx" for n in GRAPH_NAMES),
-                "weights.safetensors",
-                "metadata.json",
-            ]:
-                (out_dir / name).unlink(missing_ok=True)
-            for p in tmp.iterdir():
-                shutil.move(str(p), out_dir / p.name)
+            _replace_export(tmp, out_dir)
         else:
             tmp.rename(out_dir)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return meta
+
+
+EXPORT_FILES = (*(f"{n}.onnx" for n in GRAPH_NAMES), "weights.safetensors", "metadata.json")
+
+
+def _replace_export(new: Path, out_dir: Path) -> None:
+    """Moves the export in `new` over the one in out_dir (other files there stay). The old
+    files go to a hidden sibling folder first, metadata.json first out and last in, so out_dir
+    is never a mixed export that loads (without metadata.json it reads as no export); a failure
+    puts the old files back, and a kill leaves them in that folder. (The old files were
+    deleted before the new ones were moved in: a failure between lost both.)"""
+    keep = out_dir.parent / f".{out_dir.name}.replaced-{os.getpid()}"
+    keep.mkdir()
+    order = ["metadata.json", *(n for n in EXPORT_FILES if n != "metadata.json")]
+    moved_out, moved_in = [], []
+    try:
+        for name in order:
+            if (out_dir / name).exists():
+                os.replace(out_dir / name, keep / name)
+                moved_out.append(name)
+        for name in reversed(order):  # metadata.json last
+            os.replace(new / name, out_dir / name)
+            moved_in.append(name)
+    except BaseException:
+        for name in moved_in:  # back where they came from
+            os.replace(out_dir / name, new / name)
+        for name in moved_out:
+            os.replace(keep / name, out_dir / name)
+        shutil.rmtree(keep, ignore_errors=True)
+        raise
+    shutil.rmtree(keep, ignore_errors=True)
 
 
 def export_checkpoint(checkpoint_dir: str | Path, out_dir: str | Path, **kwargs) -> dict:

@@ -323,3 +323,46 @@ def test_image_input_norm_exports_with_parity_and_ignores_the_light(tmp_path):
     u = randomize_batchnorm(LatentGoalModel(unit_cfg, rngs=nnx.Rngs(4)), seed=2)
     light_u, place_u = shifts(calibrate_batchnorm(u, smooth_frames(16, cfg, 3), ("encoder_net",)))
     assert light_u > 0.2 * place_u, (light_u, place_u)
+
+
+def test_re_export_replaces_the_old_one_whole_or_not_at_all(exported, tmp_path, monkeypatch):
+    # Re-exporting into a folder: the old export's files are moved aside first, so a failure
+    # midway puts them back (they were deleted first, and a failure lost both exports); files
+    # of the user's own there stay.
+    import shutil
+
+    old_dir, _ = exported
+    out = tmp_path / "robot"
+    shutil.copytree(old_dir, out)
+    (out / "notes.txt").write_text("mine")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    new = tmp_path / ".new"
+    shutil.copytree(old_dir, new)
+    meta = json.loads((new / "metadata.json").read_text())
+    (new / "metadata.json").write_text(json.dumps({**meta, "note": "second"}))
+    real, calls = export.os.replace, []
+
+    def flaky(a, b):
+        calls.append(b)
+        if len(calls) == len(export.EXPORT_FILES) + 3:  # the third file moved in
+            raise OSError("disk full")
+        return real(a, b)
+
+    monkeypatch.setattr(export.os, "replace", flaky)
+    with pytest.raises(OSError, match="disk full"):
+        export._replace_export(new, out)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".robot")] == []
+    monkeypatch.setattr(export.os, "replace", real)
+    export._replace_export(new, out)
+    assert json.loads((out / "metadata.json").read_text())["note"] == "second"
+    assert (out / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in out.iterdir()) == sorted([*export.EXPORT_FILES, "notes.txt"])
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".robot")] == []
+
+
+def test_empty_parity_frames_are_refused(model, tmp_path):
+    with pytest.raises(UserError, match=r"parity frames: expected uint8 \[N >= 1"):
+        export.export_model(model, CFG, tmp_path / "x",
+                            parity_frames=np.zeros((0, 48, 64, 3), np.uint8))  # fmt: skip
+    assert not (tmp_path / "x").exists()

@@ -4,6 +4,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -209,17 +210,38 @@ def test_topomap_save_load_round_trip_and_overflow(tmp_path):
     assert m.add_node(frame(99)) == -1 and m.overflow and m.size == 3
     m.save(tmp_path / "map")
     with np.load(tmp_path / "map" / "topomap.npz", allow_pickle=False) as data:
-        assert sorted(data.files) == ["counts", "dist", "images", "mask"]
+        assert sorted(data.files) == ["counts", "dist", "images", "info", "mask"]
+        assert json.loads(str(data["info"])) == json.loads(
+            (tmp_path / "map" / "topomap.json").read_text()
+        )
+    assert sorted(p.name for p in (tmp_path / "map").iterdir()) == ["topomap.json", "topomap.npz"]
     back = TopoMap.load(tmp_path / "map")
     for k in ("images", "counts", "mask", "dist"):
         np.testing.assert_array_equal(getattr(back, k), getattr(m, k))
     assert back.overflow and back.dist[0, 2] == 0.0 and back.dist[0, 1] == 3.5
     with pytest.raises(FileNotFoundError, match="topomap"):
         TopoMap.load(tmp_path / "nowhere")
+    # A map saved before the header moved into the archive reads its topomap.json, checked.
+    npz = tmp_path / "map" / "topomap.npz"
+    with np.load(npz, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files if k != "info"}
+    np.savez(npz, **arrays)
     info = json.loads((tmp_path / "map" / "topomap.json").read_text())
-    info["capacity"] = 4
-    (tmp_path / "map" / "topomap.json").write_text(json.dumps(info))
-    with pytest.raises(ValueError, match="expected"):
+    assert TopoMap.load(tmp_path / "map").size == 3
+    for change, msg in [
+        ({"capacity": 4}, "npz: array 'images' is uint8 [3, 6, 8, 3], expected uint8 [4, 6, 8, 3]"),
+        ({"capacity": "3"}, "json: header field(s) capacity missing or invalid"),
+        ({"image_shape": 6}, "json: header field(s) image_shape missing or invalid"),
+        (
+            {"overflow": None, "size": 2.0},
+            "json: header field(s) size, overflow missing or invalid",
+        ),
+    ]:
+        (tmp_path / "map" / "topomap.json").write_text(json.dumps({**info, **change}))
+        with pytest.raises(ValueError, match=re.escape(f"topomap.{msg}")):
+            TopoMap.load(tmp_path / "map")
+    (tmp_path / "map" / "topomap.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="topomap.json: a JSON list, not a topological map header"):
         TopoMap.load(tmp_path / "map")
 
 
@@ -325,6 +347,42 @@ def test_navigate_follows_shortest_path_and_replans():
     nav.step(frame(59))
     assert nav.path == [6] and nav.subgoal_kind == "goal"
     assert nav.step(frame(64)) == (0.0, 0.0) and nav.status == "reached"  # d(o_t, o_g) = 2 < 4
+
+
+def test_navigation_plans_over_the_edges_the_simulated_agent_keeps():
+    # Nodes 0, 17, 34 in a line, 17 steps apart: under edge_threshold (20), over delta2 (15).
+    # The simulated agent's Dijkstra (graph.shortest_path over every edge its graph keeps)
+    # plans 0-1-2; the shim planned over edges < delta2, found no path and drove straight at
+    # the goal image. An export made before edge_threshold was recorded keeps that rule.
+    from recon_jax import graph as G
+
+    m = TopoMap(4, (6, 8, 3))
+    for i in range(3):
+        m.add_node(frame(17 * i))
+    for a, b in ((0, 1), (1, 2)):
+        m.set_edges(a, np.array([b]), np.array([17.0]))
+        m.set_edges(b, np.array([a]), np.array([17.0]))
+    g = G.init_graph(4, (6, 8, 3)).replace(
+        valid=jnp.asarray(m.mask), dist=jnp.asarray(np.where(m.mask[:, None] & m.mask[None, :],
+                                                             m.dist, np.inf)),
+    )  # fmt: skip
+    path, n, ok = G.shortest_path(g, 0, 2, 8)
+    assert bool(ok) and np.asarray(path)[: int(n)].tolist() == [0, 1, 2]
+    new, old = FakeModel(), FakeModel()
+    new.hparams = {**old.hparams, "edge_threshold": 20.0}
+    nav = Navigator(new, mode="navigate", topomap=m)
+    nav.set_goal(frame(34))
+    nav.step(frame(1))
+    assert nav.path == [0, 1, 2] and nav.subgoal_kind == "node" and nav.subgoal_node == 1
+    legacy = Navigator(old, mode="navigate", topomap=m)
+    legacy.set_goal(frame(34))
+    legacy.step(frame(1))
+    assert legacy.path is None and legacy.subgoal_kind == "direct"
+    # the export's default is the simulated agent's
+    from recon_jax.explore_config import ExploreConfig
+    from recon_jax.export import DEFAULT_EXPLORATION
+
+    assert DEFAULT_EXPLORATION["edge_threshold"] == ExploreConfig().edge_threshold
 
 
 def test_final_spin_turns_once_at_the_goals_node():
@@ -475,3 +533,61 @@ def test_closed_loop_through_simulator(tmp_path):
         assert 0.0 <= r["exploration_time_s"] <= 3.0 and 0.0 <= r["navigation_time_s"] <= 1.5
         assert 1 <= r["graph_nodes"] <= 7  # one decision per H-step cycle, the first included
         assert (tmp_path / "maps" / f"world_{r['world']}" / "topomap.npz").exists()
+
+
+def _damaged_copy(export_dir, tmp_path, name, change):
+    import shutil
+
+    out = tmp_path / name
+    shutil.copytree(export_dir, out)
+    change(out)
+    return out
+
+
+def _edit_metadata(edit):
+    def change(out):
+        meta = json.loads((out / "metadata.json").read_text())
+        (out / "metadata.json").write_text(json.dumps(edit(meta)))
+
+    return change
+
+
+def _garbage_graph_with_its_sha(out):
+    import hashlib
+
+    (out / "encoder.onnx").write_bytes(b"not a protobuf")
+    meta = json.loads((out / "metadata.json").read_text())
+    meta["files"]["encoder"]["sha256"] = hashlib.sha256(b"not a protobuf").hexdigest()
+    (out / "metadata.json").write_text(json.dumps(meta))
+
+
+def _drop(key):
+    return lambda m: {k: v for k, v in m.items() if k != key}
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        # a graph changed after the export (+5 on a bias predicted 28.6 steps for -6.4, rc 0)
+        (lambda out: (out / "decoder_head.onnx").write_bytes(
+            (b := (out / "decoder_head.onnx").read_bytes())[:-1] + bytes([b[-1] ^ 0xFF])),
+         "decoder_head.onnx: sha256 differs from metadata.json's"),
+        (_garbage_graph_with_its_sha, "encoder.onnx: not a loadable ONNX graph"),
+        (_edit_metadata(lambda m: [1, 2]), "metadata.json: a JSON list, not an export's metadata"),
+        (_edit_metadata(_drop("latent_dim")),
+         "metadata.json: 'latent_dim' missing or not an integer"),
+        (_edit_metadata(_drop("exploration")), "'exploration' missing or not an object"),
+        (_edit_metadata(lambda m: {**m, "exploration": _drop("delta1")(m["exploration"])}),
+         "metadata.json: exploration.delta1 missing or not a number"),
+    ],
+    ids=["changed_graph", "garbage_graph", "list", "no_latent_dim", "no_exploration", "no_delta1"],
+)  # fmt: skip
+def test_a_damaged_export_is_one_line_in_predict(export_dir, tmp_path, capsys, change, message):
+    bad = _damaged_copy(export_dir, tmp_path, "bad", change)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        ExportedModel(bad)
+    img = tmp_path / "a.png"
+    Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(img)
+    rc = robot_predict.main(["--export", str(bad), "--obs", str(img), "--goal", str(img)])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and len(err.splitlines()) == 1

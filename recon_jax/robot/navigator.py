@@ -18,9 +18,10 @@ explore (Alg. 1 without fine-tuning):
     goal feasible (chi-square tail of ||z_g||^2 > eps, z_g ~ p(z | o_t, o_g)) -> z_w = z_g;
     else at frontier (d(o_t, o_n) < delta1) -> z_w ~ r(z); else z_w ~ p(z | o_t, o_n).
 navigate (Alg. 2): associate o_t; if that node is not on the current plan, replan the shortest
-  path (Dijkstra over edges < delta2) to the goal's node; z_w = posterior mean towards the next node
-  on the path (the goal image itself once at the goal's node). A subgoal also ends early when the
-  decoder's distance under z_w drops below delta1, so the robot does not idle at a passed node.
+  path (Dijkstra over edges < edge_threshold, as the simulated agent's graph keeps) to the goal's
+  node; z_w = posterior mean towards the next node on the path (the goal image itself once at
+  the goal's node). A subgoal also ends early when the decoder's distance under z_w drops below
+  delta1, so the robot does not idle at a passed node.
   With final_spin (ExploreConfig.final_spin in the JAX agent) the robot first turns in place once,
   at max_angular, when the plan reaches the goal's node: the goal photo fixes a heading too.
 In both modes the goal is checked every step, as explore.goal_test: predicted distance to o_g <
@@ -72,6 +73,9 @@ class Navigator:
         self.max_linear = float(max_linear if max_linear is not None else hp["max_linear"])
         self.max_angular = float(max_angular if max_angular is not None else hp["max_angular"])
         self.delta1, self.delta2, self.eps = (float(hp[k]) for k in ("delta1", "delta2", "eps"))
+        # navigation plans over the edges the simulated agent's graph keeps (< edge_threshold;
+        # exports before it was recorded: delta2, as the shim planned then)
+        self.edge_threshold = float(hp.get("edge_threshold", self.delta2))
         self.horizon_steps = max(1, round(float(hp["horizon_s"]) * self.rate_hz))
         self.watchdog_s = float(watchdog_s)
         self.final_spin = bool(
@@ -243,7 +247,7 @@ class Navigator:
         v = int(np.argmin(d))
         self.current_node = v
         if self.path is None or v not in self.path:
-            self.path = self.map.shortest_path(v, self.goal_node, self.delta2)
+            self.path = self.map.shortest_path(v, self.goal_node, self.edge_threshold)
             self.replans += 1
             if self.path is not None and len(self.path) > 1:
                 self._spun = False  # somewhere to go first: the final turn is due again

@@ -83,9 +83,51 @@ def read_metadata(export_dir: str | Path) -> dict:
         raise FileNotFoundError(f"{path}: not found (is {export_dir} a recon export?)") from None
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: unreadable metadata ({e})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: a JSON {type(meta).__name__}, not an export's metadata")
     if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: not a {FORMAT} v{FORMAT_VERSION} export")
+    for key, (kind, what) in METADATA_FIELDS.items():
+        if not isinstance(meta.get(key), kind) or isinstance(meta.get(key), bool):
+            raise ValueError(f"{path}: {key!r} missing or not {what}")
+    for key in EXPLORATION_FIELDS:
+        value = meta["exploration"].get(key)
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise ValueError(f"{path}: exploration.{key} missing or not a number")
+    files = meta["files"]
+    for name in GRAPHS:
+        if not isinstance(files.get(name), dict) or not isinstance(files[name].get("sha256"), str):
+            raise ValueError(f"{path}: no sha256 recorded for {name}.onnx")
     return meta
+
+
+# what ExportedModel reads from metadata.json, and each one's JSON type
+METADATA_FIELDS = {
+    "image_width": (int, "an integer"),
+    "image_height": (int, "an integer"),
+    "latent_dim": (int, "an integer"),
+    "feature_dim": (int, "an integer"),
+    "distance_scale": ((int, float), "a number"),
+    "exploration": (dict, "an object"),
+    "files": (dict, "an object"),
+}
+
+# the exploration hyperparameters the shim's Navigator reads (robot/navigator.py)
+EXPLORATION_FIELDS = (
+    "rate_hz",
+    "max_linear",
+    "max_angular",
+    "delta1",
+    "delta2",
+    "eps",
+    "horizon_s",
+)
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 class ExportedModel:
@@ -115,9 +157,21 @@ class ExportedModel:
             path = self.export_dir / f"{name}.onnx"
             if not path.is_file():
                 raise FileNotFoundError(f"{path}: missing from the export")
-            self.sessions[name] = ort.InferenceSession(
-                str(path), opts, providers=["CPUExecutionProvider"]
-            )
+            # A graph changed or damaged since the export (a partial copy to the robot, another
+            # export's file) would still load and predict other numbers without a word.
+            if _sha256(path) != self.meta["files"][name]["sha256"]:
+                raise ValueError(
+                    f"{path}: sha256 differs from metadata.json's: damaged, or not this "
+                    "export's graph (copy the export folder again)"
+                )
+            try:
+                self.sessions[name] = ort.InferenceSession(
+                    str(path), opts, providers=["CPUExecutionProvider"]
+                )
+            except Exception as e:  # onnxruntime's InvalidProtobuf, InvalidGraph, Fail, ...
+                raise ValueError(
+                    f"{path}: not a loadable ONNX graph ({type(e).__name__}: {e})"
+                ) from None
 
     def prepare(self, image) -> np.ndarray:
         """Any-size RGB image -> uint8 [H, W, 3] at the export resolution."""

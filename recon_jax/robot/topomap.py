@@ -121,9 +121,14 @@ class TopoMap:
         return float(sum(self.dist[a, b] for a, b in zip(path[:-1], path[1:], strict=False)))
 
     def save(self, directory: str | Path) -> None:
+        """topomap.npz (the arrays and, since session 40, the header as a JSON string) replaced
+        in one rename, so a crash leaves the old map or the new one, never half of each (the
+        two files were written one after the other in place); topomap.json is the same header
+        for people to read."""
+        import os
+
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        np.savez(directory / "topomap.npz", **{k: getattr(self, k) for k in ARRAYS})
         info = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -132,16 +137,26 @@ class TopoMap:
             "size": self.size,
             "overflow": self.overflow,
         }
-        (directory / "topomap.json").write_text(json.dumps(info, indent=2) + "\n")
+        tmp = directory / f".topomap.npz.tmp{os.getpid()}"
+        with tmp.open("wb") as f:  # a file object: np.savez adds no suffix
+            np.savez(f, info=np.array(json.dumps(info)), **{k: getattr(self, k) for k in ARRAYS})
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, directory / "topomap.npz")
+        tmp_json = directory / f".topomap.json.tmp{os.getpid()}"
+        tmp_json.write_text(json.dumps(info, indent=2) + "\n")
+        os.replace(tmp_json, directory / "topomap.json")
 
     @classmethod
     def load(cls, directory: str | Path) -> TopoMap:
         directory = Path(directory)
         jpath, npath = directory / "topomap.json", directory / "topomap.npz"
         try:
-            info = json.loads(jpath.read_text())
             with np.load(npath, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in ARRAYS}
+                # the header inside the archive (one rename saved both); older maps: the json
+                hpath = npath if "info" in data else jpath
+                info = json.loads(str(data["info"]) if "info" in data else jpath.read_text())
         except FileNotFoundError as e:
             raise FileNotFoundError(f"{e.filename}: topological map file not found") from None
         except (zipfile.BadZipFile, zlib.error, EOFError) as e:  # BadZipFile is no OSError
@@ -151,8 +166,21 @@ class TopoMap:
             ) from None
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{directory}: unreadable topological map ({e})") from None
+        if not isinstance(info, dict):
+            raise ValueError(f"{hpath}: a JSON {type(info).__name__}, not a topological map header")
         if info.get("format") != FORMAT or info.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{jpath}: not a {FORMAT} v{FORMAT_VERSION} file")
+            raise ValueError(f"{hpath}: not a {FORMAT} v{FORMAT_VERSION} file")
+        shape = info.get("image_shape")
+        checks = {
+            "capacity": _is_int(info.get("capacity")) and info["capacity"] >= 1,
+            "size": _is_int(info.get("size")),
+            "overflow": isinstance(info.get("overflow"), bool),
+            "image_shape": isinstance(shape, list) and len(shape) == 3
+            and all(_is_int(v) and v >= 1 for v in shape),
+        }  # fmt: skip
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"{hpath}: header field(s) {', '.join(bad)} missing or invalid")
         m = cls(info["capacity"], tuple(info["image_shape"]))
         for k in ARRAYS:
             want = getattr(m, k)
@@ -166,3 +194,7 @@ class TopoMap:
         if int(m.mask.sum()) != info["size"] or not m.mask[: info["size"]].all():
             raise ValueError(f"{npath}: node mask does not match size {info['size']}")
         return m
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
