@@ -350,8 +350,11 @@ def load_graph(path: str | Path) -> GraphState:
                 f"{path}: array {f!r} shape {data[f].shape} inconsistent with capacity {m}"
             )
     graph = GraphState(**{f: jnp.asarray(data[f]) for f in _FIELDS})
-    if not lead:  # one graph: its invariants (counts, edges to empty slots, num_nodes)
-        problems = check_graph(graph)
+    # every graph's invariants (counts, edges to empty slots, num_nodes, weights): a batched
+    # file was loaded unchecked, and `recon navigate` takes a batch of one
+    for index in np.ndindex(*lead):
+        problems = check_graph(jax.tree.map(lambda x, i=index: x[i], graph))
         if problems:
-            raise UserError(f"{path}: inconsistent graph: {problems[0]}")
+            where = f" (graph {list(index)})" if lead else ""
+            raise UserError(f"{path}: inconsistent graph{where}: {problems[0]}")
     return graph

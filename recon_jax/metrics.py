@@ -22,7 +22,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage
 
 from recon_jax import planner
 
@@ -125,32 +124,48 @@ def t_star(
 
 
 def area_covered(positions, grid_shape, origin, resolution, radius) -> float:
-    """m^2 of cells (grid convention of planner.py) within `radius` of the trajectory polyline.
+    """m^2 of cells (grid convention of planner.py) whose centre lies within `radius` of the
+    trajectory polyline, exactly (each cell centre's distance to each nearby segment).
 
-    positions: [T, >=2] metres. The polyline is resampled at resolution / 2 so that fast
-    segments do not leave gaps; cells are marked, then dilated exactly by a Euclidean distance
-    transform. The lattice is the map's (origin, resolution), extended past grid_shape to
-    wherever the robot went: open worlds have no walls at the map's edge, and ground covered
-    beyond it is still explored ground.
+    positions: [T, >=2] metres. The lattice is the map's (origin, resolution), extended past
+    grid_shape to wherever the robot went: open worlds have no walls at the map's edge, and
+    ground covered beyond it is still explored ground. (Until session 40 the points were
+    rounded to their cells and the marks dilated from cell centres, which overstated the area:
+    +5% at radius 1 m and +12-15% at 0.5 m on random walks with 0.25 m cells.)
     """
     p = np.asarray(positions, np.float64)[:, :2]
     if len(p) == 0:
         return 0.0
-    pts = [p[:1]]
+    if len(p) == 1:
+        p = np.concatenate([p, p])
+    # Segments cut to at most two cells, so that each one's box of candidate cells is small.
+    step = 2 * resolution
+    pieces = [p[:1]]
     for a, b in zip(p[:-1], p[1:], strict=True):
-        n = max(1, math.ceil(np.hypot(*(b - a)) / (resolution / 2)))
-        pts.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
-    pts = np.concatenate(pts)
-    ix = np.floor((pts[:, 0] - origin[0]) / resolution).astype(int)
-    iy = np.floor((pts[:, 1] - origin[1]) / resolution).astype(int)
-    # Distances are measured between cell centres, so points are rounded to their cell: the
-    # result is exact to within half a cell of `radius`.
-    pad = int(math.ceil(radius / resolution)) + 1
-    x0, y0 = ix.min() - pad, iy.min() - pad
-    marked = np.zeros((iy.max() - y0 + pad + 1, ix.max() - x0 + pad + 1), bool)
-    marked[iy - y0, ix - x0] = True
-    near = ndimage.distance_transform_edt(~marked) * resolution <= radius
-    return float(near.sum()) * resolution * resolution
+        n = max(1, math.ceil(np.hypot(*(b - a)) / step))
+        pieces.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
+    pts = np.concatenate(pieces)
+    a_all, b_all = pts[:-1], pts[1:]
+    org = np.asarray(origin, np.float64)[:2]
+    k = int(math.ceil((2 * radius + step) / resolution)) + 2  # box side in cells
+    offs = np.arange(k)
+    covered = []
+    for s in range(0, len(a_all), 4096):  # bounded memory: [chunk, k, k]
+        a, b = a_all[s : s + 4096], b_all[s : s + 4096]
+        lo = np.floor((np.minimum(a, b) - radius - org) / resolution).astype(np.int64)
+        ix = lo[:, 0, None, None] + offs[None, None, :]
+        iy = lo[:, 1, None, None] + offs[None, :, None]
+        qx = org[0] + (ix + 0.5) * resolution - a[:, 0, None, None]
+        qy = org[1] + (iy + 0.5) * resolution - a[:, 1, None, None]
+        ab = b - a
+        length2 = (ab**2).sum(-1)[:, None, None]
+        t = (qx * ab[:, 0, None, None] + qy * ab[:, 1, None, None]) / np.maximum(length2, 1e-300)
+        t = np.clip(np.where(length2 > 0, t, 0.0), 0.0, 1.0)
+        d2 = (qx - t * ab[:, 0, None, None]) ** 2 + (qy - t * ab[:, 1, None, None]) ** 2
+        hit = d2 <= radius * radius * (1 + 1e-12)  # a centre exactly at the radius counts
+        ixh, iyh = np.broadcast_arrays(ix, iy)
+        covered.append(np.stack([ixh[hit], iyh[hit]], 1))
+    return float(len(np.unique(np.concatenate(covered), axis=0))) * resolution * resolution
 
 
 def episode_metrics(

@@ -257,6 +257,18 @@ def test_load_bad_files(tmp_path):
     np.savez(bad, **{**data, "valid": np.zeros_like(data["valid"])})
     with pytest.raises(UserError, match=r"bad\.npz: inconsistent graph: num_nodes 6 != valid"):
         G.load_graph(bad)
+    # A batch of graphs is checked graph by graph (it loaded unchecked, and `recon navigate`
+    # takes a batch of one): a negative weight in the second of two is named.
+    g5 = _random_graph(5, 6)
+    broken = g5.replace(dist=g5.dist.at[0, 1].set(-3.0))
+    assert G.check_graph(broken) and G.check_graph(g5) == []
+    G.save_graph(bad, jax.tree.map(lambda a, b: jnp.stack([a, b]), g5, broken))
+    with pytest.raises(
+        UserError, match=r"bad\.npz: inconsistent graph \(graph \[1\]\): .*negative"
+    ):
+        G.load_graph(bad)
+    G.save_graph(bad, jax.tree.map(lambda a: jnp.stack([a, a]), g5))
+    assert G.load_graph(bad).valid.shape == (2, M)
 
 
 def test_load_truncated_or_corrupt_archive_is_a_user_error(tmp_path):

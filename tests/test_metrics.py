@@ -209,3 +209,39 @@ def test_jsonsafe_writes_strict_json():
                                 "nested": [{"x": 0.5}]}  # fmt: skip
     with pytest.raises(TypeError):  # anything else still not JSON is refused, not written
         jsonsafe.dumps({"obj": object()})
+
+
+def test_area_covered_is_exact_off_the_lattice():
+    # Points off cell centres: the cells counted are exactly those whose centre is within the
+    # radius of the polyline (a brute-force loop over the lattice here). Rounding the points to
+    # their cells, as before, gave 49 instead of 52 cells for the corner point and overstated
+    # random walks by 5-15%.
+    def brute(p, res, r):
+        p = np.asarray(p, float)
+        segs = list(zip(p[:-1], p[1:], strict=True)) or [(p[0], p[0])]
+        lo = np.floor((p.min(0) - r) / res).astype(int) - 1
+        hi = np.ceil((p.max(0) + r) / res).astype(int) + 1
+        n = 0
+        for i in range(lo[0], hi[0]):
+            for j in range(lo[1], hi[1]):
+                c = (np.array([i, j]) + 0.5) * res
+                dists = []
+                for a, b in segs:
+                    t = np.clip((c - a) @ (b - a) / max((b - a) @ (b - a), 1e-300), 0, 1)
+                    dists.append(np.hypot(*(c - a - t * (b - a))))
+                n += min(dists) <= r
+        return n * res * res
+
+    assert metrics.area_covered([[0.0, 0.0]], (10, 10), (0.0, 0.0), 0.25, 1.0) == pytest.approx(
+        52 * 0.25 * 0.25
+    )
+    rng = np.random.default_rng(3)
+    walk = np.cumsum(rng.normal(0, 0.4, (12, 2)), 0)
+    for r in (0.5, 1.0):
+        got = metrics.area_covered(walk, (10, 10), (0.0, 0.0), 0.25, r)
+        assert got == pytest.approx(brute(walk, 0.25, r))
+    # a slanted 5 m segment on fine cells: the continuous area 2 r L + pi r^2, to 1%
+    seg = [[0.013, 0.071], [4.013 + 0.0, 3.071]]
+    assert metrics.area_covered(seg, (10, 10), (0.0, 0.0), 0.02, 0.5) == pytest.approx(
+        2 * 0.5 * 5.0 + np.pi * 0.25, rel=0.01
+    )
