@@ -208,8 +208,11 @@ def finish(g: GraphBuilder, name: str, inputs, outputs, opset: int) -> onnx.Mode
         graph,
         opset_imports=[helper.make_opsetid("", opset)],
         producer_name="recon_jax",
-        # IR version 8 is what opset 17 shipped with; older runtimes (Jetson) reject newer IRs.
-        ir_version=8 if opset <= 17 else onnx.IR_VERSION,
+        # The oldest IR version that carries this opset (8 for opsets 15-18, 10 for 21):
+        # older runtimes (Jetson's) reject newer IRs, and opsets above 17 got the installed
+        # onnx's newest (14) before, which no older onnxruntime loads. Never below 8, which
+        # opset 17 and below shipped with.
+        ir_version=max(8, helper.find_min_ir_version_for([helper.make_opsetid("", opset)])),
     )
     onnx.checker.check_model(model, full_check=True)
     return model

@@ -366,3 +366,17 @@ def test_empty_parity_frames_are_refused(model, tmp_path):
         export.export_model(model, CFG, tmp_path / "x",
                             parity_frames=np.zeros((0, 48, 64, 3), np.uint8))  # fmt: skip
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("opset, ir", [(13, 8), (17, 8), (18, 8), (19, 9), (21, 10)])
+def test_ir_version_is_the_oldest_that_carries_the_opset(opset, ir):
+    # Older runtimes (a Jetson's onnxruntime / TensorRT) reject IR versions newer than they
+    # know: opsets above 17 were written with the installed onnx's newest IR (14).
+    g = onnx_builder.GraphBuilder()
+    x = onnx_builder.float_io("x", 2)
+    out = g.node("Identity", ["x"], "y")
+    y = onnx.helper.make_tensor_value_info(out, onnx.TensorProto.FLOAT, [onnx_builder.BATCH, 2])
+    m = onnx_builder.finish(g, "tiny", [x], [y], opset)
+    assert m.ir_version == ir and m.opset_import[0].version == opset
+    sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+    np.testing.assert_array_equal(sess.run(None, {"x": np.ones((3, 2), np.float32)})[0], 1.0)
