@@ -8,10 +8,14 @@ Dijkstra (scipy.sparse.csgraph) over (cell, heading-bin) states of the occupancy
   step along heading k (offsets (1,0), (2,1), (1,1), (1,2), ... i.e. 8-connected moves plus
   knight moves, so 16 directions), costing step length / v_max; with `reverse` (the default:
   the simulator's robot takes v in [-v_max, v_max]) also one step backwards, heading kept; or
-  turn in place to k +- 1, costing (2 pi / K) / w_max. Driving and turning are sequential:
-  the unicycle could turn while it drives, so at a corner T* can exceed the true optimum by
-  up to the corner's turn time, and straight lines off the 16 directions pay at most ~2% length
-  plus one or two bin turns. T* is therefore a close, not a strict, lower bound.
+  turn in place to k +- 1, costing (2 pi / K) / w_max; or drive the step while turning one bin
+  (arriving with heading k +- 1), costing the longer of the two, as a unicycle that turns as it
+  drives. Without that last move (`turn_while_driving=False`, the lattice until session 40) a
+  turn always stopped the robot, and T* exceeded drives the simulated robot makes (a quarter
+  turn then 8 m: 5.12 s against a 5.00 s drive in the simulator, a review found). The step is
+  taken along heading k while the heading sweeps to k +- 1 (an arc's chord is at most half a
+  bin off k), and straight lines off the 16 directions pay at most ~2% length, so T* is a
+  close, not a strict, lower bound.
 - A move is allowed only if the cells it sweeps are free (for diagonal and knight moves the
   cells beside the segment too: no corner cutting). Obstacles may be inflated by a robot radius.
 - The start snaps to the nearest bin of its yaw and, like the goal, to the nearest free cell.
@@ -94,11 +98,14 @@ def plan_time(
     robot_radius=0.0,
     heading_bins=16,
     reverse=True,
+    turn_while_driving=True,
     return_border=False,
 ):
     """T* in seconds from start_pose (x, y, yaw) to goal_xy on the true occupancy grid.
 
     Returns inf when the goal is unreachable. See the module docstring for the model.
+    turn_while_driving: False keeps only drives and turns in place (the lattice before
+    session 40, whose T* could exceed a drive the robot makes).
     return_border: also return whether the fastest path found touches the grid's outermost
     cells (on a window cut from a larger map, a faster path may then leave the window).
     """
@@ -135,7 +142,11 @@ def plan_time(
             ok[inside] &= free[ty[inside], tx[inside]]
         src = cell_id[yy[ok], xx[ok]]
         dst = cell_id[yy[ok] + dy, xx[ok] + dx]
-        cost = np.full(src.shape, math.hypot(dx, dy) * resolution / v_max)
+        drive = math.hypot(dx, dy) * resolution / v_max
+        cost = np.full(src.shape, drive)
+        # Turning one bin while driving the step: the unicycle does both at once, so the
+        # move takes the longer of the two (it arrives with heading k +- 1).
+        turning = np.full(src.shape, max(drive, turn_cost))
         # Forward along heading k; with reverse also backwards along the opposite heading,
         # which makes the same cell move (offset k + K/2 = -offset k).
         layers = (k, (k + k_bins // 2) % k_bins) if reverse else (k,)
@@ -143,6 +154,11 @@ def plan_time(
             rows.append(layer * n_cells + src)
             cols.append(layer * n_cells + dst)
             costs.append(cost)
+            if turn_while_driving:
+                for dk in (-1, 1):
+                    rows.append(layer * n_cells + src)
+                    cols.append(((layer + dk) % k_bins) * n_cells + dst)
+                    costs.append(turning)
     n_states = k_bins * n_cells
     mat = csr_matrix(
         (np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),

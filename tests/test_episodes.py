@@ -66,9 +66,10 @@ def test_oracle_reaches_goal_in_open_ground_on_real_env(open_ground_run):
     cfg, worlds, _, (results, ex, nav), _ = open_ground_run
     assert cfg.max_linear == 1.5 and cfg.max_angular == 2.0 and cfg.horizon == 4
     # T* to the 1.5 m success region: 1.5 m at 1.5 m/s = 1 s straight ahead; the left goal
-    # adds a quarter turn at 2 rad/s (0.79 s). Lattice resolution 0.25 m: +- 1 cell.
+    # needs a quarter turn at 2 rad/s (0.79 s), partly driven through (the planner turns as it
+    # drives): between the straight line and turning first. Lattice resolution 0.25 m.
     assert results[0]["t_star_s"] == pytest.approx(1.0, abs=0.2)
-    assert results[1]["t_star_s"] == pytest.approx(1.0 + math.pi / 4, abs=0.25)
+    assert 1.0 < results[1]["t_star_s"] < 1.0 + math.pi / 4
     for r in results:
         assert r["success"] and r["explore_success"] and r["believed_at_goal"]
         final = r["trajectory"][-1]

@@ -35,13 +35,21 @@ def test_facing_away_adds_the_turn_unless_it_reverses():
     # forward only, a half turn at 2 rad/s (pi / 2 s) comes first.
     args = ((0.0, 0.0), RES, (0.55, 0.55, math.pi), (4.55, 0.55))
     assert planner.plan_time(occ, *args, v_max=1.0, w_max=2.0) == pytest.approx(4.0, abs=1e-9)
-    t = planner.plan_time(occ, *args, v_max=1.0, w_max=2.0, reverse=False)
-    assert t == pytest.approx(4.0 + math.pi / 2.0, abs=1e-9)
-    # A quarter turn (facing +y) costs pi / 4 s.
-    t = planner.plan_time(
-        occ, (0.0, 0.0), RES, (0.55, 0.55, math.pi / 2), (4.55, 0.55), v_max=1.0, w_max=2.0
-    )
-    assert t == pytest.approx(4.0 + math.pi / 4.0, abs=1e-9)
+    # Turning only in place (the old lattice): the half turn at 2 rad/s (pi / 2 s) first, a
+    # quarter turn (facing +y) pi / 4 s.
+    old = dict(v_max=1.0, w_max=2.0, turn_while_driving=False)
+    t_half = planner.plan_time(occ, *args, reverse=False, **old)
+    assert t_half == pytest.approx(4.0 + math.pi / 2.0, abs=1e-9)
+    quarter = ((0.0, 0.0), RES, (0.55, 0.55, math.pi / 2), (4.55, 0.55))
+    t_quarter = planner.plan_time(occ, *quarter, **old)
+    assert t_quarter == pytest.approx(4.0 + math.pi / 4.0, abs=1e-9)
+    # Turning while driving, as the unicycle can: never slower than that, never faster than
+    # the straight line, and the turns partly hidden in the drive.
+    new = dict(v_max=1.0, w_max=2.0)
+    t = planner.plan_time(occ, *args, reverse=False, **new)
+    assert 4.0 + math.pi / 2.0 / 2 < t < t_half  # half the turn at least is spent standing
+    t = planner.plan_time(occ, *quarter, **new)
+    assert 4.0 < t < t_quarter
 
 
 def test_goal_radius_shortens_by_the_radius():
@@ -97,7 +105,11 @@ def test_planner_matches_dijkstra_on_its_lattice_by_networkx_and_flags_the_borde
                 cells = [(dx, dy), *planner._swept_cells(dx, dy)]
                 if all(0 <= y + cy < gy and 0 <= x + cx < gx and free[y + cy, x + cx]
                        for cx, cy in cells):  # fmt: skip
-                    g.add_edge((y, x, kk), (y + dy, x + dx, kk), weight=math.hypot(dx, dy) * RES)
+                    drive = math.hypot(dx, dy) * RES
+                    g.add_edge((y, x, kk), (y + dy, x + dx, kk), weight=drive)
+                    for dk in (-1, 1):  # the step driven while turning one bin
+                        g.add_edge((y, x, kk), (y + dy, x + dx, (kk + dk) % k_bins),
+                                   weight=max(drive, (2 * math.pi / 8) / 2.0))  # fmt: skip
     start, goal = (0.15, 0.45, 0.0), (0.95, 0.45)
     t, border = planner.plan_time(occ, (0.0, 0.0), RES, start, goal, v_max=1.0, w_max=2.0,
                                   heading_bins=8, return_border=True)  # fmt: skip
@@ -113,6 +125,40 @@ def test_planner_matches_dijkstra_on_its_lattice_by_networkx_and_flags_the_borde
         _, edge = planner.plan_time(_corridor(), (0.0, 0.0), RES, (0.55, y, 0.0), (4.55, y),
                                     v_max=1.0, w_max=2.0, return_border=True)  # fmt: skip
         assert edge == touches
+
+
+def test_t_star_is_near_a_unicycle_drive_the_robot_can_make():
+    # An ideal unicycle (|v| <= 1.5 m/s, |w| <= 2 rad/s, integrated at 5 ms) steering greedily
+    # at the goal at full speed reaches the 1.5 m radius in C seconds: the fastest time is at
+    # most C. Turning only in place, T* was 4-19% above C on these open-ground episodes (and
+    # SCT read 1 for runs that were not optimal); turning while driving, it stays within 10%
+    # and is never above the old lattice's.
+    def drive(x, y, th, gx, gy, v=1.5, w_max=2.0, dt=0.005):
+        t = 0.0
+        while math.hypot(gx - x, gy - y) >= 1.5:
+            err = (math.atan2(gy - y, gx - x) - th + math.pi) % (2 * math.pi) - math.pi
+            th_rate = max(-w_max, min(w_max, err / dt))
+            x, y, th, t = (
+                x + v * dt * math.cos(th),
+                y + v * dt * math.sin(th),
+                th + th_rate * dt,
+                t + dt,
+            )
+        return t
+
+    occ, origin, res = np.zeros((120, 120), bool), (-15.0, -15.0), 0.25
+    kw = dict(v_max=1.5, w_max=2.0, goal_radius=1.5, reverse=False)
+    old_over, ratios = 0, []
+    for yaw, (gx, gy) in [(math.pi / 2, (10.125, 0.125)), (0.2, (10.125, 2.125)),
+                          (2.5, (-6.0, 9.0)), (-1.2, (8.0, 5.0))]:  # fmt: skip
+        start = (0.125, 0.125, yaw)
+        c = drive(*start, gx, gy)
+        t = planner.plan_time(occ, origin, res, start, (gx, gy), **kw)
+        t_old = planner.plan_time(occ, origin, res, start, (gx, gy), turn_while_driving=False, **kw)
+        assert t <= t_old + 1e-9
+        old_over += t_old > 1.04 * c
+        ratios.append(t / c)
+    assert max(ratios) < 1.10 and old_over >= 2, ratios
 
 
 def test_unreachable_goal_is_inf_and_scores_zero():
