@@ -457,6 +457,20 @@ def test_explore_branches_and_graph_growth():
     assert nav.current_node == 1 and nav.subgoal_node == 0 and nav.subgoal_kind == "frontier"
 
 
+def test_explore_keeps_the_direction_of_every_distance():
+    # With FakeModel every distance is symmetric, so a swap of directions (in association or in
+    # ExpandGraph's edges) passed every test above. ForwardModel makes driving back cost 3x.
+    nav = Navigator(ForwardModel(), mode="explore", seed=0)
+    nav.set_goal(frame(100))
+    nav.step(frame(0))
+    nav.step(frame(8))  # a new node 1: the edge 1 -> 0 drives back (3 x 8), 0 -> 1 forward
+    assert nav.map.size == 2 and nav.map.dist[1, 0] == 24 and nav.map.dist[0, 1] == 8
+    # Association by d(o_t -> node), as the simulated agent's d_to_nodes: from frame 6, node 1
+    # is 2 steps ahead and node 0 is 18 back, so o_t is at node 1 (swapped: 6 and 6, a new node)
+    nav.step(frame(6))
+    assert nav.map.size == 2 and nav.current_node == 1 and nav.map.counts[1] == 2
+
+
 def test_predict_cli(export_dir, tmp_path, capsys):
     rng = np.random.default_rng(2)
     obs, goal = (rng.integers(0, 256, (50, 70, 3), dtype=np.uint8) for _ in range(2))
