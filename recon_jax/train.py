@@ -228,6 +228,29 @@ def _check_data_order(workdir: Path, start: int, order_now: dict | None, lead: b
         path.write_text(json.dumps(order_now, indent=1, sort_keys=True))
 
 
+def _check_same_data_everywhere(iterators, n_proc: int) -> None:
+    """Each process scans its own copy of the data and takes its shard of one global order:
+    copies that differ (a file missing on one host) would give shards that overlap or leave
+    examples out, without a sign. One all-gather at start of each split's file fingerprint
+    (pipeline.files_fingerprint) and example count."""
+    if n_proc == 1:
+        return
+    from jax.experimental import multihost_utils
+
+    for it in iterators:
+        if it is None or not hasattr(it, "data_fingerprint"):
+            continue  # a caller's own iterator_fn
+        mine = np.array([it.data_fingerprint, it.data_order["examples"]], np.int64)
+        every = np.asarray(multihost_utils.process_allgather(mine)).reshape(n_proc, 2)
+        if not np.all(every == every[0]):
+            raise UserError(
+                f"the processes see different {it.data_order['split']} data: examples per "
+                f"process {every[:, 1].tolist()}, file lists "
+                f"{'equal' if np.all(every[:, 0] == every[0, 0]) else 'differ'}; every host "
+                "must read the same files (its --data copy differs)"
+            )
+
+
 def _check_init_config(checkpoint_dir, model_cfg: ModelConfig) -> None:
     """UserError unless checkpoint_dir (--init-from) holds a model of exactly model_cfg, or the
     same model without the bottleneck (a deterministic model whose bottleneck is opened), or
@@ -373,7 +396,10 @@ def train(
     elif init_from is not None:
         _check_init_config(init_from, model_cfg)  # before anything is written to workdir
     train_it = iterator_fn("train", train_cfg.seed)
+    val_it = iterator_fn("val", train_cfg.seed) if train_cfg.val_every > 0 else None
+    val_state0 = val_it.get_state() if val_it is not None else None
     # before config.json is rewritten: a refused resume leaves the workdir as it was
+    _check_same_data_everywhere((train_it, val_it), n_proc)
     _check_data_order(workdir, start, getattr(train_it, "data_order", None), lead)
     mngr = ckpt.manager(workdir)
     repl = ts.replicated(mesh)
@@ -388,8 +414,6 @@ def train(
         (workdir / "config.json").write_text(
             json.dumps(ckpt.configs_dict(model_cfg, train_cfg), indent=2, sort_keys=True)
         )
-    val_it = iterator_fn("val", train_cfg.seed) if train_cfg.val_every > 0 else None
-    val_state0 = val_it.get_state() if val_it is not None else None
 
     if start:
         log(f"resumed from {mngr.directory}/{start}")

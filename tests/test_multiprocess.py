@@ -181,10 +181,46 @@ CTRL_C_WORKER = textwrap.dedent(
     def ctrl_c_at_3(step, _metrics):  # process 0 only: the other learns of it by the notifier
         if step == 3 and pid == 0:
             os.kill(os.getpid(), signal.SIGINT)
-    r = train_lib.train(data, work, model, cfg, progress=False, on_step=ctrl_c_at_3)
+    from recon_jax.errors import UserError
+    try:
+        r = train_lib.train(data, work, model, cfg, progress=False, on_step=ctrl_c_at_3)
+    except UserError as e:
+        print("USERERROR", e, flush=True)
+        raise SystemExit(2)
     print("RESULT", r.step, r.preempted, r.signal, flush=True)
     """
 )
+
+
+def _run_two(tmp_path, data_of):
+    """Runs CTRL_C_WORKER in two local processes, process i on data_of[i]; [(rc, output)]."""
+    script = tmp_path / "worker.py"
+    script.write_text(CTRL_C_WORKER)
+    port = _free_port()
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("XLA_FLAGS", None)
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                str(script),
+                str(i),
+                str(port),
+                str(data_of[i]),
+                str(tmp_path / "work"),
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    try:
+        outs = [p.communicate(timeout=150)[0].decode() for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    return [(p.returncode, out) for p, out in zip(procs, outs, strict=True)]
 
 
 @pytest.mark.slow  # 2 fresh interpreters compile the step: ~20 s on 2 cores
@@ -198,28 +234,10 @@ def test_ctrl_c_on_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path
 
     data = tmp_path / "data"
     synthetic.write_synthetic_dataset(data, sessions=3, files_per_session=1, num_steps=24)
-    script = tmp_path / "worker.py"
-    script.write_text(CTRL_C_WORKER)
-    port = _free_port()
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    env.pop("XLA_FLAGS", None)
-    procs = [
-        subprocess.Popen(
-            [sys.executable, str(script), str(i), str(port), str(data), str(tmp_path / "work")],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-        )  # fmt: skip
-        for i in range(2)
-    ]
-    try:
-        outs = [p.communicate(timeout=150)[0].decode() for p in procs]
-    finally:
-        for p in procs:
-            p.kill()
+    runs = _run_two(tmp_path, (data, data))
     results = []
-    for p, out in zip(procs, outs, strict=True):
-        assert p.returncode == 0, out[-3000:]
+    for rc, out in runs:
+        assert rc == 0, out[-3000:]
         line = [ln for ln in out.splitlines() if ln.startswith("RESULT")]
         assert len(line) == 1, out[-3000:]
         results.append(line[0].split()[1:])
@@ -228,3 +246,26 @@ def test_ctrl_c_on_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path
     assert pre0 == pre1 == "True"
     assert int(sig0) == signal.SIGINT and int(sig1) == signal.SIGTERM  # where Ctrl-C came
     assert ckpt.latest_step(tmp_path / "work") == int(step0)
+
+
+@pytest.mark.slow  # 2 fresh interpreters: ~15 s on 2 cores
+def test_processes_reading_different_data_are_refused_before_training(tmp_path):
+    # Each host scans its own copy of --data: a copy with a file fewer gave shards of two
+    # different orders (examples overlapping or left out, no sign). Now both stop at start.
+    import shutil
+
+    from recon_jax.data import synthetic
+
+    full, short = tmp_path / "full", tmp_path / "short"
+    synthetic.write_synthetic_dataset(full, sessions=3, files_per_session=1, num_steps=24)
+    shutil.copytree(full, short)
+    next(iter(sorted(short.glob("*.hdf5")))).unlink()
+    for rc, out in _run_two(tmp_path, (full, short)):
+        assert rc == 2, out[-3000:]
+        line = [ln for ln in out.splitlines() if ln.startswith("USERERROR")]
+        assert len(line) == 1, out[-3000:]
+        want = "see different train data: examples per process [40, 20], file lists differ"
+        assert want in line[0]
+    assert not (tmp_path / "work" / "checkpoints").exists() or not any(
+        (tmp_path / "work" / "checkpoints").iterdir()
+    )

@@ -257,7 +257,20 @@ def build_iterator(
     # values would read another order from there (train.py checks it against the workdir's).
     it.data_order = {"split": split, "examples": len(source), "global_batch": train_cfg.batch_size,
                      "seed": int(seed)}  # fmt: skip
+    it.data_fingerprint = files_fingerprint(data_dir, source.paths, source.num_steps)
     return it
+
+
+def files_fingerprint(data_dir, paths, num_steps) -> int:
+    """int64 digest of (path relative to data_dir, steps) of a split's files: the same on two
+    hosts whose copies of the data agree, wherever each one mounts it (train.py compares)."""
+    import hashlib
+
+    root = Path(data_dir)
+    text = "\n".join(
+        f"{Path(p).relative_to(root)}:{int(n)}" for p, n in zip(paths, num_steps, strict=True)
+    )
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big", signed=True)
 
 
 def _workers_ignore_sigint(worker_index: int, worker_count: int) -> None:
