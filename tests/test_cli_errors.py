@@ -114,7 +114,7 @@ CASES = [
      "{badconfig}"),
     ("export-frames-other-size",
      ["export", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--frames", "{frames32}"],
-     "parity frames: expected uint8 [N, (48, 64, 3)]"),
+     "parity frames: expected uint8 [N >= 1, (48, 64, 3)]"),
     ("export-frames-empty",
      ["export", "--checkpoint", "{ckpt}", "--out", "{tmp}/e", "--frames", "{empty_npy}"],
      "{empty_npy}: not a readable .npy array (EOFError"),
