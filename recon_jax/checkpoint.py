@@ -24,6 +24,7 @@ import re
 import sys
 import time
 import traceback
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -250,6 +251,9 @@ def _drop_abandoned_read_unraisables() -> None:
     sys.unraisablehook = drop_abandoned_reads
 
 
+ABANDONED_READ_WARNING = r"coroutine '_read_array\w*' was never awaited"
+
+
 def _restore_quietly(restore: Callable[[], Any]):
     """restore() (an orbax restore), without the noise orbax leaves when an array fails to read.
 
@@ -275,6 +279,13 @@ def _restore_quietly(restore: Callable[[], Any]):
         except Exception as e:
             error = e
             _drop_abandoned_read_unraisables()
+            # A read orbax created but never started is destroyed unawaited, at exit often:
+            # "sys:1: RuntimeWarning: coroutine '_read_array_index_and_device_put' was never
+            # awaited" plus a tracemalloc hint, two more lines after the one-line error (seen
+            # now and then in CI's `recon predict` on a mismatched checkpoint).
+            warnings.filterwarnings(
+                "ignore", message=ABANDONED_READ_WARNING, category=RuntimeWarning
+            )
             deadline, seen, quiet_since = time.monotonic() + 5.0, -1, time.monotonic()
             while time.monotonic() < deadline and time.monotonic() - quiet_since < 1.0:
                 time.sleep(0.05)

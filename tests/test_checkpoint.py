@@ -206,6 +206,26 @@ def test_abandoned_read_reports_are_dropped_and_others_pass():
     assert ckpt._drop_abandoned_read_reports(_record("Task failed", RuntimeError("socket closed")))
 
 
+def test_a_failed_restore_silences_its_unawaited_read_warnings():
+    # After a failed restore, orbax's reads that never started are destroyed unawaited and
+    # Python warns at exit ("sys:1: RuntimeWarning: coroutine '_read_array_index_and_device_put'
+    # was never awaited"): two lines after `recon predict`'s one-line error, now and then.
+    # That warning is dropped after a failure; another coroutine's still shows.
+    import warnings
+
+    def failing():
+        raise ValueError("restore failed")
+
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with pytest.raises(ValueError, match="restore failed"):
+            ckpt._restore_quietly(failing)
+        warnings.warn_explicit("coroutine '_read_array_index_and_device_put' was never awaited",
+                               RuntimeWarning, "sys", 1)  # fmt: skip
+        warnings.warn_explicit("coroutine 'mine' was never awaited", RuntimeWarning, "sys", 1)
+    assert [str(w.message) for w in seen] == ["coroutine 'mine' was never awaited"]
+
+
 # --- damaged files: one line naming the step directory and the array, no TensorStore dumps
 
 
