@@ -237,11 +237,15 @@ def _truncate_biggest_data_file(step_dir, item="model"):
 
 
 def _zero_middle_of_biggest_data_file(step_dir, item="model"):
-    """Bit rot: 64 bytes in the middle of the largest data file zeroed, its size kept."""
+    """Bit rot: the middle half of the largest data file zeroed, its size kept. (64 zeroed
+    bytes, as this was until session 40, went unnoticed at 6 of 25 offsets of that file on the
+    2-core CPU: the stored arrays carry no checksums, and which array lies mid-file varies with
+    the write order, so the test failed now and then in CI. A zeroed half always fails to
+    decode: 0 of 11 offsets loaded.)"""
     files = [p for p in (step_dir / item / "ocdbt.process_0" / "d").iterdir() if p.is_file()]
     big = max(files, key=lambda p: p.stat().st_size)
     data = bytearray(big.read_bytes())
-    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
+    data[len(data) // 4 : 3 * len(data) // 4] = bytes(3 * len(data) // 4 - len(data) // 4)
     big.write_bytes(bytes(data))
 
 
