@@ -137,13 +137,20 @@ def cache_follows_weights(cfg: ExploreConfig, agent: am.AgentModel) -> bool:
     return shortlisting(cfg) and cfg.association_descriptor == "decoder"
 
 
+@functools.lru_cache(maxsize=8)
+def _jitted_node_cache(cfg: ExploreConfig):
+    """node_cache jitted once per (hashable, frozen) config: a fresh jax.jit per call of
+    with_node_features would compile it again each time."""
+    return jax.jit(functools.partial(node_cache, cfg))
+
+
 def with_node_features(cfg: ExploreConfig, agent: am.AgentModel, s: ExploreState) -> ExploreState:
     """s with node_feats / node_unit of node_cache for its graph (unchanged where both are
     None). Call after init_state and after each fine-tuning round (features are only valid
     for the weights that made them). Jitted: run op by op, the pixel thumbnails of every slot
     first made a float32 copy of all node images (15 GB at 1,024 worlds x 64 slots of 160x120:
     BENCHMARKS.md run 23's shortlisted rows peaked 16 GiB above the others)."""
-    nf, nu = jax.jit(functools.partial(node_cache, cfg))(agent, s.graph.node_obs, s.graph.valid)
+    nf, nu = _jitted_node_cache(cfg)(agent, s.graph.node_obs, s.graph.valid)
     if nf is None and nu is None:
         return s
     return s.replace(node_feats=nf) if nf is not None else s.replace(node_unit=nu)
