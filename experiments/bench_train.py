@@ -319,6 +319,7 @@ def main(argv=None):
         "cpu_count": os.cpu_count(),
         # XLA's own options change what the same program compiles to (gpu_benchmarks.sh xlafusion)
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "bn_fold": os.environ.get("RECON_BN_FOLD", "0"),  # models/bn_fold.py
         "image_size": args.image_size,
         "width": args.width,
         "blocks": args.blocks,

@@ -88,6 +88,9 @@
 #             (--association-shortlist 32, descriptor pixels: the paper's choice in 86% of the
 #             cycles on the shipped model) and against every node (the paper)
 #             KR="32:0 0:0" picks the K:R pairs (default "8:8 32:0 0:0")
+# bnfold      the default bf16 step with BatchNorm + ReLU6 folded into the Pallas depthwise layers
+#             read (RECON_BN_FOLD=1, models/bn_fold.py) beside unfolded, each alone in a process,
+#             at batch $BATCHES (default 1,024, 2,048, 512; session 41)
 # b2048       the default bf16 step at batch 2,048 and then 1,024, each alone in a process of
 #             its own, 60 steps, command buffers on: the best batch on an H100 (issue 7's 25k)
 # shortlist160  the same at 1,024 worlds and 160x120, association in bfloat16 (run 14's form);
@@ -214,6 +217,13 @@ for section in "$@"; do
     b2048) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"  # each batch alone in its process (run 21's 2,048 OOM'd after 1,024)
         for b in 2048 1024; do
           run b2048 python -u experiments/bench_train.py --batch-sizes $b --dtypes bf16 --steps 60 --out "$OUT/b$b.json"
+        done ;;
+    bnfold) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"  # BatchNorm folded into the Pallas depthwise read (bn_fold.py)
+        for b in ${BATCHES:-1024 2048 512}; do
+          for f in 0 1; do
+            RECON_BN_FOLD=$f run bnfold python -u experiments/bench_train.py --batch-sizes $b --dtypes bf16 \
+              --steps 60 --out "$OUT/bnfold_b${b}_f$f.json"
+          done
         done ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;

@@ -212,6 +212,58 @@ def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, dgrad, monk
         assert float(jnp.max(jnp.abs(want - got))) < 1e-4 * (1 + float(jnp.max(jnp.abs(want))))
 
 
+def test_batchnorm_folded_into_the_depthwise_read_trains_like_unfolded(monkeypatch):
+    # RECON_BN_FOLD=1 (bn_fold.py): the stem's and pointwise layers' BatchNorm + ReLU6 applied
+    # as the next Pallas depthwise kernel reads its input. Loss, every gradient and the running
+    # statistics must be those of the unfolded layers; at blocks=2 the fold runs twice: stem ->
+    # depthwise at stride 1, pointwise -> depthwise at stride 2.
+    from recon_jax.models import bn_fold
+
+    # bf16 with BatchNorm's sums as Pallas kernels: the GPU's form (a float32 "fused" run
+    # agreed to 1.5e-6 too, session 41; not kept: ~15 s in Pallas's interpreter)
+    dtype = jnp.bfloat16
+    monkeypatch.setenv("RECON_DEPTHWISE", "pallas")
+    monkeypatch.setenv("RECON_BATCHNORM", "pallas")
+    folds = []
+    fold = bn_fold.bn_relu6_depthwise
+    monkeypatch.setattr(bn_fold, "bn_relu6_depthwise", lambda *a: folds.append(1) or fold(*a))
+    x = jax.random.normal(jax.random.key(0), (2, 12, 16, 3))
+    results = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("RECON_BN_FOLD", flag)
+        net = mobilenet.MobileNetV1(3, 0.25, rngs=nnx.Rngs(0), dtype=dtype, blocks=2)
+        graphdef, params, rest = nnx.split(net, nnx.Param, ...)
+
+        def loss(params, x, graphdef=graphdef, rest=rest):
+            model = nnx.merge(graphdef, params, rest, copy=True)
+            out = model(x).astype(jnp.float32)
+            return jnp.sum(jnp.sin(3.0 * out)), nnx.state(model, nnx.BatchStat)
+
+        folds.clear()
+        (value, stats), grads = jax.value_and_grad(loss, has_aux=True)(params, x)
+        results[flag] = (value, grads, stats)
+        assert len(folds) == (2 if flag == "1" else 0)
+        # evaluation (running averages) never folds
+        evaluated = nnx.merge(graphdef, params, rest)
+        evaluated.eval()
+        evaluated(x)
+        assert len(folds) == (2 if flag == "1" else 0)
+    leaves = zip(jax.tree.leaves(results["0"]), jax.tree.leaves(results["1"]), strict=True)
+    for want, got in leaves:
+        want, got = np.asarray(want, np.float32), np.asarray(got, np.float32)
+        assert np.max(np.abs(want - got)) <= 1e-5 * (1 + np.max(np.abs(want)))
+    # the gradients are not all zero (a fold that cut the graph would agree only on zeros)
+    assert min(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(results["1"][1])) > 0
+
+
+def test_batchnorm_fold_setting_is_checked(monkeypatch):
+    from recon_jax.models import bn_fold
+
+    monkeypatch.setenv("RECON_BN_FOLD", "yes")
+    with pytest.raises(ValueError, match="RECON_BN_FOLD must be 0 or 1"):
+        bn_fold.fold_enabled()
+
+
 def test_auto_modes_by_backend_and_dtype(monkeypatch):
     # The measured defaults (module doc): shifted slices and cuDNN-free 1x1 convs on CPU; on
     # the GPU the grouped conv (bf16: float32 weight gradient only; float16: all float32),

@@ -144,6 +144,25 @@ def _bn_relu6_bwd(sums, res, cotangents):
 _bn_relu6.defvjp(_bn_relu6_fwd, _bn_relu6_bwd)
 
 
+def bn_relu6_grad(sums, residuals, g):
+    """(dx, dscale, dbias, depsilon) of batchnorm_relu6 for the cotangent g of its output, its
+    path through the batch statistics included. residuals: (x, mean, rstd, scale, bias,
+    epsilon); sums: "jnp" | "dot" | "pallas" (sums_mode)."""
+    return _bn_relu6_bwd(sums, residuals, (g, None, None))
+
+
+def sums_mode(dtype) -> str:
+    """How the fused forms sum per channel at this compute dtype: "dot" (fuseddot), "pallas"
+    or "jnp" (fused; flax's counts as fused where a caller asks)."""
+    return {"fuseddot": "dot", "pallas": "pallas"}.get(batchnorm_mode(dtype), "jnp")
+
+
+def batch_stats(x, sums: str = "jnp"):
+    """(mean, biased variance) float32 [C] of x over all axes but the last, as the fused
+    forward computes them (flax's fast-variance formula, clipped at 0)."""
+    return _stats(x, sums)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
 def _bn_relu6_given(x, mean, var, scale, bias, epsilon, sums):
     return normalize_relu6(x, mean, jax.lax.rsqrt(var + epsilon), scale, bias)
@@ -170,7 +189,7 @@ def batchnorm_relu6_from_sums(x, total, total_sq, scale, bias, epsilon: float = 
     computed, e.g. by the convolution that wrote x (pallas_depthwise.pallas_depthwise_forward),
     so the statistics pass over x is skipped; the backward sums as batchnorm_mode says (flax's
     counts as fused here). Same returns."""
-    sums = {"fuseddot": "dot", "pallas": "pallas"}.get(batchnorm_mode(x.dtype), "jnp")
+    sums = sums_mode(x.dtype)
     count = x.size // x.shape[-1]
     mean = jax.lax.stop_gradient(total) / count
     var = jnp.maximum(0.0, jax.lax.stop_gradient(total_sq) / count - jnp.square(mean))
@@ -183,6 +202,6 @@ def batchnorm_relu6(x, scale, bias, epsilon: float = 1e-5):
 
     x: [..., C] any float dtype; scale, bias: [C]. Returns (out [..., C] in x's dtype, batch
     mean [C] float32, biased batch variance [C] float32); the statistics carry no gradient."""
-    sums = {"fuseddot": "dot", "pallas": "pallas"}.get(batchnorm_mode(x.dtype), "jnp")
+    sums = sums_mode(x.dtype)
     out, mean, var = _bn_relu6(x, scale, bias, jnp.asarray(epsilon, jnp.float32), sums)
     return out, jax.lax.stop_gradient(mean), jax.lax.stop_gradient(var)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from recon_jax.models import pallas_depthwise, stem
+from recon_jax.models import bn_fold, pallas_depthwise, stem
 from recon_jax.models.depthwise import (
     MIXED_WEIGHT_GRADS,
     depthwise_mode,
@@ -38,6 +38,7 @@ from recon_jax.models.fused_bn import (
     batchnorm_relu6,
     batchnorm_relu6_from_sums,
     normalize_relu6,
+    sums_mode,
 )
 
 # (output channels at width 1.0, stride) of the 13 depthwise-separable blocks.
@@ -155,7 +156,59 @@ class ConvBN(nnx.Module):
         return conv(x), None
 
     def __call__(self, x):
-        y, sums = self._convolve(x)
+        return self._normalize(*self._convolve(x))
+
+    def folds_into(self, after: ConvBN | None, x_shape) -> bool:
+        """Whether this layer's BatchNorm + ReLU6 (of the input x_shape's output) can run in
+        the read of `after`, the next layer (bn_fold.py): RECON_BN_FOLD=1, both in training,
+        this a non-depthwise conv whose BatchNorm runs fused or pallas, `after` a Pallas
+        depthwise layer (square stride, tiles that fit) of the same compute dtype."""
+        if after is None or not bn_fold.fold_enabled():
+            return False
+        mine, theirs = self.conv, after.conv
+        dtype = mine.dtype or jnp.float32
+        if mine.feature_group_count > 1 or theirs.feature_group_count == 1:
+            return False
+        if self.bn.use_running_average or after.bn.use_running_average:
+            return False
+        if (theirs.dtype or jnp.float32) != dtype or batchnorm_mode(dtype) == "flax":
+            return False
+        if theirs.strides[0] != theirs.strides[1]:
+            return False
+        if depthwise_mode(dtype, x_shape[0], training=True) != "pallas":
+            return False
+        w = -(-x_shape[2] // mine.strides[1])
+        wo = -(-w // theirs.strides[1])
+        return pallas_depthwise.blocks(wo, mine.out_features) is not None
+
+    def pre_activation(self, x):
+        """(y, mean, var): the conv's output and its batch statistics (float32 [C], no
+        gradient), the running averages updated; the BatchNorm + ReLU6 itself is left to the
+        next layer's read (folds_into, then that layer's from_folded)."""
+        y, _ = self._convolve(x)
+        mean, var = bn_fold.batch_statistics(y, sums_mode(y.dtype))
+        self._update_running(mean, var)
+        return y, mean, var
+
+    def from_folded(self, before: ConvBN, folded):
+        """This depthwise layer on `before`'s pre_activation: the conv reads relu6(batchnorm(
+        y)) with before's BatchNorm, folded into the Pallas kernel (bn_fold.py)."""
+        y, mean, var = folded
+        bn = before.bn
+        out, total, total_sq = bn_fold.bn_relu6_depthwise(
+            y, mean, var, bn.scale[...], bn.bias[...], jnp.asarray(bn.epsilon, jnp.float32),
+            self.conv.kernel[...], self.conv.strides[0], sums_mode(y.dtype),
+        )  # fmt: skip
+        return self._normalize(out, (total, total_sq))
+
+    def _update_running(self, mean, var):
+        bn = self.bn
+        bn.mean[...] = bn.momentum * bn.mean[...] + (1 - bn.momentum) * mean
+        bn.var[...] = bn.momentum * bn.var[...] + (1 - bn.momentum) * var
+
+    def _normalize(self, y, sums):
+        """relu6(batchnorm(y)) (running averages in evaluation; batch statistics, updating
+        them, in training; sums: (sum(y), sum(y^2)) where the conv computed them, or None)."""
         bn = self.bn
         if bn.use_running_average:
             # In float32 from the float32 statistics, whatever y's dtype: flax's BatchNorm
@@ -173,8 +226,7 @@ class ConvBN(nnx.Module):
             out, mean, var = batchnorm_relu6_from_sums(
                 y, *sums, bn.scale[...], bn.bias[...], bn.epsilon
             )
-        bn.mean[...] = bn.momentum * bn.mean[...] + (1 - bn.momentum) * mean
-        bn.var[...] = bn.momentum * bn.var[...] + (1 - bn.momentum) * var
+        self._update_running(mean, var)
         return out
 
 
@@ -201,6 +253,15 @@ class MobileNetV1(nnx.Module):
         self.features = c
 
     def __call__(self, x):
-        for layer in self.layers:
-            x = layer(x)
+        layers = list(self.layers)
+        folded = None  # a layer's pre-activation, its BatchNorm left to the next layer's read
+        for i, layer in enumerate(layers):
+            if folded is not None:
+                x, folded = layer.from_folded(layers[i - 1], folded), None
+                continue
+            after = layers[i + 1] if i + 1 < len(layers) else None
+            if layer.folds_into(after, x.shape):
+                folded = layer.pre_activation(x)
+            else:
+                x = layer(x)
         return jnp.mean(x, axis=(1, 2))

@@ -206,14 +206,19 @@ def _output_padding(lay: Layout):
     )
 
 
-def _walk(lay: Layout, x_ref, step, carry):
+def _walk(lay: Layout, x_ref, step, carry, affine_refs=None):
     """Folds step over the program's output rows: step(carry, out_tile, out_mask, load_tap)
     -> carry, where out_tile indexes the [block_w, block_c] tile of an output-shaped array
     ([B, Ho, Wo, C]: dy or y), out_mask marks its columns and rows inside the output, and
     load_tap(i, j) is the float32 tile of x under tap (i, j) of each output column (zero
-    outside the image). Returns (carry, the program's first channel)."""
+    outside the image). With affine_refs (mean, a, bias: [C] float32 refs) the tile is the
+    folded BatchNorm + ReLU6 of x instead (fold_input). Returns (carry, the program's first
+    channel)."""
     group, channel_block, row_block = pl.program_id(0), pl.program_id(1), pl.program_id(2)
     c0 = channel_block * lay.block_c
+    affine = None
+    if affine_refs is not None:
+        affine = [ref[pl.ds(c0, lay.block_c)][None, :] for ref in affine_refs]
     cols = jnp.arange(lay.block_w)
     # Tap j reads column s*w + j - pleft = s*(w + shift) + phase of output column w.
     shifts = [(j - lay.pleft) // lay.stride for j in range(lay.kw)]
@@ -234,16 +239,21 @@ def _walk(lay: Layout, x_ref, step, carry):
         def load_tap(i, j):
             in_row = out_row * lay.stride + (i - lay.pt)
             ok = row_ok & (in_row >= 0) & (in_row < lay.h)
-            return plgpu.load(
+            mask = (in_col_ok[j] & ok)[:, None]
+            tile = plgpu.load(
                 x_ref.at[
                     image,
                     in_row + lay.origin[0],
                     pl.ds(traced_zero + (shifts[j] + lay.origin[1]), lay.block_w),
                     pl.ds(c0 + phases[j] * lay.c, lay.block_c),
                 ],
-                mask=(in_col_ok[j] & ok)[:, None],
+                mask=mask,
                 other=0.0,
-            ).astype(jnp.float32)
+            )
+            if affine is None:
+                return tile.astype(jnp.float32)
+            # SAME's zero padding is of the normalised input, not of x: mask after the affine.
+            return jnp.where(mask, fold_input(tile, *affine), 0.0)
 
         out_tile = (image, out_row, pl.ds(traced_zero, lay.block_w), pl.ds(c0, lay.block_c))
         out_mask = ((cols < lay.wo) & row_ok)[:, None]
@@ -252,8 +262,18 @@ def _walk(lay: Layout, x_ref, step, carry):
     return lax.fori_loop(0, lay.images * lay.rows, row_step, carry), c0
 
 
-def _depthwise_grad_kernel(x_ref, dy_ref, out_ref, *, lay: Layout):
-    """out_ref [programs, kh * kw, C] float32: each program's 9 per-channel sums of x * dy."""
+def fold_input(x, mean, a, bias):
+    """relu6((x - mean) * a + bias) computed in float32 and rounded to x's dtype, as float32:
+    the folded BatchNorm + ReLU6 before the conv (a = rstd * scale), the same arithmetic as
+    fused_bn.normalize_relu6 writing its bf16 output for the conv to read."""
+    z = (x.astype(jnp.float32) - mean) * a + bias
+    return jnp.clip(z, 0.0, 6.0).astype(x.dtype).astype(jnp.float32)
+
+
+def _depthwise_grad_kernel(x_ref, dy_ref, *refs, lay: Layout, folded: bool):
+    """out_ref [programs, kh * kw, C] float32: each program's 9 per-channel sums of x * dy
+    (of fold_input(x) * dy where folded: refs then start with mean, a, bias)."""
+    affine_refs, out_ref = (refs[:3], refs[3]) if folded else (None, refs[0])
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
 
     def step(sums, out_tile, out_mask, load_tap):
@@ -264,14 +284,16 @@ def _depthwise_grad_kernel(x_ref, dy_ref, out_ref, *, lay: Layout):
         )
 
     zeros = tuple(jnp.zeros((lay.block_c,), jnp.float32) for _ in taps)
-    sums, c0 = _walk(lay, x_ref, step, zeros)
+    sums, c0 = _walk(lay, x_ref, step, zeros, affine_refs)
     program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
     for t in range(len(taps)):
         out_ref[program, t, pl.ds(c0, lay.block_c)] = sums[t]
 
 
-def _depthwise_forward_kernel(x_ref, k_ref, y_ref, stats_ref, *, lay: Layout):
-    """y_ref: the output; stats_ref [programs, 2, C] float32: each program's sum(y), sum(y^2)."""
+def _depthwise_forward_kernel(x_ref, k_ref, *refs, lay: Layout, folded: bool):
+    """y_ref: the output; stats_ref [programs, 2, C] float32: each program's sum(y), sum(y^2).
+    Where folded, refs start with mean, a, bias and the conv reads fold_input(x)."""
+    affine_refs, (y_ref, stats_ref) = (refs[:3], refs[3:]) if folded else (None, refs)
     c0 = pl.program_id(1) * lay.block_c
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
     weights = [k_ref[t, pl.ds(c0, lay.block_c)].astype(jnp.float32) for t in range(len(taps))]
@@ -288,7 +310,7 @@ def _depthwise_forward_kernel(x_ref, k_ref, y_ref, stats_ref, *, lay: Layout):
         return sums[0] + jnp.sum(y32, axis=0), sums[1] + jnp.sum(y32 * y32, axis=0)
 
     zeros = (jnp.zeros((lay.block_c,), jnp.float32),) * 2
-    (total, total_sq), c0 = _walk(lay, x_ref, step, zeros)
+    (total, total_sq), c0 = _walk(lay, x_ref, step, zeros, affine_refs)
     program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
     stats_ref[program, 0, pl.ds(c0, lay.block_c)] = total
     stats_ref[program, 1, pl.ds(c0, lay.block_c)] = total_sq
@@ -314,16 +336,27 @@ def _grid(lay: Layout):
     return (lay.groups, lay.c // lay.block_c, lay.row_blocks)
 
 
-def pallas_weight_grad(x, dy, kernel_hw: tuple[int, int], stride: int, rows_per_program=None):
+def _affine_args(affine, channels: int):
+    """The fold's (mean, a, bias) as float32 [C] arrays, or () without a fold."""
+    if affine is None:
+        return ()
+    return tuple(jnp.broadcast_to(v.astype(jnp.float32), (channels,)) for v in affine)
+
+
+def pallas_weight_grad(
+    x, dy, kernel_hw: tuple[int, int], stride: int, rows_per_program=None, affine=None
+):
     """dk [kh, kw, 1, C] float32 of a SAME depthwise conv, as a Pallas kernel (module doc).
 
-    x: [B, H, W, C]; dy: [B, Ho, Wo, C]; `blocks(Wo, C)` not None."""
+    x: [B, H, W, C]; dy: [B, Ho, Wo, C]; `blocks(Wo, C)` not None. affine: None, or (mean, a,
+    bias) [C]: the conv's input is fold_input(x, mean, a, bias) (bn_fold.py)."""
     tiles = tiling("grad", x.shape[0])
-    return _weight_grad(x, dy, tuple(kernel_hw), stride, rows_per_program, tiles)
+    args = _affine_args(affine, x.shape[-1])
+    return _weight_grad(x, dy, tuple(kernel_hw), stride, rows_per_program, tiles, *args)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
-def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles):
+def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles, *affine):
     lay = layout(x.shape, kernel_hw, stride, rows_per_program, tiles)
     if dy.shape != (lay.b, lay.ho, lay.wo, lay.c):
         raise ValueError(
@@ -333,23 +366,25 @@ def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles):
         dy = jnp.pad(dy, _output_padding(lay))
     programs = lay.groups * lay.row_blocks
     partial = pl.pallas_call(
-        functools.partial(_depthwise_grad_kernel, lay=lay),
+        functools.partial(_depthwise_grad_kernel, lay=lay, folded=bool(affine)),
         out_shape=jax.ShapeDtypeStruct((programs, lay.kh * lay.kw, lay.c), jnp.float32),
         grid=_grid(lay),
         interpret=_interpret(),
         compiler_params=_compiler_params(lay),
-    )(_phased_input(x, lay), dy)
+    )(_phased_input(x, lay), dy, *affine)
     return jnp.sum(partial, axis=0).reshape(lay.kh, lay.kw, 1, lay.c)
 
 
-def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None):
+def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None, affine=None):
     """(y [B, Ho, Wo, C] in x's dtype, sum(y) [C], sum(y^2) [C] float32) of a SAME depthwise
-    conv with kernel [kh, kw, 1, C], as a Pallas kernel (module doc); `blocks(Wo, C)` not None."""
-    return _forward(x, kernel, stride, rows_per_program, tiling("forward", x.shape[0]))
+    conv with kernel [kh, kw, 1, C], as a Pallas kernel (module doc); `blocks(Wo, C)` not None.
+    affine: None, or (mean, a, bias) [C]: convolve fold_input(x, mean, a, bias) (bn_fold.py)."""
+    args = _affine_args(affine, x.shape[-1])
+    return _forward(x, kernel, stride, rows_per_program, tiling("forward", x.shape[0]), *args)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
-def _forward(x, kernel, stride, rows_per_program, tiles):
+def _forward(x, kernel, stride, rows_per_program, tiles, *affine):
     lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program, tiles)
     programs = lay.groups * lay.row_blocks
     y_shape = (lay.b, lay.ho, lay.wo, lay.c)
@@ -359,7 +394,7 @@ def _forward(x, kernel, stride, rows_per_program, tiles):
         ]
         y_shape = tuple(padded)
     y, stats = pl.pallas_call(
-        functools.partial(_depthwise_forward_kernel, lay=lay),
+        functools.partial(_depthwise_forward_kernel, lay=lay, folded=bool(affine)),
         out_shape=(
             jax.ShapeDtypeStruct(y_shape, x.dtype),
             jax.ShapeDtypeStruct((programs, 2, lay.c), jnp.float32),
@@ -367,6 +402,6 @@ def _forward(x, kernel, stride, rows_per_program, tiles):
         grid=_grid(lay),
         interpret=_interpret(),
         compiler_params=_compiler_params(lay),
-    )(_phased_input(x, lay), kernel.reshape(lay.kh * lay.kw, lay.c).astype(jnp.float32))
+    )(_phased_input(x, lay), kernel.reshape(lay.kh * lay.kw, lay.c).astype(jnp.float32), *affine)
     totals = jnp.sum(stats, axis=0)
     return y[: lay.b, : lay.ho, : lay.wo], totals[0], totals[1]
