@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -73,6 +74,26 @@ DEFAULT_EXPLORATION = {
     # here, unlike the simulated agent's default: the robot adds only novel frames as nodes
     # (graph.least_explored_neighbor says why the two differ).
     "frontier_includes_current": True,
+    # The stop test and exploration's look-around as the simulated agent's (ExploreConfig's
+    # fields of these names and defaults; exports made before they were recorded run with
+    # these defaults, robot/runtime.py OPTIONAL_EXPLORATION_FIELDS):
+    # explore: stop once the stop test passed at this many frames in a row (1 = the paper)
+    "stop_confirm_steps": 1.0,
+    # both modes: the goal is also infeasible at a predicted distance >= this; null = off
+    # (ExploreConfig's inf: JSON has no infinity, and an override of inf is written as null)
+    "feasible_max_steps": None,
+    # explore: turn in place once when the goal seems nearer than this (0 = off, the paper),
+    # then not again for look_cooldown_s
+    "look_trigger_steps": 0.0,
+    "look_cooldown_s": 10.0,
+}
+
+# Ranges of the hyperparameters not "a finite number > 0" (check_exploration): (test, rule).
+_RANGES = {
+    "stop_confirm_steps": (lambda v: math.isfinite(v) and v >= 1, "a finite number >= 1"),
+    "look_trigger_steps": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 (0: off)"),
+    "look_cooldown_s": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "feasible_max_steps": (lambda v: v > 0, "a number > 0, or null or inf (off)"),
 }
 
 VERSION_PACKAGES = ("recon_jax", "jax", "jaxlib", "flax", "numpy", "onnx", "onnxruntime")
@@ -196,19 +217,21 @@ def parity_check(model, sessions, frames: np.ndarray | None, seed: int = 0) -> d
 def check_exploration(hparams: dict) -> None:
     """UserError for a hyperparameter the robot's Navigator could not use: each has its
     default's type (a bool, a whole number of map slots, or a finite number > 0; eps a
-    probability), so a bad value is refused here and not on the robot."""
-    import math
-
+    probability; those of _RANGES in theirs), so a bad value is refused here and not on the
+    robot."""
     for key, value in hparams.items():
         default = DEFAULT_EXPLORATION[key]
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
         if isinstance(default, bool):
             ok = isinstance(value, bool)
             rule = "true or false"
         elif key == "map_capacity":
             ok = isinstance(value, int) and not isinstance(value, bool) and value >= 2
             rule = "a whole number >= 2"
+        elif key in _RANGES:
+            test, rule = _RANGES[key]
+            ok = (value is None and default is None) or (number and test(value))
         else:
-            number = isinstance(value, (int, float)) and not isinstance(value, bool)
             ok = number and math.isfinite(value) and value > 0 and (key != "eps" or value <= 1)
             rule = "a probability in (0, 1]" if key == "eps" else "a finite number > 0"
         if not ok:
@@ -250,6 +273,8 @@ def export_model(
         raise UserError(f"export: unknown exploration hyperparameters {unknown}")
     hparams.update(exploration or {})
     check_exploration(hparams)
+    if hparams["feasible_max_steps"] == math.inf:  # off: null, as jsonsafe writes inf
+        hparams["feasible_max_steps"] = None
 
     model.eval()
     graphs = onnx_builder.build_graphs(model, opset, True, (LOG_STD_MIN, LOG_STD_MAX))

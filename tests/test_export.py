@@ -3,6 +3,7 @@
 import dataclasses
 import hashlib
 import json
+import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -77,7 +78,13 @@ def exported(model, tmp_path_factory):
         model,
         CFG,
         out,
-        exploration={"delta1": 3.0},
+        # stop_confirm_steps and look_trigger_steps set, feasible_max_steps inf (= off)
+        exploration={
+            "delta1": 3.0,
+            "stop_confirm_steps": 3,
+            "feasible_max_steps": math.inf,
+            "look_trigger_steps": 12.0,
+        },
         parity_frames=smooth_frames(2, CFG),
         extra_metadata={"note": "test"},
     )
@@ -154,6 +161,11 @@ def test_metadata(exported, model):
     assert meta["exploration"]["delta1"] == 3.0  # override
     assert meta["exploration"]["delta2"] == 15.0 and meta["exploration"]["eps"] == 1e-2
     assert meta["exploration"]["horizon_s"] == 5.0 and meta["exploration"]["rate_hz"] == 4.0
+    # the stop test's and look-around's options: overrides, inf as null (strict JSON), defaults
+    ex = meta["exploration"]
+    assert (ex["stop_confirm_steps"], ex["look_trigger_steps"]) == (3, 12.0)
+    assert ex["feasible_max_steps"] is None and ex["look_cooldown_s"] == 10.0
+    json.loads((out / "metadata.json").read_text(), parse_constant=pytest.fail)  # no Infinity
     assert meta["decoder_outputs"] == ["linear", "angular", "distance_over_scale"]
     assert meta["note"] == "test" and meta["checkpoint"] is None
     assert meta["versions"]["onnxruntime"] == ort.__version__
@@ -229,7 +241,11 @@ def test_bad_inputs(model, tmp_path, capsys):
         export.export_model(model, CFG, tmp_path / "x", opset=9)
     # values the robot's Navigator could not use are refused here, not on the robot
     bad = [("delta1", "abc"), ("delta2", -1.0), ("eps", 1.5), ("horizon_s", float("inf")),
-           ("map_capacity", 2.5), ("final_spin", 1), ("max_linear", True)]  # fmt: skip
+           ("map_capacity", 2.5), ("final_spin", 1), ("max_linear", True),
+           ("stop_confirm_steps", 0.5), ("stop_confirm_steps", math.inf),
+           ("feasible_max_steps", 0.0), ("feasible_max_steps", "far"),
+           ("feasible_max_steps", math.nan), ("look_trigger_steps", -1.0),
+           ("look_trigger_steps", None), ("look_cooldown_s", math.inf)]  # fmt: skip
     for key, value in bad:
         with pytest.raises(UserError, match=f"hyperparameter {key} must be"):
             export.export_model(model, CFG, tmp_path / "x", exploration={key: value})
@@ -380,3 +396,17 @@ def test_ir_version_is_the_oldest_that_carries_the_opset(opset, ir):
     assert m.ir_version == ir and m.opset_import[0].version == opset
     sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
     np.testing.assert_array_equal(sess.run(None, {"x": np.ones((3, 2), np.float32)})[0], 1.0)
+
+
+def test_the_shim_reads_the_exported_stop_and_look_options(exported):
+    # What the simulated agent was tuned with runs on the robot: the export's values (its
+    # feasible_max_steps inf, written null: off), a keyword's over them; a finite
+    # feasible_max_steps passes the export's check. (Defaults: test_robot's old-export test.)
+    from recon_jax.robot import Navigator
+
+    out, _ = exported
+    nav = Navigator(out)
+    assert (nav.stop_confirm_steps, nav.look_trigger_steps) == (3.0, 12.0)
+    assert nav.feasible_max_steps == math.inf and nav.look_cooldown == 40  # 10 s at 4 Hz
+    assert Navigator(out, feasible_max_steps=8.0).feasible_max_steps == 8.0
+    export.check_exploration(dict(export.DEFAULT_EXPLORATION, feasible_max_steps=8.0))

@@ -10,6 +10,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import networkx as nx
 import numpy as np
@@ -471,6 +472,232 @@ def test_explore_keeps_the_direction_of_every_distance():
     assert nav.map.size == 2 and nav.current_node == 1 and nav.map.counts[1] == 2
 
 
+# ---- the stop test's and look-around's options (ExploreConfig) ------------------------------
+def with_hparams(**changes):
+    """A FakeModel whose export records these exploration hyperparameters as well."""
+    m = FakeModel()
+    m.hparams = {**FakeModel.hparams, **changes}
+    return m
+
+
+def test_stop_confirm_steps_arrives_on_the_third_pass_in_a_row():
+    # Goal id 100; a frame's distance to it is 100 - id, the stop test passes below delta1 = 4
+    # (z_g = 0.3 or less: feasible). 97, 98 pass, 90 fails (the run starts over), then 98, 97,
+    # 99 pass: exploration stops at 99, the third pass in a row, and drives on until then.
+    nav = Navigator(with_hparams(stop_confirm_steps=3.0), mode="explore", seed=0)
+    assert nav.stop_confirm_steps == 3.0
+    nav.set_goal(frame(100))
+    seen = []
+    for i in (97, 98, 90, 98, 97, 99):
+        cmd = nav.step(frame(i))
+        seen.append((nav.status, nav.streak, cmd != (0.0, 0.0)))
+    assert seen == [("running", 1, True), ("running", 2, True), ("running", 0, True),
+                    ("running", 1, True), ("running", 2, True), ("reached", 3, False)]  # fmt: skip
+    # An export without the field: the paper's rule, the first pass stops (as before).
+    old = Navigator(FakeModel(), mode="explore", seed=0)
+    assert old.stop_confirm_steps == 1.0
+    old.set_goal(frame(100))
+    assert old.step(frame(97)) == (0.0, 0.0) and old.status == "reached"
+    # The keyword overrides the export; a new goal starts the count again.
+    nav = Navigator(with_hparams(stop_confirm_steps=3.0), stop_confirm_steps=2.0)
+    nav.set_goal(frame(100))
+    nav.step(frame(97))
+    nav.set_goal(frame(100))
+    assert nav.streak == 0 and nav.step(frame(98)) != (0.0, 0.0) and nav.streak == 1
+    assert nav.step(frame(99)) == (0.0, 0.0) and nav.status == "reached"
+    # Navigation stops at the first pass, as the simulated agent's (navigate.nav_cycle tests
+    # explore.goal_test's verdict with no confirmation).
+    m, _ = hand_map()
+    nav = Navigator(with_hparams(stop_confirm_steps=3.0), mode="navigate", topomap=m)
+    nav.set_goal(frame(60))
+    assert nav.step(frame(58)) == (0.0, 0.0) and nav.status == "reached"
+
+
+def test_feasible_max_steps_rejects_a_far_goal_the_paper_test_accepts():
+    # From frame 70 the goal (id 100) is 30 steps away and z_g = (3, 0, 0, 0) passes the
+    # paper's test (P(chi2_4 >= 9) = 0.061 > eps): the robot drives at the goal latent. With
+    # feasible_max_steps 20 the goal is infeasible there, so it explores (the map's only node,
+    # its own frontier: a prior sample); 20 steps is not < 20 either; at 19 it is feasible.
+    paper = Navigator(FakeModel(), seed=0)
+    assert paper.feasible_max_steps == math.inf
+    paper.set_goal(frame(100))
+    paper.step(frame(70))
+    assert paper.subgoal_kind == "goal"
+    for hp_value, kwarg in ((20.0, None), (None, 20.0)):  # the export's value, or the keyword's
+        nav = Navigator(with_hparams(feasible_max_steps=hp_value), feasible_max_steps=kwarg)
+        assert nav.feasible_max_steps == 20.0
+        nav.set_goal(frame(100))
+        nav.step(frame(70))
+        assert nav.subgoal_kind == "explore" and nav._z[0] != pytest.approx(3.0, abs=0.1)
+        nav._steps_left = 0
+        nav.step(frame(80))
+        assert nav.subgoal_kind != "goal"
+        nav._steps_left = 0
+        nav.step(frame(81))
+        assert nav.subgoal_kind == "goal"
+        np.testing.assert_allclose(nav._z[0], 1.9, atol=1e-4)  # z_g, the stop test's own draw
+    # null in the export: off (JSON has no infinity)
+    assert Navigator(with_hparams(feasible_max_steps=None)).feasible_max_steps == math.inf
+    # It is part of the stop test too (explore.goal_test): under delta1 it tightens arrival.
+    nav = Navigator(FakeModel(), feasible_max_steps=3.0)
+    nav.set_goal(frame(100))
+    assert nav.step(frame(97)) != (0.0, 0.0) and nav.status == "running"  # d = 3: not < 3
+    assert nav.step(frame(98)) == (0.0, 0.0) and nav.status == "reached"
+
+
+def test_look_around_below_the_trigger_with_its_cool_down():
+    # max_angular 2 rad/s at 4 Hz: a full turn is ceil(2 pi / 0.5) = 13 frames; look_cooldown_s
+    # 1 s = 4 frames. Goal id 100: at frame 70 (30 steps) above the 20-step trigger, at 85 (15)
+    # below it, where the stop test (< 4) does not pass. The robot turns 13 frames, drives 4
+    # (the policy: z_g = 1.5 -> (1, -1.5)), then turns again.
+    look = with_hparams(look_trigger_steps=20.0, look_cooldown_s=1.0)
+    nav = Navigator(look, max_angular=2.0, seed=0)
+    assert nav.spin_steps == 13 and nav.look_cooldown == 4
+    nav.set_goal(frame(100))
+    assert nav.step(frame(70)) == (1.0, -2.0) and nav.look == 0  # z_g = 3, clipped
+    cmds = [nav.step(frame(85)) for _ in range(19)]
+    turn, drive = (0.0, 2.0), (1.0, pytest.approx(-1.5))
+    assert cmds == [turn] * 13 + [drive] * 4 + [turn] * 2 and nav.look == 11
+    # The stop test runs at every frame of the turn.
+    assert nav.step(frame(98)) == (0.0, 0.0) and nav.status == "reached"
+    # Off in an export without the field; 0 is off even where the distance is below 0 (a
+    # linear head can predict that), and the trigger is "nearer than", not "as near as".
+    assert Navigator(FakeModel()).look_trigger_steps == 0.0
+    below = BelowZeroModel()
+    below.hparams = {**below.hparams, "delta1": -1e3}  # the stop test never passes
+    for trigger, turns in ((0.0, False), (1.0, True), (-50.0, False)):
+        nav = Navigator(below, max_angular=2.0, look_trigger_steps=trigger)
+        nav.set_goal(frame(100))
+        assert (nav.step(frame(85)) == turn) == turns, trigger  # d = 15 - 100 = -85
+    nav = Navigator(look, max_angular=2.0)
+    nav.set_goal(frame(100))
+    assert nav.step(frame(80)) != turn and nav.step(frame(81)) == turn  # d = 20, then 19
+
+
+class BelowZeroModel(FakeModel):
+    """FakeModel with every predicted distance 100 steps lower: below 0 everywhere."""
+
+    def head(self, z, features):
+        mean, log_std = super().head(z, features)
+        mean[:, 2] -= 100.0
+        return mean, log_std
+
+
+class JaxFakeModel:
+    """FakeModel for the simulated agent (agent_model's interface, jnp): same latents, actions
+    and distances."""
+
+    cfg = type("Cfg", (), {"distance_scale": 1.0})
+
+    @staticmethod
+    def _ids(frames):
+        return frames[:, 0, 0, 0].astype(jnp.float32)
+
+    def obs_features(self, obs):
+        return self._ids(obs)[:, None]
+
+    def encode(self, obs, goal):
+        z = jnp.zeros((obs.shape[0], 4)).at[:, 0].set((self._ids(goal) - self._ids(obs)) / 10)
+        return z, jnp.full_like(z, math.log(1e-6))
+
+    def decode_features(self, z, features):
+        mean = jnp.stack([z[:, 0], -z[:, 0], 10 * jnp.abs(z[:, 0])], axis=1)
+        return mean, jnp.zeros_like(mean)
+
+
+class ScriptedEnv:
+    """One world whose camera shows frames[t] at step t whatever the robot does."""
+
+    def __init__(self, frames):
+        self.frames = jnp.asarray(frames)
+
+    def step(self, t, action):
+        t = t + 1
+        info = {"collision": jnp.zeros(1, bool), "pose": jnp.zeros((1, 3))}
+        return t, self.frames[t], info
+
+
+def test_stop_and_look_around_match_the_simulated_agent():
+    # The same frames through explore.subgoal_navigate (stop test at every step, confirmation,
+    # look-around) and through the shim: the same steps turn in place and the same step stops.
+    # Goal id 100, feasible_max_steps 3 (so d = 3 fails), delta1 4, 3 passes in a row, trigger
+    # 20 steps: a turn from step 2 (13 frames, with two passes and a fail inside it), 4 frames
+    # of cool-down, a second turn from step 19 during which the third pass in a row stops it.
+    from recon_jax import explore as E
+
+    ids = [70, 75, 85, 85, 85, 85, 85, 98, 99, 97, 85, 85, 85, 85, 85,
+           85, 85, 85, 85, 85, 98, 99, 98, 99, 99, 99]  # fmt: skip
+    opts = {"stop_confirm_steps": 3.0, "feasible_max_steps": 3.0, "look_trigger_steps": 20.0}
+    cfg = E.ExploreConfig(control_hz=4.0, horizon_s=(len(ids) - 1) / 4, backup=False,
+                          look_cooldown_s=1.0, max_angular=2.0, **opts)  # fmt: skip
+    frames = np.stack([frame(i) for i in ids])
+    out = E.subgoal_navigate(
+        ScriptedEnv(frames), JaxFakeModel(), cfg, cfg.params(), jnp.zeros(1, jnp.int32),
+        jnp.asarray(frames[:1]), jnp.asarray(frame(100)[None]), jnp.full((1, 4), 0.5),
+        jnp.ones(1, bool), jax.random.key(0),
+    )  # fmt: skip
+    actions, moving = np.asarray(out[5][0]), np.asarray(out[7][0])
+    jax_turns = (moving & (actions[:, 0] == 0) & (actions[:, 1] == 2.0)).tolist()
+    nav = Navigator(with_hparams(look_cooldown_s=1.0, **opts), max_angular=2.0, seed=0)
+    nav.set_goal(frame(100))
+    cmds = [nav.step(frame(i)) for i in ids[:-1]]
+    shim_moving = [c != (0.0, 0.0) for c in cmds]
+    assert moving.tolist() == shim_moving == [True] * 22 + [False] * 3
+    assert [c == (0.0, 2.0) for c in cmds] == jax_turns
+    assert jax_turns == [False] * 2 + [True] * 13 + [False] * 4 + [True] * 3 + [False] * 3
+    # The goal test itself (Alg. 1's feasibility verdict and the stop test) on a grid of
+    # latents around the prior's eps tail (chi2_64: ||z||^2 = 90 passes 1e-2, 95 fails) and
+    # distances around delta1 and feasible_max_steps, with it off (inf) and at 8 steps.
+    sq = np.array([40.0, 63.0, 85.0, 90.0, 95.0, 120.0])
+    d = np.array([-1.0, 2.0, 3.9, 4.1, 7.9, 8.1, 30.0])
+    mean = np.repeat(np.sqrt(sq / 64)[:, None] * np.ones(64), len(d), axis=0).astype(np.float32)
+    d_all = np.tile(d, len(sq)).astype(np.float32)
+    log_std = np.full_like(mean, -30.0)
+    for fmax in (math.inf, 8.0):
+        p = E.ExploreConfig(feasible_max_steps=fmax).params()
+        _, feasible, passed = E.goal_test(jnp.asarray(mean), jnp.asarray(log_std),
+                                          jnp.asarray(d_all), jax.random.key(1), p)  # fmt: skip
+        nav = Navigator(FakeModel(), feasible_max_steps=fmax)
+        shim = [nav._goal_test(mean[i : i + 1], log_std[i : i + 1], float(d_all[i]))[1:]
+                for i in range(len(d_all))]  # fmt: skip
+        want = zip(np.asarray(feasible).tolist(), np.asarray(passed).tolist(), strict=True)
+        assert shim == list(want)
+        # both verdicts vary over the grid (a test that always says yes would not pass)
+        assert 0 < sum(f for f, _ in shim) < len(shim) and 0 < sum(a for _, a in shim) < len(shim)
+
+
+def test_an_export_without_the_options_runs_with_their_defaults(export_dir, tmp_path):
+    # Exports written before stop_confirm_steps, feasible_max_steps, look_trigger_steps and
+    # look_cooldown_s were recorded load and run as the paper (and as they ran then).
+    names = ("stop_confirm_steps", "feasible_max_steps", "look_trigger_steps", "look_cooldown_s")
+    fresh = json.loads((export_dir / "metadata.json").read_text())["exploration"]
+    want = {"stop_confirm_steps": 1.0, "feasible_max_steps": None, "look_trigger_steps": 0.0,
+            "look_cooldown_s": 10.0}  # fmt: skip
+    assert {k: fresh[k] for k in names} == want
+    drop = lambda m: {**m, "exploration": {k: v for k, v in m["exploration"].items()
+                                           if k not in names}}  # fmt: skip
+    old = _damaged_copy(export_dir, tmp_path, "old", _edit_metadata(drop))
+    assert not set(names) & set(json.loads((old / "metadata.json").read_text())["exploration"])
+    nav = Navigator(old, seed=0)
+    got = (nav.stop_confirm_steps, nav.feasible_max_steps, nav.look_trigger_steps,
+           nav.look_cooldown_s, nav.look_cooldown)  # fmt: skip
+    assert got == (1.0, math.inf, 0.0, 10.0, 40)
+    rng = np.random.default_rng(3)
+    nav.set_goal(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
+    for i in range(3):
+        lin, ang = nav.step(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), now=i)
+        assert abs(lin) <= 1.0 and abs(ang) <= 1.0
+    # The defaults are the simulated agent's and the export's.
+    from recon_jax.explore_config import ExploreConfig
+    from recon_jax.robot.runtime import OPTIONAL_EXPLORATION_FIELDS
+
+    sim = ExploreConfig()
+    for k in names:
+        default = OPTIONAL_EXPLORATION_FIELDS[k][0]
+        assert export.DEFAULT_EXPLORATION[k] == default
+        assert (math.inf if default is None else default) == getattr(sim, k)
+
+
 def test_predict_cli(export_dir, tmp_path, capsys):
     rng = np.random.default_rng(2)
     obs, goal = (rng.integers(0, 256, (50, 70, 3), dtype=np.uint8) for _ in range(2))
@@ -593,8 +820,19 @@ def _drop(key):
         (_edit_metadata(_drop("exploration")), "'exploration' missing or not an object"),
         (_edit_metadata(lambda m: {**m, "exploration": _drop("delta1")(m["exploration"])}),
          "metadata.json: exploration.delta1 missing or not a number"),
+        # an optional field may be missing (its default), not of another type
+        (_edit_metadata(lambda m: {**m, "exploration": {**m["exploration"],
+                                                        "stop_confirm_steps": "3"}}),
+         "metadata.json: exploration.stop_confirm_steps is not a number"),
+        (_edit_metadata(lambda m: {**m, "exploration": {**m["exploration"],
+                                                        "feasible_max_steps": "off"}}),
+         "metadata.json: exploration.feasible_max_steps is not a number or null"),
+        (_edit_metadata(lambda m: {**m, "exploration": {**m["exploration"],
+                                                        "look_trigger_steps": None}}),
+         "metadata.json: exploration.look_trigger_steps is not a number"),
     ],
-    ids=["changed_graph", "garbage_graph", "list", "no_latent_dim", "no_exploration", "no_delta1"],
+    ids=["changed_graph", "garbage_graph", "list", "no_latent_dim", "no_exploration", "no_delta1",
+         "confirm_str", "fmax_str", "look_null"],
 )  # fmt: skip
 def test_a_damaged_export_is_one_line_in_predict(export_dir, tmp_path, capsys, change, message):
     bad = _damaged_copy(export_dir, tmp_path, "bad", change)

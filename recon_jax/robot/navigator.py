@@ -24,8 +24,16 @@ navigate (Alg. 2): associate o_t; if that node is not on the current plan, repla
   delta1, so the robot does not idle at a passed node.
   With final_spin (ExploreConfig.final_spin in the JAX agent) the robot first turns in place once,
   at max_angular, when the plan reaches the goal's node: the goal photo fixes a heading too.
-In both modes the goal is checked every step, as explore.goal_test: predicted distance to o_g <
-delta1 and a latent sampled from p(z | o_t, o_g) feasible -> "reached", commands (0, 0).
+In both modes the goal is checked every step, as explore.goal_test: a latent sampled from
+p(z | o_t, o_g) feasible (and the predicted distance to o_g < feasible_max_steps; inf = off) and
+that distance < delta1 -> the stop test passes. Navigation stops at the first pass (as
+navigate.nav_cycle); exploration once it passed at stop_confirm_steps frames in a row (as
+explore.confirmed; 1 = the paper), and the same frame's draw is Alg. 1's feasibility verdict at a
+decision point (as explore.cycle). Stopped: "reached", commands (0, 0).
+Exploration's look-around (ExploreConfig.look_trigger_steps, 0 = off): when the goal seems
+nearer than look_trigger_steps but the robot has not stopped, it turns in place one full turn at
+max_angular (the stop test still runs every frame), then does not look around again for
+look_cooldown_s; the H-step subgoal clock runs on meanwhile, as in explore.subgoal_navigate.
 """
 
 from __future__ import annotations
@@ -36,7 +44,7 @@ import time
 import numpy as np
 
 from recon_jax.robot import prior
-from recon_jax.robot.runtime import ExportedModel
+from recon_jax.robot.runtime import OPTIONAL_EXPLORATION_FIELDS, ExportedModel
 from recon_jax.robot.topomap import TopoMap
 
 MODES = ("explore", "navigate")
@@ -62,6 +70,10 @@ class Navigator:
         clock=time.monotonic,
         final_spin: bool | None = None,
         frontier_includes_current: bool | None = None,
+        stop_confirm_steps: float | None = None,
+        feasible_max_steps: float | None = None,
+        look_trigger_steps: float | None = None,
+        look_cooldown_s: float | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"Navigator: mode must be one of {MODES}, got {mode!r}")
@@ -85,9 +97,32 @@ class Navigator:
         self.frontier_includes_current = bool(
             fic if fic is not None else hp.get("frontier_includes_current", True)
         )
-        # One full turn at max_angular, in control steps (as navigate.nav_cycle).
+        # The stop test and the look-around as the simulated agent's (ExploreConfig); None
+        # here or missing from the export: its default (runtime.OPTIONAL_EXPLORATION_FIELDS).
+        given = {
+            "stop_confirm_steps": stop_confirm_steps,
+            "feasible_max_steps": feasible_max_steps,
+            "look_trigger_steps": look_trigger_steps,
+            "look_cooldown_s": look_cooldown_s,
+        }
+        opt = {
+            k: hp.get(k, OPTIONAL_EXPLORATION_FIELDS[k][0]) if v is None else v
+            for k, v in given.items()
+        }
+        self.stop_confirm_steps = float(opt["stop_confirm_steps"])
+        fmax = opt["feasible_max_steps"]
+        self.feasible_max_steps = math.inf if fmax is None else float(fmax)  # null: off
+        self.look_trigger_steps = float(opt["look_trigger_steps"])
+        self.look_cooldown_s = float(opt["look_cooldown_s"])
+        self.look_cooldown = max(0, round(self.look_cooldown_s * self.rate_hz))  # control steps
+        # One full turn at max_angular, in control steps (as explore.turn_in_place): the final
+        # spin's and the look-around's.
         self.spin_steps = math.ceil(2 * math.pi / (self.max_angular / self.rate_hz))
         self._spin_left, self._spun = 0, False
+        # streak: frames in a row at which the stop test passed (ExploreState.streak); look:
+        # > 0 frames left of a look-around, < 0 frames left of its cool-down, 0 ready
+        # (ExploreState.look).
+        self.streak, self.look = 0, 0
         self.clock = clock
         self.rng = np.random.default_rng(seed)
         shape = (self.model.height, self.model.width, 3)
@@ -119,6 +154,7 @@ class Navigator:
         self.status = "running"
         self.path, self._steps_left = None, 0
         self._spin_left, self._spun = 0, False
+        self.streak, self.look = 0, 0  # a new episode, as explore.init_state
         if self.mode == "navigate":
             # From each node TO the goal, as navigate.init_nav: the goal is a destination.
             nodes = np.arange(self.map.size)
@@ -134,20 +170,24 @@ class Navigator:
             self._cmd = (0.0, 0.0)
             return self._cmd
         feats = self.model.features(obs[None])
+        d_goal = zg = None
+        feasible = False
         if self.goal is not None:
             zg_mean, zg_log_std = self.model.encode(obs[None], self.goal[None])
-            d_goal = self.model.head(zg_mean, feats)[0][0, 2] * self.model.distance_scale
-            if d_goal < self.delta1 and self._goal_feasible(zg_mean, zg_log_std):
+            d_goal = float(self.model.head(zg_mean, feats)[0][0, 2] * self.model.distance_scale)
+            zg, feasible, passed = self._goal_test(zg_mean, zg_log_std, d_goal)
+            if self.mode == "explore":  # explore.confirmed; navigation stops at the first pass
+                self.streak = self.streak + 1 if passed else 0
+                passed = self.streak >= self.stop_confirm_steps
+            if passed:
                 self.status = "reached"
                 self._cmd = (0.0, 0.0)
                 return self._cmd
-        else:
-            zg_mean = zg_log_std = None
         if self.status == "idle":
             self.status = "running"
         if self._steps_left <= 0 and self._spin_left == 0:
             if self.mode == "explore":
-                self._decide_explore(obs, feats, zg_mean, zg_log_std)
+                self._decide_explore(obs, feats, zg, feasible)
             else:
                 self._decide_navigate(obs, feats)
             self._steps_left = self.horizon_steps
@@ -157,8 +197,11 @@ class Navigator:
                 self._steps_left = 0  # then take the goal's latent afresh
             self._cmd = (0.0, self.max_angular)
             return self._cmd
-        mean, _ = self.model.head(self._z[None], feats)
         self._steps_left -= 1
+        if self.mode == "explore" and self._look_around(d_goal):
+            self._cmd = (0.0, self.max_angular)  # the subgoal's H-step clock runs on meanwhile
+            return self._cmd
+        mean, _ = self.model.head(self._z[None], feats)
         if self.mode == "navigate" and mean[0, 2] * self.model.distance_scale < self.delta1:
             self._steps_left = 0  # subgoal reached: decide again on the next frame
         # Clip as Python floats: a float32 clip can overshoot the limit by an ulp.
@@ -188,11 +231,29 @@ class Navigator:
             self._feats_known[missing] = True
         return self._node_feats[idx]
 
-    def _goal_feasible(self, zg_mean, zg_log_std) -> bool:
-        """The stop test's second half, as explore.goal_test: a latent sampled from
-        p(z | o_t, o_g) passes the prior feasibility test (a close-looking but atypical pair is
-        not the goal)."""
-        return bool(prior.feasible(self._sample(zg_mean, zg_log_std), self.eps))
+    def _goal_test(self, zg_mean, zg_log_std, d_goal: float):
+        """(z_g [L], feasible, passed) as explore.goal_test: z_g sampled from p(z | o_t, o_g) is
+        feasible when it passes the prior's tail test (a close-looking but atypical pair is not
+        the goal) and d_goal < feasible_max_steps; the stop test passes when also d_goal <
+        delta1. One draw per frame, used for both, as the simulated agent's."""
+        zg = self._sample(zg_mean, zg_log_std)
+        feasible = bool(prior.feasible(zg, self.eps)) and d_goal < self.feasible_max_steps
+        return zg, feasible, feasible and d_goal < self.delta1
+
+    def _look_around(self, d_goal: float | None) -> bool:
+        """Whether this frame's command is the look-around's turn; advances self.look as
+        explore.subgoal_navigate does for a robot that has not stopped. look_trigger_steps 0 is
+        off (a linear head's distance can be < 0)."""
+        trigger = self.look_trigger_steps
+        near = d_goal is not None and trigger > 0 and d_goal < trigger
+        if self.look == 0 and near:
+            self.look = self.spin_steps
+        turning = self.look > 0
+        if turning:  # count down the turn, then the cool-down (negative) counts up to 0
+            self.look = -self.look_cooldown if self.look == 1 else self.look - 1
+        else:
+            self.look = min(self.look + 1, 0)
+        return turning
 
     def _sample(self, mean, log_std) -> np.ndarray:
         """z ~ N(mean[0], exp(log_std[0])^2) from the navigator's own generator."""
@@ -218,7 +279,8 @@ class Navigator:
             self.map.set_edges(i, old, d_in, incoming=True)
         return i
 
-    def _decide_explore(self, obs, feats, zg_mean, zg_log_std) -> None:
+    def _decide_explore(self, obs, feats, zg, feasible: bool) -> None:
+        """zg, feasible: this frame's goal test (_goal_test; None, False without a goal)."""
         d, _ = self.model.distances(obs, feats, self._nodes())
         v = int(np.argmin(d)) if len(d) else -1
         if v < 0 or d[v] >= self.delta1:
@@ -232,11 +294,9 @@ class Navigator:
         self.current_node = v
         n = self.map.least_explored_neighbor(v, self.delta2, self.frontier_includes_current)
         self.subgoal_node = n
-        if zg_mean is not None:
-            zg = self._sample(zg_mean, zg_log_std)
-            if prior.feasible(zg, self.eps):
-                self._z, self.subgoal_kind = zg, "goal"
-                return
+        if feasible:
+            self._z, self.subgoal_kind = zg, "goal"
+            return
         if d[n] < self.delta1:
             self._z, self.subgoal_kind = self.rng.standard_normal(self.model.latent_dim), "explore"
         else:

@@ -94,6 +94,11 @@ def read_metadata(export_dir: str | Path) -> dict:
         value = meta["exploration"].get(key)
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             raise ValueError(f"{path}: exploration.{key} missing or not a number")
+    for key, (default, what) in OPTIONAL_EXPLORATION_FIELDS.items():
+        value = meta["exploration"].get(key, default)
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not (number or (value is None and default is None)):
+            raise ValueError(f"{path}: exploration.{key} is not {what}")
     files = meta["files"]
     for name in GRAPHS:
         if not isinstance(files.get(name), dict) or not isinstance(files[name].get("sha256"), str):
@@ -122,6 +127,16 @@ EXPLORATION_FIELDS = (
     "eps",
     "horizon_s",
 )
+
+# Hyperparameters added to the export later: an export made before one was recorded runs with
+# its default, the simulated agent's (ExploreConfig). key: (default, what the JSON holds).
+OPTIONAL_EXPLORATION_FIELDS = {
+    "stop_confirm_steps": (1.0, "a number"),
+    # None (JSON null): off, ExploreConfig's inf (JSON has no infinity; jsonsafe.py)
+    "feasible_max_steps": (None, "a number or null"),
+    "look_trigger_steps": (0.0, "a number"),
+    "look_cooldown_s": (10.0, "a number"),
+}
 
 
 def _sha256(path: Path) -> str:
