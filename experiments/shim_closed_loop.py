@@ -178,6 +178,7 @@ def run(
     """
     from recon_jax import episodes, metrics
     from recon_jax.robot import ExportedModel, Navigator, TopoMap
+    from recon_jax.robot.runtime import OPTIONAL_EXPLORATION_FIELDS
 
     model = ExportedModel(export_dir, threads=threads)
     ep = episodes.build_episodes(spec, (model.width, model.height))
@@ -185,9 +186,14 @@ def run(
         ep, horizon_s=horizon_s, max_minutes=max_minutes, nav_max_minutes=nav_max_minutes
     )
     hp = model.hparams
-    for k in ("delta1", "delta2", "eps"):
-        if not math.isclose(float(hp[k]), getattr(cfg, k)):
-            log(f"note: export {k} = {hp[k]}, the JAX agent uses {getattr(cfg, k)}")
+    # and the stop test's and look-around's options (missing in older exports: the Navigator's
+    # defaults; feasible_max_steps null: off, ExploreConfig's inf)
+    optional = {k: default for k, (default, _) in OPTIONAL_EXPLORATION_FIELDS.items()}
+    for k in ("delta1", "delta2", "eps", *optional):
+        v = hp.get(k, optional.get(k))
+        v = math.inf if v is None else float(v)
+        if not (v == getattr(cfg, k) or math.isclose(v, getattr(cfg, k))):
+            log(f"note: export {k} = {v}, the JAX agent uses {getattr(cfg, k)}")
     if t_stars is None:
         t_stars = episodes.t_stars(ep, cfg)
     elif t_stars is False:
