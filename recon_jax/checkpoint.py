@@ -11,15 +11,23 @@ A training checkpoint is one step directory `WORKDIR/checkpoints/<step>/` writte
 An inference checkpoint (`save_model_only`) is a step-like directory with only `model/` and
 `config/`. `load_model` reads either, given a workdir, its `checkpoints/` folder or one step
 directory, and rebuilds the model from the stored config, so callers need no config of their own.
+
+Every step directory written here also holds `recon_checksums.json`: the size and sha256 of
+each of its other files, checked before a restore reads them (orbax stores no checksums, and
+small in-place corruption of a data file loaded silently with wrong weights). See
+`_ChecksummedRename` for when it is written and `check_checksums` for what is reported.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import dataclasses
+import hashlib
 import io
 import json
 import logging
+import os
 import re
 import sys
 import time
@@ -32,6 +40,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 from flax import nnx
+from orbax.checkpoint.path import atomicity
 
 from recon_jax.config import ModelConfig, TrainConfig
 from recon_jax.errors import UserError
@@ -43,9 +52,182 @@ def checkpoints_dir(workdir: str | Path) -> Path:
     return Path(workdir).absolute() / CHECKPOINTS
 
 
+# --- checksums: orbax stores none, so a few bad bytes in a data file could load as weights
+
+MANIFEST = "recon_checksums.json"
+_MANIFEST_FORMAT = "recon_jax checksums 1"
+# Recorded in the step's _CHECKPOINT_METADATA (custom_metadata) by every save here, so that a
+# step whose manifest was deleted is not taken for one written before checksums existed.
+_PROMISE = {"recon_checksums": MANIFEST}
+_STEP_METADATA = "_CHECKPOINT_METADATA"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _step_files(step_dir: Path) -> dict[str, Path]:
+    """Every file under step_dir but the manifest, by POSIX path relative to step_dir."""
+    out = {}
+    for root, dirs, names in os.walk(step_dir):
+        dirs.sort()
+        for name in sorted(names):
+            path = Path(root) / name
+            rel = path.relative_to(step_dir).as_posix()
+            if rel != MANIFEST:
+                out[rel] = path
+    return out
+
+
+def write_manifest(step_dir: str | Path) -> Path:
+    """Writes step_dir/recon_checksums.json: size and sha256 of every other file of step_dir.
+
+    Saves here call it (through _ChecksummedRename) before orbax's rename publishes the step;
+    called by hand it stamps a checkpoint written without one, whose files must then be known
+    good (the shipped models under data/ were stamped so, their bytes those git holds). The
+    manifest goes to a temporary file first, then is renamed over: a reader sees the old
+    manifest or the new one, never part of one. Hashing reads every byte once (about 1 s per
+    GB on one core)."""
+    step_dir = Path(step_dir)
+    files = {
+        rel: {"size": path.stat().st_size, "sha256": _sha256(path)}
+        for rel, path in _step_files(step_dir).items()
+    }
+    text = json.dumps({"format": _MANIFEST_FORMAT, "files": files}, indent=1, sort_keys=True)
+    tmp = step_dir / f".{MANIFEST}.tmp"
+    with tmp.open("w") as f:
+        f.write(text + "\n")
+        f.flush()
+        os.fsync(f.fileno())  # on disk before a rename can publish it
+    os.replace(tmp, step_dir / MANIFEST)
+    return step_dir / MANIFEST
+
+
+class _ChecksummedRename(atomicity.AtomicRenameTemporaryPath):
+    """orbax's atomic-rename commit of a step directory, with the checksum manifest written
+    between orbax's last write into the temporary directory and the rename that publishes it.
+
+    So a step directory exists under its final name only with its manifest: a save killed
+    before the manifest (or during it) leaves `<step>.orbax-checkpoint-tmp`, which orbax
+    lists as no step at all, i.e. incomplete, and the run resumes from the step before. (A
+    manifest written after the rename would leave a window in which a finished step has none;
+    that step could then only be trusted unverified, like a legacy one, or refused, which would
+    break "a run killed at any moment resumes with the same command".)
+
+    orbax calls finalize only on the primary process, after every process has written its
+    files (the async_write_complete barrier; the synchronous Checkpointer has the same
+    barrier), with the others waiting at the next barrier: one manifest covers the files of
+    all processes, on the shared --workdir train.py requires. For async saves this runs in
+    orbax's background commit thread, so hashing does not hold up training steps.
+
+    The step part repeats orbax 0.12.8's AtomicRenameTemporaryPath.finalize (commit time into
+    _CHECKPOINT_METADATA, commit_success.txt, rename; the version constraints.txt pins), since
+    the manifest must see the first two and precede the third; tests/test_checkpoint.py checks
+    that each file of a saved step is listed with its final bytes. The item directories
+    (model/, opt/, ...) that orbax commits inside the temporary step use this class too and
+    are committed by orbax's code unchanged."""
+
+    async def finalize(self):
+        is_item = atomicity.TMP_DIR_SUFFIX in self.get_final().parent.name
+        if is_item or self._snapshot is not None:
+            return await super().finalize()
+        tmp = Path(str(self.get()))
+        store = self._checkpoint_metadata_store
+        if store is not None:
+            await asyncio.to_thread(store.wait_until_finished)
+            await asyncio.to_thread(
+                store.update,
+                file_path=self.get() / _STEP_METADATA,
+                commit_timestamp_nsecs=time.time_ns(),
+            )
+            await asyncio.to_thread(store.wait_until_finished)
+        commit = f"Checkpoint commit was successful to {self.get_final()}"
+        await asyncio.to_thread((tmp / atomicity.COMMIT_SUCCESS_FILE).write_text, commit)
+        await asyncio.to_thread(write_manifest, tmp)
+        await asyncio.to_thread(tmp.rename, Path(str(self.get_final())))
+
+
+def has_manifest(step_dir: str | Path) -> bool:
+    return (Path(step_dir) / MANIFEST).is_file()
+
+
+def _promises_manifest(step_dir: Path) -> bool:
+    """Whether the step's orbax metadata says it was saved with a manifest (by this module)."""
+    try:
+        meta = json.loads((step_dir / _STEP_METADATA).read_bytes())
+        return (meta.get("custom_metadata") or {}).get("recon_checksums") == MANIFEST
+    except (OSError, ValueError, AttributeError):
+        return False  # unreadable: orbax's restore reports it
+
+
+def _checksum_problem(step_dir: Path, items: tuple[str, ...] | None) -> tuple[str, str] | None:
+    """(kind, one-line message) for the first file of step_dir that disagrees with its manifest,
+    as _restore_error gives them ("damaged", "incomplete"); None when all agree or there is no
+    manifest to check against (a legacy checkpoint). items: check only the files at the top of
+    step_dir and in these item directories (what the caller is about to read); None: all."""
+    path = step_dir / MANIFEST
+    if not path.is_file():
+        if _promises_manifest(step_dir):
+            return "incomplete", f"{step_dir}: incomplete checkpoint ({MANIFEST} missing)"
+        return None
+    try:
+        manifest = json.loads(path.read_bytes())
+        if manifest.get("format") != _MANIFEST_FORMAT:
+            raise ValueError(f"format {manifest.get('format')!r}, expected {_MANIFEST_FORMAT!r}")
+        listed = {
+            rel: (int(entry["size"]), str(entry["sha256"]))
+            for rel, entry in manifest["files"].items()
+        }
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        why = _short(str(e), 120) or type(e).__name__
+        return "damaged", f"{step_dir}: damaged checkpoint ({MANIFEST}: unreadable ({why}))"
+
+    def wanted(rel: str) -> bool:
+        return items is None or "/" not in rel or rel.split("/", 1)[0] in items
+
+    listed = {rel: v for rel, v in listed.items() if wanted(rel)}
+    present = {rel: p for rel, p in _step_files(step_dir).items() if wanted(rel)}
+    gone, added = sorted(set(listed) - set(present)), sorted(set(present) - set(listed))
+    if gone:
+        return (
+            "incomplete",
+            f"{step_dir}: incomplete checkpoint ({gone[0]} missing, {MANIFEST} lists it)",
+        )
+    damaged = f"{step_dir}: damaged checkpoint"
+    if added:
+        return "damaged", f"{damaged} ({added[0]}: a file {MANIFEST} does not list)"
+    sizes = {rel: present[rel].stat().st_size for rel in listed}
+    for rel, (size, _) in sorted(listed.items()):  # sizes first: a cut file needs no reading
+        if sizes[rel] != size:
+            return "damaged", f"{damaged} ({rel}: {sizes[rel]} bytes, {MANIFEST} says {size})"
+    for rel, (_, digest) in sorted(listed.items()):
+        if _sha256(present[rel]) != digest:
+            return "damaged", f"{damaged} ({rel}: sha256 differs from {MANIFEST})"
+    return None
+
+
+def check_checksums(step_dir: str | Path, items: tuple[str, ...] | None = None) -> bool:
+    """UserError, one line naming step_dir and the file, when a file of the step directory is
+    missing, added, or of other size or sha256 than its manifest says (items: as
+    _checksum_problem). True if the manifest was checked, False for a legacy checkpoint: saved
+    before checksums existed (no manifest, none promised), loaded unverified."""
+    step_dir = Path(step_dir)
+    problem = _checksum_problem(step_dir, items)
+    if problem is not None:
+        raise UserError(problem[1])
+    return has_manifest(step_dir)
+
+
 def manager(workdir: str | Path, *, max_to_keep: int = 3) -> ocp.CheckpointManager:
-    """The run's CheckpointManager (async saves; call wait_until_finished / close)."""
-    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    """The run's CheckpointManager (async saves; call wait_until_finished / close). Each step it
+    saves carries a checksum manifest (_ChecksummedRename)."""
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=max_to_keep, create=True, temporary_path_class=_ChecksummedRename
+    )
     return ocp.CheckpointManager(checkpoints_dir(workdir), options=options)
 
 
@@ -97,7 +279,8 @@ def save(mngr, step: int, state, model_cfg, train_cfg, data_iter=None, *, force=
         import grain
 
         items["data"] = grain.checkpoint.CheckpointSave(data_iter)
-    return mngr.save(step, args=ocp.args.Composite(**items), force=force)
+    args = ocp.args.Composite(**items)
+    return mngr.save(step, args=args, force=force, custom_metadata=dict(_PROMISE))
 
 
 def _with_sharding(tree, sharding):
@@ -118,8 +301,9 @@ def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=Non
     The grain iterator, if given, is restored in place.
 
     UserError, one line naming the step directory, when an item is missing, a file is damaged
-    (truncated or corrupt: the array and the reason, and the previous complete step if there is
-    one) or the arrays do not fit the configured model. Nothing is deleted."""
+    (differs from the checksum manifest: the file; or, in a legacy checkpoint without one,
+    truncated or undecodable: the array and the reason; and the previous complete step if
+    there is one) or the arrays do not fit the configured model. Nothing is deleted."""
     model_t = {"params": abstract_state.params, "batch_stats": abstract_state.batch_stats}
     opt_t = {
         "opt_state": abstract_state.opt_state,
@@ -142,6 +326,9 @@ def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=Non
         raise UserError(
             f"{step_dir}: incomplete checkpoint: no {what}; {_fallback(mngr, step)}{keep}"
         )
+    problem = _checksum_problem(step_dir, None)  # before orbax reads a byte of it
+    if problem is not None:
+        raise UserError(f"{problem[1]}; {_fallback(mngr, step)}")
     try:
         restored = _restore_quietly(lambda: mngr.restore(step, args=ocp.args.Composite(**items)))
     except Exception as e:  # damaged files, a model of other shapes, ...
@@ -200,6 +387,7 @@ def resolve_step_dir(path: str | Path) -> Path:
 def read_configs(path: str | Path) -> tuple[ModelConfig, TrainConfig | None]:
     """The (ModelConfig, TrainConfig or None) stored with a checkpoint."""
     step_dir = resolve_step_dir(path)
+    check_checksums(step_dir, ("config",))  # a few small files: the weights are checked on load
     ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
     try:
         data = ckptr.restore(step_dir, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
@@ -406,6 +594,7 @@ def _restore_error(step_dir: Path, e: BaseException, expected: str) -> tuple[str
 def _restore_model_item(step_dir: Path, target):
     if not (step_dir / "model").is_dir():
         raise UserError(f"{step_dir}: incomplete checkpoint: no model/ ({_ITEMS['model']})")
+    check_checksums(step_dir, ("model", "config"))  # opt/ and data/ are not read here
     ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
     args = ocp.args.Composite(model=ocp.args.StandardRestore(target))
     try:
@@ -445,13 +634,16 @@ def save_model_only(model, cfg: ModelConfig, directory: str | Path) -> Path:
     """
     directory = Path(directory).absolute()
     _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    ckptr = ocp.Checkpointer(
+        ocp.CompositeCheckpointHandler(), temporary_path_class=_ChecksummedRename
+    )
     ckptr.save(
         directory,
         args=ocp.args.Composite(
             model=ocp.args.StandardSave({"params": params, "batch_stats": batch_stats}),
             config=ocp.args.JsonSave(configs_dict(cfg)),
         ),
+        custom_metadata=dict(_PROMISE),
     )
     return directory
 

@@ -417,6 +417,8 @@ def train(
 
     if start:
         log(f"resumed from {mngr.directory}/{start}")
+        if not ckpt.has_manifest(Path(str(mngr.directory)) / str(start)):
+            log(f"step {start} has no checksum manifest (saved before checksums): not verified")
         if changed:
             log(f"training settings changed since that checkpoint: {', '.join(changed)}")
     else:

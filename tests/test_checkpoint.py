@@ -1,15 +1,18 @@
 """Checkpoint round trips (train state + grain iterator, model-only), bad dirs, `recon predict`."""
 
+import hashlib
 import json
 import logging
 import re
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import grain
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
 from PIL import Image
@@ -48,8 +51,30 @@ def model_dir(tmp_path_factory):
     return path, model
 
 
+def _assert_manifest_of_final_bytes(step_dir):
+    """step_dir's manifest lists each of its files (data of every item, orbax's metadata and
+    commit markers) with the size and sha256 they have now that orbax has finished, so the
+    manifest was written after orbax's last write (the commit time in _CHECKPOINT_METADATA)."""
+    manifest = json.loads((step_dir / ckpt.MANIFEST).read_text())
+    files = sorted(p for p in step_dir.rglob("*") if p.is_file() and p.name != ckpt.MANIFEST)
+    assert sorted(manifest["files"]) == [p.relative_to(step_dir).as_posix() for p in files]
+    for p in files:
+        entry = manifest["files"][p.relative_to(step_dir).as_posix()]
+        assert entry == {
+            "size": p.stat().st_size,
+            "sha256": hashlib.sha256(p.read_bytes()).hexdigest(),
+        }
+    meta = json.loads((step_dir / "_CHECKPOINT_METADATA").read_text())
+    assert meta["commit_timestamp_nsecs"] and meta["custom_metadata"] == {
+        "recon_checksums": ckpt.MANIFEST
+    }
+    assert not list(step_dir.parent.glob("*.orbax-checkpoint-tmp*"))  # nothing left in the making
+    assert ckpt.check_checksums(step_dir) is True
+
+
 def test_save_model_only_round_trip(model_dir):
     path, original = model_dir
+    _assert_manifest_of_final_bytes(path)
     loaded, cfg = ckpt.load_model(path)
     assert cfg == MODEL
     for a, b in zip(leaves(nnx.state(original)), leaves(nnx.state(loaded)), strict=True):
@@ -94,6 +119,7 @@ def test_train_state_and_iterator_round_trip(tmp_path):
     mngr.wait_until_finished()
     expected_next = next(it)
     assert ckpt.latest_step(tmp_path) == 7
+    _assert_manifest_of_final_bytes(ckpt.checkpoints_dir(tmp_path) / "7")
 
     fresh = iter(data.to_iter_dataset())
     abstract = ts.abstract_train_state(MODEL, tcfg)
@@ -137,6 +163,7 @@ def test_bad_checkpoint_dirs(tmp_path, model_dir):
     cfg = json.loads(meta.read_text())
     cfg["model"]["latent_dim"] = 16
     meta.write_text(json.dumps(cfg))
+    ckpt.write_manifest(bad)  # stamped again: else the checksums report the edit, not the config
     with pytest.raises(UserError, match="does not match its config") as e:
         ckpt.load_model(bad)
     assert "\n" not in str(e.value) and "Truncating/padding" not in str(e.value)
@@ -151,6 +178,9 @@ def test_bad_checkpoint_dirs(tmp_path, model_dir):
     assert len(err) == 1, run.stderr[-3000:]
     assert err[0].startswith(f"recon predict: error: {bad}: checkpoint does not match its config")
     meta.write_text("{not json")
+    with pytest.raises(UserError, match="damaged checkpoint \\(config/metadata: 9 bytes"):
+        ckpt.load_model(bad)
+    ckpt.write_manifest(bad)
     with pytest.raises(UserError, match="unreadable checkpoint config"):
         ckpt.load_model(bad)
 
@@ -229,21 +259,36 @@ def test_a_failed_restore_silences_its_unawaited_read_warnings():
 # --- damaged files: one line naming the step directory and the array, no TensorStore dumps
 
 
+def _biggest_data_file(step_dir, item="model"):
+    files = [p for p in (step_dir / item / "ocdbt.process_0" / "d").iterdir() if p.is_file()]
+    return max(files, key=lambda p: p.stat().st_size)
+
+
+def _as_legacy(step_dir):
+    """step_dir as this project wrote it before checksums: no manifest, none promised."""
+    (step_dir / ckpt.MANIFEST).unlink()
+    meta_path = step_dir / "_CHECKPOINT_METADATA"
+    meta = json.loads(meta_path.read_text())
+    meta["custom_metadata"] = {}
+    meta_path.write_text(json.dumps(meta))
+
+
+def _flip_bit(data: bytes, at: int, bit: int = 0x01) -> bytes:
+    return data[:at] + bytes([data[at] ^ bit]) + data[at + 1 :]
+
+
 def _truncate_biggest_data_file(step_dir, item="model"):
     """What a full disk or a killed copy leaves: the largest OCDBT data file of `item`, cut."""
-    files = [p for p in (step_dir / item / "ocdbt.process_0" / "d").iterdir() if p.is_file()]
-    big = max(files, key=lambda p: p.stat().st_size)
+    big = _biggest_data_file(step_dir, item)
     big.write_bytes(big.read_bytes()[:100])
 
 
 def _zero_middle_of_biggest_data_file(step_dir, item="model"):
-    """Bit rot: the middle half of the largest data file zeroed, its size kept. (64 zeroed
-    bytes, as this was until session 40, went unnoticed at 6 of 25 offsets of that file on the
-    2-core CPU: the stored arrays carry no checksums, and which array lies mid-file varies with
-    the write order, so the test failed now and then in CI. A zeroed half always fails to
-    decode: 0 of 11 offsets loaded.)"""
-    files = [p for p in (step_dir / item / "ocdbt.process_0" / "d").iterdir() if p.is_file()]
-    big = max(files, key=lambda p: p.stat().st_size)
+    """Bit rot: the middle half of the largest data file zeroed, its size kept. (In a legacy
+    checkpoint, without checksums, 64 zeroed bytes went unnoticed at 6 of 25 offsets of that
+    file: which array lies mid-file varies with the write order. A zeroed half always fails to
+    decode: 0 of 11 offsets loaded. With a manifest, see test_small_corruption_is_reported_...)"""
+    big = _biggest_data_file(step_dir, item)
     data = bytearray(big.read_bytes())
     data[len(data) // 4 : 3 * len(data) // 4] = bytes(3 * len(data) // 4 - len(data) // 4)
     big.write_bytes(bytes(data))
@@ -266,10 +311,12 @@ def _assert_names_an_array(msg, params, batch_stats):
 
 
 @pytest.mark.parametrize("damage", [_truncate_biggest_data_file, _zero_middle_of_biggest_data_file])
-def test_damaged_model_weights_are_reported_as_damage(model_dir, tmp_path, capsys, damage):
+def test_damaged_legacy_model_weights_are_reported_as_damage(model_dir, tmp_path, capsys, damage):
+    # Without a manifest only what TensorStore notices is found: the array that fails to read.
     path, model = model_dir
     bad = tmp_path / "bad"
     shutil.copytree(path, bad)
+    _as_legacy(bad)
     damage(bad)
     with pytest.raises(UserError) as e:
         ckpt.load_model(bad)
@@ -301,6 +348,7 @@ def test_damaged_or_incomplete_train_checkpoint_says_what_and_where(tmp_path, ca
         ckpt.save(mngr, step, state, MODEL, tcfg, it)
     mngr.wait_until_finished()
     ckdir = ckpt.checkpoints_dir(tmp_path)
+    cut = _biggest_data_file(ckdir / "2").relative_to(ckdir / "2").as_posix()
     _truncate_biggest_data_file(ckdir / "2")
     abstract = ts.abstract_train_state(MODEL, tcfg)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
@@ -308,15 +356,26 @@ def test_damaged_or_incomplete_train_checkpoint_says_what_and_where(tmp_path, ca
     with pytest.raises(UserError) as e:
         ckpt.restore_train_state(mngr, 2, abstract, device, iter(data.to_iter_dataset()))
     msg = str(e.value)
-    assert msg.startswith(f"{ckdir / '2'}: damaged checkpoint ("), msg
+    assert msg.startswith(f"{ckdir / '2'}: damaged checkpoint ({cut}: 100 bytes, "), msg
     _assert_clean_one_line(msg)
-    _assert_names_an_array(msg, state.params, state.batch_stats)
     assert "step 1" in msg  # the earlier complete checkpoint is named ...
     assert (ckdir / "2").is_dir() and ckpt.latest_step(tmp_path) == 2  # ... nothing deleted
     assert "Traceback" not in capfd.readouterr().err
     # step 1 is whole: the fallback the message offers works
     restored = ckpt.restore_train_state(mngr, 1, abstract, device, iter(data.to_iter_dataset()))
     assert int(restored.step) == int(state.step)
+    # one flipped byte of the optimizer state: named, and there is nothing earlier to go back to
+    opt = _biggest_data_file(ckdir / "1", "opt")
+    good = opt.read_bytes()
+    opt.write_bytes(_flip_bit(good, len(good) // 2))
+    with pytest.raises(UserError) as e:
+        ckpt.restore_train_state(mngr, 1, abstract, device, iter(data.to_iter_dataset()))
+    rel = opt.relative_to(ckdir / "1").as_posix()
+    assert str(e.value) == (
+        f"{ckdir / '1'}: damaged checkpoint ({rel}: sha256 differs from {ckpt.MANIFEST}); there is"
+        " no earlier checkpoint: delete or move away this step directory to train from step 0"
+    )
+    opt.write_bytes(good)
     # a step without its optimizer state says so, not "does not match the configured model"
     shutil.rmtree(ckdir / "1" / "opt")
     with pytest.raises(UserError) as e:
@@ -326,3 +385,170 @@ def test_damaged_or_incomplete_train_checkpoint_says_what_and_where(tmp_path, ca
     assert msg.startswith(f"{ckdir / '1'}: incomplete checkpoint"), msg
     assert "opt/" in msg and "does not match" not in msg and "\n" not in msg
     assert "no earlier checkpoint" in msg and f"--init-from {ckdir / '1'}" in msg  # its weights
+
+
+# --- checksums: each step's manifest (recon_checksums.json) is checked before a restore
+
+
+def test_small_corruption_is_reported_at_every_offset(model_dir, tmp_path, capsys):
+    # 64 zeroed bytes went unnoticed at 6 of 25 offsets of this file before the manifest: now
+    # every offset where they change the file, and a single flipped bit anywhere, is named.
+    path, _ = model_dir
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    big = _biggest_data_file(bad)
+    good = big.read_bytes()
+    want = (
+        f"{bad}: damaged checkpoint ({big.relative_to(bad)}: sha256 differs from {ckpt.MANIFEST})"
+    )
+    tried = 0
+    for k in range(25):
+        at = (len(good) - 64) * k // 24
+        zeroed = good[:at] + bytes(64) + good[at + 64 :]
+        flipped = _flip_bit(good, at)
+        for damaged in (zeroed, flipped):
+            if damaged == good:  # 64 bytes that were zeros already: nothing changed
+                continue
+            big.write_bytes(damaged)
+            with pytest.raises(UserError) as e:  # what load_model runs first (0.1 s less)
+                ckpt.check_checksums(bad)
+            assert str(e.value) == want, k
+            tried += 1
+    assert tried >= 45
+    with pytest.raises(UserError, match=re.escape(want)):
+        ckpt.load_model(bad)
+    # one flipped bit in the middle of any file of the step, metadata and markers included
+    for f in sorted(p for p in bad.rglob("*") if p.is_file() and p.name != ckpt.MANIFEST):
+        data = f.read_bytes() if f != big else good
+        f.write_bytes(_flip_bit(data, len(data) // 2, 0x80))
+        with pytest.raises(UserError) as e:
+            (ckpt.load_model if f.parent == bad else ckpt.check_checksums)(bad)
+        want_f = f"{bad}: damaged checkpoint ({f.relative_to(bad)}: sha256 differs from "
+        assert str(e.value) == want_f + f"{ckpt.MANIFEST})"
+        f.write_bytes(data)
+    ckpt.load_model(bad)  # all restored: loads
+    # `recon predict` prints it as one line, nothing else on stderr
+    big.write_bytes(zeroed)
+    obs, goal = _png(tmp_path / "obs.png", 0), _png(tmp_path / "goal.png", 1)
+    capsys.readouterr()
+    argv = ["predict", "--checkpoint", str(bad), "--obs", str(obs), "--goal", str(goal)]
+    assert cli.main(argv) == 2
+    assert capsys.readouterr().err.strip() == f"recon predict: error: {want}"
+
+
+def test_a_file_deleted_or_added_or_the_manifest_lost_is_reported(model_dir, tmp_path):
+    path, _ = model_dir
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    big = _biggest_data_file(bad)
+    rel = big.relative_to(bad)
+    good = big.read_bytes()
+    big.unlink()
+    with pytest.raises(UserError) as e:
+        ckpt.load_model(bad)
+    assert str(e.value) == f"{bad}: incomplete checkpoint ({rel} missing, {ckpt.MANIFEST} lists it)"
+    big.write_bytes(good)
+    extra = bad / "model" / "ocdbt.process_0" / "d" / "0123abcd"
+    extra.write_bytes(b"x" * 64)
+    with pytest.raises(UserError) as e:
+        ckpt.load_model(bad)
+    rel = extra.relative_to(bad)
+    want = f"{bad}: damaged checkpoint ({rel}: a file {ckpt.MANIFEST} does not list)"
+    assert str(e.value) == want
+    extra.unlink()
+    manifest = (bad / ckpt.MANIFEST).read_bytes()
+    (bad / ckpt.MANIFEST).write_bytes(manifest[: len(manifest) // 2])
+    with pytest.raises(UserError) as e:
+        ckpt.load_model(bad)
+    assert str(e.value).startswith(f"{bad}: damaged checkpoint ({ckpt.MANIFEST}: unreadable ("), (
+        e.value
+    )
+    _assert_clean_one_line(str(e.value))
+    # deleted, the manifest does not turn the checkpoint into an unverified legacy one: its
+    # orbax metadata says it was saved with one
+    (bad / ckpt.MANIFEST).unlink()
+    with pytest.raises(UserError) as e:
+        ckpt.load_model(bad)
+    assert str(e.value) == f"{bad}: incomplete checkpoint ({ckpt.MANIFEST} missing)"
+    (bad / ckpt.MANIFEST).write_bytes(manifest)
+    assert ckpt.check_checksums(bad) is True
+    ckpt.load_model(bad)
+
+
+def test_legacy_checkpoints_without_manifest_still_load(model_dir, tmp_path):
+    # What save_model_only wrote before checksums: plain orbax, no manifest, nothing promised.
+    _, model = model_dir
+    _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    legacy = tmp_path / "legacy"
+    ocp.Checkpointer(ocp.CompositeCheckpointHandler()).save(
+        legacy,
+        args=ocp.args.Composite(
+            model=ocp.args.StandardSave({"params": params, "batch_stats": batch_stats}),
+            config=ocp.args.JsonSave(ckpt.configs_dict(MODEL)),
+        ),
+    )
+    assert not (legacy / ckpt.MANIFEST).exists()
+    assert ckpt.check_checksums(legacy) is False  # unverified, no error
+    loaded, cfg = ckpt.load_model(legacy)
+    assert cfg == MODEL
+    for a, b in zip(leaves(nnx.state(model)), leaves(nnx.state(loaded)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # a legacy training step restores too, data iterator included
+    tcfg = TrainConfig(batch_size=2)
+    state = ts.init_train_state(MODEL, tcfg)
+    data = grain.MapDataset.range(100).batch(2).repeat()
+    it = iter(data.to_iter_dataset())
+    next(it)
+    mngr = ckpt.manager(tmp_path / "wd")
+    ckpt.save(mngr, 1, state, MODEL, tcfg, it)
+    mngr.wait_until_finished()
+    _as_legacy(ckpt.checkpoints_dir(tmp_path / "wd") / "1")
+    fresh = iter(data.to_iter_dataset())
+    abstract = ts.abstract_train_state(MODEL, tcfg)
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    restored = ckpt.restore_train_state(mngr, 1, abstract, device, fresh)
+    mngr.close()
+    assert int(restored.step) == int(state.step)
+    np.testing.assert_array_equal(next(fresh), next(it))
+
+
+def test_a_save_cut_before_its_manifest_leaves_no_step(tmp_path, monkeypatch):
+    # The manifest is written before orbax's rename publishes the step: a save that dies
+    # before or while writing it leaves orbax's temporary directory, which is no step, so a
+    # rerun resumes from the step before (and saves this step again over the leftover).
+    tcfg = TrainConfig(batch_size=2)
+    state = ts.init_train_state(MODEL, tcfg)
+    it = iter(grain.MapDataset.range(100).batch(2).repeat().to_iter_dataset())
+    mngr = ckpt.manager(tmp_path)
+    ckpt.save(mngr, 1, state, MODEL, tcfg, it)
+    mngr.wait_until_finished()
+
+    def dies(step_dir):
+        (step_dir / ckpt.MANIFEST).write_text('{"format": "recon_j')  # killed while writing
+        raise OSError("killed")
+
+    monkeypatch.setattr(ckpt, "write_manifest", dies)
+    logging.getLogger("absl").disabled = True  # orbax logs the background thread's traceback
+    try:
+        ckpt.save(mngr, 2, state, MODEL, tcfg, it, force=True)
+        with pytest.raises(OSError, match="killed"):
+            mngr.wait_until_finished()
+    finally:
+        logging.getLogger("absl").disabled = False
+    monkeypatch.undo()
+    ckdir = ckpt.checkpoints_dir(tmp_path)
+    assert sorted(p.name for p in ckdir.iterdir()) == ["1", "2.orbax-checkpoint-tmp"]
+    assert ckpt.latest_step(tmp_path) == 1
+    ckpt.save(mngr, 2, state, MODEL, tcfg, it, force=True)
+    mngr.close()
+    assert sorted(p.name for p in ckdir.iterdir()) == ["1", "2"]
+    _assert_manifest_of_final_bytes(ckdir / "2")
+
+
+def test_shipped_checkpoints_carry_manifests_that_hold():
+    # Stamped with write_manifest from the bytes git holds (no retraining); 15 MB to hash.
+    data = Path(__file__).resolve().parents[1] / "data"
+    steps = sorted(p.parent for p in data.glob("*/_CHECKPOINT_METADATA"))
+    assert len(steps) >= 7
+    for step_dir in steps:
+        assert ckpt.check_checksums(step_dir) is True, step_dir

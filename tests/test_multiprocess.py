@@ -3,6 +3,7 @@ their halves of each global batch: the 2-device sharded program of one process (
 where both compile the same kernels; see the test), and
 within float32 rounding of one device on the global batch (see the test for the numbers)."""
 
+import json
 import os
 import signal
 import subprocess
@@ -246,6 +247,12 @@ def test_ctrl_c_on_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path
     assert pre0 == pre1 == "True"
     assert int(sig0) == signal.SIGINT and int(sig1) == signal.SIGTERM  # where Ctrl-C came
     assert ckpt.latest_step(tmp_path / "work") == int(step0)
+    # One checksum manifest, written by process 0 once both had written their files: the
+    # data position of each process is in it, and every file checks out.
+    step_dir = ckpt.checkpoints_dir(tmp_path / "work") / step0
+    listed = json.loads((step_dir / ckpt.MANIFEST).read_text())["files"]
+    assert {"data/process_0-of-2.json", "data/process_1-of-2.json"} <= set(listed), sorted(listed)
+    assert ckpt.check_checksums(step_dir) is True
 
 
 @pytest.mark.slow  # 2 fresh interpreters: ~15 s on 2 cores

@@ -307,6 +307,10 @@ def test_resume_after_sigterm_matches_uninterrupted(data_dir, tmp_path):
     )
     assert resumed.step == 6 and not resumed.preempted
     assert any("resumed from" in m for m in said) and not any("changed" in m for m in said)
+    assert not any("checksum" in m for m in said)  # step 3 has its manifest, checked
+    steps = sorted(ckpt.checkpoints_dir(tmp_path / "b").iterdir())
+    assert [p.name for p in steps] == ["3", "4", "6"]
+    assert all(ckpt.check_checksums(p) for p in steps)  # each with a manifest that holds
     for a, b in zip(params_of(straight.state), params_of(resumed.state), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
 
