@@ -25,8 +25,20 @@ also keeps one activation-sized tensor a layer fewer alive for the backward pass
 
 RECON_BN_FOLD=1 turns it on where it applies (MobileNetV1: a conv whose training-mode
 BatchNorm runs fused or pallas, followed by a depthwise layer in "pallas" mode whose tiles fit);
-0 (the default until measured on the GPU) keeps the unfolded layers. Same values either way to
-float rounding (tests/test_models.py): parameters, checkpoints and the export do not change.
+0, the default, keeps the unfolded layers. Same values either way to float rounding
+(tests/test_models.py): parameters, checkpoints and the export do not change.
+
+Measured (docs/BENCHMARKS.md run 24, one H100, bf16 step, paper config): the fold is SLOWER,
+0.67x at batch 512, 1,024 and 2,048 (13,374 against 20,045 samples/s at 1,024). XLA's
+elementwise fusions fell by the 3.3 ms a step estimated above (15.22 -> 11.92 ms), but the
+Pallas kernels rose from 21.5 to 50.4 ms: each input element is read by 9 taps, so the fold's
+arithmetic (and above all the round trip through bfloat16 that keeps the unfolded values) runs
+9 times per element in kernels that were bound by their loads. Without the rounding (one FMA
+and the clip per tap, an experiment not kept) the kernels took 30.8 ms and the step 0.85x.
+Where the fold pays is memory: the step's temporaries fall by 29% (15.6 -> 11.0 GiB at batch
+1,024, 31.1 -> 22.1 GiB at 2,048), since z is no longer kept for the backward pass. A fold
+that normalises each input element once (a staged row in shared memory, which Pallas's Triton
+backend does not give) is what would make it faster; not written.
 """
 
 from __future__ import annotations
