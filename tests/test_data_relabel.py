@@ -200,6 +200,16 @@ def test_same_file_negatives_are_far_in_time_and_space():
     assert len(set(got)) > 20  # spread over the file, not one frame
     # No frame far enough: None (the caller keeps the other-file negative).
     assert relabel.same_file_negative(0, 3, 15, np.arange(30), None, 40, 0.0) is None
+    # Frames without odometry (NaN, rosbag.py) are never taken: their distance is unknown.
+    # Odd frames NaN: every pick is an even frame; with t's own position NaN, no pick at all.
+    holes = positions.copy()
+    holes[1::2] = np.nan
+    picks = [relabel.same_file_negative(5, d, 0, frames, holes, 10, 4.0) for d in range(200)]
+    assert {g % 2 for g in picks if g is not None} == {0}
+    assert sum(g is not None for g in picks) > 100  # half the far frames remain
+    assert all(
+        relabel.same_file_negative(5, d, 1, frames, holes, 10, 4.0) is None for d in range(50)
+    )
     share = np.mean([relabel.is_same_file_negative(2, d, 0.25) for d in range(20_000)])
     assert abs(share - 0.25) < 0.013  # Binomial sd 0.003
     assert not any(relabel.is_same_file_negative(2, d, 0.0) for d in range(100))

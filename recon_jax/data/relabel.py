@@ -221,7 +221,8 @@ def same_file_negative(seed: int, draw: int, t: int, frames, positions, min_gap:
     frames: int64 [F] the file's usable steps (those inside its segments); positions: float
     [T, 2] or None. A candidate is drawn by hash up to SAME_FILE_TRIES times and kept when
     |step - t| >= min_gap and (with positions) its distance to step t is >= min_m: the same
-    world seen from somewhere else, the pair that graph edges between nodes are made of.
+    world seen from somewhere else, the pair that graph edges between nodes are made of. A
+    NaN position at either step refuses the candidate (the distance is unknown).
     """
     frames = np.asarray(frames, np.int64)
     h = splitmix64(np.uint64((seed ^ _SAME_FILE_SALT ^ 0xF00D) & 0xFFFFFFFFFFFFFFFF))
@@ -231,7 +232,9 @@ def same_file_negative(seed: int, draw: int, t: int, frames, positions, min_gap:
         g = int(frames[int(h % np.uint64(len(frames)))])
         if abs(g - t) < min_gap:
             continue
-        if positions is not None and float(np.hypot(*(positions[g] - positions[t]))) < min_m:
+        # `not >=`: a NaN position (no odometry at that frame, rosbag.py) proves nothing about
+        # the distance, so the pair is refused like a near one (with `<` NaN passed the test).
+        if positions is not None and not float(np.hypot(*(positions[g] - positions[t]))) >= min_m:
             continue
         return g
     return None
