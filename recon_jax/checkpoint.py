@@ -56,6 +56,7 @@ def checkpoints_dir(workdir: str | Path) -> Path:
 
 MANIFEST = "recon_checksums.json"
 _MANIFEST_FORMAT = "recon_jax checksums 1"
+_MANIFEST_TMP = f".{MANIFEST}.tmp"
 # Recorded in the step's _CHECKPOINT_METADATA (custom_metadata) by every save here, so that a
 # step whose manifest was deleted is not taken for one written before checksums existed.
 _PROMISE = {"recon_checksums": MANIFEST}
@@ -78,7 +79,8 @@ def _step_files(step_dir: Path) -> dict[str, Path]:
         for name in sorted(names):
             path = Path(root) / name
             rel = path.relative_to(step_dir).as_posix()
-            if rel != MANIFEST:
+            # the manifest, and the temporary one a killed write_manifest can leave behind
+            if rel not in (MANIFEST, _MANIFEST_TMP):
                 out[rel] = path
     return out
 
@@ -98,7 +100,7 @@ def write_manifest(step_dir: str | Path) -> Path:
         for rel, path in _step_files(step_dir).items()
     }
     text = json.dumps({"format": _MANIFEST_FORMAT, "files": files}, indent=1, sort_keys=True)
-    tmp = step_dir / f".{MANIFEST}.tmp"
+    tmp = step_dir / _MANIFEST_TMP
     with tmp.open("w") as f:
         f.write(text + "\n")
         f.flush()
@@ -350,7 +352,21 @@ def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=Non
 def _fallback(mngr, step: int) -> str:
     """What to do about an unusable step: the step before it, if any, resumes once this one is
     out of the way (the user moves it: nothing is deleted here)."""
-    earlier = [s for s in mngr.all_steps() if s < step]
+    return _fallback_among(mngr.all_steps(), step)
+
+
+def read_resume_configs(workdir: str | Path, step: int) -> tuple[ModelConfig, TrainConfig | None]:
+    """read_configs of the step a run resumes from; where that step is unusable (its configs or
+    manifest damaged or missing), the one-line error also says which step to fall back to."""
+    try:
+        return read_configs(checkpoints_dir(workdir) / str(step))
+    except UserError as e:
+        steps = [int(p.name) for p in checkpoints_dir(workdir).iterdir() if p.name.isdigit()]
+        raise UserError(f"{e}; {_fallback_among(steps, step)}") from None
+
+
+def _fallback_among(steps, step: int) -> str:
+    earlier = [s for s in steps if s < step]
     if earlier:
         return (
             f"the previous checkpoint is step {max(earlier)}: delete or move away this step "

@@ -38,6 +38,7 @@ import numpy as np
 
 from recon_jax.config import ModelConfig
 from recon_jax.errors import UserError
+from recon_jax.robot.runtime import OPTIONAL_EXPLORATION_RANGES
 
 PARITY_ATOL = 1e-4
 PARITY_RTOL = 2e-4
@@ -89,12 +90,8 @@ DEFAULT_EXPLORATION = {
 }
 
 # Ranges of the hyperparameters not "a finite number > 0" (check_exploration): (test, rule).
-_RANGES = {
-    "stop_confirm_steps": (lambda v: math.isfinite(v) and v >= 1, "a finite number >= 1"),
-    "look_trigger_steps": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0 (0: off)"),
-    "look_cooldown_s": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
-    "feasible_max_steps": (lambda v: v > 0, "a number > 0, or null or inf (off)"),
-}
+# One rule for export and robot (robot/runtime.py checks them again when it reads an export).
+_RANGES = OPTIONAL_EXPLORATION_RANGES
 
 VERSION_PACKAGES = ("recon_jax", "jax", "jaxlib", "flax", "numpy", "onnx", "onnxruntime")
 

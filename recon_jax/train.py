@@ -175,7 +175,7 @@ def _check_resume_config(
 ) -> list[str]:
     """UserError if the checkpoint holds another model; else the training settings that differ
     from the checkpoint's (a resumed run may change them, e.g. more steps, but is told so)."""
-    saved, saved_train = ckpt.read_configs(ckpt.checkpoints_dir(workdir) / str(step))
+    saved, saved_train = ckpt.read_resume_configs(workdir, step)
     if saved != model_cfg:
         diff = [
             f"{f.name}={getattr(model_cfg, f.name)!r} (checkpoint: {getattr(saved, f.name)!r})"

@@ -475,6 +475,43 @@ def test_a_file_deleted_or_added_or_the_manifest_lost_is_reported(model_dir, tmp
     ckpt.load_model(bad)
 
 
+def test_a_killed_manifest_writes_leftover_is_neither_listed_nor_flagged(model_dir, tmp_path):
+    # write_manifest writes .recon_checksums.json.tmp, then renames it: killed in between, the
+    # leftover must not enter the next manifest (listed, then renamed away: "missing" forever)
+    # nor make a step whose manifest holds look damaged.
+    path, _ = model_dir
+    step = tmp_path / "step"
+    shutil.copytree(path, step)
+    leftover = step / f".{ckpt.MANIFEST}.tmp"
+    leftover.write_text("{half a manifest")
+    assert ckpt.check_checksums(step) is True
+    ckpt.write_manifest(step)
+    assert f".{ckpt.MANIFEST}.tmp" not in json.loads((step / ckpt.MANIFEST).read_text())["files"]
+    assert ckpt.check_checksums(step) is True
+    ckpt.load_model(step)
+
+
+def test_resuming_from_an_unusable_step_names_the_step_before(tmp_path):
+    # The resume path reads the configs first: a step whose manifest is gone says which step to
+    # fall back to, as restore_train_state does.
+    tcfg = TrainConfig(batch_size=2)
+    state = ts.init_train_state(MODEL, tcfg)
+    mngr = ckpt.manager(tmp_path)
+    for step in (1, 2):
+        ckpt.save(mngr, step, state, MODEL, tcfg)
+    mngr.wait_until_finished()
+    mngr.close()
+    ckdir = ckpt.checkpoints_dir(tmp_path)
+    assert ckpt.read_resume_configs(tmp_path, 2)[0] == MODEL
+    (ckdir / "2" / ckpt.MANIFEST).unlink()
+    with pytest.raises(UserError) as e:
+        ckpt.read_resume_configs(tmp_path, 2)
+    assert str(e.value) == (
+        f"{ckdir / '2'}: incomplete checkpoint ({ckpt.MANIFEST} missing); the previous checkpoint"
+        " is step 1: delete or move away this step directory to resume from it"
+    )
+
+
 def test_legacy_checkpoints_without_manifest_still_load(model_dir, tmp_path):
     # What save_model_only wrote before checksums: plain orbax, no manifest, nothing promised.
     _, model = model_dir

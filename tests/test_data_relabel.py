@@ -210,6 +210,9 @@ def test_same_file_negatives_are_far_in_time_and_space():
     assert all(
         relabel.same_file_negative(5, d, 1, frames, holes, 10, 4.0) is None for d in range(50)
     )
+    # With the distance test off (min_m 0) unknown positions do not matter: odd frames return.
+    picks = [relabel.same_file_negative(5, d, 0, frames, holes, 10, 0.0) for d in range(200)]
+    assert {g % 2 for g in picks if g is not None} == {0, 1}
     share = np.mean([relabel.is_same_file_negative(2, d, 0.25) for d in range(20_000)])
     assert abs(share - 0.25) < 0.013  # Binomial sd 0.003
     assert not any(relabel.is_same_file_negative(2, d, 0.0) for d in range(100))

@@ -244,7 +244,7 @@ def test_bad_inputs(model, tmp_path, capsys):
            ("map_capacity", 2.5), ("final_spin", 1), ("max_linear", True),
            ("stop_confirm_steps", 0.5), ("stop_confirm_steps", math.inf),
            ("feasible_max_steps", 0.0), ("feasible_max_steps", "far"),
-           ("feasible_max_steps", math.nan), ("look_trigger_steps", -1.0),
+           ("feasible_max_steps", math.nan), ("look_trigger_steps", math.inf),
            ("look_trigger_steps", None), ("look_cooldown_s", math.inf)]  # fmt: skip
     for key, value in bad:
         with pytest.raises(UserError, match=f"hyperparameter {key} must be"):

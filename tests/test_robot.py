@@ -480,6 +480,17 @@ def with_hparams(**changes):
     return m
 
 
+def test_navigator_keywords_out_of_range_are_refused():
+    # The keywords meet the export's rules too (a NaN or 0 confirmation count would stop the
+    # robot never or at once; an infinite cool-down has no frame count).
+    for key, value in (("stop_confirm_steps", 0), ("stop_confirm_steps", math.nan),
+                       ("feasible_max_steps", -1.0), ("look_cooldown_s", math.inf),
+                       ("look_trigger_steps", math.nan)):  # fmt: skip
+        with pytest.raises(ValueError, match=f"Navigator: {key} must be"):
+            Navigator(FakeModel(), **{key: value})
+    assert Navigator(FakeModel(), feasible_max_steps=math.inf).feasible_max_steps == math.inf
+
+
 def test_stop_confirm_steps_arrives_on_the_third_pass_in_a_row():
     # Goal id 100; a frame's distance to it is 100 - id, the stop test passes below delta1 = 4
     # (z_g = 0.3 or less: feasible). 97, 98 pass, 90 fails (the run starts over), then 98, 97,
@@ -830,9 +841,16 @@ def _drop(key):
         (_edit_metadata(lambda m: {**m, "exploration": {**m["exploration"],
                                                         "look_trigger_steps": None}}),
          "metadata.json: exploration.look_trigger_steps is not a number"),
+        # numbers out of range: 0 confirmations would stop the robot on the first frame
+        (_edit_metadata(lambda m: {**m, "exploration": {**m["exploration"],
+                                                        "stop_confirm_steps": 0}}),
+         "metadata.json: exploration.stop_confirm_steps must be a finite number >= 1, got 0"),
+        (_edit_metadata(lambda m: {**m, "exploration": {**m["exploration"],
+                                                        "look_cooldown_s": -1}}),
+         "metadata.json: exploration.look_cooldown_s must be a finite number >= 0, got -1"),
     ],
     ids=["changed_graph", "garbage_graph", "list", "no_latent_dim", "no_exploration", "no_delta1",
-         "confirm_str", "fmax_str", "look_null"],
+         "confirm_str", "fmax_str", "look_null", "confirm_0", "cooldown_neg"],
 )  # fmt: skip
 def test_a_damaged_export_is_one_line_in_predict(export_dir, tmp_path, capsys, change, message):
     bad = _damaged_copy(export_dir, tmp_path, "bad", change)

@@ -211,7 +211,7 @@ def resolve_configs(args):
 
     step = ckpt.latest_step(args.workdir)
     if step is not None:
-        saved_model, saved_train = ckpt.read_configs(ckpt.checkpoints_dir(args.workdir) / str(step))
+        saved_model, saved_train = ckpt.read_resume_configs(args.workdir, step)
         sources = [(str(args.config), file_model)] + list(flag_model.items())
         for source, updates in sources:
             _build(ModelConfig, saved_model, updates, source)  # unknown keys are an error

@@ -215,6 +215,14 @@ def is_same_file_negative(seed: int, draw: int, share: float) -> bool:
     return float(h >> np.uint64(11)) / float(1 << 53) < share
 
 
+def _far_apart(positions, g: int, t: int, min_m: float) -> bool:
+    """Whether steps g and t are known to lie >= min_m apart. A non-finite position (no
+    odometry at that frame, rosbag.py stores NaN) proves nothing about the distance, so the
+    pair counts as near (with `< min_m` as the test a NaN distance passed as far)."""
+    pair = positions[[g, t]]
+    return bool(np.all(np.isfinite(pair))) and float(np.hypot(*(pair[0] - pair[1]))) >= min_m
+
+
 def same_file_negative(seed: int, draw: int, t: int, frames, positions, min_gap: int, min_m: float):
     """A goal step of the example's own file far from step t, or None when none is found.
 
@@ -222,7 +230,8 @@ def same_file_negative(seed: int, draw: int, t: int, frames, positions, min_gap:
     [T, 2] or None. A candidate is drawn by hash up to SAME_FILE_TRIES times and kept when
     |step - t| >= min_gap and (with positions) its distance to step t is >= min_m: the same
     world seen from somewhere else, the pair that graph edges between nodes are made of. A
-    NaN position at either step refuses the candidate (the distance is unknown).
+    NaN position at either step refuses the candidate (the distance is unknown) unless
+    min_m <= 0 turns the distance test off.
     """
     frames = np.asarray(frames, np.int64)
     h = splitmix64(np.uint64((seed ^ _SAME_FILE_SALT ^ 0xF00D) & 0xFFFFFFFFFFFFFFFF))
@@ -232,9 +241,7 @@ def same_file_negative(seed: int, draw: int, t: int, frames, positions, min_gap:
         g = int(frames[int(h % np.uint64(len(frames)))])
         if abs(g - t) < min_gap:
             continue
-        # `not >=`: a NaN position (no odometry at that frame, rosbag.py) proves nothing about
-        # the distance, so the pair is refused like a near one (with `<` NaN passed the test).
-        if positions is not None and not float(np.hypot(*(positions[g] - positions[t]))) >= min_m:
+        if positions is not None and min_m > 0 and not _far_apart(positions, g, t, min_m):
             continue
         return g
     return None

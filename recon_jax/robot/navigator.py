@@ -44,7 +44,11 @@ import time
 import numpy as np
 
 from recon_jax.robot import prior
-from recon_jax.robot.runtime import OPTIONAL_EXPLORATION_FIELDS, ExportedModel
+from recon_jax.robot.runtime import (
+    OPTIONAL_EXPLORATION_FIELDS,
+    ExportedModel,
+    exploration_option_problem,
+)
 from recon_jax.robot.topomap import TopoMap
 
 MODES = ("explore", "navigate")
@@ -109,6 +113,10 @@ class Navigator:
             k: hp.get(k, OPTIONAL_EXPLORATION_FIELDS[k][0]) if v is None else v
             for k, v in given.items()
         }
+        for key, value in opt.items():  # the keywords too: 0 confirmations would stop at once
+            problem = exploration_option_problem(key, value)
+            if problem is not None:
+                raise ValueError(f"Navigator: {key} {problem}")
         self.stop_confirm_steps = float(opt["stop_confirm_steps"])
         fmax = opt["feasible_max_steps"]
         self.feasible_max_steps = math.inf if fmax is None else float(fmax)  # null: off

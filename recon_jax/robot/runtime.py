@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -94,11 +95,10 @@ def read_metadata(export_dir: str | Path) -> dict:
         value = meta["exploration"].get(key)
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             raise ValueError(f"{path}: exploration.{key} missing or not a number")
-    for key, (default, what) in OPTIONAL_EXPLORATION_FIELDS.items():
-        value = meta["exploration"].get(key, default)
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if not (number or (value is None and default is None)):
-            raise ValueError(f"{path}: exploration.{key} is not {what}")
+    for key, (default, _) in OPTIONAL_EXPLORATION_FIELDS.items():
+        problem = exploration_option_problem(key, meta["exploration"].get(key, default))
+        if problem is not None:
+            raise ValueError(f"{path}: exploration.{key} {problem}")
     files = meta["files"]
     for name in GRAPHS:
         if not isinstance(files.get(name), dict) or not isinstance(files[name].get("sha256"), str):
@@ -137,6 +137,31 @@ OPTIONAL_EXPLORATION_FIELDS = {
     "look_trigger_steps": (0.0, "a number"),
     "look_cooldown_s": (10.0, "a number"),
 }
+
+# Their ranges (export.check_exploration refuses others at export time; read_metadata and the
+# Navigator's keywords here): stop_confirm_steps 0 or NaN would stop the robot at once or never.
+OPTIONAL_EXPLORATION_RANGES = {
+    "stop_confirm_steps": (lambda v: math.isfinite(v) and v >= 1, "a finite number >= 1"),
+    # <= 0 is off, as in explore.subgoal_navigate (a distance can be predicted below 0)
+    "look_trigger_steps": (math.isfinite, "a finite number (<= 0: off)"),
+    "look_cooldown_s": (lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0"),
+    "feasible_max_steps": (lambda v: v > 0, "a number > 0, or null or inf (off)"),
+}
+
+
+def exploration_option_problem(key: str, value) -> str | None:
+    """What is wrong with value as optional exploration field key (a phrase), or None."""
+    default, what = OPTIONAL_EXPLORATION_FIELDS[key]
+    if value is None and default is None:
+        return None
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return f"is not {what}"
+    test, rule = OPTIONAL_EXPLORATION_RANGES[key]
+    try:
+        ok = bool(test(float(value)))
+    except OverflowError:  # a JSON integer too large for a float
+        ok = False
+    return None if ok else f"must be {rule}, got {value!r}"
 
 
 def _sha256(path: Path) -> str:
