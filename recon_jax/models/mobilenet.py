@@ -163,13 +163,13 @@ class ConvBN(nnx.Module):
         the read of `after`, the next layer (bn_fold.py): RECON_BN_FOLD=1, both in training,
         this a non-depthwise conv whose BatchNorm runs fused or pallas, `after` a Pallas
         depthwise layer (square stride, tiles that fit) of the same compute dtype."""
-        if after is None or not bn_fold.fold_enabled():
+        if after is None or self.bn.use_running_average or after.bn.use_running_average:
+            return False  # evaluation never folds (nor reads RECON_BN_FOLD)
+        if not bn_fold.fold_enabled():
             return False
         mine, theirs = self.conv, after.conv
         dtype = mine.dtype or jnp.float32
         if mine.feature_group_count > 1 or theirs.feature_group_count == 1:
-            return False
-        if self.bn.use_running_average or after.bn.use_running_average:
             return False
         if (theirs.dtype or jnp.float32) != dtype or batchnorm_mode(dtype) == "flax":
             return False
