@@ -77,29 +77,30 @@ def _free_port():
 
 
 @pytest.mark.slow  # 2 fresh interpreters + 2 references compile the step: ~2 min on busy cores
-def test_two_processes_match_single_process(tmp_path):
+def _start_two(tmp_path, source, args_of, stdout_of):
+    """Starts `source` (a worker script) as processes 0 and 1 of a local jax.distributed run:
+    argv [i, coordinator port, *args_of(i)], output to stdout_of(i), stderr with it."""
     script = tmp_path / "worker.py"
-    script.write_text(WORKER)
+    script.write_text(source)
     port = _free_port()
     env = dict(os.environ, PYTHONPATH=str(REPO))
     env.pop("XLA_FLAGS", None)
-    logs = [open(tmp_path / f"p{i}.log", "w") for i in range(2)]  # noqa: SIM115 (closed below)
-    procs = [
+    return [
         subprocess.Popen(
-            [
-                sys.executable,
-                str(script),
-                str(i),
-                str(port),
-                str(tmp_path / f"p{i}.npz"),
-                str(REPO / "tests"),
-            ],
+            [sys.executable, str(script), str(i), str(port), *map(str, args_of(i))],
             env=env,
-            stdout=logs[i],
+            stdout=stdout_of(i),
             stderr=subprocess.STDOUT,
         )
         for i in range(2)
     ]
+
+
+def test_two_processes_match_single_process(tmp_path):
+    logs = [open(tmp_path / f"p{i}.log", "w") for i in range(2)]  # noqa: SIM115 (closed below)
+    procs = _start_two(
+        tmp_path, WORKER, lambda i: (tmp_path / f"p{i}.npz", REPO / "tests"), lambda i: logs[i]
+    )
     try:
         # While the workers compile: two references in this process, the same 2-way sharded
         # program on 2 of the 4 virtual devices, and one device on the global batch.
@@ -195,27 +196,12 @@ CTRL_C_WORKER = textwrap.dedent(
 
 def _run_two(tmp_path, data_of):
     """Runs CTRL_C_WORKER in two local processes, process i on data_of[i]; [(rc, output)]."""
-    script = tmp_path / "worker.py"
-    script.write_text(CTRL_C_WORKER)
-    port = _free_port()
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    env.pop("XLA_FLAGS", None)
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                str(script),
-                str(i),
-                str(port),
-                str(data_of[i]),
-                str(tmp_path / "work"),
-            ],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-        )  # fmt: skip
-        for i in range(2)
-    ]
+    procs = _start_two(
+        tmp_path,
+        CTRL_C_WORKER,
+        lambda i: (data_of[i], tmp_path / "work"),
+        lambda i: subprocess.PIPE,
+    )
     try:
         outs = [p.communicate(timeout=150)[0].decode() for p in procs]
     finally:

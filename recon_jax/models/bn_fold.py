@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 
 from recon_jax.models import fused_bn, pallas_depthwise
-from recon_jax.models.depthwise import _strided_input_grad
+from recon_jax.models.depthwise import pallas_input_grad
 
 
 def fold_enabled() -> bool:
@@ -92,17 +92,9 @@ def _fold_fwd(x, mean, var, scale, bias, epsilon, kernel, stride, sums):
 def _fold_bwd(stride, sums, residuals, cotangents):
     x, mean, rstd, scale, bias, epsilon, kernel = residuals
     dy = cotangents[0].astype(x.dtype)
-    kh, kw = kernel.shape[:2]
-    if stride == 1 and kh % 2 and kw % 2:
-        # As depthwise._pallas_with_sums_bwd: the conv of dy by the kernel turned 180 degrees.
-        dz, _, _ = pallas_depthwise.pallas_depthwise_forward(
-            dy, kernel[::-1, ::-1].astype(x.dtype), 1
-        )
-    else:
-        # cuDNN's transposed grouped conv; a linear map of dy: x gives its shape only.
-        dz = _strided_input_grad(x, kernel, dy, (stride, stride))
+    dz = pallas_input_grad(x, kernel, dy, stride)  # x (not z) gives its shape and dtype only
     affine = _affine(mean, rstd, scale, bias)
-    dk = pallas_depthwise.pallas_weight_grad(x, dy, (kh, kw), stride, affine=affine)
+    dk = pallas_depthwise.pallas_weight_grad(x, dy, kernel.shape[:2], stride, affine=affine)
     dx, dscale, dbias, depsilon = fused_bn.bn_relu6_grad(
         sums, (x, mean, rstd, scale, bias, epsilon), dz
     )

@@ -216,9 +216,9 @@ def _pallas_with_sums_fwd(x, kernel, stride):
     return pallas_depthwise_with_sums(x, kernel, stride), (x, kernel)
 
 
-def _pallas_with_sums_bwd(stride, residuals, cotangents):
-    x, kernel = residuals
-    dy = cotangents[0].astype(x.dtype)
+def pallas_input_grad(x, kernel, dy, stride: int):
+    """dx (x's dtype) of the SAME depthwise conv of x by kernel for the cotangent dy (in x's
+    dtype), as the "pallas" forms take it. The map is linear in dy: x gives shape and dtype."""
     kh, kw = kernel.shape[:2]
     if stride == 1 and kh % 2 and kw % 2:
         # Stride 1, odd taps: SAME pads both sides alike, so the input gradient is the same
@@ -226,9 +226,15 @@ def _pallas_with_sums_bwd(stride, residuals, cotangents):
         dx, _, _ = pallas_depthwise.pallas_depthwise_forward(
             dy, kernel[::-1, ::-1].astype(x.dtype), 1
         )
-    else:
-        dx = _strided_input_grad(x, kernel, dy, (stride, stride))
-    dk = pallas_depthwise.pallas_weight_grad(x, dy, (kh, kw), stride)
+        return dx
+    return _strided_input_grad(x, kernel, dy, (stride, stride))  # cuDNN's transposed conv
+
+
+def _pallas_with_sums_bwd(stride, residuals, cotangents):
+    x, kernel = residuals
+    dy = cotangents[0].astype(x.dtype)
+    dx = pallas_input_grad(x, kernel, dy, stride)
+    dk = pallas_depthwise.pallas_weight_grad(x, dy, kernel.shape[:2], stride)
     return dx, dk.astype(kernel.dtype)
 
 
