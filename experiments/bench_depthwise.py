@@ -159,8 +159,9 @@ def main(argv=None):
     ap.add_argument("--forwards", default=",".join(FORWARDS))
     ap.add_argument(
         "--tiles", default="",
-        help="semicolon-separated RECON_PALLAS_DW_TILES values (C,R,W: channels a tile, output "
-        "rows a program, warps) to time each Pallas form with; empty: the defaults",
+        help="semicolon-separated RECON_PALLAS_DW_TILES values (C,R,W[,K]: channels a tile, output "
+        "rows a program, warps, columns a tile or 0 for whole rows) to time each Pallas form "
+        "with; empty: the defaults",
     )  # fmt: skip
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--out", help="write the rows as JSON here")

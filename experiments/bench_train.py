@@ -320,6 +320,9 @@ def main(argv=None):
         # XLA's own options change what the same program compiles to (gpu_benchmarks.sh xlafusion)
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "bn_fold": os.environ.get("RECON_BN_FOLD", "0"),  # models/bn_fold.py
+        # the Pallas depthwise kernels' tiles (models/pallas_depthwise.py tiling)
+        "pallas_dw_tiles": os.environ.get("RECON_PALLAS_DW_TILES", ""),
+        "pallas_dw_cols": os.environ.get("RECON_PALLAS_DW_COLS", ""),
         "image_size": args.image_size,
         "width": args.width,
         "blocks": args.blocks,

@@ -40,6 +40,17 @@ def test_blocks_cover_channels_by_powers_of_two():
     assert pallas_depthwise.blocks(10, 6) is None  # 2 channels a tile: no
 
 
+def test_column_blocks_by_hand():
+    # Whole rows (K = 0): the power of two at least Wo wide, 37.5% masked at 80, 10 and 5.
+    assert [pallas_depthwise.column_block(w, 0) for w in (80, 10, 5, 64)] == [128, 16, 8, 64]
+    # K = 16: of 16, 8, 4 (none wider than the row needs) the fewest columns, widest on a tie.
+    assert [pallas_depthwise.column_block(w, 16) for w in (80, 40, 20, 10, 5)] == [16, 8, 4, 4, 2]
+    assert [pallas_depthwise.column_block(w, 8) for w in (80, 40, 20, 10, 5)] == [8, 8, 4, 2, 2]
+    assert pallas_depthwise.column_block(3, 1) == 1
+    lay = pallas_depthwise.layout((512, 60, 80, 32), (3, 3), 1, tiles=(128, 16, 1, 16))
+    assert (lay.block_w, lay.col_blocks, lay.block_c) == (16, 5, 32)
+
+
 # (B, H, W, C, stride, rows a program): odd widths (padded to whole phase groups), rows not a
 # multiple of the row block, several channel blocks, 96 channels, a wide row.
 SHAPES = [
@@ -68,6 +79,29 @@ def test_weight_grads_match_the_grouped_conv(shape):
         assert got.shape == (3, 3, 1, c) and got.dtype == jnp.float32
         # Same bf16 products summed in float32 in another order.
         assert float(jnp.max(jnp.abs(got - want))) < 1e-5 * scale + 1e-5
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_column_blocks_give_the_same_kernels(shape, monkeypatch):
+    # K = 4: rows cut into blocks of 2 or 4 columns (masked past Wo), walked in the loop.
+    b, h, w, c, stride, rows = shape
+    rng = np.random.default_rng(sum(shape[:5]) + 2)
+    x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.bfloat16)
+    ho, wo = -(-h // stride), -(-w // stride)
+    dy = jnp.asarray(rng.normal(size=(b, ho, wo, c)), jnp.bfloat16)
+    kernel = jnp.asarray(0.3 * rng.normal(size=(3, 3, 1, c)), jnp.float32)
+    want_dk = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, rows_per_program=rows)
+    want = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, rows_per_program=rows)
+    monkeypatch.setenv("RECON_PALLAS_DW_TILES", "128,16,1,4")
+    lay = pallas_depthwise.layout(x.shape, (3, 3), stride, rows)
+    assert lay.col_blocks == -(-wo // lay.block_w) and lay.block_w <= 4
+    got_dk = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, rows_per_program=rows)
+    got = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, rows_per_program=rows)
+    scale = float(jnp.max(jnp.abs(want_dk)))
+    assert float(jnp.max(jnp.abs(got_dk - want_dk))) < 1e-5 * scale + 1e-5
+    np.testing.assert_array_equal(np.asarray(got[0], np.float32), np.asarray(want[0], np.float32))
+    for g, ref in zip(got[1:], want[1:], strict=True):
+        np.testing.assert_allclose(g, ref, rtol=1e-5, atol=1e-3)
 
 
 def test_pallas_weight_grad_rejects_a_wrong_cotangent():
@@ -102,13 +136,17 @@ def test_tiling_from_the_environment_changes_the_cut_not_the_result(monkeypatch)
     dy = jnp.asarray(rng.normal(size=(3, 5, 6, 32)), jnp.bfloat16)
     default = depthwise_grad_and_layout(x, dy)
     monkeypatch.setenv("RECON_PALLAS_DW_TILES", "8,2,2")
-    assert pallas_depthwise.tiling() == (8, 2, 2)
-    assert pallas_depthwise.tiling("forward", 4) == (8, 2, 2)  # the override is for both
+    assert pallas_depthwise.tiling() == (8, 2, 2, 0)  # no K: whole rows
+    assert pallas_depthwise.tiling("forward", 4) == (8, 2, 2, 0)  # the override is for both
     other = depthwise_grad_and_layout(x, dy)
     assert (default[1].block_c, default[1].rows) == (32, 5)
     assert (other[1].block_c, other[1].rows, other[1].num_warps) == (8, 2, 2)
     np.testing.assert_allclose(other[0], default[0], rtol=1e-5, atol=1e-4)
-    for bad in ("8,2", "8,3,2", "a,b,c"):
+    monkeypatch.setenv("RECON_PALLAS_DW_TILES", "8,2,2,2")
+    blocked = depthwise_grad_and_layout(x, dy)
+    assert (blocked[1].block_w, blocked[1].col_blocks) == (2, 3)  # 6 output columns
+    np.testing.assert_allclose(blocked[0], default[0], rtol=1e-5, atol=1e-4)
+    for bad in ("8,2", "8,3,2", "a,b,c", "8,2,2,3", "8,2,2,-1", "8,2,2,0,1"):
         monkeypatch.setenv("RECON_PALLAS_DW_TILES", bad)
         with pytest.raises(ValueError, match="RECON_PALLAS_DW_TILES"):
             pallas_depthwise.tiling()
@@ -118,12 +156,23 @@ def test_default_tilings_by_kernel_and_batch(monkeypatch):
     # The measured defaults (module constants): one warp; from batch 512 16 rows a program,
     # 128 channels a tile for the weight gradient and 64 for the forward; below, 8 rows, 128.
     monkeypatch.delenv("RECON_PALLAS_DW_TILES", raising=False)
-    assert pallas_depthwise.tiling("grad", 512) == (128, 16, 1)
-    assert pallas_depthwise.tiling("forward", 1024) == (64, 16, 1)
-    assert pallas_depthwise.tiling("grad", 128) == (128, 8, 1)
-    assert pallas_depthwise.tiling("forward", 511) == (128, 8, 1)
+    assert pallas_depthwise.tiling("grad", 512) == (128, 16, 1, 0)
+    assert pallas_depthwise.tiling("forward", 1024) == (64, 16, 1, 0)
+    assert pallas_depthwise.tiling("grad", 128) == (128, 8, 1, 0)
+    assert pallas_depthwise.tiling("forward", 511) == (128, 8, 1, 0)
     lay = pallas_depthwise.layout((512, 60, 80, 256), (3, 3), 1)
     assert (lay.block_c, lay.rows, lay.images, lay.num_warps) == (32, 16, 1, 1)  # 128 cols
+    assert (lay.block_w, lay.col_blocks) == (128, 1)
+    # RECON_PALLAS_DW_COLS changes the defaults' column blocks only.
+    monkeypatch.setenv("RECON_PALLAS_DW_COLS", "16")
+    assert pallas_depthwise.tiling("grad", 512) == (128, 16, 1, 16)
+    assert pallas_depthwise.tiling("forward", 128) == (128, 8, 1, 16)
+    lay = pallas_depthwise.layout((512, 60, 80, 256), (3, 3), 1)
+    assert (lay.block_w, lay.col_blocks, lay.block_c) == (16, 5, 128)
+    for bad in ("3", "-2", "x"):
+        monkeypatch.setenv("RECON_PALLAS_DW_COLS", bad)
+        with pytest.raises(ValueError, match="RECON_PALLAS_DW_COLS"):
+            pallas_depthwise.tiling()
     with pytest.raises(ValueError, match="grad or forward"):
         pallas_depthwise.tiling("backward", 8)
 
@@ -133,7 +182,8 @@ def depthwise_grad_and_layout(x, dy):
     return pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), 2), lay
 
 
-def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch):
+@pytest.mark.parametrize("cols", ["0", "8"])
+def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch, cols):
     # The CPU runs the kernels in Pallas's interpreter; this lowers them as the GPU would
     # (Triton), with no GPU: session 35's first GPU call failed there ("_mod: i32 vs i1", jnp's
     # // and % inside the kernel), which the interpreter had not shown.
@@ -144,6 +194,7 @@ def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch):
     import bench_depthwise
 
     monkeypatch.setattr(pallas_depthwise, "_interpret", lambda: False)
+    monkeypatch.setenv("RECON_PALLAS_DW_COLS", cols)  # whole rows, and column blocks
     for h, w, c, stride in bench_depthwise.depthwise_shapes(120, 160):
         x = jax.ShapeDtypeStruct((4, h, w, c), jnp.bfloat16)
         dy = jax.ShapeDtypeStruct((4, -(-h // stride), -(-w // stride), c), jnp.bfloat16)

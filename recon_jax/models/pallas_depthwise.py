@@ -51,31 +51,71 @@ MAX_TILE_ELEMENTS = 4096
 # the loads' latency better than more warps a program); from batch 512, 16 rows a program with
 # 128 channels a tile for the weight gradient and 64 for the forward; below, 8 rows and 128
 # channels for both (fewer rows keep enough programs in flight on a smaller batch).
-GRAD_TILES = (128, 16, 1)
-FORWARD_TILES = (64, 16, 1)
+# The fourth number, K, is the widest column block: 0 = a tile spans the whole output row (a
+# power of two at least Wo wide). The paper's rows are 5 x 2^n wide (80, 40, 20, 10, 5 at
+# 160x120), so whole-row tiles leave 37.5% of their lanes masked in every layer; K > 0 walks
+# the row in blocks of at most K columns that cover it with less waste (column_block).
+GRAD_TILES = (128, 16, 1, 0)
+FORWARD_TILES = (64, 16, 1, 0)
 SMALL_BATCH = 512
-SMALL_BATCH_TILES = (128, 8, 1)
+SMALL_BATCH_TILES = (128, 8, 1, 0)
 ROW_ITERATIONS = GRAD_TILES[1]
 
 
-def tiling(kernel: str = "grad", batch: int | None = None) -> tuple[int, int, int]:
-    """(channels a tile at most, output rows a program, Triton warps) of kernel "grad" or
-    "forward" at this batch: the measured defaults above, or RECON_PALLAS_DW_TILES="C,R,W"
-    (powers of two; both kernels; read when a step is traced) for sweeps."""
+def tiling(kernel: str = "grad", batch: int | None = None) -> tuple[int, int, int, int]:
+    """(channels a tile at most, output rows a program, Triton warps, columns a tile at most or
+    0 for whole rows) of kernel "grad" or "forward" at this batch: the measured defaults above,
+    or RECON_PALLAS_DW_TILES="C,R,W" or "C,R,W,K" (powers of two, K may be 0; both kernels;
+    read when a step is traced) for sweeps."""
     if kernel not in ("grad", "forward"):
         raise ValueError(f"kernel must be grad or forward, not {kernel!r}")
     text = os.environ.get("RECON_PALLAS_DW_TILES", "")
     if not text:
         if batch is not None and batch < SMALL_BATCH:
-            return SMALL_BATCH_TILES
-        return GRAD_TILES if kernel == "grad" else FORWARD_TILES
+            tiles = SMALL_BATCH_TILES
+        else:
+            tiles = GRAD_TILES if kernel == "grad" else FORWARD_TILES
+        return (*tiles[:3], column_cap(tiles[3]))
     try:
         values = tuple(int(v) for v in text.split(","))
     except ValueError:
         values = ()
-    if len(values) != 3 or any(v < 1 or v & (v - 1) for v in values):
-        raise ValueError(f"RECON_PALLAS_DW_TILES={text!r}: expected three powers of two C,R,W")
+    if len(values) == 3:
+        values = (*values, 0)
+    pow2 = [v >= 1 and not v & (v - 1) for v in values]
+    if len(values) != 4 or not all(pow2[:3]) or not (pow2[3] or values[3] == 0):
+        raise ValueError(
+            f"RECON_PALLAS_DW_TILES={text!r}: expected powers of two C,R,W or C,R,W,K (K may be 0)"
+        )
     return values
+
+
+def column_cap(default: int) -> int:
+    """K of the default tilings: RECON_PALLAS_DW_COLS (0 or a power of two) where set, which
+    changes only the column blocks of both kernels' measured defaults, else `default`."""
+    text = os.environ.get("RECON_PALLAS_DW_COLS", "")
+    if not text:
+        return default
+    try:
+        cap = int(text)
+    except ValueError:
+        cap = -1
+    if cap < 0 or cap & (cap - 1):
+        raise ValueError(f"RECON_PALLAS_DW_COLS={text!r}: expected 0 or a power of two")
+    return cap
+
+
+def column_block(out_width: int, max_cols: int) -> int:
+    """Output columns a tile: with max_cols 0 the whole row (the power of two >= out_width);
+    else, of the powers of two from max_cols / 4 to max_cols (none wider than the row needs),
+    the one whose whole blocks cover the row with the fewest columns, the widest on a tie:
+    80 -> 16 and 10 -> 4 (3 blocks, 12 columns) at max_cols 16, 10 -> 2 at 8."""
+    whole = _next_pow2(out_width)
+    if max_cols <= 0:
+        return whole
+    top = min(max_cols, whole)
+    options = [p for p in (top >> k for k in range(3)) if p >= 1]
+    return min(options, key=lambda p: (-(-out_width // p) * p, -p))
 
 
 def same_pads(size: int, kernel: int, stride: int) -> tuple[int, int, int]:
@@ -144,8 +184,9 @@ class Layout(NamedTuple):
     c: int
     ho: int
     wo: int
-    block_w: int  # output columns a tile (a power of two >= wo)
+    block_w: int  # output columns a tile (a power of two: >= wo, or col_blocks of them)
     block_c: int
+    col_blocks: int  # column blocks a row (walked in the program's loop)
     rows: int  # output rows and images one program walks
     images: int
     row_blocks: int
@@ -155,21 +196,24 @@ class Layout(NamedTuple):
 
 
 def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None) -> Layout:
-    """tiles: (channels a tile at most, output rows a program, warps), tiling("grad", B)'s by
-    default."""
+    """tiles: (channels a tile at most, output rows a program, warps, columns a tile at most
+    or 0), tiling("grad", B)'s by default (a 3-tuple: whole rows)."""
     b, h, w, c = x_shape
     kh, kw = kernel_hw
-    max_channels, iterations, num_warps = tiles or tiling("grad", b)
+    max_channels, iterations, num_warps, max_cols = (*(tiles or tiling("grad", b)), 0)[:4]
     pt, _, ho = same_pads(h, kh, stride)
     pleft, _, wo = same_pads(w, kw, stride)
-    fitted = blocks(wo, c, max_channels)
-    if fitted is None:
+    if blocks(wo, c, max_channels) is None:
         raise ValueError(f"{c} channels, {wo} output columns: no tile fits (see blocks)")
+    block_w = column_block(wo, max_cols)
+    largest_pow2_divisor = c & -c
+    block_c = min(largest_pow2_divisor, max_channels, max(MAX_TILE_ELEMENTS // block_w, 1))
     rows, images = work_split(b, ho, rows_per_program, iterations)
     row_blocks, groups = -(-ho // rows), -(-b // images)
     origin = (pt, -((0 - pleft) // stride)) if _interpret() else (0, 0)
-    return Layout(kh, kw, stride, pt, pleft, b, h, w, c, ho, wo, *fitted, rows, images,
-                  row_blocks, groups, origin, num_warps)  # fmt: skip
+    return Layout(kh, kw, stride, pt, pleft, b, h, w, c, ho, wo, block_w, block_c,
+                  -(-wo // block_w), rows, images, row_blocks, groups, origin,
+                  num_warps)  # fmt: skip
 
 
 def _phased_input(x, lay: Layout):
@@ -184,7 +228,7 @@ def _phased_input(x, lay: Layout):
         return phased
     rows_needed = (lay.row_blocks * lay.rows - 1) * s + lay.kh
     low = lay.origin[1]  # phase groups before column 0
-    groups_needed = lay.block_w + (lay.kw - 1 - lay.pleft) // s + low
+    groups_needed = lay.col_blocks * lay.block_w + (lay.kw - 1 - lay.pleft) // s + low
     return jnp.pad(
         phased,
         (
@@ -201,14 +245,15 @@ def _output_padding(lay: Layout):
     return (
         (0, lay.groups * lay.images - lay.b),
         (0, lay.row_blocks * lay.rows - lay.ho),
-        (0, lay.block_w - lay.wo),
+        (0, lay.col_blocks * lay.block_w - lay.wo),
         (0, 0),
     )
 
 
 def _walk(lay: Layout, x_ref, step, carry, affine_refs=None):
-    """Folds step over the program's output rows: step(carry, out_tile, out_mask, load_tap)
-    -> carry, where out_tile indexes the [block_w, block_c] tile of an output-shaped array
+    """Folds step over the program's output rows, each in col_blocks column blocks:
+    step(carry, out_tile, out_mask, load_tap) -> carry, where out_tile indexes the [block_w,
+    block_c] tile of an output-shaped array
     ([B, Ho, Wo, C]: dy or y), out_mask marks its columns and rows inside the output, and
     load_tap(i, j) is the float32 tile of x under tap (i, j) of each output column (zero
     outside the image). With affine_refs (mean, a, bias: [C] float32 refs) the tile is the
@@ -219,32 +264,37 @@ def _walk(lay: Layout, x_ref, step, carry, affine_refs=None):
     affine = None
     if affine_refs is not None:
         affine = [ref[pl.ds(c0, lay.block_c)][None, :] for ref in affine_refs]
-    cols = jnp.arange(lay.block_w)
     # Tap j reads column s*w + j - pleft = s*(w + shift) + phase of output column w.
     shifts = [(j - lay.pleft) // lay.stride for j in range(lay.kw)]
     phases = [(j - lay.pleft) % lay.stride for j in range(lay.kw)]
-    in_cols = [cols * lay.stride + j - lay.pleft for j in range(lay.kw)]
-    in_col_ok = [(col >= 0) & (col < lay.w) for col in in_cols]
-    # Column starts as traced values: Pallas checks static slices against the array's bounds,
-    # and these may start before column 0 or end past the last (the mask covers both).
-    traced_zero = group * 0
 
     def row_step(n, carry):
-        # lax's div/rem (n >= 0): Triton's lowering of jnp's floor // and % failed on the GPU
-        # (jax 0.11.2: "_mod: i32 vs i1" from their sign fix-ups).
-        image = group * lay.images + lax.div(n, jnp.int32(lay.rows))
-        out_row = row_block * lay.rows + lax.rem(n, jnp.int32(lay.rows))
+        # n walks (image, row, column block), the column block fastest, so that the next
+        # block's taps find this one's rows in the cache. lax's div/rem (n >= 0): Triton's
+        # lowering of jnp's floor // and % failed on the GPU (jax 0.11.2: "_mod: i32 vs i1").
+        if lay.col_blocks == 1:  # whole rows: the loop as it was measured before K existed
+            col_block, n_row = group * 0, n  # traced, so that slices starting at -1 pass
+        else:
+            col_block = lax.rem(n, jnp.int32(lay.col_blocks))
+            n_row = lax.div(n, jnp.int32(lay.col_blocks))
+        image = group * lay.images + lax.div(n_row, jnp.int32(lay.rows))
+        out_row = row_block * lay.rows + lax.rem(n_row, jnp.int32(lay.rows))
         row_ok = (out_row < lay.ho) & (image < lay.b)
+        # Column starts as traced values: Pallas checks static slices against the array's
+        # bounds, and these may start before column 0 or end past the last (masks cover both).
+        col0 = col_block * lay.block_w
+        cols = col0 + jnp.arange(lay.block_w)
 
         def load_tap(i, j):
             in_row = out_row * lay.stride + (i - lay.pt)
             ok = row_ok & (in_row >= 0) & (in_row < lay.h)
-            mask = (in_col_ok[j] & ok)[:, None]
+            in_col = cols * lay.stride + (j - lay.pleft)
+            mask = ((in_col >= 0) & (in_col < lay.w) & ok)[:, None]
             tile = plgpu.load(
                 x_ref.at[
                     image,
                     in_row + lay.origin[0],
-                    pl.ds(traced_zero + (shifts[j] + lay.origin[1]), lay.block_w),
+                    pl.ds(col0 + (shifts[j] + lay.origin[1]), lay.block_w),
                     pl.ds(c0 + phases[j] * lay.c, lay.block_c),
                 ],
                 mask=mask,
@@ -255,11 +305,12 @@ def _walk(lay: Layout, x_ref, step, carry, affine_refs=None):
             # SAME's zero padding is of the normalised input, not of x: mask after the affine.
             return jnp.where(mask, fold_input(tile, *affine), 0.0)
 
-        out_tile = (image, out_row, pl.ds(traced_zero, lay.block_w), pl.ds(c0, lay.block_c))
+        out_tile = (image, out_row, pl.ds(col0, lay.block_w), pl.ds(c0, lay.block_c))
         out_mask = ((cols < lay.wo) & row_ok)[:, None]
         return step(carry, out_tile, out_mask, load_tap)
 
-    return lax.fori_loop(0, lay.images * lay.rows, row_step, carry), c0
+    steps = lay.images * lay.rows * lay.col_blocks
+    return lax.fori_loop(0, steps, row_step, carry), c0
 
 
 def fold_input(x, mean, a, bias):
