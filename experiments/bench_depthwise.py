@@ -163,6 +163,11 @@ def main(argv=None):
         "rows a program, warps, columns a tile or 0 for whole rows) to time each Pallas form "
         "with; empty: the defaults",
     )  # fmt: skip
+    ap.add_argument(
+        "--walks", default="",
+        help="comma-separated RECON_PALLAS_DW_WALK values (rows, stream) to time each Pallas "
+        "form and tiling with; empty: the default",
+    )  # fmt: skip
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--out", help="write the rows as JSON here")
     args = ap.parse_args(argv)
@@ -188,17 +193,23 @@ def main(argv=None):
                 json.dump(rows, f, indent=1)
 
     tile_choices = [t for t in args.tiles.split(";") if t] or [""]
+    walk_choices = [w for w in args.walks.split(",") if w] or [""]
 
     def variants(names):
-        """(label, name) per form, the Pallas ones once per tiling (set in the environment,
-        read when the form is traced)."""
+        """(label, name) per form, the Pallas ones once per walk and tiling (set in the
+        environment, read when the form is traced)."""
         for name in [m for m in names.split(",") if m]:
-            for tiles in tile_choices if name == "pallas" else [""]:
-                if tiles:
-                    os.environ["RECON_PALLAS_DW_TILES"] = tiles
-                else:
-                    os.environ.pop("RECON_PALLAS_DW_TILES", None)
-                yield (f"{name}@{tiles}" if tiles else name), name
+            pallas = name == "pallas"
+            for walk in walk_choices if pallas else [""]:
+                for tiles in tile_choices if pallas else [""]:
+                    for key, value in (("RECON_PALLAS_DW_TILES", tiles),
+                                       ("RECON_PALLAS_DW_WALK", walk)):  # fmt: skip
+                        if value:
+                            os.environ[key] = value
+                        else:
+                            os.environ.pop(key, None)
+                    label = name + (f"/{walk}" if walk else "") + (f"@{tiles}" if tiles else "")
+                    yield label, name
 
     def rel_diff(out, reference):
         """Largest |out - reference| over each array's largest |reference| entry."""
@@ -233,6 +244,7 @@ def main(argv=None):
 
     def full_modes():
         os.environ.pop("RECON_PALLAS_DW_TILES", None)
+        os.environ.pop("RECON_PALLAS_DW_WALK", None)
         for mode in [m for m in args.full_modes.split(",") if m]:
             os.environ["RECON_DEPTHWISE"] = mode
             yield mode, mode

@@ -323,6 +323,7 @@ def main(argv=None):
         # the Pallas depthwise kernels' tiles (models/pallas_depthwise.py tiling)
         "pallas_dw_tiles": os.environ.get("RECON_PALLAS_DW_TILES", ""),
         "pallas_dw_cols": os.environ.get("RECON_PALLAS_DW_COLS", ""),
+        "pallas_dw_walk": os.environ.get("RECON_PALLAS_DW_WALK", ""),
         "image_size": args.image_size,
         "width": args.width,
         "blocks": args.blocks,

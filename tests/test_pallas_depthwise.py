@@ -182,8 +182,10 @@ def depthwise_grad_and_layout(x, dy):
     return pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), 2), lay
 
 
-@pytest.mark.parametrize("cols", ["0", "8"])
-def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch, cols):
+@pytest.mark.parametrize(
+    "cols,walk", [("0", "rows"), ("8", "rows"), ("0", "stream"), ("8", "stream")]
+)
+def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch, cols, walk):
     # The CPU runs the kernels in Pallas's interpreter; this lowers them as the GPU would
     # (Triton), with no GPU: session 35's first GPU call failed there ("_mod: i32 vs i1", jnp's
     # // and % inside the kernel), which the interpreter had not shown.
@@ -195,6 +197,7 @@ def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch, cols):
 
     monkeypatch.setattr(pallas_depthwise, "_interpret", lambda: False)
     monkeypatch.setenv("RECON_PALLAS_DW_COLS", cols)  # whole rows, and column blocks
+    monkeypatch.setenv("RECON_PALLAS_DW_WALK", walk)
     for h, w, c, stride in bench_depthwise.depthwise_shapes(120, 160):
         x = jax.ShapeDtypeStruct((4, h, w, c), jnp.bfloat16)
         dy = jax.ShapeDtypeStruct((4, -(-h // stride), -(-w // stride), c), jnp.bfloat16)
@@ -208,3 +211,60 @@ def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch, cols):
         ):
             text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
             assert "custom_call @__gpu$xla.gpu.triton" in text
+
+
+@pytest.mark.parametrize("cols", ["0", "4"])
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_stream_walk_gives_the_same_kernels(shape, cols, monkeypatch):
+    # Each input row loaded once (depthwise_stream.py): the same sums in another order, the
+    # same bf16 outputs, with whole rows and with column blocks.
+    b, h, w, c, stride, rows = shape
+    rng = np.random.default_rng(sum(shape[:5]) + 3)
+    x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.bfloat16)
+    ho, wo = -(-h // stride), -(-w // stride)
+    dy = jnp.asarray(rng.normal(size=(b, ho, wo, c)), jnp.bfloat16)
+    kernel = jnp.asarray(0.3 * rng.normal(size=(3, 3, 1, c)), jnp.float32)
+    want_dk = _reference(x, dy, (3, 3), stride)
+    want_y = _grouped_conv(x.astype(jnp.float32), kernel, (stride, stride))
+    rows_y, _, _ = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, rows)
+    monkeypatch.setenv("RECON_PALLAS_DW_WALK", "stream")
+    monkeypatch.setenv("RECON_PALLAS_DW_COLS", cols)
+    assert pallas_depthwise.layout(x.shape, (3, 3), stride, rows).stream
+    dk = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, rows_per_program=rows)
+    y, total, total_sq = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, rows)
+    scale = float(jnp.max(jnp.abs(want_dk)))
+    assert float(jnp.max(jnp.abs(dk - want_dk))) < 1e-5 * scale + 1e-5
+    assert y.shape == want_y.shape
+    # float32 sums of the same 9 products in another order, rounded once to bf16: at most one
+    # bf16 step from the rows walk's output
+    step = 2**-7 * float(jnp.max(jnp.abs(want_y)))
+    assert float(jnp.max(jnp.abs(y.astype(jnp.float32) - rows_y.astype(jnp.float32)))) <= step
+    y32 = np.asarray(y, np.float64)
+    np.testing.assert_allclose(total, y32.sum(axis=(0, 1, 2)), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(total_sq, (y32**2).sum(axis=(0, 1, 2)), rtol=1e-5, atol=1e-3)
+    monkeypatch.setenv("RECON_PALLAS_DW_WALK", "diagonal")
+    with pytest.raises(ValueError, match="RECON_PALLAS_DW_WALK"):
+        pallas_depthwise.walk_mode()
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_stream_walk_folds_batchnorm_as_the_rows_walk(stride, monkeypatch):
+    # With the fold (bn_fold.py) each new tile is normalised once as it is loaded: the stream
+    # walk must convolve the same relu6((x - mean) * a + bias), zero-padded after the affine.
+    rng = np.random.default_rng(stride)
+    x = jnp.asarray(rng.normal(size=(2, 9, 10, 16)), jnp.bfloat16)
+    kernel = jnp.asarray(0.3 * rng.normal(size=(3, 3, 1, 16)), jnp.float32)
+    dy = jnp.asarray(rng.normal(size=(2, -(-9 // stride), -(-10 // stride), 16)), jnp.bfloat16)
+    affine = tuple(jnp.asarray(rng.normal(size=16), jnp.float32) for _ in range(3))
+    results = {}
+    for walk in ("rows", "stream"):
+        monkeypatch.setenv("RECON_PALLAS_DW_WALK", walk)
+        y, _, _ = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, affine=affine)
+        dk = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, affine=affine)
+        results[walk] = (np.asarray(y, np.float32), np.asarray(dk))
+    z = pallas_depthwise.fold_input(x, *(v[None, None, None, :] for v in affine))
+    want_dk = _reference(z, dy, (3, 3), stride)
+    (y_rows, dk_rows), (y_stream, dk_stream) = results["rows"], results["stream"]
+    assert np.max(np.abs(y_stream - y_rows)) <= 2**-7 * np.max(np.abs(y_rows))
+    np.testing.assert_allclose(dk_stream, want_dk, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(dk_rows, want_dk, rtol=1e-5, atol=1e-4)

@@ -44,6 +44,8 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from recon_jax.models import depthwise_stream
+
 MAX_TILE_ELEMENTS = 4096
 # Tilings (channels a tile at most, output rows a program, Triton warps), from the sweeps of
 # docs/BENCHMARKS.md run 20 (one H100, the 13 paper layers alone at batch 128 and 512): one warp
@@ -88,6 +90,19 @@ def tiling(kernel: str = "grad", batch: int | None = None) -> tuple[int, int, in
             f"RECON_PALLAS_DW_TILES={text!r}: expected powers of two C,R,W or C,R,W,K (K may be 0)"
         )
     return values
+
+
+WALKS = ("rows", "stream")
+
+
+def walk_mode() -> str:
+    """How a program walks its rows: "rows" (each output row loads the kh x kw tiles under it,
+    _walk; the default) or "stream" (each input row loaded once, depthwise_stream.py):
+    RECON_PALLAS_DW_WALK, read when a step is traced."""
+    choice = os.environ.get("RECON_PALLAS_DW_WALK", "") or "rows"
+    if choice not in WALKS:
+        raise ValueError(f"RECON_PALLAS_DW_WALK must be rows or stream, not {choice!r}")
+    return choice
 
 
 def column_cap(default: int) -> int:
@@ -193,6 +208,7 @@ class Layout(NamedTuple):
     groups: int
     origin: tuple[int, int]  # where the image starts in the padded arrays (interpreter only)
     num_warps: int
+    stream: bool  # the "stream" walk (depthwise_stream.py) instead of the "rows" walk
 
 
 def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None) -> Layout:
@@ -213,7 +229,7 @@ def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None) -
     origin = (pt, -((0 - pleft) // stride)) if _interpret() else (0, 0)
     return Layout(kh, kw, stride, pt, pleft, b, h, w, c, ho, wo, block_w, block_c,
                   -(-wo // block_w), rows, images, row_blocks, groups, origin,
-                  num_warps)  # fmt: skip
+                  num_warps, walk_mode() == "stream")  # fmt: skip
 
 
 def _phased_input(x, lay: Layout):
@@ -326,6 +342,16 @@ def _depthwise_grad_kernel(x_ref, dy_ref, *refs, lay: Layout, folded: bool):
     (of fold_input(x) * dy where folded: refs then start with mean, a, bias)."""
     affine_refs, out_ref = (refs[:3], refs[3]) if folded else (None, refs[0])
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
+    if lay.stream:
+        step, state0 = depthwise_stream.grad_step(lay, dy_ref)
+        zeros = tuple(jnp.zeros((lay.block_c,), jnp.float32) for _ in taps)
+        sums, c0 = depthwise_stream.walk(
+            lay, x_ref, step, zeros, state0, _interpret(), _fold(lay, affine_refs)
+        )
+        program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
+        for t in range(len(taps)):
+            out_ref[program, t, pl.ds(c0, lay.block_c)] = sums[t]
+        return
 
     def step(sums, out_tile, out_mask, load_tap):
         dy = plgpu.load(dy_ref.at[out_tile], mask=out_mask, other=0.0).astype(jnp.float32)
@@ -348,6 +374,16 @@ def _depthwise_forward_kernel(x_ref, k_ref, *refs, lay: Layout, folded: bool):
     c0 = pl.program_id(1) * lay.block_c
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
     weights = [k_ref[t, pl.ds(c0, lay.block_c)].astype(jnp.float32) for t in range(len(taps))]
+    if lay.stream:
+        step, state0 = depthwise_stream.forward_step(lay, weights, y_ref)
+        zeros = (jnp.zeros((lay.block_c,), jnp.float32),) * 2
+        (total, total_sq), c0 = depthwise_stream.walk(
+            lay, x_ref, step, zeros, state0, _interpret(), _fold(lay, affine_refs)
+        )
+        program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
+        stats_ref[program, 0, pl.ds(c0, lay.block_c)] = total
+        stats_ref[program, 1, pl.ds(c0, lay.block_c)] = total_sq
+        return
 
     def step(sums, out_tile, out_mask, load_tap):
         acc = None
@@ -365,6 +401,15 @@ def _depthwise_forward_kernel(x_ref, k_ref, *refs, lay: Layout, folded: bool):
     program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
     stats_ref[program, 0, pl.ds(c0, lay.block_c)] = total
     stats_ref[program, 1, pl.ds(c0, lay.block_c)] = total_sq
+
+
+def _fold(lay: Layout, affine_refs):
+    """tile -> fold_input(tile, mean, a, bias) of this program's channels, or None."""
+    if affine_refs is None:
+        return None
+    c0 = pl.program_id(1) * lay.block_c
+    affine = [ref[pl.ds(c0, lay.block_c)][None, :] for ref in affine_refs]
+    return lambda tile: fold_input(tile, *affine)
 
 
 def _interpret() -> bool:
