@@ -4,7 +4,8 @@
     python experiments/shim_closed_loop.py --export DIR [--worlds 4] [--split heldout]
         [--seed 0] [--goal-distance M] [--family F] [--size-m 100] [--horizon-s 5]
         [--max-minutes 20] [--nav-max-minutes 5] [--nav-only-found]
-        [--compare RESULTS_JSON] [--out JSON] [--maps DIR]
+        [--compare RESULTS_JSON] [--out JSON] [--maps DIR] [--feasible-max-steps S]
+        [--stop-confirm-steps N] [--look-trigger-steps S] [--look-cooldown-s T]
 
 The worlds, start poses, goal photos, control rate, speed limits, subgoal horizon and time
 limits are those `recon explore` uses for the same flags (same defaults): episodes.build_episodes
@@ -23,6 +24,11 @@ metrics.SUCCESS_RADIUS_M of the goal), never the shim's belief; times are simula
 driving, as in results.json. The harness (not the shim) runs the same back-up manoeuvre after
 a collision that the JAX episodes run (sim/robot.py), reset at every H-step cycle as there.
 The shim sees only uint8 frames; it never touches JAX (the simulator does).
+
+The stop test's and look-around's settings are the export's unless --feasible-max-steps,
+--stop-confirm-steps, --look-trigger-steps or --look-cooldown-s set them (as `recon explore`'s
+flags of the same names do for the JAX agent); where the export's differ from the JAX agent's,
+a note says so.
 
 --compare RESULTS_JSON (the results.json of `recon explore` with the same checkpoint and world
 flags) prints the JAX agent and the shim side by side per world; --out writes both as JSON.
@@ -169,12 +175,16 @@ def run(
     t_stars=None,
     maps_dir=None,
     threads=None,
+    options=None,
     log=print,
 ) -> dict:
     """Alg. 1 then Alg. 2 through the shim in the worlds of `spec` (an episodes.EpisodeSpec).
 
     t_stars: T* per world (s) for SCT, e.g. from the JAX results.json; None computes them
-    (episodes.t_stars), False skips SCT. Returns {"rows": one dict per world, "config": ...}.
+    (episodes.t_stars), False skips SCT. options: the stop test's and look-around's settings
+    (names of runtime.OPTIONAL_EXPLORATION_FIELDS; feasible_max_steps inf = off) for every
+    Navigator instead of the export's, as `recon explore`'s flags of the same names set them
+    for the JAX agent. Returns {"rows": one dict per world, "config": ...}.
     """
     from recon_jax import episodes, metrics
     from recon_jax.robot import ExportedModel, Navigator, TopoMap
@@ -185,11 +195,19 @@ def run(
     cfg = explore_config(
         ep, horizon_s=horizon_s, max_minutes=max_minutes, nav_max_minutes=nav_max_minutes
     )
+    options = {k: float(v) for k, v in (options or {}).items() if v is not None}
+    unknown = sorted(set(options) - set(OPTIONAL_EXPLORATION_FIELDS))
+    if unknown:
+        raise ValueError(f"options: unknown {unknown}; known {sorted(OPTIONAL_EXPLORATION_FIELDS)}")
+    # The JAX agent these runs are compared with is `recon explore` with the same flags.
+    cfg = dataclasses.replace(cfg, **options)
     hp = model.hparams
     # and the stop test's and look-around's options (missing in older exports: the Navigator's
-    # defaults; feasible_max_steps null: off, ExploreConfig's inf)
+    # defaults; feasible_max_steps null: off, ExploreConfig's inf), unless set by options
     optional = {k: default for k, (default, _) in OPTIONAL_EXPLORATION_FIELDS.items()}
     for k in ("delta1", "delta2", "eps", *optional):
+        if k in options:
+            continue
         v = hp.get(k, optional.get(k))
         v = math.inf if v is None else float(v)
         if not (v == getattr(cfg, k) or math.isclose(v, getattr(cfg, k))):
@@ -204,7 +222,7 @@ def run(
         nav = Navigator(
             model, mode, rate_hz=cfg.control_hz, max_linear=cfg.max_linear,
             max_angular=cfg.max_angular, seed=spec.seed * 1000 + i, topomap=topomap,
-            capacity=cfg.capacity,
+            capacity=cfg.capacity, **options,
         )  # fmt: skip
         nav.horizon_steps = cfg.horizon  # H as the JAX run's --horizon-s, whatever the export says
         return nav
@@ -308,6 +326,11 @@ def run(
             "success_radius_m": metrics.SUCCESS_RADIUS_M,
             "backup": backup,
             "nav_only_found": nav_only_found,
+            # what the shim ran with (the export's values unless options set them)
+            "exploration_options": {
+                k: getattr(explorers[0], k) if explorers else None
+                for k in OPTIONAL_EXPLORATION_FIELDS
+            },
             "shim_ms_per_frame": {
                 "explore": ex["shim_ms_per_frame"],
                 "navigate": nv["shim_ms_per_frame"],
@@ -407,7 +430,24 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write rows (and the JAX rows) as JSON")
     p.add_argument("--maps", default=None, help="keep the shim's exploration maps here")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
+    # recon explore's flags of the same names (default: the export's values)
+    p.add_argument("--feasible-max-steps", type=float, default=None, help="inf: off")
+    p.add_argument("--stop-confirm-steps", type=float, default=None)
+    p.add_argument("--look-trigger-steps", type=float, default=None, help="0: off")
+    p.add_argument("--look-cooldown-s", type=float, default=None)
     args = p.parse_args(argv)
+    from recon_jax.robot.runtime import exploration_option_problem
+
+    options = {}
+    for key in ("feasible_max_steps", "stop_confirm_steps", "look_trigger_steps",
+                "look_cooldown_s"):  # fmt: skip
+        value = getattr(args, key)
+        if value is None:
+            continue
+        problem = exploration_option_problem(key, value)
+        if problem:
+            sys.exit(f"--{key.replace('_', '-')}: {problem}")
+        options[key] = value
     from recon_jax.episodes import EpisodeSpec
 
     spec = EpisodeSpec(
@@ -427,7 +467,7 @@ def main(argv=None) -> int:
             export_dir, spec, horizon_s=args.horizon_s, max_minutes=args.max_minutes,
             nav_max_minutes=args.nav_max_minutes, nav_only_found=args.nav_only_found,
             backup=not args.no_backup, t_stars=t_stars, maps_dir=args.maps,
-            threads=args.threads, log=log,
+            threads=args.threads, options=options, log=log,
         )  # fmt: skip
     rows = res["rows"]
     if jax_rows is not None:

@@ -785,6 +785,23 @@ def test_closed_loop_through_simulator(tmp_path):
         assert 0.0 <= r["exploration_time_s"] <= 3.0 and 0.0 <= r["navigation_time_s"] <= 1.5
         assert 1 <= r["graph_nodes"] <= 7  # one decision per H-step cycle, the first included
         assert (tmp_path / "maps" / f"world_{r['world']}" / "topomap.npz").exists()
+    # the export's defaults unless options set them (recon explore's flags of the same names)
+    assert c["exploration_options"] == {
+        "stop_confirm_steps": 1.0, "feasible_max_steps": math.inf,
+        "look_trigger_steps": 0.0, "look_cooldown_s": 10.0,
+    }  # fmt: skip
+    set_options = {"stop_confirm_steps": 3, "feasible_max_steps": 15, "look_trigger_steps": 8}
+    res = shim_closed_loop.run(
+        export_dir, EpisodeSpec(num_worlds=1, goal_distance_m=12.0), horizon_s=0.5,
+        max_minutes=0.02, nav_max_minutes=0.01, t_stars=False, options=set_options,
+        log=lambda s: None,
+    )  # fmt: skip
+    assert res["config"]["exploration_options"] == {**set_options, "look_cooldown_s": 10.0}
+    with pytest.raises(ValueError, match="unknown"):
+        shim_closed_loop.run(export_dir, spec, options={"delta9": 1.0}, log=lambda s: None)
+    # the command line refuses what the Navigator would (one line naming the flag)
+    with pytest.raises(SystemExit, match="--stop-confirm-steps: must be a finite number >= 1"):
+        shim_closed_loop.main(["--stop-confirm-steps", "0"])
 
 
 def _damaged_copy(export_dir, tmp_path, name, change):
