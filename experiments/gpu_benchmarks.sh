@@ -96,7 +96,8 @@
 #             lanes masked at the paper's widths): the 13 layers alone at batch $DWBATCH (1,024)
 #             over $TILES with both walks (RECON_PALLAS_DW_WALK rows / stream: each input row
 #             loaded once, depthwise_stream.py), then the default bf16 step for each
-#             walk:K[:fold] of $COMBOS, each alone in a process, at batch $BATCHES (1,024; session 42)
+#             walk:K[:fold] of $COMBOS, each alone in a process, at batch $BATCHES (1,024; session 42);
+#             dwlayers / dwsteps: the first part / the second part alone
 # b2048       the default bf16 step at batch 2,048 and then 1,024, each alone in a process of
 #             its own, 60 steps, command buffers on: the best batch on an H100 (issue 7's 25k)
 # shortlist160  the same at 1,024 worlds and 160x120, association in bfloat16 (run 14's form);
@@ -231,18 +232,22 @@ for section in "$@"; do
               --steps 60 --out "$OUT/bnfold_b${b}_f$f.json"
           done
         done ;;
-    dwcols) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"  # column blocks and the stream walk (pallas_depthwise.py)
-        run dwcols python -u experiments/bench_depthwise.py --batch-sizes ${DWBATCH:-1024} --full-modes "" \
-          --weight-grads pallas --forwards pallas --steps 20 --out "$OUT/dwcols_layers.json" \
-          --walks rows,stream --tiles "${TILES:-128,16,1,0;64,16,1,0;128,16,1,16;128,16,1,8;256,16,1,8}"
-        for b in ${BATCHES:-1024}; do
-          for combo in ${COMBOS:-rows:0 rows:16 stream:0 stream:16 stream:16:1}; do
-            IFS=: read -r walk k fold <<< "$combo"
-            RECON_PALLAS_DW_WALK=$walk RECON_PALLAS_DW_COLS=$k RECON_BN_FOLD=${fold:-0} run dwcols \
-              python -u experiments/bench_train.py --batch-sizes $b --dtypes bf16 --steps 60 \
-              --out "$OUT/dwcols_b${b}_${walk}_k${k}_f${fold:-0}.json"
+    dwcols|dwlayers|dwsteps) export XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF"  # column blocks and the stream walk
+        if [ "$section" != dwsteps ]; then
+          run dwcols python -u experiments/bench_depthwise.py --batch-sizes ${DWBATCH:-1024} --full-modes "" \
+            --weight-grads pallas --forwards pallas --steps 20 --out "$OUT/dwcols_layers.json" --walks rows,stream \
+            --tiles "${TILES:-128,16,1,0;64,16,1,0;64,16,1,16;128,16,1,16;64,16,1,8;128,16,1,8;256,16,1,8}"
+        fi
+        if [ "$section" != dwlayers ]; then
+          for b in ${BATCHES:-1024}; do
+            for combo in ${COMBOS:-rows:0 rows:16 stream:0 stream:16 stream:16:1}; do
+              IFS=: read -r walk k fold <<< "$combo"
+              RECON_PALLAS_DW_WALK=$walk RECON_PALLAS_DW_COLS=$k RECON_BN_FOLD=${fold:-0} run dwcols \
+                python -u experiments/bench_train.py --batch-sizes $b --dtypes bf16 --steps 60 \
+                --out "$OUT/dwcols_b${b}_${walk}_k${k}_f${fold:-0}.json"
+            done
           done
-        done ;;
+        fi ;;
     bf16nan) run bf16nan python -u experiments/bench_train.py --batch-sizes 128 --dtypes bf16 --steps 40 --out "$OUT/bf16nan.json" ;;
     *) echo "unknown section $section" ; exit 2 ;;
   esac
