@@ -45,7 +45,8 @@ FORMS = (
      "recon_jax/models/stem.py"),
     ("depthwise_dgrad", "--dw-dgrad", "RECON_DEPTHWISE_DGRAD",
      "auto | conv (cuDNN's transposed grouped conv) | dilated (zero-dilated dy in one XLA loop) "
-     "for the strided depthwise layers' input gradient"),
+     "| pallas (recon_jax/models/pallas_dgrad.py) for the strided depthwise layers' input "
+     "gradient"),
 )  # fmt: skip
 
 

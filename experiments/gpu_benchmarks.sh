@@ -96,7 +96,8 @@
 #             lanes masked at the paper's widths): the 13 layers alone at batch $DWBATCH (1,024)
 #             over $TILES with both walks (RECON_PALLAS_DW_WALK rows / stream: each input row
 #             loaded once, depthwise_stream.py), then the default bf16 step for each
-#             walk:K[:fold] of $COMBOS, each alone in a process, at batch $BATCHES (1,024; session 42);
+#             walk:K[:fold[:dgrad]] of $COMBOS (dgrad: RECON_DEPTHWISE_DGRAD, pallas = pallas_dgrad.py),
+#             each alone in a process, at batch $BATCHES (1,024; session 42);
 #             dwlayers / dwsteps: the first part / the second part alone
 # b2048       the default bf16 step at batch 2,048 and then 1,024, each alone in a process of
 #             its own, 60 steps, command buffers on: the best batch on an H100 (issue 7's 25k)
@@ -240,11 +241,12 @@ for section in "$@"; do
         fi
         if [ "$section" != dwlayers ]; then
           for b in ${BATCHES:-1024}; do
-            for combo in ${COMBOS:-rows:0 rows:16 stream:0 stream:16 stream:16:1}; do
-              IFS=: read -r walk k fold <<< "$combo"
+            for combo in ${COMBOS:-rows:0 rows:16 stream:0 stream:16 stream:16:0:pallas stream:16:1}; do
+              IFS=: read -r walk k fold dgrad <<< "$combo"
               RECON_PALLAS_DW_WALK=$walk RECON_PALLAS_DW_COLS=$k RECON_BN_FOLD=${fold:-0} run dwcols \
                 python -u experiments/bench_train.py --batch-sizes $b --dtypes bf16 --steps 60 \
-                --out "$OUT/dwcols_b${b}_${walk}_k${k}_f${fold:-0}.json"
+                --dw-dgrad ${dgrad:-auto} \
+                --out "$OUT/dwcols_b${b}_${walk}_k${k}_f${fold:-0}_${dgrad:-auto}.json"
             done
           done
         fi ;;

@@ -136,19 +136,22 @@ def test_depthwise_modes_compute_the_same_layer(mode, monkeypatch):
 
 
 @pytest.mark.parametrize("weight_grad", ["conv32", "taps", "pallas"])
-@pytest.mark.parametrize(("stride", "dgrad"), [(1, "conv"), (2, "conv"), (2, "dilated")])
+@pytest.mark.parametrize(
+    ("stride", "dgrad"), [(1, "conv"), (2, "conv"), (2, "dilated"), (2, "pallas")]
+)
 def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride, dgrad, weight_grad, monkeypatch):
     from recon_jax.models import pallas_depthwise
 
     monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", dgrad)
 
-    kernels = []
+    kernels, dgrads = [], _spy_strided_dgrad(monkeypatch)
     pallas = pallas_depthwise.pallas_weight_grad
     monkeypatch.setattr(
         pallas_depthwise, "pallas_weight_grad", lambda *a, **k: kernels.append(1) or pallas(*a, **k)
     )
     kx, kk, kc = jax.random.split(jax.random.key(4), 3)
-    x = jax.random.normal(kx, (3, 9, 11, 8))
+    # odd widths; the Pallas input gradient needs whole phase groups (pallas_dgrad.fits)
+    x = jax.random.normal(kx, (3, 9, 12 if dgrad == "pallas" else 11, 8))
     kernel = jax.random.normal(kk, (3, 3, 1, 8))
     cotangent = jax.random.normal(kc, _grouped_conv(x, kernel, stride).shape)
 
@@ -173,9 +176,23 @@ def test_mixed_depthwise_gradients_equal_the_grouped_conv(stride, dgrad, weight_
     assert dx.dtype == jnp.bfloat16 and dk.dtype == jnp.float32
     assert float(jnp.max(jnp.abs(dk - want[1])) / jnp.max(jnp.abs(want[1]))) < 0.02
     assert len(kernels) == (2 if weight_grad == "pallas" else 0)  # traced once per dtype
+    assert len(dgrads) == (2 if dgrad == "pallas" else 0)
 
 
-@pytest.mark.parametrize(("stride", "dgrad"), [(1, "conv"), (2, "conv"), (2, "dilated")])
+def _spy_strided_dgrad(monkeypatch):
+    """A list that grows by one at each trace of the Pallas strided input gradient."""
+    from recon_jax.models import pallas_dgrad
+
+    calls, kernel = [], pallas_dgrad.pallas_strided_input_grad
+    monkeypatch.setattr(
+        pallas_dgrad, "pallas_strided_input_grad", lambda *a: calls.append(1) or kernel(*a)
+    )
+    return calls
+
+
+@pytest.mark.parametrize(
+    ("stride", "dgrad"), [(1, "conv"), (2, "conv"), (2, "dilated"), (2, "pallas")]
+)
 def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, dgrad, monkeypatch):
     # "pallas": the forward kernel's channel sums feed BatchNorm (its statistics pass skipped);
     # outputs, every gradient and the running statistics must match the grouped conv's layer.
@@ -183,9 +200,10 @@ def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, dgrad, monk
 
     monkeypatch.setenv("RECON_BATCHNORM", "fused")
     monkeypatch.setenv("RECON_DEPTHWISE_DGRAD", dgrad)
-    x = jax.random.normal(jax.random.key(5), (3, 9, 11, 16))
-    cotangent = jax.random.normal(jax.random.key(6), (3, -(-9 // stride), -(-11 // stride), 16))
-    results, calls = {}, []
+    width = 12 if dgrad == "pallas" else 11  # pallas_dgrad.fits needs whole phase groups
+    x = jax.random.normal(jax.random.key(5), (3, 9, width, 16))
+    cotangent = jax.random.normal(jax.random.key(6), (3, -(-9 // stride), -(-width // stride), 16))
+    results, calls, dgrads = {}, [], _spy_strided_dgrad(monkeypatch)
     forward = pallas_depthwise.pallas_depthwise_forward
     monkeypatch.setattr(
         pallas_depthwise,
@@ -203,9 +221,11 @@ def test_pallas_depthwise_layer_trains_like_the_grouped_conv(stride, dgrad, monk
             return jnp.sum(out * cotangent), (out, nnx.state(model, nnx.BatchStat))
 
         calls.clear()
+        dgrads.clear()
         grads, (out, stats) = jax.grad(loss, argnums=(0, 1), has_aux=True)(params, x)
         # the forward, and at stride 1 the input gradient too
         assert len(calls) == (0 if mode == "conv" else 2 if stride == 1 else 1)
+        assert len(dgrads) == (1 if mode == "pallas" and dgrad == "pallas" else 0)
         results[mode] = (out, grads, stats)
     pairs = zip(jax.tree.leaves(results["conv"]), jax.tree.leaves(results["pallas"]), strict=True)
     for want, got in pairs:

@@ -30,8 +30,8 @@ Choices off the CPU, measured on an H100 (docs/BENCHMARKS.md runs 4-5, jax 0.11.
   they are for one device (XLA's partitioner cannot split a Pallas call, so a data-parallel
   step would gather the activations onto every device).
 RECON_DEPTHWISE=conv|shift|conv32|mixed|mixedtaps|mixedpallas|pallas overrides these;
-RECON_DEPTHWISE_DGRAD=conv|dilated picks how the mixed and pallas forms take the strided
-layers' input gradient (dgrad_mode).
+RECON_DEPTHWISE_DGRAD=conv|dilated|pallas picks how the mixed and pallas forms take the strided
+layers' input gradient (dgrad_mode; "pallas": pallas_dgrad.py, session 42).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from recon_jax.models import pallas_depthwise
+from recon_jax.models import pallas_depthwise, pallas_dgrad
 from recon_jax.models.fused_bn import single_gpu
 
 DEPTHWISE_MODES = ("conv", "shift", "conv32", "mixed", "mixedtaps", "mixedpallas", "pallas")
@@ -104,19 +104,21 @@ def grouped_conv(x, kernel, strides):
     )
 
 
-DGRAD_MODES = ("conv", "dilated")
+DGRAD_MODES = ("conv", "dilated", "pallas")
 
 
 def dgrad_mode() -> str:
     """How the mixed and pallas depthwise forms compute the input gradient of strided layers:
-    "conv" (the transposed grouped conv: cuDNN on the GPU) or "dilated"
-    (dilated_input_grad: one XLA loop over zero-dilated copies of dy).
-    RECON_DEPTHWISE_DGRAD, else ("auto") DEFAULT_DGRAD (module doc)."""
+    "conv" (the transposed grouped conv: cuDNN on the GPU), "dilated" (dilated_input_grad:
+    one XLA loop over zero-dilated copies of dy) or "pallas" (pallas_dgrad.py, where it fits;
+    "conv" elsewhere). RECON_DEPTHWISE_DGRAD, else ("auto") DEFAULT_DGRAD (module doc)."""
     choice = os.environ.get("RECON_DEPTHWISE_DGRAD", "auto")
     if choice == "auto":
         return DEFAULT_DGRAD
     if choice not in DGRAD_MODES:
-        raise ValueError(f"RECON_DEPTHWISE_DGRAD must be auto, conv or dilated, not {choice!r}")
+        raise ValueError(
+            f"RECON_DEPTHWISE_DGRAD must be auto, conv, dilated or pallas, not {choice!r}"
+        )
     return choice
 
 
@@ -155,8 +157,13 @@ def dilated_input_grad(dy, kernel, input_hw: tuple[int, int], stride: int):
 
 def _strided_input_grad(x, kernel, dy, strides):
     """dx (x's dtype) of the SAME grouped conv of x by kernel, for the cotangent dy."""
-    if dgrad_mode() == "dilated" and strides[0] == strides[1] and strides[0] > 1:
+    mode, square = dgrad_mode(), strides[0] == strides[1] and strides[0] > 1
+    if mode == "dilated" and square:
         return dilated_input_grad(dy, kernel, x.shape[1:3], strides[0])
+    if mode == "pallas" and square and pallas_dgrad.fits(x.shape[1:3], x.shape[-1], strides[0]):
+        return pallas_dgrad.pallas_strided_input_grad(
+            dy.astype(x.dtype), kernel.astype(x.dtype), x.shape[1:3], strides[0]
+        )
     _, input_vjp = jax.vjp(lambda a: grouped_conv(a, kernel.astype(x.dtype), strides), x)
     return input_vjp(dy.astype(x.dtype))[0]
 
