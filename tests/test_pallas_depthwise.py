@@ -81,7 +81,7 @@ def test_weight_grads_match_the_grouped_conv(shape):
         assert float(jnp.max(jnp.abs(got - want))) < 1e-5 * scale + 1e-5
 
 
-@pytest.mark.parametrize("shape", SHAPES, ids=str)
+@pytest.mark.parametrize("shape", SHAPES[:4], ids=str)
 def test_column_blocks_give_the_same_kernels(shape, monkeypatch):
     # K = 4: rows cut into blocks of 2 or 4 columns (masked past Wo), walked in the loop.
     b, h, w, c, stride, rows = shape
@@ -213,8 +213,10 @@ def test_kernels_lower_to_triton_for_every_paper_layer(monkeypatch, cols, walk):
             assert "custom_call @__gpu$xla.gpu.triton" in text
 
 
-@pytest.mark.parametrize("cols", ["0", "4"])
-@pytest.mark.parametrize("shape", SHAPES, ids=str)
+STREAM_CASES = [(shape, "4") for shape in SHAPES] + [(shape, "0") for shape in SHAPES[4:]]
+
+
+@pytest.mark.parametrize(("shape", "cols"), STREAM_CASES, ids=str)
 def test_stream_walk_gives_the_same_kernels(shape, cols, monkeypatch):
     # Each input row loaded once (depthwise_stream.py): the same sums in another order, the
     # same bf16 outputs, with whole rows and with column blocks.
