@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 from orbax.checkpoint.path import atomicity
@@ -215,10 +216,12 @@ def _checksum_problem(step_dir: Path, items: tuple[str, ...] | None) -> tuple[st
 def check_checksums(step_dir: str | Path, items: tuple[str, ...] | None = None) -> bool:
     """UserError, one line naming step_dir and the file, when a file of the step directory is
     missing, added, or of other size or sha256 than its manifest says (items: as
-    _checksum_problem). True if the manifest was checked, False for a legacy checkpoint: saved
-    before checksums existed (no manifest, none promised), loaded unverified."""
+    _checksum_problem; in a multi-process run every process must call it: they agree on the
+    verdict, _agreed_problem). True if the manifest was checked, False for a legacy
+    checkpoint: saved before checksums existed (no manifest, none promised), loaded
+    unverified."""
     step_dir = Path(step_dir)
-    problem = _checksum_problem(step_dir, items)
+    problem = _agreed_problem(step_dir, _checksum_problem(step_dir, items))
     if problem is not None:
         raise UserError(problem[1])
     return has_manifest(step_dir)
@@ -328,7 +331,8 @@ def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=Non
         raise UserError(
             f"{step_dir}: incomplete checkpoint: no {what}; {_fallback(mngr, step)}{keep}"
         )
-    problem = _checksum_problem(step_dir, None)  # before orbax reads a byte of it
+    # before orbax reads a byte of it; every process of a multi-process run the same verdict
+    problem = _agreed_problem(step_dir, _checksum_problem(step_dir, None))
     if problem is not None:
         raise UserError(f"{problem[1]}; {_fallback(mngr, step)}")
     try:
@@ -347,6 +351,23 @@ def restore_train_state(mngr, step: int, abstract_state, sharding, data_iter=Non
         step=opt["step"],
         rng=jax.random.wrap_key_data(opt["rng"]),
     )
+
+
+def _agreed_problem(step_dir: Path, problem):
+    """problem, or, where this process found none but another did, a problem naming that
+    process: each process checks the files itself, and one that went on into orbax's restore
+    while another stopped would wait for it at a collective for ever (a host that sees other
+    bytes: a stale NFS cache, a copy of its own)."""
+    if jax.process_count() == 1:
+        return problem
+    from jax.experimental import multihost_utils
+
+    flags = np.asarray(multihost_utils.process_allgather(np.int32(problem is not None)))
+    if problem is not None or not flags.any():
+        return problem
+    others = ", ".join(str(i) for i in np.flatnonzero(flags.reshape(-1)))
+    return ("damaged", f"{step_dir}: process {others} found this checkpoint damaged (its "
+            "output names the file); this process read it intact")  # fmt: skip
 
 
 def _fallback(mngr, step: int) -> str:

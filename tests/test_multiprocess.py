@@ -184,6 +184,9 @@ CTRL_C_WORKER = textwrap.dedent(
         if step == 3 and pid == 0:
             os.kill(os.getpid(), signal.SIGINT)
     from recon_jax.errors import UserError
+    if len(sys.argv) > 5 and int(sys.argv[5]) == pid:  # this process alone reads a bad file
+        from recon_jax import checkpoint
+        checkpoint._checksum_problem = lambda d, items: ("damaged", f"{d}: model/x: changed")
     try:
         r = train_lib.train(data, work, model, cfg, progress=False, on_step=ctrl_c_at_3)
     except UserError as e:
@@ -194,12 +197,13 @@ CTRL_C_WORKER = textwrap.dedent(
 )
 
 
-def _run_two(tmp_path, data_of):
-    """Runs CTRL_C_WORKER in two local processes, process i on data_of[i]; [(rc, output)]."""
+def _run_two(tmp_path, data_of, damaged_on=-1):
+    """Runs CTRL_C_WORKER in two local processes, process i on data_of[i]; [(rc, output)].
+    damaged_on: the process that finds the checkpoint it resumes from damaged (-1: none)."""
     procs = _start_two(
         tmp_path,
         CTRL_C_WORKER,
-        lambda i: (data_of[i], tmp_path / "work"),
+        lambda i: (data_of[i], tmp_path / "work", damaged_on),
         lambda i: subprocess.PIPE,
     )
     try:
@@ -239,6 +243,15 @@ def test_ctrl_c_on_one_process_stops_both_at_one_step_with_a_checkpoint(tmp_path
     listed = json.loads((step_dir / ckpt.MANIFEST).read_text())["files"]
     assert {"data/process_0-of-2.json", "data/process_1-of-2.json"} <= set(listed), sorted(listed)
     assert ckpt.check_checksums(step_dir) is True
+    # Resuming where only process 1 reads a damaged file (a host with a stale NFS view): both
+    # stop with one line (process 0 went on into orbax's restore and waited there for ever).
+    runs = _run_two(tmp_path, (data, data), damaged_on=1)
+    for pid, (rc, out) in enumerate(runs):
+        assert rc == 2, out[-3000:]
+        line = [ln for ln in out.splitlines() if ln.startswith("USERERROR")]
+        assert len(line) == 1, out[-3000:]
+        want = "model/x: changed" if pid == 1 else "process 1 found this checkpoint damaged"
+        assert want in line[0] and str(step_dir) in line[0], line[0]
 
 
 @pytest.mark.slow  # 2 fresh interpreters: ~15 s on 2 cores
