@@ -232,8 +232,12 @@ def test_stream_walk_gives_the_same_kernels(shape, cols, monkeypatch):
     monkeypatch.setenv("RECON_PALLAS_DW_WALK", "stream")
     monkeypatch.setenv("RECON_PALLAS_DW_COLS", cols)
     assert pallas_depthwise.layout(x.shape, (3, 3), stride, rows).stream
+    walks = _spy_stream_walk(monkeypatch)
     dk = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, rows_per_program=rows)
     y, total, total_sq = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, rows)
+    # both traced anew with the stream walk (the rows walk's compiled kernels are cached under
+    # the same shapes: a jit cache blind to the walk reused them, session 42)
+    assert len(walks) == 2
     scale = float(jnp.max(jnp.abs(want_dk)))
     assert float(jnp.max(jnp.abs(dk - want_dk))) < 1e-5 * scale + 1e-5
     assert y.shape == want_y.shape
@@ -249,6 +253,15 @@ def test_stream_walk_gives_the_same_kernels(shape, cols, monkeypatch):
         pallas_depthwise.walk_mode()
 
 
+def _spy_stream_walk(monkeypatch):
+    """A list that grows by one each time a kernel is traced with the stream walk."""
+    from recon_jax.models import depthwise_stream
+
+    calls, walk = [], depthwise_stream.walk
+    monkeypatch.setattr(depthwise_stream, "walk", lambda *a, **k: calls.append(1) or walk(*a, **k))
+    return calls
+
+
 @pytest.mark.parametrize("stride", [1, 2])
 def test_stream_walk_folds_batchnorm_as_the_rows_walk(stride, monkeypatch):
     # With the fold (bn_fold.py) each new tile is normalised once as it is loaded: the stream
@@ -259,11 +272,13 @@ def test_stream_walk_folds_batchnorm_as_the_rows_walk(stride, monkeypatch):
     dy = jnp.asarray(rng.normal(size=(2, -(-9 // stride), -(-10 // stride), 16)), jnp.bfloat16)
     affine = tuple(jnp.asarray(rng.normal(size=16), jnp.float32) for _ in range(3))
     results = {}
+    walks = _spy_stream_walk(monkeypatch)
     for walk in ("rows", "stream"):
         monkeypatch.setenv("RECON_PALLAS_DW_WALK", walk)
         y, _, _ = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, affine=affine)
         dk = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, affine=affine)
         results[walk] = (np.asarray(y, np.float32), np.asarray(dk))
+    assert len(walks) == 2  # the stream walk's two kernels, traced (not the rows' reused)
     z = pallas_depthwise.fold_input(x, *(v[None, None, None, :] for v in affine))
     want_dk = _reference(z, dy, (3, 3), stride)
     (y_rows, dk_rows), (y_stream, dk_stream) = results["rows"], results["stream"]

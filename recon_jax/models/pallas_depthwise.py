@@ -448,12 +448,15 @@ def pallas_weight_grad(
     bias) [C]: the conv's input is fold_input(x, mean, a, bias) (bn_fold.py)."""
     tiles = tiling("grad", x.shape[0])
     args = _affine_args(affine, x.shape[-1])
-    return _weight_grad(x, dy, tuple(kernel_hw), stride, rows_per_program, tiles, *args)
+    walk = walk_mode()  # a static argument: the jit cache must tell the walks apart
+    return _weight_grad(x, dy, tuple(kernel_hw), stride, rows_per_program, tiles, walk, *args)
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
-def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles, *affine):
-    lay = layout(x.shape, kernel_hw, stride, rows_per_program, tiles)
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6))
+def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles, walk, *affine):
+    lay = layout(x.shape, kernel_hw, stride, rows_per_program, tiles)._replace(
+        stream=walk == "stream"
+    )
     if dy.shape != (lay.b, lay.ho, lay.wo, lay.c):
         raise ValueError(
             f"dy shape {dy.shape} is not the SAME output {(lay.b, lay.ho, lay.wo, lay.c)}"
@@ -476,12 +479,15 @@ def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None, affi
     conv with kernel [kh, kw, 1, C], as a Pallas kernel (module doc); `blocks(Wo, C)` not None.
     affine: None, or (mean, a, bias) [C]: convolve fold_input(x, mean, a, bias) (bn_fold.py)."""
     args = _affine_args(affine, x.shape[-1])
-    return _forward(x, kernel, stride, rows_per_program, tiling("forward", x.shape[0]), *args)
+    tiles = tiling("forward", x.shape[0])
+    return _forward(x, kernel, stride, rows_per_program, tiles, walk_mode(), *args)
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4))
-def _forward(x, kernel, stride, rows_per_program, tiles, *affine):
-    lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program, tiles)
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def _forward(x, kernel, stride, rows_per_program, tiles, walk, *affine):
+    lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program, tiles)._replace(
+        stream=walk == "stream"
+    )
     programs = lay.groups * lay.row_blocks
     y_shape = (lay.b, lay.ho, lay.wo, lay.c)
     if _interpret():
