@@ -237,11 +237,12 @@ for section in "$@"; do
         if [ "$section" != dwsteps ]; then
           run dwcols python -u experiments/bench_depthwise.py --batch-sizes ${DWBATCH:-1024} --full-modes "" \
             --weight-grads pallas --forwards pallas --steps 20 --out "$OUT/dwcols_layers.json" --walks rows,stream \
-            --tiles "${TILES:-128,16,1,0;64,16,1,0;64,16,1,16;128,16,1,16;64,16,1,8;128,16,1,8;256,16,1,8}"
+            --tiles "${TILES:-128,16,1,0;64,16,1,0;32,16,1,0;128,16,1,16}"
         fi
         if [ "$section" != dwlayers ]; then
           for b in ${BATCHES:-1024}; do
-            for combo in ${COMBOS:-rows:0 rows:16 stream:0 stream:16 stream:16:0:pallas stream:16:1}; do
+            # column blocks (K > 0) were slower alone (run 25): the steps keep whole rows
+            for combo in ${COMBOS:-rows:0 stream:0 rows:0:0:pallas stream:0:1}; do
               IFS=: read -r walk k fold dgrad <<< "$combo"
               RECON_PALLAS_DW_WALK=$walk RECON_PALLAS_DW_COLS=$k RECON_BN_FOLD=${fold:-0} run dwcols \
                 python -u experiments/bench_train.py --batch-sizes $b --dtypes bf16 --steps 60 \
