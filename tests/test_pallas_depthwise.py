@@ -81,15 +81,23 @@ def test_weight_grads_match_the_grouped_conv(shape):
         assert float(jnp.max(jnp.abs(got - want))) < 1e-5 * scale + 1e-5
 
 
+def _random_case(shape, seed):
+    """bf16 x [B, H, W, C], bf16 dy of its SAME output at the shape's stride, a float32 3x3
+    kernel."""
+    b, h, w, c, stride, _ = shape
+    rng = np.random.default_rng(seed)
+    x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.bfloat16)
+    dy = jnp.asarray(rng.normal(size=(b, -(-h // stride), -(-w // stride), c)), jnp.bfloat16)
+    kernel = jnp.asarray(0.3 * rng.normal(size=(3, 3, 1, c)), jnp.float32)
+    return x, dy, kernel
+
+
 @pytest.mark.parametrize("shape", SHAPES[:4], ids=str)
 def test_column_blocks_give_the_same_kernels(shape, monkeypatch):
     # K = 4: rows cut into blocks of 2 or 4 columns (masked past Wo), walked in the loop.
-    b, h, w, c, stride, rows = shape
-    rng = np.random.default_rng(sum(shape[:5]) + 2)
-    x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.bfloat16)
-    ho, wo = -(-h // stride), -(-w // stride)
-    dy = jnp.asarray(rng.normal(size=(b, ho, wo, c)), jnp.bfloat16)
-    kernel = jnp.asarray(0.3 * rng.normal(size=(3, 3, 1, c)), jnp.float32)
+    x, dy, kernel = _random_case(shape, sum(shape[:5]) + 2)
+    stride, rows = shape[4], shape[5]
+    wo = dy.shape[2]
     want_dk = pallas_depthwise.pallas_weight_grad(x, dy, (3, 3), stride, rows_per_program=rows)
     want = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, rows_per_program=rows)
     monkeypatch.setenv("RECON_PALLAS_DW_TILES", "128,16,1,4")
@@ -220,12 +228,8 @@ STREAM_CASES = [(shape, "4") for shape in SHAPES] + [(shape, "0") for shape in S
 def test_stream_walk_gives_the_same_kernels(shape, cols, monkeypatch):
     # Each input row loaded once (depthwise_stream.py): the same sums in another order, the
     # same bf16 outputs, with whole rows and with column blocks.
-    b, h, w, c, stride, rows = shape
-    rng = np.random.default_rng(sum(shape[:5]) + 3)
-    x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.bfloat16)
-    ho, wo = -(-h // stride), -(-w // stride)
-    dy = jnp.asarray(rng.normal(size=(b, ho, wo, c)), jnp.bfloat16)
-    kernel = jnp.asarray(0.3 * rng.normal(size=(3, 3, 1, c)), jnp.float32)
+    x, dy, kernel = _random_case(shape, sum(shape[:5]) + 3)
+    stride, rows = shape[4], shape[5]
     want_dk = _reference(x, dy, (3, 3), stride)
     want_y = _grouped_conv(x.astype(jnp.float32), kernel, (stride, stride))
     rows_y, _, _ = pallas_depthwise.pallas_depthwise_forward(x, kernel, stride, rows)

@@ -30,6 +30,8 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from recon_jax.models import pallas_walk
+
 
 def carried_rows(lay) -> int:
     """M: how many output rows after v a new input row of v still feeds."""
@@ -52,20 +54,11 @@ def walk(lay, x_ref, step, sums, state0, interpret: bool, fold=None):
     group, channel_block, row_block = pl.program_id(0), pl.program_id(1), pl.program_id(2)
     c0 = channel_block * lay.block_c
     m_rows = carried_rows(lay)
-    shifts = [(j - lay.pleft) // lay.stride for j in range(lay.kw)]
-    phases = [(j - lay.pleft) % lay.stride for j in range(lay.kw)]
     o0 = row_block * lay.rows
     padded_rows = x_ref.shape[1]
 
     def run(n, sums):
-        if lay.col_blocks == 1:
-            col_block, image_local = group * 0, n  # traced: slices may start at column -1
-        else:
-            col_block = lax.rem(n, jnp.int32(lay.col_blocks))
-            image_local = lax.div(n, jnp.int32(lay.col_blocks))
-        image = group * lay.images + image_local
-        col0 = col_block * lay.block_w
-        cols = col0 + jnp.arange(lay.block_w)
+        image, _, col0, cols = pallas_walk.loop_position(lay, n, 1, group)
         image_ok = image < lay.b
         col_ok = cols < lay.wo
 
@@ -89,22 +82,9 @@ def walk(lay, x_ref, step, sums, state0, interpret: bool, fold=None):
                 if interpret:
                     index_row = jnp.clip(index_row, 0, padded_rows - 1)
                 for j in range(lay.kw):
-                    in_col = cols * lay.stride + (j - lay.pleft)
-                    mask = ((in_col >= 0) & (in_col < lay.w) & ok)[:, None]
-                    tile = plgpu.load(
-                        x_ref.at[
-                            image,
-                            index_row,
-                            pl.ds(col0 + (shifts[j] + lay.origin[1]), lay.block_w),
-                            pl.ds(c0 + phases[j] * lay.c, lay.block_c),
-                        ],
-                        mask=mask,
-                        other=0.0,
+                    tiles[i, j] = pallas_walk.load_input_tile(
+                        lay, x_ref, image, index_row, ok, cols, col0, c0, j, fold
                     )
-                    if fold is None:
-                        tiles[i, j] = tile.astype(jnp.float32)
-                    else:  # SAME's zeros are of the normalised input: mask after the affine
-                        tiles[i, j] = jnp.where(mask, fold(tile), 0.0)
             return step(sums, state, v, valid, tiles, at)
 
         sums, _ = lax.fori_loop(0, lay.rows + m_rows, row, (sums, state0))

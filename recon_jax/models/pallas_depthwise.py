@@ -43,7 +43,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from recon_jax.models import depthwise_stream
+from recon_jax.models import depthwise_stream, pallas_walk
 from recon_jax.models.pallas_tiling import (  # noqa: F401 (re-exported: the kernels' API)
     FORWARD_TILES,
     GRAD_TILES,
@@ -121,9 +121,10 @@ class Layout(NamedTuple):
     stream: bool  # the "stream" walk (depthwise_stream.py) instead of the "rows" walk
 
 
-def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None) -> Layout:
+def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None, walk=None) -> Layout:
     """tiles: (channels a tile at most, output rows a program, warps, columns a tile at most
-    or 0), tiling("grad", B)'s by default (a 3-tuple: whole rows)."""
+    or 0), tiling("grad", B)'s by default (a 3-tuple: whole rows); walk: "rows" or "stream",
+    walk_mode()'s by default."""
     b, h, w, c = x_shape
     kh, kw = kernel_hw
     max_channels, iterations, num_warps, max_cols = (*(tiles or tiling("grad", b)), 0)[:4]
@@ -139,7 +140,7 @@ def layout(x_shape, kernel_hw, stride: int, rows_per_program=None, tiles=None) -
     origin = (pt, -((0 - pleft) // stride)) if _interpret() else (0, 0)
     return Layout(kh, kw, stride, pt, pleft, b, h, w, c, ho, wo, block_w, block_c,
                   -(-wo // block_w), rows, images, row_blocks, groups, origin,
-                  num_warps, walk_mode() == "stream")  # fmt: skip
+                  num_warps, (walk or walk_mode()) == "stream")  # fmt: skip
 
 
 def _phased_input(x, lay: Layout):
@@ -187,49 +188,19 @@ def _walk(lay: Layout, x_ref, step, carry, affine_refs=None):
     channel)."""
     group, channel_block, row_block = pl.program_id(0), pl.program_id(1), pl.program_id(2)
     c0 = channel_block * lay.block_c
-    affine = None
-    if affine_refs is not None:
-        affine = [ref[pl.ds(c0, lay.block_c)][None, :] for ref in affine_refs]
-    # Tap j reads column s*w + j - pleft = s*(w + shift) + phase of output column w.
-    shifts = [(j - lay.pleft) // lay.stride for j in range(lay.kw)]
-    phases = [(j - lay.pleft) % lay.stride for j in range(lay.kw)]
+    fold = _fold(lay, affine_refs)
 
     def row_step(n, carry):
-        # n walks (image, row, column block), the column block fastest, so that the next
-        # block's taps find this one's rows in the cache. lax's div/rem (n >= 0): Triton's
-        # lowering of jnp's floor // and % failed on the GPU (jax 0.11.2: "_mod: i32 vs i1").
-        if lay.col_blocks == 1:  # whole rows: the loop as it was measured before K existed
-            col_block, n_row = group * 0, n  # traced, so that slices starting at -1 pass
-        else:
-            col_block = lax.rem(n, jnp.int32(lay.col_blocks))
-            n_row = lax.div(n, jnp.int32(lay.col_blocks))
-        image = group * lay.images + lax.div(n_row, jnp.int32(lay.rows))
-        out_row = row_block * lay.rows + lax.rem(n_row, jnp.int32(lay.rows))
+        image, row, col0, cols = pallas_walk.loop_position(lay, n, lay.rows, group)
+        out_row = row_block * lay.rows + row
         row_ok = (out_row < lay.ho) & (image < lay.b)
-        # Column starts as traced values: Pallas checks static slices against the array's
-        # bounds, and these may start before column 0 or end past the last (masks cover both).
-        col0 = col_block * lay.block_w
-        cols = col0 + jnp.arange(lay.block_w)
 
         def load_tap(i, j):
             in_row = out_row * lay.stride + (i - lay.pt)
             ok = row_ok & (in_row >= 0) & (in_row < lay.h)
-            in_col = cols * lay.stride + (j - lay.pleft)
-            mask = ((in_col >= 0) & (in_col < lay.w) & ok)[:, None]
-            tile = plgpu.load(
-                x_ref.at[
-                    image,
-                    in_row + lay.origin[0],
-                    pl.ds(col0 + (shifts[j] + lay.origin[1]), lay.block_w),
-                    pl.ds(c0 + phases[j] * lay.c, lay.block_c),
-                ],
-                mask=mask,
-                other=0.0,
+            return pallas_walk.load_input_tile(
+                lay, x_ref, image, in_row + lay.origin[0], ok, cols, col0, c0, j, fold
             )
-            if affine is None:
-                return tile.astype(jnp.float32)
-            # SAME's zero padding is of the normalised input, not of x: mask after the affine.
-            return jnp.where(mask, fold_input(tile, *affine), 0.0)
 
         out_tile = (image, out_row, pl.ds(col0, lay.block_w), pl.ds(c0, lay.block_c))
         out_mask = ((cols < lay.wo) & row_ok)[:, None]
@@ -252,29 +223,24 @@ def _depthwise_grad_kernel(x_ref, dy_ref, *refs, lay: Layout, folded: bool):
     (of fold_input(x) * dy where folded: refs then start with mean, a, bias)."""
     affine_refs, out_ref = (refs[:3], refs[3]) if folded else (None, refs[0])
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
+    zeros = tuple(jnp.zeros((lay.block_c,), jnp.float32) for _ in taps)
     if lay.stream:
         step, state0 = depthwise_stream.grad_step(lay, dy_ref)
-        zeros = tuple(jnp.zeros((lay.block_c,), jnp.float32) for _ in taps)
         sums, c0 = depthwise_stream.walk(
             lay, x_ref, step, zeros, state0, _interpret(), _fold(lay, affine_refs)
         )
-        program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
-        for t in range(len(taps)):
-            out_ref[program, t, pl.ds(c0, lay.block_c)] = sums[t]
-        return
+    else:
 
-    def step(sums, out_tile, out_mask, load_tap):
-        dy = plgpu.load(dy_ref.at[out_tile], mask=out_mask, other=0.0).astype(jnp.float32)
-        return tuple(
-            total + jnp.sum(load_tap(i, j) * dy, axis=0)
-            for total, (i, j) in zip(sums, taps, strict=True)
-        )
+        def step(sums, out_tile, out_mask, load_tap):
+            dy = plgpu.load(dy_ref.at[out_tile], mask=out_mask, other=0.0).astype(jnp.float32)
+            return tuple(
+                total + jnp.sum(load_tap(i, j) * dy, axis=0)
+                for total, (i, j) in zip(sums, taps, strict=True)
+            )
 
-    zeros = tuple(jnp.zeros((lay.block_c,), jnp.float32) for _ in taps)
-    sums, c0 = _walk(lay, x_ref, step, zeros, affine_refs)
-    program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
+        sums, c0 = _walk(lay, x_ref, step, zeros, affine_refs)
     for t in range(len(taps)):
-        out_ref[program, t, pl.ds(c0, lay.block_c)] = sums[t]
+        out_ref[_program(), t, pl.ds(c0, lay.block_c)] = sums[t]
 
 
 def _depthwise_forward_kernel(x_ref, k_ref, *refs, lay: Layout, folded: bool):
@@ -284,33 +250,33 @@ def _depthwise_forward_kernel(x_ref, k_ref, *refs, lay: Layout, folded: bool):
     c0 = pl.program_id(1) * lay.block_c
     taps = [(i, j) for i in range(lay.kh) for j in range(lay.kw)]
     weights = [k_ref[t, pl.ds(c0, lay.block_c)].astype(jnp.float32) for t in range(len(taps))]
+    zeros = (jnp.zeros((lay.block_c,), jnp.float32),) * 2
     if lay.stream:
         step, state0 = depthwise_stream.forward_step(lay, weights, y_ref)
-        zeros = (jnp.zeros((lay.block_c,), jnp.float32),) * 2
         (total, total_sq), c0 = depthwise_stream.walk(
             lay, x_ref, step, zeros, state0, _interpret(), _fold(lay, affine_refs)
         )
-        program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
-        stats_ref[program, 0, pl.ds(c0, lay.block_c)] = total
-        stats_ref[program, 1, pl.ds(c0, lay.block_c)] = total_sq
-        return
+    else:
 
-    def step(sums, out_tile, out_mask, load_tap):
-        acc = None
-        for weight, (i, j) in zip(weights, taps, strict=True):
-            term = load_tap(i, j) * weight[None, :]
-            acc = term if acc is None else acc + term
-        y = acc.astype(y_ref.dtype)
-        plgpu.store(y_ref.at[out_tile], y, mask=out_mask)
-        # Columns past Wo still see the image's last columns: keep them out of the sums.
-        y32 = jnp.where(out_mask, y.astype(jnp.float32), 0.0)
-        return sums[0] + jnp.sum(y32, axis=0), sums[1] + jnp.sum(y32 * y32, axis=0)
+        def step(sums, out_tile, out_mask, load_tap):
+            acc = None
+            for weight, (i, j) in zip(weights, taps, strict=True):
+                term = load_tap(i, j) * weight[None, :]
+                acc = term if acc is None else acc + term
+            y = acc.astype(y_ref.dtype)
+            plgpu.store(y_ref.at[out_tile], y, mask=out_mask)
+            # Columns past Wo still see the image's last columns: keep them out of the sums.
+            y32 = jnp.where(out_mask, y.astype(jnp.float32), 0.0)
+            return sums[0] + jnp.sum(y32, axis=0), sums[1] + jnp.sum(y32 * y32, axis=0)
 
-    zeros = (jnp.zeros((lay.block_c,), jnp.float32),) * 2
-    (total, total_sq), c0 = _walk(lay, x_ref, step, zeros, affine_refs)
-    program = pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
-    stats_ref[program, 0, pl.ds(c0, lay.block_c)] = total
-    stats_ref[program, 1, pl.ds(c0, lay.block_c)] = total_sq
+        (total, total_sq), c0 = _walk(lay, x_ref, step, zeros, affine_refs)
+    stats_ref[_program(), 0, pl.ds(c0, lay.block_c)] = total
+    stats_ref[_program(), 1, pl.ds(c0, lay.block_c)] = total_sq
+
+
+def _program():
+    """This program's row of the [programs, ...] partial sums: (image group, row block)."""
+    return pl.program_id(0) * pl.num_programs(2) + pl.program_id(2)
 
 
 def _fold(lay: Layout, affine_refs):
@@ -356,9 +322,7 @@ def pallas_weight_grad(
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6))
 def _weight_grad(x, dy, kernel_hw, stride, rows_per_program, tiles, walk, *affine):
-    lay = layout(x.shape, kernel_hw, stride, rows_per_program, tiles)._replace(
-        stream=walk == "stream"
-    )
+    lay = layout(x.shape, kernel_hw, stride, rows_per_program, tiles, walk)
     if dy.shape != (lay.b, lay.ho, lay.wo, lay.c):
         raise ValueError(
             f"dy shape {dy.shape} is not the SAME output {(lay.b, lay.ho, lay.wo, lay.c)}"
@@ -387,9 +351,7 @@ def pallas_depthwise_forward(x, kernel, stride: int, rows_per_program=None, affi
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
 def _forward(x, kernel, stride, rows_per_program, tiles, walk, *affine):
-    lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program, tiles)._replace(
-        stream=walk == "stream"
-    )
+    lay = layout(x.shape, kernel.shape[:2], stride, rows_per_program, tiles, walk)
     programs = lay.groups * lay.row_blocks
     y_shape = (lay.b, lay.ho, lay.wo, lay.c)
     if _interpret():

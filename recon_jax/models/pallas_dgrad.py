@@ -28,6 +28,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 from recon_jax.models import pallas_depthwise as pd
+from recon_jax.models import pallas_walk
 
 
 def fits(input_hw: tuple[int, int], channels: int, stride: int) -> bool:
@@ -60,16 +61,9 @@ def _dgrad_kernel(dy_ref, k_ref, dx_ref, *, lay, interpret: bool, pad: int):
     phases = [(e, p, _taps(lay, e, p)) for e in range(s) for p in range(s)]
 
     def step(n, carry):
-        if lay.col_blocks == 1:
-            col_block, n_row = group * 0, n
-        else:
-            col_block = lax.rem(n, jnp.int32(lay.col_blocks))
-            n_row = lax.div(n, jnp.int32(lay.col_blocks))
-        image = group * lay.images + lax.div(n_row, jnp.int32(lay.rows))
-        q = row_block * lay.rows + lax.rem(n_row, jnp.int32(lay.rows))
+        image, row_in_block, g0, groups = pallas_walk.loop_position(lay, n, lay.rows, group)
+        q = row_block * lay.rows + row_in_block
         ok = (q < lay.ho) & (image < lay.b)
-        g0 = col_block * lay.block_w
-        groups = g0 + jnp.arange(lay.block_w)
         loaded = {}
 
         def dy_tile(dq, dg):
